@@ -1,0 +1,360 @@
+"""Linear simplicial finite elements with a Neo-Hookean material, assembled in casadi.
+
+The energy density is written once (:mod:`characterdesign.materials`); casadi's AD gives the
+element gradient, Hessian and the multiplier-weighted third derivatives. Each derivative is a
+small SX :class:`casadi.Function` per element, ``map``-ped over all elements; nodal values are
+gathered by constant index vectors and summed into global vectors and sparse matrices by
+constant 0/1 scatter matrices. Nothing is differentiated globally, so building the functions
+costs milliseconds per thousand elements (see ``studies/bench_fem.py``).
+
+Conventions
+-----------
+* Positions are in the model's length unit; degrees of freedom are vertex-major:
+  dof ``d * v + k`` is coordinate ``k`` of vertex ``v``.
+* ``grad(x, rho)`` is dW/dx in newtons, i.e. ``-f_int`` of eq. 2; equilibrium is
+  ``grad(x, rho) = f_ext``. Stiffness is d grad / dx [N per model unit].
+* ``rho`` is eq. 15's material weight per element, 1 = stiff, 0 = soft; the energy is
+  ``rho W_stiff + (1 - rho) W_soft``.
+* Elements with det F <= 0 (inverted) give an infinite energy and NaN forces and stiffness:
+  never a finite, misleading value.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from .materials import Material, neohookean_2d, neohookean_3d
+from .mesh import Mesh
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ElementKernels", "FemModel", "TripletAssembler", "dof_indices"]
+
+UNIT_TO_METRE = {"m": 1.0, "dm": 0.1, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "in": 0.0254}
+
+
+def dof_indices(vertices: np.ndarray, dim: int) -> np.ndarray:
+    """Vertex-major dof indices of ``vertices``: shape ``vertices.shape + (dim,)``."""
+    v = np.asarray(vertices, dtype=np.int64)
+    return v[..., None] * dim + np.arange(dim)
+
+
+@dataclass(frozen=True)
+class ElementKernels:
+    """Per-element casadi Functions for one element type and one pair of base materials.
+
+    Inputs: ``xe`` (nloc,) deformed nodal positions [unit], element-local vertex-major;
+    ``geo`` (d*d + 1,) rest data ``[vec(Dm^-1), c_e]`` with c_e the energy coefficient;
+    ``rho`` material weight; ``lam`` (nloc,) multipliers.
+
+    Functions: ``energy(xe, geo, rho) -> W``, ``grad -> (nloc,)``, ``hess -> (nloc, nloc)``,
+    ``grad_rho(xe, geo) -> (nloc,)`` (d grad / d rho), ``hess_lag(xe, geo, rho, lam) ->
+    (nloc+1, nloc+1)`` the Hessian of ``lam . grad`` in ``(xe, rho)``, ``jdet(xe, geo) -> det F``.
+    """
+
+    dim: int
+    energy: ca.Function
+    grad: ca.Function
+    hess: ca.Function
+    grad_rho: ca.Function
+    hess_lag: ca.Function
+    jdet: ca.Function
+
+    @property
+    def nloc(self) -> int:
+        return self.dim * (self.dim + 1)
+
+    @classmethod
+    def build(cls, dim: int, soft: Material, stiff: Material) -> "ElementKernels":
+        d = dim
+        nloc = d * (d + 1)
+        xe = ca.SX.sym("xe", nloc)
+        geo = ca.SX.sym("geo", d * d + 1)
+        rho = ca.SX.sym("rho")
+        lam = ca.SX.sym("lam", nloc)
+        Dminv = ca.reshape(geo[: d * d], d, d)
+        coef = geo[d * d]
+        X = ca.reshape(xe, d, d + 1)  # columns are nodal positions
+        Ds = X[:, 1:] - ca.repmat(X[:, 0], 1, d)
+        F = ca.mtimes(Ds, Dminv)
+        J = ca.det(F)
+
+        def psi(mat: Material):
+            return neohookean_2d(F, mat.mu) if d == 2 else neohookean_3d(F, mat.mu, mat.kappa)
+
+        w_soft = coef * psi(soft)
+        w_stiff = coef * psi(stiff)
+        w = rho * w_stiff + (1.0 - rho) * w_soft
+        g = ca.gradient(w, xe)
+        h = ca.jacobian(g, xe)
+        g_rho = ca.gradient(w_stiff - w_soft, xe)
+        z = ca.vertcat(xe, rho)
+        hl = ca.hessian(ca.dot(lam, g), z)[0]
+        ok = J > 0
+        nan = np.nan
+
+        def guard(expr, bad=nan):
+            return ca.if_else(ok, expr, bad)
+
+        opts = {"cse": True}
+        return cls(
+            dim=d,
+            energy=ca.Function("elem_energy", [xe, geo, rho], [guard(w, np.inf)], opts),
+            grad=ca.Function("elem_grad", [xe, geo, rho], [guard(g)], opts),
+            hess=ca.Function("elem_hess", [xe, geo, rho], [guard(h)], opts),
+            grad_rho=ca.Function("elem_grad_rho", [xe, geo], [guard(g_rho)], opts),
+            hess_lag=ca.Function("elem_hess_lag", [xe, geo, rho, lam], [guard(hl)], opts),
+            jdet=ca.Function("elem_jdet", [xe, geo], [J], opts),
+        )
+
+
+class TripletAssembler:
+    """Sums (row, col, value) triplets into a casadi sparse matrix with a constant scatter.
+
+    The sparsity is the set of distinct (row, col) pairs in CSC order; values are summed by a
+    constant matrix (0/1, or per-triplet ``weights`` such as NLP scale factors), so the result
+    stays an exact symbolic expression. With ``upper=True``
+    only entries with row <= col are kept (IPOPT's Hessian convention): pass the triplets of a
+    full symmetric matrix.
+    """
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int], *,
+                 upper: bool = False, weights: np.ndarray | None = None) -> None:
+        rows = np.asarray(rows, dtype=np.int64).ravel()
+        cols = np.asarray(cols, dtype=np.int64).ravel()
+        if rows.shape != cols.shape:
+            raise ValueError("rows and cols must have the same length")
+        n_trip = rows.size
+        w = np.ones(n_trip) if weights is None else np.asarray(weights, dtype=float).ravel()
+        if w.size != n_trip:
+            raise ValueError("weights must have one entry per triplet")
+        keep = np.flatnonzero(rows <= cols) if upper else np.arange(n_trip)
+        r, c = rows[keep], cols[keep]
+        key = c * shape[0] + r
+        ukey, inv = np.unique(key, return_inverse=True)
+        ur, uc = ukey % shape[0], ukey // shape[0]
+        self.shape = shape
+        self.n_triplets = n_trip
+        self.sparsity = ca.Sparsity.triplet(shape[0], shape[1], ur.tolist(), uc.tolist())
+        scatter = sp.csc_matrix(
+            (w[keep], (inv.ravel(), keep)), shape=(ukey.size, n_trip)
+        )
+        self.scatter = ca.DM(scatter)
+        self.rows, self.cols = ur, uc
+
+    @property
+    def nnz(self) -> int:
+        return int(self.rows.size)
+
+    def __call__(self, values: ca.MX) -> ca.MX:
+        """The assembled sparse matrix for a (n_triplets,) vector of triplet values."""
+        return ca.MX(self.sparsity, ca.mtimes(self.scatter, values))
+
+    def numeric(self, values: np.ndarray) -> sp.csc_matrix:
+        """The same assembly in numpy/scipy (for tests and the forward solver)."""
+        nz = np.asarray(self.scatter.sparse() @ np.asarray(values).ravel()).ravel()
+        return sp.csc_matrix((nz, (self.rows, self.cols)), shape=self.shape)
+
+
+class FemModel:
+    """Neo-Hookean FEM of a mesh made of a soft and a stiff base material.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Rest mesh [model length unit].
+    soft, stiff : Material
+        Base materials; rho = 0 is ``soft``, rho = 1 is ``stiff`` (eq. 15, 18).
+        ``stiff`` defaults to ``soft`` (homogeneous character).
+    unit : str
+        The model's length unit (``"mm"``, ``"cm"``, ``"m"``, ...).
+    thickness : float, optional
+        Out-of-plane thickness of a 2D character [model unit]; required in 2D, forbidden in 3D.
+    parallel : int
+        Worker threads for the mapped element kernels (1 = serial).
+    """
+
+    def __init__(self, mesh: Mesh, soft: Material, stiff: Material | None = None, *,
+                 unit: str = "mm", thickness: float | None = None, parallel: int = 1) -> None:
+        if unit not in UNIT_TO_METRE:
+            raise ValueError(f"unknown length unit {unit!r}; use one of {sorted(UNIT_TO_METRE)}")
+        if mesh.dim == 2:
+            if thickness is None or not np.isfinite(thickness) or thickness <= 0:
+                raise ValueError(
+                    f"a 2D model needs a positive thickness [model unit], got {thickness!r}"
+                )
+        elif thickness is not None:
+            raise ValueError("thickness applies to 2D models only")
+        self.mesh = mesh
+        self.soft = soft
+        self.stiff = soft if stiff is None else stiff
+        self.unit = unit
+        self.unit_scale = UNIT_TO_METRE[unit]
+        self.thickness = thickness
+        self.parallel = int(parallel)
+        d = mesh.dim
+        self.dim = d
+        self.n_dof = mesh.n_vertices * d
+        self.kernels = ElementKernels.build(d, self.soft, self.stiff)
+        nloc = self.kernels.nloc
+        self.nloc = nloc
+        # Element gather indices, (m, nloc), element-local vertex-major.
+        self.elem_dofs = dof_indices(mesh.cells, d).reshape(mesh.n_cells, nloc)
+        X = mesh.vertices[mesh.cells]  # (m, d+1, d)
+        Dm = np.transpose(X[:, 1:, :] - X[:, :1, :], (0, 2, 1))  # (m, d, d), columns are edges
+        Dminv = np.linalg.inv(Dm)
+        s = self.unit_scale
+        # W_e / s so that d(W_e / s)/dx_unit is a force in newtons:
+        # 3D: V [unit^3] s^3 / s; 2D: A [unit^2] t [unit] s^3 / s.
+        vol = mesh.volumes * (thickness if d == 2 else 1.0)
+        self.energy_to_joule = s
+        coef = vol * s**2
+        self.geo = ca.DM(
+            np.vstack([Dminv.transpose(0, 2, 1).reshape(mesh.n_cells, d * d).T, coef[None, :]])
+        )  # (d*d + 1, m): vec(Dm^-1) column-major
+        # Characteristic force [N]: mu_soft times a characteristic area [m^2].
+        if d == 2:
+            area = float(np.sum(mesh.volumes)) * s**2
+            self.force_scale = self.soft.mu * np.sqrt(area) * thickness * s
+        else:
+            self.force_scale = self.soft.mu * (float(np.sum(mesh.volumes)) * s**3) ** (2 / 3)
+        # Global scatter of element vectors into dofs.
+        m = mesh.n_cells
+        self._scatter_vec = ca.DM(
+            sp.csc_matrix(
+                (np.ones(m * nloc), (self.elem_dofs.ravel(), np.arange(m * nloc))),
+                shape=(self.n_dof, m * nloc),
+            )
+        )
+        # Stiffness triplets of one pose: entry (a, b) of element e at e*nloc^2 + a + nloc*b.
+        a = np.tile(np.arange(nloc), nloc)
+        b = np.repeat(np.arange(nloc), nloc)
+        self.k_rows = self.elem_dofs[:, a].ravel()
+        self.k_cols = self.elem_dofs[:, b].ravel()
+
+    # ------------------------------------------------------------------ symbolic pieces
+    def _map(self, f: ca.Function) -> ca.Function:
+        m = self.mesh.n_cells
+        if self.parallel > 1:
+            return f.map(m, "thread", self.parallel)
+        return f.map(m)
+
+    @cached_property
+    def _maps(self) -> dict[str, ca.Function]:
+        k = self.kernels
+        return {name: self._map(getattr(k, name)) for name in
+                ("energy", "grad", "hess", "grad_rho", "hess_lag", "jdet")}
+
+    def gather(self, x: ca.MX) -> ca.MX:
+        """(nloc, m) element nodal positions from a (n_dof,) position vector."""
+        return ca.reshape(x[self.elem_dofs.ravel().tolist()], self.nloc, self.mesh.n_cells)
+
+    def _rho_row(self, rho: ca.MX) -> ca.MX:
+        return ca.reshape(rho, 1, self.mesh.n_cells)
+
+    def energy_expr(self, x: ca.MX, rho: ca.MX) -> ca.MX:
+        """Total energy / unit_scale (so its gradient is in newtons)."""
+        return ca.sum2(self._maps["energy"](self.gather(x), self.geo, self._rho_row(rho)))
+
+    def grad_expr(self, x: ca.MX, rho: ca.MX) -> ca.MX:
+        """(n_dof,) dW/dx = -f_int [N]."""
+        ge = self._maps["grad"](self.gather(x), self.geo, self._rho_row(rho))  # (nloc, m)
+        return ca.mtimes(self._scatter_vec, ca.vec(ge))
+
+    def stiffness_values(self, x: ca.MX, rho: ca.MX) -> ca.MX:
+        """(m * nloc^2,) stiffness triplet values matching ``k_rows``/``k_cols``."""
+        he = self._maps["hess"](self.gather(x), self.geo, self._rho_row(rho))  # (nloc, m*nloc)
+        m, nloc = self.mesh.n_cells, self.nloc
+        # map horizontally concatenates the (nloc, nloc) blocks: element e in columns e*nloc..
+        return ca.vec(ca.reshape(he, nloc * nloc, m))
+
+    def grad_rho_values(self, x: ca.MX) -> ca.MX:
+        """(m * nloc,) d grad / d rho_e values; row ``elem_dofs[e, a]``, column e."""
+        return ca.vec(self._maps["grad_rho"](self.gather(x), self.geo))
+
+    def hess_lag_values(self, x: ca.MX, rho: ca.MX, lam: ca.MX) -> ca.MX:
+        """(m * (nloc+1)^2,) Hessian of lam . grad in (x, rho), element-local blocks.
+
+        Block e is column-major over z_e = (xe, rho_e); see :meth:`hess_lag_index`.
+        """
+        m, nloc = self.mesh.n_cells, self.nloc
+        lam_e = self.gather(lam)
+        hl = self._maps["hess_lag"](self.gather(x), self.geo, self._rho_row(rho), lam_e)
+        return ca.vec(ca.reshape(hl, (nloc + 1) ** 2, m))
+
+    def hess_lag_index(self, x_offset: int, rho_offset: int | None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Global (rows, cols) of :meth:`hess_lag_values` and a mask of the entries to keep.
+
+        ``x_offset`` is where this pose's positions start in the variable vector; ``rho_offset``
+        where the material weights start, or None if rho is fixed (its rows/cols are dropped).
+        """
+        m, nloc = self.mesh.n_cells, self.nloc
+        z = np.hstack([self.elem_dofs + x_offset,
+                       (np.arange(m)[:, None] + (rho_offset if rho_offset is not None else -1))])
+        a = np.tile(np.arange(nloc + 1), nloc + 1)
+        b = np.repeat(np.arange(nloc + 1), nloc + 1)
+        rows, cols = z[:, a].ravel(), z[:, b].ravel()
+        keep = np.ones(rows.size, dtype=bool)
+        if rho_offset is None:
+            keep = ((a < nloc) & (b < nloc))[None, :].repeat(m, axis=0).ravel()
+        # The (rho, rho) entry is zero: the energy is linear in rho.
+        keep &= ~((a == nloc) & (b == nloc))[None, :].repeat(m, axis=0).ravel()
+        return rows, cols, keep
+
+    # ------------------------------------------------------------------ numeric functions
+    @cached_property
+    def stiffness_assembler(self) -> TripletAssembler:
+        return TripletAssembler(self.k_rows, self.k_cols, (self.n_dof, self.n_dof))
+
+    @cached_property
+    def functions(self) -> dict[str, ca.Function]:
+        """casadi Functions of one pose: ``energy(x, rho)`` [J], ``grad(x, rho)`` [N],
+        ``stiffness(x, rho)`` sparse [N/unit], ``jdet(x)`` per element det F."""
+        x = ca.MX.sym("x", self.n_dof)
+        rho = ca.MX.sym("rho", self.mesh.n_cells)
+        K = self.stiffness_assembler(self.stiffness_values(x, rho))
+        jd = ca.vec(self._maps["jdet"](self.gather(x), self.geo))
+        return {
+            "energy": ca.Function("energy", [x, rho], [self.energy_to_joule
+                                                       * self.energy_expr(x, rho)]),
+            "grad": ca.Function("grad", [x, rho], [self.grad_expr(x, rho)]),
+            "stiffness": ca.Function("stiffness", [x, rho], [K]),
+            "jdet": ca.Function("jdet", [x], [jd]),
+        }
+
+    def rho_or_soft(self, rho: np.ndarray | float | None) -> np.ndarray:
+        """Per-element material weights; None means all soft."""
+        m = self.mesh.n_cells
+        if rho is None:
+            return np.zeros(m)
+        r = np.broadcast_to(np.asarray(rho, dtype=float), (m,)).copy()
+        if not np.all(np.isfinite(r)):
+            raise ValueError("material weights rho contain non-finite values")
+        return r
+
+    def energy(self, x: np.ndarray, rho=None) -> float:
+        """Total elastic energy [J] at positions ``x`` (n, d) or (n_dof,) [unit]."""
+        return float(self.functions["energy"](np.ravel(x), self.rho_or_soft(rho)))
+
+    def grad(self, x: np.ndarray, rho=None) -> np.ndarray:
+        """dW/dx = -f_int [N], shape (n_dof,)."""
+        return np.asarray(self.functions["grad"](np.ravel(x), self.rho_or_soft(rho))).ravel()
+
+    def internal_forces(self, x: np.ndarray, rho=None) -> np.ndarray:
+        """f_int of eq. 2 [N], shape (n, d)."""
+        return -self.grad(x, rho).reshape(-1, self.dim)
+
+    def stiffness(self, x: np.ndarray, rho=None) -> sp.csc_matrix:
+        """Sparse tangent stiffness d grad / dx [N/unit], (n_dof, n_dof), symmetric."""
+        return self.functions["stiffness"](np.ravel(x), self.rho_or_soft(rho)).sparse()
+
+    def jdet(self, x: np.ndarray) -> np.ndarray:
+        """(m,) det F of each element at ``x``; <= 0 means inverted."""
+        return np.asarray(self.functions["jdet"](np.ravel(x))).ravel()

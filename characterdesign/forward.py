@@ -1,0 +1,285 @@
+"""Forward simulation: static equilibrium under given actuation, by Newton's method.
+
+Every actuator the package models has a potential, so equilibrium minimizes
+
+    Pi(x) = W(x) - sum_pins q . x_w + sum_strings k ||a - x_w||,   x_w = sum_k w_k x_k,
+
+over the free vertices, with clamped vertices prescribed. The solver is Newton's method on Pi
+with a diagonal shift whenever the Newton step is not a descent direction, a backtracking
+(Armijo) line search that rejects inverted elements, and adaptive load stepping: if a full step
+fails, the load (and the prescribed motion) is applied in smaller increments. A solve that does
+not converge raises :class:`ForwardSolveError` with its iteration count and residual; a wrong
+state is never returned silently.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+
+from .fem import FemModel, dof_indices
+from .linalg import factor_positive_definite
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StringLoad", "Loading", "ForwardResult", "ForwardSolveError", "simulate"]
+
+
+class ForwardSolveError(RuntimeError):
+    """The forward solver did not reach equilibrium; attributes say how far it got."""
+
+    def __init__(self, message: str, *, iterations: int, residual: float, load_fraction: float):
+        super().__init__(message)
+        self.iterations = iterations
+        self.residual = residual
+        self.load_fraction = load_fraction
+
+
+@dataclass(frozen=True)
+class StringLoad:
+    """A string of constant tension pulling the point x_w = sum_k w_k x_k toward an anchor.
+
+    Attributes
+    ----------
+    vertices : (s,) int array; weights : (s,) float array summing to 1.
+    anchor : (d,) anchor position [model unit].
+    tension : float, >= 0 [N].
+    """
+
+    vertices: np.ndarray
+    weights: np.ndarray
+    anchor: np.ndarray
+    tension: float
+
+
+@dataclass(frozen=True)
+class Loading:
+    """The actuation of one pose.
+
+    Attributes
+    ----------
+    forces : (n, d) array or None
+        Dead nodal loads [N] (pin actuators, already distributed to vertices).
+    prescribed_vertices : (k,) int array
+        Vertices whose positions are prescribed (clamps).
+    prescribed_positions : (k, d) array or callable
+        Their target positions [model unit], or a callable ``t -> (k, d)`` giving the path for a
+        load fraction ``t`` in [0, 1] (a clamp's rigid motion, so load steps do not cut through
+        a collapsed state). Without a path, positions move linearly from the start.
+    strings : sequence of StringLoad
+    """
+
+    forces: np.ndarray | None = None
+    prescribed_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    prescribed_positions: np.ndarray | Callable[[float], np.ndarray] | None = None
+    strings: Sequence[StringLoad] = ()
+
+
+@dataclass(frozen=True)
+class ForwardResult:
+    """An equilibrium state.
+
+    Attributes
+    ----------
+    x : (n, d) equilibrium positions [model unit].
+    iterations : total Newton iterations over all load steps.
+    load_steps : number of accepted load increments.
+    residual : max-norm of the free-dof force residual [N].
+    tolerance : the residual tolerance that was met [N].
+    seconds : wall time.
+    """
+
+    x: np.ndarray
+    iterations: int
+    load_steps: int
+    residual: float
+    tolerance: float
+    seconds: float
+
+
+class _Potential:
+    def __init__(self, fem: FemModel, loading: Loading, rho: np.ndarray):
+        self.fem = fem
+        self.rho = rho
+        n, d = fem.mesh.n_vertices, fem.dim
+        f = np.zeros((n, d)) if loading.forces is None else np.asarray(loading.forces, float)
+        if f.shape != (n, d):
+            raise ValueError(f"forces must have shape {(n, d)}, got {f.shape}")
+        if not np.all(np.isfinite(f)):
+            raise ValueError("forces contain non-finite values")
+        self.f = f.ravel()
+        self.strings = list(loading.strings)
+        for s in self.strings:
+            if not np.isfinite(s.tension) or s.tension < 0:
+                raise ValueError(f"string tension must be finite and >= 0, got {s.tension}")
+
+    def value(self, x: np.ndarray, t: float) -> float:
+        e = self.fem.energy(x, self.rho) / self.fem.energy_to_joule  # [N * unit]
+        v = e - t * self.f @ x
+        xv = x.reshape(-1, self.fem.dim)
+        for s in self.strings:
+            p = s.weights @ xv[s.vertices]
+            v += t * s.tension * np.linalg.norm(s.anchor - p)
+        return float(v)
+
+    def grad_hess(self, x: np.ndarray, t: float, need_hess: bool = True):
+        g = self.fem.grad(x, self.rho) - t * self.f
+        K = self.fem.stiffness(x, self.rho) if need_hess else None
+        d = self.fem.dim
+        xv = x.reshape(-1, d)
+        extra = []
+        for s in self.strings:
+            p = s.weights @ xv[s.vertices]
+            r = s.anchor - p
+            L = np.linalg.norm(r)
+            u = r / L
+            dofs = dof_indices(s.vertices, d)  # (k, d)
+            gv = -t * s.tension * np.outer(s.weights, u)
+            np.add.at(g, dofs.ravel(), gv.ravel())
+            if need_hess:
+                blk = t * s.tension / L * (np.eye(d) - np.outer(u, u))
+                H = np.kron(np.outer(s.weights, s.weights), blk)
+                rr, cc = np.meshgrid(dofs.ravel(), dofs.ravel(), indexing="ij")
+                extra.append((rr.ravel(), cc.ravel(), H.ravel()))
+        if need_hess and extra:
+            r = np.concatenate([e[0] for e in extra])
+            c = np.concatenate([e[1] for e in extra])
+            v = np.concatenate([e[2] for e in extra])
+            K = K + sp.csc_matrix((v, (r, c)), shape=K.shape)
+        return g, K
+
+
+def _newton(pot: _Potential, x: np.ndarray, free: np.ndarray, t: float, tol: float,
+            max_iter: int) -> tuple[np.ndarray, int, float, bool]:
+    fem = pot.fem
+    it = 0
+    g, K = pot.grad_hess(x, t)
+    res = float(np.max(np.abs(g[free]))) if free.size else 0.0
+    val = pot.value(x, t)
+    while it < max_iter:
+        if res <= tol:
+            return x, it, res, True
+        it += 1
+        Kff = K[free][:, free].tocsc()
+        gf = g[free]
+        try:
+            solve, _, _ = factor_positive_definite(Kff)
+        except np.linalg.LinAlgError:
+            return x, it, res, False
+        dx = -solve(gf)
+        alpha = 1.0
+        slope = gf @ dx
+        accepted = False
+        while alpha > 1e-12:
+            xt = x.copy()
+            xt[free] += alpha * dx
+            if np.min(fem.jdet(xt)) > 0:
+                vt = pot.value(xt, t)
+                if np.isfinite(vt) and vt <= val + 1e-4 * alpha * slope + 1e-14 * abs(val):
+                    accepted = True
+                    break
+            alpha *= 0.5
+        if not accepted:
+            return x, it, res, False
+        x, val = xt, vt
+        g, K = pot.grad_hess(x, t)
+        res = float(np.max(np.abs(g[free])))
+    return x, it, res, res <= tol
+
+
+def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
+             x0: np.ndarray | None = None, rtol: float = 1e-9, max_iter: int = 60,
+             max_load_steps: int = 200) -> ForwardResult:
+    """Static equilibrium of ``fem`` under ``loading``.
+
+    Parameters
+    ----------
+    fem : FemModel
+    loading : Loading
+    rho : (m,) material weights (default: all soft).
+    x0 : (n, d) start positions [model unit]; default the rest shape. The load is applied from
+        this state (prescribed positions move from their values in ``x0``).
+    rtol : residual tolerance relative to ``fem.force_scale``: converged when the max-norm of
+        the free-dof force residual is below ``rtol * fem.force_scale`` [N].
+    max_iter : Newton iterations per load step.
+    max_load_steps : total load-step attempts before giving up.
+
+    Raises
+    ------
+    ForwardSolveError
+        No equilibrium was found; the exception carries iterations, residual and the load
+        fraction reached.
+    """
+    t0 = time.perf_counter()
+    mesh = fem.mesh
+    n, d = mesh.n_vertices, fem.dim
+    rho = fem.rho_or_soft(rho)
+    pot = _Potential(fem, loading, rho)
+    x = (mesh.vertices if x0 is None else np.asarray(x0, dtype=float)).reshape(-1).copy()
+    if x.size != n * d or not np.all(np.isfinite(x)):
+        raise ValueError(f"x0 must be a finite ({n}, {d}) array")
+    if np.min(fem.jdet(x)) <= 0:
+        raise ValueError("x0 has inverted elements")
+    pv = np.asarray(loading.prescribed_vertices, dtype=np.int64).ravel()
+    if pv.size and (pv.min() < 0 or pv.max() >= n):
+        raise ValueError(f"prescribed vertex indices must lie in [0, {n - 1}]")
+    pdofs = dof_indices(pv, d).ravel()
+    free = np.setdiff1d(np.arange(n * d), pdofs)
+    start = x[pdofs].copy()
+    target = loading.prescribed_positions
+    if pv.size and target is None:
+        raise ValueError("prescribed_vertices given without prescribed_positions")
+
+    def prescribed_at(t: float) -> np.ndarray:
+        if callable(target):
+            p = np.asarray(target(t), dtype=float).reshape(-1)
+        else:
+            p = start + t * (np.asarray(target, dtype=float).reshape(-1) - start)
+        if p.size != pdofs.size:
+            raise ValueError(f"prescribed positions must have shape ({pv.size}, {d})")
+        return p
+
+    tol = rtol * fem.force_scale
+    t_done, dt = 0.0, 1.0
+    total_it, steps, attempts = 0, 0, 0
+    res = np.inf
+    while t_done < 1.0:
+        if attempts >= max_load_steps or dt < 1e-6:
+            raise ForwardSolveError(
+                f"forward simulation failed at load fraction {t_done:.4g} after {total_it} Newton "
+                f"iterations (residual {res:.3g} N, tolerance {tol:.3g} N)",
+                iterations=total_it, residual=res, load_fraction=t_done)
+        attempts += 1
+        t = min(1.0, t_done + dt)
+        xt = x.copy()
+        if pdofs.size:
+            xt[pdofs] = prescribed_at(t)
+        ok = np.min(fem.jdet(xt)) > 0
+        if ok:
+            xt, it, res_t, ok = _newton(pot, xt, free, t, tol, max_iter)
+            total_it += it
+        if ok:
+            x, t_done, res = xt, t, res_t
+            steps += 1
+            dt = min(1.0, 2.0 * dt)
+            log.debug("load step to t=%.4g accepted (%d Newton iterations)", t, it)
+        else:
+            dt *= 0.5
+            log.debug("load step to t=%.4g failed; halving increment to %.3g", t, dt)
+    g, _ = pot.grad_hess(x, 1.0, need_hess=False)
+    res = float(np.max(np.abs(g[free]))) if free.size else 0.0
+    jmin = float(np.min(fem.jdet(x)))
+    if jmin <= 0 or not res <= tol:
+        raise ForwardSolveError(
+            f"forward simulation ended with residual {res:.3g} N (tolerance {tol:.3g} N), "
+            f"min det F {jmin:.3g}", iterations=total_it, residual=res, load_fraction=1.0)
+    secs = time.perf_counter() - t0
+    log.info("forward solve: %d Newton iterations, %d load steps, residual %.2e N, %.3f s",
+             total_it, steps, res, secs)
+    return ForwardResult(x=x.reshape(n, d), iterations=total_it, load_steps=steps,
+                         residual=res, tolerance=tol, seconds=secs)

@@ -1,0 +1,522 @@
+"""The design NLP of eq. 4, built once as an immutable object.
+
+    min_{x^i, p}  sum_i E_d^i(x^i) + R(p)   s.t.  grad W(x^i, rho) - f_ext^i(x^i, p) = 0  for all i
+
+Variables are the deformed positions of every pose, followed by design blocks contributed by
+:class:`Term` objects (pin forces, clamp motions, later actuator locations, string tensions and
+material weights). Every term contributes through one mechanism, :class:`Contribution`: a small
+SX casadi Function over the few variables it touches, which adds to the objective, adds an
+external force to the equilibrium rows of a pose, or replaces equilibrium rows by kinematic rows
+(clamps). Its gradient, Jacobian and Hessian come from casadi AD of that small function; the
+elastic part uses the mapped element kernels of :class:`~characterdesign.fem.FemModel`. Nothing
+is differentiated globally.
+
+The NLP is scaled: positions by the model size L, forces by ``fem.force_scale``, equilibrium rows
+by 1 / force_scale, the objective by 1 / L^2; scale factors enter the constant scatter matrices,
+so they cost nothing at evaluation time. :meth:`DesignProblem.unpack` returns physical values.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from .fem import FemModel, TripletAssembler, dof_indices
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "Block",
+    "Contribution",
+    "Term",
+    "BuildContext",
+    "DesignProblem",
+    "build_problem",
+    "ProblemError",
+]
+
+
+class ProblemError(ValueError):
+    """The problem specification is inconsistent (wrong shapes, indices, bounds)."""
+
+
+@dataclass(frozen=True)
+class Block:
+    """A block of design variables, in physical units.
+
+    Attributes
+    ----------
+    name : unique name, e.g. ``"pin_forces"``.
+    size : number of scalars.
+    init, lb, ub : (size,) arrays (bounds may be +-inf).
+    scale : (size,) or scalar typical magnitude; the NLP variable is value / scale.
+    """
+
+    name: str
+    size: int
+    init: np.ndarray
+    lb: np.ndarray | None = None
+    ub: np.ndarray | None = None
+    scale: np.ndarray | float = 1.0
+
+
+@dataclass(frozen=True)
+class Contribution:
+    """One differentiable piece of the NLP over a few variables.
+
+    Attributes
+    ----------
+    kind : ``"objective"`` (adds a scalar to the objective), ``"force"`` (adds an external
+        force f_ext to the equilibrium rows ``rows`` of pose ``pose``; the constraint gets
+        ``-value``), or ``"rows"`` (replaces the equilibrium rows ``rows`` of pose ``pose``
+        by ``value = 0``, e.g. a clamp's kinematic condition).
+    variables : (k,) global variable indices (see :meth:`BuildContext.x_index`,
+        :meth:`BuildContext.block_index`).
+    function : SX casadi Function of one (k,) input returning a scalar (objective) or a
+        (len(rows),) vector, in physical units (objective in model unit^2, force in N, rows in
+        model units).
+    pose, rows : for ``"force"`` and ``"rows"``: the pose and its local dof indices.
+    label : for logs and term evaluation reports.
+    """
+
+    kind: str
+    variables: np.ndarray
+    function: ca.Function
+    pose: int | None = None
+    rows: np.ndarray | None = None
+    label: str = ""
+
+
+class Term:
+    """Base class of everything that plugs into the design problem.
+
+    Subclasses override :meth:`blocks` (variables they own) and :meth:`contributions`.
+    """
+
+    name = "term"
+
+    def blocks(self, ctx: "BuildContext") -> list[Block]:
+        return []
+
+    def contributions(self, ctx: "BuildContext") -> list[Contribution]:
+        return []
+
+    def describe(self) -> dict:
+        """JSON-friendly description (type and settings) for results files."""
+        return {"term": type(self).__name__}
+
+
+class BuildContext:
+    """What terms may read while the problem is built: mesh, FEM, poses, variable layout."""
+
+    def __init__(self, fem: FemModel, n_poses: int, x_init: np.ndarray):
+        self.fem = fem
+        self.mesh = fem.mesh
+        self.n_poses = n_poses
+        self.dim = fem.dim
+        self.n_dof = fem.n_dof
+        self.x_init = x_init  # (n_poses, n, d)
+        self._blocks: dict[str, tuple[int, Block]] = {}
+        self._next = n_poses * fem.n_dof
+
+    def _add_block(self, block: Block) -> None:
+        if block.name in self._blocks:
+            raise ProblemError(f"two terms declare a variable block named {block.name!r}")
+        self._blocks[block.name] = (self._next, block)
+        self._next += block.size
+
+    @property
+    def n_variables(self) -> int:
+        return self._next
+
+    def x_index(self, pose: int, dofs: np.ndarray | None = None) -> np.ndarray:
+        """Global indices of pose ``pose``'s position dofs (all, or the given local dofs)."""
+        base = pose * self.n_dof
+        local = np.arange(self.n_dof) if dofs is None else np.asarray(dofs, dtype=np.int64)
+        return base + local
+
+    def vertex_x_index(self, pose: int, vertices: np.ndarray) -> np.ndarray:
+        """(k, d) global indices of the positions of ``vertices`` in pose ``pose``."""
+        return self.x_index(pose, dof_indices(vertices, self.dim))
+
+    def block_index(self, name: str, local: np.ndarray | None = None) -> np.ndarray:
+        off, blk = self._blocks[name]
+        local = np.arange(blk.size) if local is None else np.asarray(local, dtype=np.int64)
+        return off + local
+
+    def has_block(self, name: str) -> bool:
+        return name in self._blocks
+
+    @property
+    def blocks(self) -> dict[str, tuple[int, Block]]:
+        return dict(self._blocks)
+
+
+@dataclass(frozen=True, eq=False)
+class _Compiled:
+    kind: str
+    vidx: np.ndarray
+    grows: np.ndarray | None  # global constraint rows (force/rows)
+    fn: ca.Function
+    jac_rows: np.ndarray  # local (output) index of each Jacobian nonzero
+    jac_cols: np.ndarray  # local (variable) index
+    jac_fn: ca.Function  # v -> nonzeros
+    hess_rows: np.ndarray
+    hess_cols: np.ndarray
+    hess_fn: ca.Function  # (v, w) -> nonzeros of the Hessian of w . value (full symmetric)
+    label: str
+
+
+def _nonzeros(M: ca.SX) -> ca.SX:
+    """Column of the structural nonzeros of M in CSC order (matches get_triplet)."""
+    return ca.vertcat(*M.nonzeros()) if M.nnz() else ca.SX(0, 1)
+
+
+def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
+    k = int(np.size(c.variables))
+    f = c.function
+    if f.n_in() != 1 or f.size1_in(0) * f.size2_in(0) != k:
+        raise ProblemError(
+            f"contribution {c.label!r}: function must take one input of size {k}")
+    v = ca.SX.sym("v", k)
+    out = ca.vec(f(v))
+    n_out = out.numel()
+    if c.kind == "objective" and n_out != 1:
+        raise ProblemError(f"objective contribution {c.label!r} must return a scalar")
+    if c.kind in ("force", "rows") and n_out != np.size(c.rows):
+        raise ProblemError(
+            f"contribution {c.label!r} returns {n_out} values for {np.size(c.rows)} rows")
+    w = ca.SX.sym("w", n_out)
+    fname = "c_" + "_".join(filter(None, "".join(ch if ch.isalnum() else " " for ch in c.label).split()))
+    J = ca.jacobian(out, v)
+    jr, jc = J.sparsity().get_triplet()
+    H = ca.hessian(ca.dot(w, out), v)[0]
+    hr, hc = H.sparsity().get_triplet()
+    return _Compiled(
+        kind=c.kind, vidx=np.asarray(c.variables, dtype=np.int64).ravel(), grows=grows,
+        fn=ca.Function(f"{fname}_val", [v], [out]),
+        jac_rows=np.asarray(jr, dtype=np.int64), jac_cols=np.asarray(jc, dtype=np.int64),
+        jac_fn=ca.Function(f"{fname}_jac", [v], [_nonzeros(J)]),
+        hess_rows=np.asarray(hr, dtype=np.int64), hess_cols=np.asarray(hc, dtype=np.int64),
+        hess_fn=ca.Function(f"{fname}_hes", [v, w], [_nonzeros(H)]),
+        label=c.label,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class DesignProblem:
+    """The scaled design NLP and everything needed to interpret its variables.
+
+    Attributes
+    ----------
+    fem : FemModel
+    n_poses : int
+    terms : tuple of Term
+    n_variables, n_constraints : sizes of the NLP.
+    var_scale : (n_variables,) physical value per NLP unit.
+    row_scale : (n_constraints,) NLP row per physical unit.
+    obj_scale : NLP objective per physical objective unit (1 / L^2).
+    lbz, ubz, z0 : scaled bounds and initial guess.
+    blocks : name -> (offset, Block).
+    functions : casadi Functions of the scaled NLP: ``f(z)``, ``grad_f(z) -> (f, g)``,
+        ``g(z)``, ``jac_g(z) -> (g, J)``, ``hess_lag(z, sigma, lam)`` (upper triangle),
+        ``hess_lag_gn`` (objective curvature only), each with a second empty input ``p`` in
+        the ``ipopt_*`` variants.
+    fixed_rho : (m,) material weights used when no term owns ``rho``.
+    build_seconds : wall time of :func:`build_problem`.
+    """
+
+    fem: FemModel
+    n_poses: int
+    terms: tuple
+    n_variables: int
+    n_constraints: int
+    var_scale: np.ndarray
+    row_scale: np.ndarray
+    obj_scale: float
+    lbz: np.ndarray
+    ubz: np.ndarray
+    z0: np.ndarray
+    blocks: dict
+    functions: dict
+    fixed_rho: np.ndarray
+    replaced_rows: np.ndarray
+    build_seconds: float
+    labels: tuple = field(default_factory=tuple)
+
+    # ------------------------------------------------------------------ packing
+    def unpack(self, z: np.ndarray) -> dict[str, np.ndarray]:
+        """Physical values from a scaled NLP vector: ``"x"`` (n_poses, n, d) and each block."""
+        zp = np.asarray(z, dtype=float).ravel() * self.var_scale
+        n, d = self.fem.mesh.n_vertices, self.fem.dim
+        out = {"x": zp[: self.n_poses * n * d].reshape(self.n_poses, n, d)}
+        for name, (off, blk) in self.blocks.items():
+            out[name] = zp[off: off + blk.size].copy()
+        return out
+
+    def pack(self, x: np.ndarray | None = None, **blocks: np.ndarray) -> np.ndarray:
+        """Scaled NLP vector from physical values; missing parts are taken from ``z0``."""
+        zp = self.z0 * self.var_scale
+        if x is not None:
+            nx = self.n_poses * self.fem.n_dof
+            zp[:nx] = np.asarray(x, dtype=float).ravel()
+        for name, val in blocks.items():
+            off, blk = self.blocks[name]
+            zp[off: off + blk.size] = np.asarray(val, dtype=float).ravel()
+        return zp / self.var_scale
+
+    def rho(self, z: np.ndarray) -> np.ndarray:
+        """Material weights at ``z`` (the ``rho`` block, or the fixed layout)."""
+        if "rho" in self.blocks:
+            return self.unpack(z)["rho"]
+        return self.fixed_rho
+
+    # ------------------------------------------------------------------ evaluation
+    def objective(self, z) -> float:
+        return float(self.functions["f"](z))
+
+    def constraints(self, z) -> np.ndarray:
+        return np.asarray(self.functions["g"](z)).ravel()
+
+    def physical_residual(self, z) -> np.ndarray:
+        """Constraint residuals in physical units (N for equilibrium rows) per pose row."""
+        return self.constraints(z) / self.row_scale
+
+    def max_residual(self, z) -> float:
+        """Largest equilibrium-row residual relative to the force scale (dimensionless)."""
+        r = self.constraints(z)
+        return float(np.max(np.abs(r))) if r.size else 0.0
+
+    def distance_objective(self, z) -> float:
+        """Eq. 3's E_d alone [model unit^2] (without regularizers)."""
+        return float(self.functions["E_d"](z))
+
+
+def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
+                  x_init: np.ndarray | None = None, fixed_rho: np.ndarray | None = None
+                  ) -> DesignProblem:
+    """Assemble the design NLP from the FEM model and terms.
+
+    Parameters
+    ----------
+    fem : FemModel
+    terms : the objective (a :class:`~characterdesign.actuators.TargetDistance` or other),
+        actuators and regularizers.
+    n_poses : number of target poses.
+    x_init : (n_poses, n, d) initial positions [model unit] (default: the rest shape).
+    fixed_rho : (m,) material layout used when no term declares a ``rho`` block (default soft).
+    """
+    t0 = time.perf_counter()
+    mesh = fem.mesh
+    n, d, m = mesh.n_vertices, fem.dim, mesh.n_cells
+    if n_poses < 1:
+        raise ProblemError("the design problem needs at least one pose")
+    if x_init is None:
+        x_init = np.broadcast_to(mesh.vertices, (n_poses, n, d)).copy()
+    x_init = np.asarray(x_init, dtype=float)
+    if x_init.shape != (n_poses, n, d):
+        raise ProblemError(f"x_init must have shape {(n_poses, n, d)}, got {x_init.shape}")
+    ctx = BuildContext(fem, n_poses, x_init)
+    for term in terms:
+        for blk in term.blocks(ctx):
+            ctx._add_block(blk)
+    nz = ctx.n_variables
+    n_dof = fem.n_dof
+    nx = n_poses * n_dof
+    L = mesh.bbox_size
+    F0 = fem.force_scale
+
+    var_scale = np.full(nz, L)
+    lb = np.full(nz, -np.inf)
+    ub = np.full(nz, np.inf)
+    init = np.empty(nz)
+    init[:nx] = x_init.ravel()
+    for name, (off, blk) in ctx.blocks.items():
+        sl = slice(off, off + blk.size)
+        for arr, val, what in ((init, blk.init, "init"), (lb, blk.lb, "lb"), (ub, blk.ub, "ub")):
+            if val is None:
+                continue
+            val = np.broadcast_to(np.asarray(val, dtype=float), (blk.size,))
+            if what == "init" and not np.all(np.isfinite(val)):
+                raise ProblemError(f"block {name!r}: non-finite initial values")
+            arr[sl] = val
+        var_scale[sl] = np.broadcast_to(np.asarray(blk.scale, dtype=float), (blk.size,))
+        if np.any(lb[sl] > ub[sl]):
+            raise ProblemError(f"block {name!r}: lower bound above upper bound")
+    if np.any(~(var_scale > 0)):
+        raise ProblemError("variable scales must be positive")
+    init = np.clip(init, lb, ub)
+
+    contribs: list[Contribution] = []
+    for term in terms:
+        contribs.extend(term.contributions(ctx))
+    replaced = np.zeros(n_poses * n_dof, dtype=bool)
+    row_scale = np.full(n_poses * n_dof, 1.0 / F0)
+    for c in contribs:
+        if c.kind == "rows":
+            g = c.pose * n_dof + np.asarray(c.rows, dtype=np.int64)
+            if np.any(replaced[g]):
+                raise ProblemError(f"{c.label}: equilibrium rows replaced twice")
+            replaced[g] = True
+            row_scale[g] = 1.0 / L
+        elif c.kind not in ("objective", "force"):
+            raise ProblemError(f"unknown contribution kind {c.kind!r}")
+    compiled = []
+    for c in contribs:
+        grows = None
+        if c.kind != "objective":
+            grows = c.pose * n_dof + np.asarray(c.rows, dtype=np.int64)
+            if c.kind == "force" and np.any(replaced[grows]):
+                # Forces on kinematically prescribed dofs would be absorbed by the reaction.
+                keep = ~replaced[grows]
+                if not np.any(keep):
+                    continue
+        compiled.append(_compile(c, grows))
+    objective_scale = 1.0 / L**2
+    has_rho = ctx.has_block("rho")
+    rho_fixed = fem.rho_or_soft(fixed_rho)
+
+    # ---------------------------------------------------------------- symbolic assembly
+    zs = ca.MX.sym("z", nz)
+    zphys = zs * ca.DM(var_scale)
+    sigma = ca.MX.sym("sigma")
+    lam = ca.MX.sym("lam", n_poses * n_dof)
+    rho_mx = zphys[ctx.block_index("rho").tolist()] if has_rho else ca.DM(rho_fixed)
+    rho_off = int(ctx.block_index("rho")[0]) if has_rho else None
+    eq_mask = (~replaced).astype(float)
+
+    # Equilibrium part: grad W per pose on non-replaced rows.
+    g_parts = []
+    jr, jc, jv, jw = [], [], [], []  # Jacobian triplets (rows, cols, values MX, weights)
+    hr, hc, hv, hw = [], [], [], []
+    hr_gn, hc_gn, hv_gn, hw_gn = [], [], [], []
+    lam_phys = lam * ca.DM(row_scale * eq_mask)  # multipliers of physical equilibrium rows
+    for i in range(n_poses):
+        xi = zphys[i * n_dof:(i + 1) * n_dof]
+        g_parts.append(fem.grad_expr(xi, rho_mx))
+        jr.append(fem.k_rows + i * n_dof)
+        jc.append(fem.k_cols + i * n_dof)
+        jv.append(fem.stiffness_values(xi, rho_mx))
+        if has_rho:
+            e_rows = fem.elem_dofs.ravel() + i * n_dof
+            e_cols = np.repeat(np.arange(m), fem.nloc) + rho_off
+            jr.append(e_rows)
+            jc.append(e_cols)
+            jv.append(fem.grad_rho_values(xi))
+        rows, cols, keep = fem.hess_lag_index(i * n_dof, rho_off)
+        vals = fem.hess_lag_values(xi, rho_mx, lam_phys[i * n_dof:(i + 1) * n_dof])
+        hr.append(rows[keep])
+        hc.append(cols[keep])
+        hv.append(vals[np.flatnonzero(keep).tolist()] if not np.all(keep) else vals)
+    g_eq = ca.vertcat(*g_parts) * ca.DM(eq_mask)
+
+    # Row weights for the equilibrium triplets: replaced rows get weight 0.
+    def row_w(rows):
+        return row_scale[rows] * eq_mask[rows]
+
+    for k in range(len(jr)):
+        jw.append(row_w(jr[k]) * var_scale[jc[k]])
+    for k in range(len(hr)):
+        hw.append(var_scale[hr[k]] * var_scale[hc[k]])
+
+    f_terms = []
+    g_extra_rows, g_extra_vals, g_extra_w = [], [], []
+    for cc in compiled:
+        v = zphys[cc.vidx.tolist()]
+        val = cc.fn(v)
+        jnz = cc.jac_fn(v)
+        if cc.kind == "objective":
+            f_terms.append(val)
+            hnz = cc.hess_fn(v, sigma * objective_scale)
+            rr, cl = cc.vidx[cc.hess_rows], cc.vidx[cc.hess_cols]
+            for lst, item in ((hr, rr), (hc, cl), (hv, hnz), (hw, var_scale[rr] * var_scale[cl])):
+                lst.append(item)
+            for lst, item in ((hr_gn, rr), (hc_gn, cl), (hv_gn, hnz),
+                              (hw_gn, var_scale[rr] * var_scale[cl])):
+                lst.append(item)
+            continue
+        sign = -1.0 if cc.kind == "force" else 1.0
+        grow = cc.grows
+        if cc.kind == "force":
+            wrow = row_scale[grow] * eq_mask[grow]
+        else:
+            wrow = row_scale[grow]
+        g_extra_rows.append(grow)
+        g_extra_vals.append(val)
+        g_extra_w.append(sign * wrow)
+        r_loc, c_loc = cc.jac_rows, cc.jac_cols
+        jr.append(grow[r_loc])
+        jc.append(cc.vidx[c_loc])
+        jv.append(jnz)
+        jw.append(sign * wrow[r_loc] * var_scale[cc.vidx[c_loc]])
+        if cc.hess_rows.size:
+            wl = lam[grow.tolist()] * ca.DM(sign * wrow)
+            hnz = cc.hess_fn(v, wl)
+            rr, cl = cc.vidx[cc.hess_rows], cc.vidx[cc.hess_cols]
+            hr.append(rr)
+            hc.append(cl)
+            hv.append(hnz)
+            hw.append(var_scale[rr] * var_scale[cl])
+
+    ncon = n_poses * n_dof
+    # Extra constraint values: sum into rows with a constant weighted scatter.
+    if g_extra_rows:
+        er = np.concatenate(g_extra_rows)
+        ew = np.concatenate(g_extra_w)
+        S = sp.csc_matrix((ew, (er, np.arange(er.size))), shape=(ncon, er.size))
+        g_extra = ca.mtimes(ca.DM(S), ca.vertcat(*g_extra_vals))
+    else:
+        g_extra = ca.DM.zeros(ncon)
+    g_all = g_eq * ca.DM(row_scale) + g_extra
+    f_phys = ca.sum1(ca.vertcat(*f_terms)) if f_terms else ca.MX(0)
+    f_all = objective_scale * f_phys
+
+    def assemble(rows, cols, vals, weights, shape, upper):
+        rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        cols = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+        w = np.concatenate(weights) if weights else np.zeros(0)
+        asm = TripletAssembler(rows, cols, shape, upper=upper, weights=w)
+        v = ca.vertcat(*vals) if vals else ca.MX(0, 1)
+        return asm(v), asm
+
+    J, jac_asm = assemble(jr, jc, jv, jw, (ncon, nz), upper=False)
+    H, _ = assemble(hr, hc, hv, hw, (nz, nz), upper=True)
+    Hgn, _ = assemble(hr_gn, hc_gn, hv_gn, hw_gn, (nz, nz), upper=True)
+    grad_f = ca.gradient(f_all, zs)  # objective terms are small SX pieces: cheap
+
+    # The distance objective alone, for reporting.
+    ed_terms = [cc.fn(zphys[cc.vidx.tolist()]) for cc in compiled
+                if cc.kind == "objective" and cc.label.startswith("E_d")]
+    E_d = ca.sum1(ca.vertcat(*ed_terms)) if ed_terms else ca.MX(0)
+    p = ca.MX.sym("p", 0)
+    functions = {
+        "f": ca.Function("f", [zs], [f_all]),
+        "E_d": ca.Function("E_d", [zs], [E_d]),
+        "grad_f": ca.Function("grad_f", [zs], [f_all, grad_f]),
+        "g": ca.Function("g", [zs], [g_all]),
+        "jac_g": ca.Function("jac_g", [zs], [g_all, J]),
+        "hess_lag": ca.Function("hess_lag", [zs, sigma, lam], [H]),
+        "hess_lag_gn": ca.Function("hess_lag_gn", [zs, sigma, lam], [Hgn]),
+        "ipopt_grad_f": ca.Function("nlp_grad_f", [zs, p], [f_all, grad_f]),
+        "ipopt_jac_g": ca.Function("nlp_jac_g", [zs, p], [g_all, J]),
+        "ipopt_hess_lag": ca.Function("nlp_hess_l", [zs, p, sigma, lam], [H]),
+        "ipopt_hess_lag_gn": ca.Function("nlp_hess_l", [zs, p, sigma, lam], [Hgn]),
+        "symbols": (zs, f_all, g_all),
+    }
+    z0 = init / var_scale
+    secs = time.perf_counter() - t0
+    log.info("design problem built: %d variables, %d constraints, %d Jacobian nonzeros, "
+             "%.3f s", nz, ncon, jac_asm.nnz, secs)
+    return DesignProblem(
+        fem=fem, n_poses=n_poses, terms=tuple(terms), n_variables=nz, n_constraints=ncon,
+        var_scale=var_scale, row_scale=row_scale, obj_scale=objective_scale,
+        lbz=lb / var_scale, ubz=ub / var_scale, z0=z0, blocks=ctx.blocks,
+        functions=functions, fixed_rho=rho_fixed, replaced_rows=replaced,
+        build_seconds=secs, labels=tuple(c.label for c in contribs),
+    )

@@ -1,0 +1,104 @@
+"""IPOPT (through casadi ``nlpsol``) on a design problem, with the problem's exact sparse
+Jacobian and either its exact Lagrangian Hessian or a Gauss-Newton Hessian."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import casadi as ca
+import numpy as np
+
+from .result import SolveResult
+
+log = logging.getLogger(__name__)
+
+__all__ = ["solve_ipopt", "IPOPT_DEFAULTS"]
+
+IPOPT_DEFAULTS = {
+    "tol": 1e-9,
+    "constr_viol_tol": 1e-9,
+    "dual_inf_tol": 1e-9,
+    "acceptable_iter": 0,
+    "max_iter": 500,
+    "mu_strategy": "adaptive",
+    "linear_solver": "mumps",
+    "mumps_pivot_order": 5,
+    "nlp_scaling_method": "none",
+    "print_level": 0,
+    "sb": "yes",
+}
+
+
+def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None,
+                warm_start=None, tol: float | None = None, max_iter: int | None = None,
+                options: dict | None = None) -> SolveResult:
+    """Solve ``problem`` with IPOPT.
+
+    Parameters
+    ----------
+    problem : DesignProblem
+    hessian : ``"exact"`` (Lagrangian Hessian with constraint curvature) or
+        ``"gauss-newton"`` (objective and regularizer curvature only).
+    z0 : scaled initial point (default ``problem.z0``).
+    warm_start : a previous SolveResult of a problem with the same variables: its point and
+        multipliers are used with IPOPT's warm-start options.
+    tol : overall tolerance on the scaled NLP (stationarity and constraint violation).
+    max_iter : iteration limit.
+    options : further IPOPT options (override the defaults).
+    """
+    if hessian not in ("exact", "gauss-newton"):
+        raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
+    fns = problem.functions
+    zs, f, g = fns["symbols"]
+    ipopt = dict(IPOPT_DEFAULTS)
+    if tol is not None:
+        ipopt.update(tol=tol, constr_viol_tol=tol, dual_inf_tol=tol)
+    if max_iter is not None:
+        ipopt["max_iter"] = int(max_iter)
+    args = {"lbx": problem.lbz, "ubx": problem.ubz, "lbg": 0.0, "ubg": 0.0}
+    if warm_start is not None:
+        args["x0"] = warm_start.z
+        if warm_start.multipliers is not None:
+            args["lam_g0"] = warm_start.multipliers
+        if warm_start.bound_multipliers is not None:
+            args["lam_x0"] = warm_start.bound_multipliers
+        ipopt.update(warm_start_init_point="yes", warm_start_bound_push=1e-9,
+                     warm_start_mult_bound_push=1e-9, mu_init=1e-6)
+    else:
+        args["x0"] = problem.z0 if z0 is None else z0
+    if options:
+        ipopt.update(options)
+    hess = fns["ipopt_hess_lag"] if hessian == "exact" else fns["ipopt_hess_lag_gn"]
+    opts = {
+        "ipopt": ipopt,
+        "print_time": False,
+        "grad_f": fns["ipopt_grad_f"],
+        "jac_g": fns["ipopt_jac_g"],
+        "hess_lag": hess,
+        "error_on_fail": False,
+        "show_eval_warnings": False,
+    }
+    t0 = time.perf_counter()
+    solver = ca.nlpsol("design", "ipopt", {"x": zs, "f": f, "g": g}, opts)
+    sol = solver(**args)
+    secs = time.perf_counter() - t0
+    stats = solver.stats()
+    z = np.asarray(sol["x"]).ravel()
+    it = stats.get("iterations", {})
+    history = []
+    for k in range(len(it.get("obj", []))):
+        history.append({"iteration": k, "objective": float(it["obj"][k]),
+                        "residual": float(it["inf_pr"][k]),
+                        "stationarity": float(it["inf_du"][k])})
+    name = "ipopt" if hessian == "exact" else "ipopt-gn"
+    res = SolveResult(
+        solver=name, z=z, values=problem.unpack(z), objective=float(sol["f"]),
+        distance=problem.distance_objective(z), max_residual=problem.max_residual(z),
+        success=bool(stats.get("success", False)), status=str(stats.get("return_status")),
+        iterations=int(stats.get("iter_count", len(history))), seconds=secs,
+        factorizations=None, history=history,
+        multipliers=np.asarray(sol["lam_g"]).ravel(),
+        bound_multipliers=np.asarray(sol["lam_x"]).ravel())
+    (log.info if res.success else log.warning)(res.summary())
+    return res

@@ -1,0 +1,59 @@
+"""The result type shared by every solver (same problem in, same result out)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["SolveResult"]
+
+
+@dataclass(frozen=True, eq=False)
+class SolveResult:
+    """Outcome of solving a :class:`~characterdesign.problem.DesignProblem`.
+
+    Attributes
+    ----------
+    solver : ``"ipopt"``, ``"ipopt-gn"`` or ``"alm"``.
+    z : (n_variables,) scaled NLP solution; ``values`` holds it unpacked in physical units
+        (``"x"`` (n_poses, n, d) [model unit] and every variable block).
+    objective : scaled NLP objective at ``z`` (E_d / L^2 plus regularizers).
+    distance : eq. 3's E_d alone [model unit^2].
+    max_residual : largest scaled constraint residual (equilibrium rows relative to the force
+        scale, clamp rows relative to the model size).
+    success : True if the solver met its tolerances.
+    status : the solver's own status text.
+    iterations : solver iterations (ALM: total inner Newton iterations).
+    factorizations : KKT / Newton-matrix factorizations where known, else None.
+    seconds : wall time of the solve.
+    history : per-iteration records (dicts with at least ``objective`` and ``residual``).
+    multipliers : (n_constraints,) constraint multipliers in IPOPT's convention
+        (L = f + lam . g), for warm starts.
+    """
+
+    solver: str
+    z: np.ndarray
+    values: dict
+    objective: float
+    distance: float
+    max_residual: float
+    success: bool
+    status: str
+    iterations: int
+    seconds: float
+    factorizations: int | None = None
+    history: list = field(default_factory=list)
+    multipliers: np.ndarray | None = None
+    bound_multipliers: np.ndarray | None = None
+
+    @property
+    def x(self) -> np.ndarray:
+        """(n_poses, n, d) equilibrium positions [model unit]."""
+        return self.values["x"]
+
+    def summary(self) -> str:
+        ok = "converged" if self.success else "NOT CONVERGED"
+        return (f"{self.solver}: {ok} ({self.status}), {self.iterations} iterations, "
+                f"objective {self.objective:.6g}, max residual {self.max_residual:.2e}, "
+                f"{self.seconds:.2f} s")
