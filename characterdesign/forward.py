@@ -192,6 +192,28 @@ def _newton(pot: _Potential, x: np.ndarray, free: np.ndarray, t: float, tol: flo
     return x, it, res, res <= tol
 
 
+def _predict(pot: _Potential, x: np.ndarray, xt: np.ndarray, free: np.ndarray,
+             pdofs: np.ndarray, t: float) -> np.ndarray:
+    """Tangent predictor: move the free dofs with the prescribed ones, K_ff dx_f = -K_fp dx_p.
+
+    Falls back to moving only the prescribed dofs if the predicted state inverts an element.
+    """
+    dxp = xt[pdofs] - x[pdofs]
+    if not np.any(dxp):
+        return xt
+    _, K = pot.grad_hess(x, t)
+    K = K.tocsr()
+    try:
+        solve, _, _ = factor_positive_definite(K[free][:, free].tocsc())
+    except np.linalg.LinAlgError:
+        return xt
+    pred = xt.copy()
+    pred[free] -= solve(K[free][:, pdofs] @ dxp)
+    if np.all(np.isfinite(pred)) and np.min(pot.fem.jdet(pred)) > 0:
+        return pred
+    return xt
+
+
 def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
              x0: np.ndarray | None = None, rtol: float = 1e-9, max_iter: int = 60,
              max_load_steps: int = 200) -> ForwardResult:
@@ -259,6 +281,7 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
         xt = x.copy()
         if pdofs.size:
             xt[pdofs] = prescribed_at(t)
+            xt = _predict(pot, x, xt, free, pdofs, t)
         ok = np.min(fem.jdet(xt)) > 0
         if ok:
             xt, it, res_t, ok = _newton(pot, xt, free, t, tol, max_iter)

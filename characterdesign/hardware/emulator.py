@@ -572,8 +572,8 @@ class Emulator:
             if level >= 2:
                 replies.append((s.id, inst, self._status(s, err)))
         elif inst == protocol.INST_REBOOT:
+            replies.append((s.id, inst, self._status(s)))  # the status goes out, then the servo restarts
             s.reboot()
-            replies.append((s.id, inst, self._status(s)))
         else:
             replies.append((s.id, inst, self._status(s, protocol.ERR_INSTRUCTION)))
         return replies

@@ -1,0 +1,148 @@
+"""Command line: ``characterdesign validate|design|simulate|servo ...``.
+
+A thin layer: it parses arguments, configures logging for progress, calls the library and prints
+a summary. Exit codes: 0 success, 1 the job ran but did not succeed (e.g. solver did not
+converge), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _setup_logging(verbose: int) -> None:
+    level = logging.WARNING if verbose < 0 else logging.INFO if verbose == 0 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)-7s %(name)s: %(message)s",
+                        stream=sys.stderr)
+
+
+def _cmd_validate(args) -> int:
+    from .io import validate_model
+
+    rep = validate_model(args.model_dir)
+    for line in rep.found:
+        print(f"  found: {line}")
+    for line in rep.problems:
+        print(f"  PROBLEM: {line}")
+    print(f"{args.model_dir}: {'valid' if rep.ok else f'{len(rep.problems)} problem(s)'}")
+    return 0 if rep.ok else 2
+
+
+def _cmd_design(args) -> int:
+    from .io import ModelError, load_model
+    from .pipeline import UnsupportedModelError, design_user_layout, write_results
+
+    try:
+        model = load_model(args.model_dir)
+    except ModelError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    print(f"model {model.name}: {model.mesh}, {model.n_poses} poses, "
+          f"{model.actuator_kind} actuators", flush=True)
+    try:
+        run = design_user_layout(model, solver=args.solver)
+    except UnsupportedModelError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("results") / model.name
+    write_results(run, out)
+    r = run.result
+    print(f"\n{r.summary()}")
+    print(f"build {run.problem.build_seconds:.2f} s, total {run.seconds:.2f} s")
+    print(f"{'pose':<16}{'max err':>12}{'mean err':>12}   [{model.unit}, size "
+          f"{model.size:.4g}]")
+    for e in run.errors:
+        print(f"{e['pose']:<16}{e['max']:>12.4g}{e['mean']:>12.4g}")
+    rs = run.resim
+    print(f"re-simulation: max distance to the optimizer's poses {rs['max_distance']:.3g} "
+          f"{model.unit} ({rs['relative']:.2e} of size){'' if rs['ok'] else ' FAILED'}")
+    print(f"results written to {out}/")
+    return 0 if (r.success and rs["ok"]) else 1
+
+
+def _cmd_simulate(args) -> int:
+    """Forward simulation of a model with its target poses' pins/clamps held in place."""
+    import numpy as np
+
+    from .fem import FemModel
+    from .forward import ForwardSolveError, Loading, simulate
+    from .io import ModelError, load_model
+
+    try:
+        model = load_model(args.model_dir)
+    except ModelError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    if model.full_targets is None:
+        print("error: simulate needs poses given for every rest vertex", file=sys.stderr)
+        return 2
+    fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
+                   thickness=model.thickness)
+    held = (model.actuator_vertices if model.actuator_kind == "pin"
+            else np.concatenate(model.clamp_groups))
+    if held is None:
+        print("error: simulate needs user-selected actuator vertices", file=sys.stderr)
+        return 2
+    status = 0
+    for i, name in enumerate(model.pose_names):
+        try:
+            r = simulate(fem, Loading(prescribed_vertices=held,
+                                      prescribed_positions=model.full_targets[i][held]))
+        except ForwardSolveError as exc:
+            print(f"{name}: {exc}")
+            status = 1
+            continue
+        err = np.linalg.norm(r.x - model.full_targets[i], axis=1)
+        print(f"{name}: {r.iterations} Newton iterations, {r.load_steps} load steps, residual "
+              f"{r.residual:.2e} N; distance to target max {err.max():.4g} mean "
+              f"{err.mean():.4g} {model.unit}")
+    return status
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="characterdesign",
+                                description="Computational design of actuated deformable "
+                                            "characters (Skouras et al. 2013).")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("-q", "--quiet", action="store_true", help="warnings only")
+    sub = p.add_subparsers(dest="command", required=True)
+    v = sub.add_parser("validate", help="check a model folder")
+    v.add_argument("model_dir")
+    v.set_defaults(func=_cmd_validate)
+    d = sub.add_parser("design", help="optimize a model's actuation and write results")
+    d.add_argument("model_dir")
+    d.add_argument("--out", help="results folder (default results/MODEL)")
+    d.add_argument("--solver", choices=["ipopt", "ipopt-gn", "alm"],
+                   help="solver (default: the model's [solver].name, else ipopt)")
+    d.set_defaults(func=_cmd_design)
+    s = sub.add_parser("simulate", help="forward-simulate a model with its actuated vertices "
+                                        "held at the target positions")
+    s.add_argument("model_dir")
+    s.set_defaults(func=_cmd_simulate)
+    try:
+        from .hardware.cli import add_servo_parser
+    except ImportError:  # dynamixel-sdk missing: the servo commands are optional
+        pass
+    else:
+        add_servo_parser(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(-1 if args.quiet else args.verbose)
+    if args.command == "servo":
+        from .hardware.cli import run
+
+        return run(args)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,421 @@
+"""Model folders: ``model.toml`` plus mesh files, loaded and validated.
+
+A model folder holds::
+
+    name = "bar2d"
+    unit = "mm"                       # length unit of every mesh file
+    rest = "rest.obj"                 # triangles (z = 0), tetrahedra (.vtu/.vtk/.msh), or a
+                                      # closed surface (tetrahedralized, cached in the folder)
+    poses = ["pose1.obj", "pose2.obj"]
+    thickness = 5.0                   # 2D only [unit]; default 5
+    [materials]
+    soft = {mu = 1.0e5, kappa = 1.0e7}   # or a library name, e.g. "tangoblack"
+    stiff = "veroclear"
+    [actuators]
+    kind = "pin"                      # pin | string | clamp
+    vertices = [12, 40, 77]           # user-selected rest-mesh vertex indices (pins)
+    # count = [3, 5]                  # instead: admissible range for automatic selection
+    # groups = [[0, 1, 2], [7, 8]]    # clamps: vertex groups, or
+    # boxes = [[xmin, ymin, xmax, ymax], ...]   # clamps: rest vertices inside each box
+    [solver]                          # optional
+    name = "ipopt"                    # ipopt | ipopt-gn | alm
+    tol = 1e-9
+    [meshing]                         # optional, for a surface rest shape
+    edge_length_fac = 0.05
+    cache = "rest_tets.vtu"
+
+Target poses have the same vertex count and order as the rest mesh (for a surface rest shape:
+as the rest surface; the surface vertices are then embedded barycentrically in the tet mesh
+and errors are measured on them).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from .fem import UNIT_TO_METRE
+from .materials import Material, material_from_spec
+from .mesh import Mesh, MeshError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Model", "ModelError", "load_model", "validate_model", "ValidationReport"]
+
+ACTUATOR_KINDS = ("pin", "string", "clamp")
+TOP_KEYS = {"name", "unit", "rest", "poses", "thickness", "materials", "actuators", "solver",
+            "meshing", "weights", "stages", "description", "pose_weights"}
+
+
+class ModelError(ValueError):
+    """A model folder is invalid; ``problems`` lists every problem found."""
+
+    def __init__(self, model_dir, problems: list[str]):
+        self.problems = list(problems)
+        lines = "\n  - ".join(self.problems)
+        super().__init__(f"invalid model {model_dir}:\n  - {lines}")
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """A loaded, validated model.
+
+    Attributes
+    ----------
+    directory : the model folder.
+    name, unit : model name and length unit.
+    mesh : rest simulation mesh [unit].
+    targets : (n_poses, k, d) target positions of the tracked points [unit].
+    tracked : (k,) vertex indices, or (k, n) sparse barycentric embedding of the tracked points.
+    pose_names : names (file stems) of the poses.
+    soft, stiff : base materials.
+    thickness : 2D thickness [unit] or None.
+    actuator_kind : "pin", "string" or "clamp".
+    actuator_vertices : user-selected pin vertices (or None).
+    actuator_count : admissible (min, max) count for automatic selection (or None).
+    clamp_groups : list of vertex groups (clamps).
+    solver : solver settings from the file.
+    config : the raw TOML table.
+    """
+
+    directory: Path
+    name: str
+    unit: str
+    mesh: Mesh
+    targets: np.ndarray
+    tracked: object
+    pose_names: tuple
+    soft: Material
+    stiff: Material
+    thickness: float | None
+    actuator_kind: str
+    actuator_vertices: np.ndarray | None
+    actuator_count: tuple | None
+    clamp_groups: list = field(default_factory=list)
+    solver: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+    full_targets: np.ndarray | None = None
+
+    @property
+    def n_poses(self) -> int:
+        return int(self.targets.shape[0])
+
+    @property
+    def size(self) -> float:
+        """Largest bounding-box side of the rest shape [unit] (Table 1's 'size')."""
+        return self.mesh.bbox_size
+
+    def tracked_matrix(self) -> sp.csr_matrix:
+        """(k, n) matrix mapping vertex positions to tracked points."""
+        if sp.issparse(self.tracked):
+            return sp.csr_matrix(self.tracked)
+        idx = np.asarray(self.tracked)
+        return sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), idx)),
+                             shape=(idx.size, self.mesh.n_vertices))
+
+
+@dataclass(frozen=True)
+class ValidationReport:
+    """What :func:`validate_model` found: facts and problems (valid iff no problems)."""
+
+    found: list
+    problems: list
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _embed(points: np.ndarray, mesh: Mesh) -> sp.csr_matrix:
+    """Barycentric weights of ``points`` in the tets of ``mesh`` (nearest tet if outside)."""
+    from scipy.spatial import cKDTree
+
+    X = mesh.vertices
+    T = mesh.cells
+    cent = X[T].mean(axis=1)
+    tree = cKDTree(cent)
+    k = min(16, T.shape[0])
+    _, cand = tree.query(points, k=k)
+    cand = np.atleast_2d(cand)
+    rows, cols, vals = [], [], []
+    for i, p in enumerate(points):
+        best, best_b = None, None
+        for t in cand[i]:
+            v = X[T[t]]
+            A = (v[1:] - v[0]).T
+            lam = np.linalg.solve(A, p - v[0])
+            b = np.r_[1 - lam.sum(), lam]
+            if best is None or b.min() > best_b.min():
+                best, best_b = t, b
+            if b.min() >= -1e-9:
+                break
+        b = np.clip(best_b, 0, None)
+        b /= b.sum()
+        rows += [i] * 4
+        cols += T[best].tolist()
+        vals += b.tolist()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(len(points), mesh.n_vertices))
+
+
+def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
+    from .mesh_io import read_mesh, read_points, read_surface
+
+    d = Path(model_dir)
+    found: list[str] = []
+    problems: list[str] = []
+    toml = d / "model.toml"
+    if not d.is_dir():
+        return None, found, [f"model folder {d} does not exist"]
+    if not toml.is_file():
+        return None, found, [f"{toml} is missing"]
+    try:
+        cfg = tomllib.loads(toml.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        return None, found, [f"{toml}: not valid TOML ({exc})"]
+    unknown = set(cfg) - TOP_KEYS
+    if unknown:
+        problems.append(f"model.toml: unknown keys {sorted(unknown)}")
+    name = cfg.get("name", d.name)
+    unit = cfg.get("unit")
+    if unit not in UNIT_TO_METRE:
+        problems.append(f"model.toml: unit must be one of {sorted(UNIT_TO_METRE)}, got {unit!r}")
+    # ---------------- rest shape
+    mesh = None
+    tracked = None
+    surface_rest = False
+    rest = cfg.get("rest")
+    if not isinstance(rest, str):
+        problems.append("model.toml: 'rest' (the rest mesh file) is missing")
+    else:
+        path = d / rest
+        try:
+            mesh = read_mesh(path)
+        except FileNotFoundError:
+            problems.append(f"rest mesh {path} does not exist")
+        except MeshError as exc:
+            if path.suffix.lower() in (".obj", ".ply", ".stl", ".off") and "z = 0" in str(exc):
+                surface_rest = True
+            else:
+                problems.append(f"rest mesh {path}: {exc}")
+        except ValueError as exc:
+            msg = str(exc)
+            if "surface" in msg or "z = 0" in msg or "z != 0" in msg:
+                surface_rest = True
+            else:
+                problems.append(f"rest mesh {path}: {exc}")
+        if surface_rest:
+            try:
+                mesh, tracked = _tets_from_surface(d, path, cfg.get("meshing", {}), found)
+            except (ValueError, RuntimeError) as exc:
+                problems.append(f"rest surface {path}: {exc}")
+        if mesh is not None:
+            kind = "triangles" if mesh.dim == 2 else "tetrahedra"
+            found.append(f"rest mesh {rest}: {mesh.n_vertices} vertices, {mesh.n_cells} {kind}, "
+                         f"size {mesh.bbox_size:.4g} {unit}")
+            if tracked is None:
+                tracked = mesh.boundary_vertices.copy()
+    # ---------------- poses
+    poses = cfg.get("poses")
+    targets, full = [], []
+    names = []
+    if not isinstance(poses, list) or not poses or not all(isinstance(p, str) for p in poses):
+        problems.append("model.toml: 'poses' must be a non-empty list of mesh files")
+        poses = []
+    n_expected = None
+    if mesh is not None:
+        n_expected = tracked.shape[0] if surface_rest else mesh.n_vertices
+    for p in poses:
+        path = d / p
+        names.append(Path(p).stem)
+        try:
+            pts = read_points(path, dim=mesh.dim if mesh is not None else None)
+        except FileNotFoundError:
+            problems.append(f"pose {path} does not exist")
+            continue
+        except ValueError as exc:
+            problems.append(f"pose {path}: unreadable ({exc})")
+            continue
+        if not np.all(np.isfinite(pts)):
+            bad = np.flatnonzero(~np.isfinite(pts).all(axis=1))
+            problems.append(f"pose {p}: non-finite coordinates at vertices {bad[:10].tolist()}")
+            continue
+        if n_expected is not None and pts.shape[0] != n_expected:
+            what = "rest surface" if surface_rest else "rest mesh"
+            problems.append(f"pose {p}: {pts.shape[0]} vertices, but the {what} has "
+                            f"{n_expected}")
+            continue
+        if mesh is not None:
+            if surface_rest:
+                targets.append(pts)
+            else:
+                full.append(pts)
+                targets.append(pts[tracked])
+    if targets and len(targets) == len(poses):
+        found.append(f"{len(targets)} target poses")
+    # ---------------- materials
+    mats = cfg.get("materials", {})
+    soft = stiff = None
+    if not isinstance(mats, dict):
+        problems.append("model.toml: [materials] must be a table")
+        mats = {}
+    try:
+        soft = material_from_spec(mats.get("soft", "silicone"), where="[materials].soft")
+    except ValueError as exc:
+        problems.append(str(exc))
+    try:
+        stiff = material_from_spec(mats.get("stiff", "veroclear"), where="[materials].stiff")
+    except ValueError as exc:
+        problems.append(str(exc))
+    if soft is not None and stiff is not None:
+        found.append(f"materials: soft {soft.name} (mu {soft.mu:.3g} Pa), stiff {stiff.name} "
+                     f"(mu {stiff.mu:.3g} Pa)")
+    # ---------------- thickness
+    thickness = None
+    if mesh is not None and mesh.dim == 2:
+        thickness = cfg.get("thickness", 5.0)
+        if not isinstance(thickness, (int, float)) or not math.isfinite(thickness) or thickness <= 0:
+            problems.append(f"model.toml: thickness must be a positive number, got {thickness!r}")
+            thickness = None
+        else:
+            thickness = float(thickness)
+    elif "thickness" in cfg and mesh is not None:
+        problems.append("model.toml: thickness applies to 2D models only")
+    # ---------------- actuators
+    act = cfg.get("actuators")
+    kind, verts, count, groups = None, None, None, []
+    if not isinstance(act, dict):
+        problems.append("model.toml: [actuators] table is missing")
+    else:
+        kind = act.get("kind")
+        if kind not in ACTUATOR_KINDS:
+            problems.append(f"[actuators].kind must be one of {list(ACTUATOR_KINDS)}, got {kind!r}")
+        if "vertices" in act and "count" in act:
+            problems.append("[actuators]: give either 'vertices' or 'count', not both")
+        nv = mesh.n_vertices if mesh is not None else None
+        if "vertices" in act:
+            v = act["vertices"]
+            if not isinstance(v, list) or not v or not all(isinstance(i, int) for i in v):
+                problems.append("[actuators].vertices must be a non-empty list of vertex indices")
+            else:
+                verts = np.asarray(v, dtype=np.int64)
+                if nv is not None:
+                    bad = verts[(verts < 0) | (verts >= nv)]
+                    if bad.size:
+                        problems.append(f"[actuators].vertices: indices {bad.tolist()} outside "
+                                        f"[0, {nv - 1}]")
+                if np.unique(verts).size != verts.size:
+                    problems.append("[actuators].vertices: repeated indices")
+        if "count" in act:
+            c = act["count"]
+            if (not isinstance(c, list) or len(c) != 2 or not all(isinstance(i, int) for i in c)
+                    or c[0] < 1 or c[0] > c[1]):
+                problems.append(f"[actuators].count must be [min, max] with 1 <= min <= max, "
+                                f"got {c!r}")
+            else:
+                count = (int(c[0]), int(c[1]))
+        if kind == "clamp":
+            groups = _clamp_groups(act, mesh, problems)
+            if groups:
+                found.append(f"{len(groups)} clamps with {[len(g) for g in groups]} vertices")
+        elif kind in ("pin", "string") and verts is None and count is None:
+            problems.append("[actuators]: give 'vertices' (user layout) or 'count' (range)")
+        if verts is not None:
+            found.append(f"{verts.size} user-selected {kind} actuators")
+        if count is not None:
+            found.append(f"automatic {kind} actuator selection, {count[0]}-{count[1]} actuators")
+    solver = cfg.get("solver", {})
+    if not isinstance(solver, dict):
+        problems.append("model.toml: [solver] must be a table")
+        solver = {}
+    elif solver.get("name", "ipopt") not in ("ipopt", "ipopt-gn", "alm"):
+        problems.append(f"[solver].name must be ipopt, ipopt-gn or alm, got {solver.get('name')!r}")
+    if problems or mesh is None:
+        return None, found, problems
+    model = Model(
+        directory=d, name=str(name), unit=unit, mesh=mesh, targets=np.asarray(targets),
+        tracked=tracked, pose_names=tuple(names), soft=soft, stiff=stiff, thickness=thickness,
+        actuator_kind=kind, actuator_vertices=verts, actuator_count=count, clamp_groups=groups,
+        solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None)
+    return model, found, problems
+
+
+def _clamp_groups(act: dict, mesh: Mesh | None, problems: list[str]) -> list[np.ndarray]:
+    groups = []
+    if "groups" in act:
+        for k, g in enumerate(act["groups"]):
+            if not isinstance(g, list) or not g or not all(isinstance(i, int) for i in g):
+                problems.append(f"[actuators].groups[{k}] must be a non-empty list of indices")
+                continue
+            groups.append(np.asarray(g, dtype=np.int64))
+    if "boxes" in act:
+        if mesh is None:
+            return groups
+        d = mesh.dim
+        for k, b in enumerate(act["boxes"]):
+            if not isinstance(b, list) or len(b) != 2 * d:
+                problems.append(f"[actuators].boxes[{k}] must list {2 * d} numbers "
+                                f"(min corner, max corner)")
+                continue
+            lo, hi = np.asarray(b[:d], float), np.asarray(b[d:], float)
+            inside = np.flatnonzero(np.all((mesh.vertices >= lo) & (mesh.vertices <= hi), axis=1))
+            if inside.size == 0:
+                problems.append(f"[actuators].boxes[{k}] contains no rest vertex")
+                continue
+            groups.append(inside)
+    if not groups and not problems:
+        problems.append("[actuators]: clamps need 'groups' or 'boxes'")
+    if mesh is not None:
+        for k, g in enumerate(groups):
+            bad = g[(g < 0) | (g >= mesh.n_vertices)]
+            if bad.size:
+                problems.append(f"clamp {k}: vertex indices {bad.tolist()} out of range")
+        if groups:
+            allv = np.concatenate(groups)
+            if np.unique(allv).size != allv.size:
+                problems.append("clamp groups overlap")
+    return groups
+
+
+def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
+    from .mesh_io import read_mesh, read_surface, write_mesh_vtu
+    from .meshing import tetrahedralize_surface
+
+    V, F = read_surface(path)
+    cache = d / meshing.get("cache", "rest_tets.vtu")
+    if cache.is_file():
+        mesh = read_mesh(cache)
+        found.append(f"tetrahedra read from cache {cache.name}")
+    else:
+        mesh = tetrahedralize_surface(
+            V, F, edge_length_fac=float(meshing.get("edge_length_fac", 0.05)),
+            epsilon=float(meshing.get("epsilon", 1e-3)), coarsen=bool(meshing.get("coarsen", False)))
+        write_mesh_vtu(cache, mesh)
+        found.append(f"tetrahedralized the rest surface; cached as {cache.name}")
+    return mesh, _embed(V, mesh)
+
+
+def validate_model(model_dir) -> ValidationReport:
+    """Check a model folder; never raises for problems in the model, lists them instead."""
+    _, found, problems = _read_model(model_dir)
+    return ValidationReport(found=found, problems=problems)
+
+
+def load_model(model_dir) -> Model:
+    """Load a model folder.
+
+    Raises
+    ------
+    ModelError
+        Listing every problem found (missing files, wrong vertex counts, bad indices, unknown
+        materials, NaN in poses, ...).
+    """
+    model, _, problems = _read_model(model_dir)
+    if problems or model is None:
+        raise ModelError(model_dir, problems or ["model could not be read"])
+    return model

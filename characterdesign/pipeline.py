@@ -1,0 +1,235 @@
+"""Designing a model folder: build the problem, solve, verify by re-simulation, write results.
+
+Implemented so far: the user-selected actuator layout (pins at given vertices, or clamps),
+solved by IPOPT or the augmented Lagrangian method. Automatic actuator selection (stage 1),
+sliding actuators and strings (stage 2) and material optimization (stage 3) are not built yet;
+a model asking for them gets a clear error.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .actuators import ClampActuators, PinActuators, TargetDistance
+from .fem import FemModel
+from .forward import ForwardSolveError, Loading, simulate
+from .io import Model
+from .problem import DesignProblem, build_problem
+from .solvers.result import SolveResult
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DesignRun", "design_user_layout", "pose_errors", "resimulate", "write_results",
+           "SOLVERS", "solve"]
+
+SOLVERS = ("ipopt", "ipopt-gn", "alm")
+
+
+class UnsupportedModelError(ValueError):
+    """The model asks for a feature that is not implemented yet."""
+
+
+def solve(problem: DesignProblem, solver: str = "ipopt", **kwargs) -> SolveResult:
+    """Solve with ``"ipopt"`` (exact Hessian), ``"ipopt-gn"`` (Gauss-Newton) or ``"alm"``."""
+    if solver == "ipopt":
+        from .solvers.ipopt import solve_ipopt
+        return solve_ipopt(problem, hessian="exact", **kwargs)
+    if solver == "ipopt-gn":
+        from .solvers.ipopt import solve_ipopt
+        return solve_ipopt(problem, hessian="gauss-newton", **kwargs)
+    if solver == "alm":
+        from .solvers.alm import solve_alm
+        return solve_alm(problem, **kwargs)
+    raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
+
+
+def pose_errors(model: Model, x: np.ndarray) -> list[dict]:
+    """Table 1's metric per pose: max and mean Euclidean distance [unit] between the tracked
+    points of ``x`` (n_poses, n, d) and the targets."""
+    A = model.tracked_matrix()
+    out = []
+    for i in range(model.n_poses):
+        dist = np.linalg.norm(A @ x[i] - model.targets[i], axis=1)
+        out.append({"pose": model.pose_names[i], "max": float(dist.max()),
+                    "mean": float(dist.mean())})
+    return out
+
+
+def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: SolveResult,
+               terms) -> dict:
+    """Forward-simulate the design under its actuation and compare with the optimizer's poses.
+
+    Pins are re-simulated as a fabricated character is posed: the pin points are held at the
+    optimized positions (pins in holes of a plate), the rest of the body finds its equilibrium
+    from the rest shape. Clamps hold their vertices at the optimized rigid motion.
+
+    Returns a dict with the per-pose max distance [unit] between the optimizer's and the forward
+    equilibrium, its maximum relative to the model size, and forward-solver statistics.
+    """
+    rho = problem.rho(result.z)
+    fixed = []
+    for t in terms:
+        if isinstance(t, PinActuators) and t.vertices is not None:
+            fixed.append(t.vertices)
+        elif isinstance(t, ClampActuators):
+            fixed.extend(t.groups)
+    fixed_v = np.unique(np.concatenate(fixed)) if fixed else np.zeros(0, np.int64)
+    per_pose = []
+    for i in range(problem.n_poses):
+        xi = result.x[i]
+        try:
+            fr = simulate(fem, Loading(prescribed_vertices=fixed_v,
+                                       prescribed_positions=xi[fixed_v]), rho)
+            dist = float(np.max(np.linalg.norm(fr.x - xi, axis=1)))
+            per_pose.append({"pose": model.pose_names[i], "distance": dist,
+                             "iterations": fr.iterations, "load_steps": fr.load_steps,
+                             "residual": fr.residual, "ok": True})
+        except ForwardSolveError as exc:
+            per_pose.append({"pose": model.pose_names[i], "distance": float("nan"),
+                             "iterations": exc.iterations, "residual": exc.residual,
+                             "ok": False, "error": str(exc)})
+    worst = max((p["distance"] for p in per_pose), default=0.0)
+    return {"poses": per_pose, "max_distance": worst,
+            "relative": worst / model.size if np.isfinite(worst) else float("nan"),
+            "ok": all(p["ok"] for p in per_pose)}
+
+
+@dataclass(frozen=True, eq=False)
+class DesignRun:
+    """A finished design: model, problem, solver result, errors and verification."""
+
+    model: Model
+    fem: FemModel
+    problem: DesignProblem
+    result: SolveResult
+    errors: list
+    resim: dict
+    seconds: float
+    terms: tuple
+
+
+def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
+    """Targets where every vertex has one and no element is inverted there; else rest."""
+    n, d = model.mesh.n_vertices, model.mesh.dim
+    x = np.broadcast_to(model.mesh.vertices, (model.n_poses, n, d)).copy()
+    if model.full_targets is not None:
+        for i in range(model.n_poses):
+            if np.min(fem.jdet(model.full_targets[i])) > 0:
+                x[i] = model.full_targets[i]
+            else:
+                log.warning("pose %s has inverted elements; starting it from the rest shape",
+                            model.pose_names[i])
+    return x
+
+
+def design_user_layout(model: Model, *, solver: str | None = None, parallel: int = 1,
+                       **solver_options) -> DesignRun:
+    """Optimize the actuation of the user's actuator layout (no stage 1/2/3 yet)."""
+    if model.actuator_count is not None:
+        raise UnsupportedModelError(
+            f"model {model.name}: automatic actuator selection ([actuators].count, stage 1) is "
+            "not implemented yet; give [actuators].vertices instead")
+    if model.actuator_kind == "string":
+        raise UnsupportedModelError(
+            f"model {model.name}: string actuators (stage 2) are not implemented yet")
+    t0 = time.perf_counter()
+    fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
+                   thickness=model.thickness, parallel=parallel)
+    terms: list = [TargetDistance(model.targets, model.tracked)]
+    if model.actuator_kind == "pin":
+        terms.append(PinActuators(model.actuator_vertices))
+    else:
+        terms.append(ClampActuators(model.clamp_groups))
+    x0 = _initial_positions(model, fem)
+    problem = build_problem(fem, terms, n_poses=model.n_poses, x_init=x0)
+    name = solver or model.solver.get("name", "ipopt")
+    opts = dict(solver_options)
+    if "tol" in model.solver and "tol" not in opts:
+        opts["tol"] = float(model.solver["tol"])
+    result = solve(problem, name, **opts)
+    errors = pose_errors(model, result.x)
+    resim = resimulate(fem, model, problem, result, terms)
+    return DesignRun(model=model, fem=fem, problem=problem, result=result, errors=errors,
+                     resim=resim, seconds=time.perf_counter() - t0, terms=tuple(terms))
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def design_dict(run: DesignRun) -> dict:
+    """The ``design.json`` content (schema ``characterdesign.design/1``)."""
+    m, r, p = run.model, run.result, run.problem
+    acts: dict = {"kind": m.actuator_kind}
+    for t in run.terms:
+        if isinstance(t, PinActuators):
+            q = t.forces(r.values, m.mesh.n_vertices, m.n_poses, m.mesh.dim)
+            acts["vertices"] = t.vertices.tolist()
+            acts["rest_positions"] = m.mesh.vertices[t.vertices].tolist()
+            acts["poses"] = [{"name": m.pose_names[i], "positions": r.x[i][t.vertices].tolist(),
+                              "forces_N": q[i].tolist()} for i in range(m.n_poses)]
+        elif isinstance(t, ClampActuators):
+            mo = t.motions(r.values, m.n_poses, m.mesh.dim)
+            acts["groups"] = [g.tolist() for g in t.groups]
+            acts["poses"] = [{"name": m.pose_names[i], "motions": mo[i].tolist()}
+                             for i in range(m.n_poses)]
+    return {
+        "schema": "characterdesign.design/1",
+        "model": m.name,
+        "unit": m.unit,
+        "size": m.size,
+        "elements": m.mesh.n_cells,
+        "stages": [{
+            "name": "user_layout",
+            "actuators": acts,
+            "errors": run.errors,
+            "solver": {"name": r.solver, "status": r.status, "success": r.success,
+                       "iterations": r.iterations, "factorizations": r.factorizations,
+                       "seconds": r.seconds, "objective": r.objective,
+                       "max_residual": r.max_residual, "build_seconds": p.build_seconds},
+            "resimulation": run.resim,
+            "wall_seconds": run.seconds,
+        }],
+    }
+
+
+def write_results(run: DesignRun, out_dir) -> Path:
+    """Write ``design.json`` and ``poses.vtu`` (rest mesh with simulated poses) atomically."""
+    from .mesh_io import write_mesh_vtu
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    m = run.model
+    pdata = {}
+    for i, name in enumerate(m.pose_names):
+        u = run.result.x[i] - m.mesh.vertices
+        pdata[f"displacement_{name}"] = np.hstack([u, np.zeros((u.shape[0], 3 - u.shape[1]))]) \
+            if u.shape[1] == 2 else u
+        if m.full_targets is not None:
+            pdata[f"target_displacement_{name}"] = (
+                np.hstack([m.full_targets[i] - m.mesh.vertices,
+                           np.zeros((u.shape[0], 3 - u.shape[1]))])
+                if u.shape[1] == 2 else m.full_targets[i] - m.mesh.vertices)
+    write_mesh_vtu(out / "poses.vtu", m.mesh, point_data=pdata,
+                   cell_data={"material_rho": run.problem.rho(run.result.z)})
+    _atomic_text(out / "design.json", json.dumps(design_dict(run), indent=2, allow_nan=True))
+    return out
