@@ -244,9 +244,9 @@ class ServoBus:
             logger.error("%s", exc)
             return -1
 
-    def ping(self, servo_id: int) -> int:
+    def ping(self, servo_id: int, allow_alert: bool = False) -> int:
         """Ping a servo; returns its model number."""
-        return self._transact(servo_id, "ping", lambda: self._ping_raw(servo_id))
+        return self._transact(servo_id, "ping", lambda: self._ping_raw(servo_id), allow_alert=allow_alert)
 
     def read(self, servo_id: int, name: str, allow_alert: bool = False) -> int:
         """Read a register by name (signed registers decoded as such)."""

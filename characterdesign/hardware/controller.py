@@ -161,7 +161,7 @@ def _check_servos(bus: ServoBus, rig: Rig) -> None:
     expected = rig.servo.table.model_number
     for k, s in enumerate(rig.strings):
         try:
-            model = bus.ping(s.servo_id)
+            model = bus.ping(s.servo_id, allow_alert=True)  # a latched error is reported below
         except ServoCommError as exc:
             raise ServoCommError(f"{rig.label(k)} does not answer on {bus.port_name} ({exc}); check ID, baud rate "
                                  "and wiring with `servo scan`", servo_id=s.servo_id, result=exc.result) from None
@@ -503,7 +503,7 @@ def scan(bus: ServoBus, rig: Rig, broadcast: bool = True) -> list[ScanEntry]:
     for k, s in enumerate(rig.strings):
         sid = s.servo_id
         try:
-            model = bus.ping(sid)
+            model = bus.ping(sid, allow_alert=True)
         except ServoError as exc:
             entries.append(ScanEntry(sid, rig.label(k), False, problem=str(exc)))
             continue

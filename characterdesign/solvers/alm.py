@@ -43,7 +43,7 @@ def _sym_from_upper(H: sp.spmatrix) -> sp.csc_matrix:
 
 def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: float = 1e-9,
               constr_tol: float | None = None, mu0: float = 10.0, mu_factor: float = 10.0,
-              mu_max: float = 1e12, decrease: float = 0.25, max_outer: int = 60,
+              mu_max: float = 1e6, decrease: float = 0.25, max_outer: int = 60,
               max_inner: int = 200,
               max_iter: int = 2000, hessian: str = "exact") -> SolveResult:
     """Solve ``problem`` with the augmented Lagrangian method of section 4.2.
@@ -173,8 +173,9 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
             mu *= mu_factor
             status = "maximum outer iterations reached"
             continue
-        if cviol <= decrease * c_prev or cviol <= ctol:
-            # Sufficient decrease of the constraints: first-order multiplier update.
+        if cviol <= decrease * c_prev or cviol <= ctol or mu >= mu_max:
+            # Sufficient decrease of the constraints (or mu at its cap, where only the
+            # multipliers can make progress): first-order multiplier update.
             lam = lam - mu * g
             c_prev = cviol
         else:

@@ -1,0 +1,163 @@
+"""FEM physics and derivatives: rest state, rigid invariance, patch test, uniaxial stretch,
+Taylor tests of energy -> force -> stiffness, inverted elements."""
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from characterdesign.fem import FemModel
+from characterdesign.materials import Material
+from tests.conftest import box3d, grid2d
+
+
+def _rot(dim, rng):
+    if dim == 2:
+        a = rng.uniform(0, 2 * np.pi)
+        return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+@pytest.mark.parametrize("which", ["fem2d", "fem3d"])
+def test_rest_state_is_stress_free(which, request, rng):
+    fem = request.getfixturevalue(which)
+    x = fem.mesh.vertices
+    rho = rng.random(fem.mesh.n_cells)
+    assert fem.energy(x, rho) == pytest.approx(0.0, abs=1e-15)
+    assert np.max(np.abs(fem.grad(x, rho))) < 1e-12 * fem.force_scale
+
+
+@pytest.mark.parametrize("which", ["fem2d", "fem3d"])
+def test_rigid_motion_invariance(which, request, rng):
+    fem = request.getfixturevalue(which)
+    x = fem.mesh.vertices + 0.05 * rng.standard_normal(fem.mesh.vertices.shape)
+    rho = rng.random(fem.mesh.n_cells)
+    R = _rot(fem.dim, rng)
+    t = rng.standard_normal(fem.dim) * 10
+    xr = x @ R.T + t
+    e, er = fem.energy(x, rho), fem.energy(xr, rho)
+    assert er == pytest.approx(e, rel=1e-10)
+    f = fem.grad(x, rho).reshape(-1, fem.dim)
+    fr = fem.grad(xr, rho).reshape(-1, fem.dim)
+    np.testing.assert_allclose(fr, f @ R.T, atol=1e-10 * np.abs(f).max())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_patch_test_affine_deformation_has_no_interior_forces(dim, soft, stiff, rng):
+    """Any affine map x = A X + b gives zero nodal force at every interior vertex."""
+    mesh = grid2d(6, 6) if dim == 2 else box3d(3, 3, 3, (1.0, 1.0, 1.0))
+    fem = FemModel(mesh, soft, stiff, unit="mm", thickness=5.0 if dim == 2 else None)
+    A = np.eye(dim) + 0.2 * rng.standard_normal((dim, dim))
+    A *= np.sign(np.linalg.det(A))
+    x = mesh.vertices @ A.T + 1.0
+    f = fem.grad(x, rng.random(mesh.n_cells) * 0 + 0.4).reshape(-1, dim)
+    interior = np.setdiff1d(np.arange(mesh.n_vertices), mesh.boundary_vertices)
+    assert interior.size > 0
+    assert np.max(np.abs(f[interior])) < 1e-10 * np.abs(f).max()
+
+
+def test_uniaxial_stretch_2d_closed_form(soft):
+    """2D incompressible plane stress: Psi = mu (l1^2 + l2^2 + 1/(l1 l2)^2 - 3).
+
+    Traction-free sides need P22 = 2 mu (l2 - 1/(l1^2 l2^3)) = 0, i.e. l2 = l1^(-1/2); the
+    end force is P11 H t with P11 = 2 mu (l1 - 1/(l1^3 l2^2)), in newtons for mm input.
+    """
+    L, H, t = 10.0, 2.0, 5.0
+    fem = FemModel(grid2d(10, 4, L, H), soft, unit="mm", thickness=t)
+    lam = 1.7
+    lam2 = lam ** -0.5
+    x = fem.mesh.vertices * np.array([lam, lam2])
+    f = fem.grad(x).reshape(-1, 2)
+    V = fem.mesh.vertices
+    right = np.flatnonzero(np.isclose(V[:, 0], L))
+    left = np.flatnonzero(np.isclose(V[:, 0], 0))
+    mu = soft.mu
+    P11 = 2 * mu * (lam - 1 / (lam**3 * lam2**2))
+    expected = P11 * (H * 1e-3) * (t * 1e-3)
+    assert f[right, 0].sum() == pytest.approx(expected, rel=1e-8)
+    assert f[left, 0].sum() == pytest.approx(-expected, rel=1e-8)
+    sides = np.setdiff1d(np.arange(len(V)), np.r_[left, right])
+    assert np.max(np.abs(f[sides])) < 1e-8 * expected
+    W = mu * (lam**2 + lam2**2 + 1 / (lam * lam2) ** 2 - 3) * L * H * t * 1e-9
+    assert fem.energy(x) == pytest.approx(W, rel=1e-10)
+
+
+def test_uniaxial_stretch_3d_closed_form(soft):
+    """3D: Psi = mu (J^-2/3 I1 - 3) + kappa/2 (J - 1)^2 with F = diag(l, a, a); the lateral
+    stretch a solves P22(l, a) = 0, then P11 is the end traction (forces in newtons)."""
+    mu, kappa = soft.mu, soft.kappa
+    size = (4.0, 1.0, 1.0)
+    fem = FemModel(box3d(4, 2, 2, size), soft, unit="mm")
+    lam = 1.5
+
+    def P(l, a):
+        J = l * a * a
+        I1 = l * l + 2 * a * a
+        c = J ** (-2 / 3)
+        p11 = mu * c * (2 * l - 2 / 3 * I1 / l) + kappa * (J - 1) * a * a
+        p22 = mu * c * (2 * a - 2 / 3 * I1 / a) + kappa * (J - 1) * l * a
+        return p11, p22
+
+    a = brentq(lambda a: P(lam, a)[1], 0.3, 1.2, xtol=1e-15)
+    x = fem.mesh.vertices * np.array([lam, a, a])
+    f = fem.grad(x).reshape(-1, 3)
+    V = fem.mesh.vertices
+    right = np.flatnonzero(np.isclose(V[:, 0], size[0]))
+    expected = P(lam, a)[0] * size[1] * size[2] * 1e-6
+    assert f[right, 0].sum() == pytest.approx(expected, rel=1e-8)
+    lateral = np.flatnonzero(~np.isclose(V[:, 0], size[0]) & ~np.isclose(V[:, 0], 0))
+    assert np.max(np.abs(f[lateral])) < 1e-8 * expected
+
+
+def _taylor_rates(F, G, x, dx, hs):
+    """Remainders |F(x + h dx) - F(x) - h G(x) dx| for halving h."""
+    F0, G0 = F(x), G(x)
+    return [np.max(np.abs(F(x + h * dx) - F0 - h * G0(dx) if callable(G0)
+                          else F(x + h * dx) - F0 - h * (G0 @ dx))) for h in hs]
+
+
+@pytest.mark.parametrize("which", ["fem2d", "fem3d"])
+def test_taylor_energy_force_stiffness(which, request, rng):
+    fem = request.getfixturevalue(which)
+    x = (fem.mesh.vertices + 0.03 * rng.standard_normal(fem.mesh.vertices.shape)).ravel()
+    rho = rng.uniform(0.1, 0.9, fem.mesh.n_cells)
+    dx = rng.standard_normal(x.size)
+    hs = 1e-2 / 2.0 ** np.arange(4)
+    e = lambda z: np.array([fem.energy(z, rho) / fem.energy_to_joule])  # noqa: E731
+    r1 = _taylor_rates(e, lambda z: fem.grad(z, rho)[None, :], x, dx, hs)
+    r2 = _taylor_rates(lambda z: fem.grad(z, rho), lambda z: fem.stiffness(z, rho), x, dx, hs)
+    for r in (r1, r2):
+        rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+        assert np.all(rates > 1.8), rates
+
+
+def test_material_interpolation_is_eq15(fem2d, rng):
+    x = fem2d.mesh.vertices + 0.03 * rng.standard_normal(fem2d.mesh.vertices.shape)
+    rho = rng.random(fem2d.mesh.n_cells)
+    e0, e1 = fem2d.energy(x, 0.0), fem2d.energy(x, 1.0)
+    # Element-wise linearity summed: the energy for a uniform rho is the interpolation.
+    assert fem2d.energy(x, 0.3) == pytest.approx(0.3 * e1 + 0.7 * e0, rel=1e-12)
+    assert e1 > e0 > 0
+    assert np.isfinite(fem2d.energy(x, rho))
+
+
+@pytest.mark.parametrize("which", ["fem2d", "fem3d"])
+def test_inverted_element_gives_no_finite_energy(which, request):
+    fem = request.getfixturevalue(which)
+    x = fem.mesh.vertices.copy()
+    c = fem.mesh.cells[0]
+    x[c[0]] = x[c[1:]].mean(axis=0) * 2 - x[c[0]]  # reflect vertex 0 through the facet
+    assert np.min(fem.jdet(x)) <= 0
+    assert not np.isfinite(fem.energy(x))
+    assert np.isnan(fem.grad(x)).any()
+    assert np.isnan(fem.stiffness(x).data).any()
+
+
+def test_bad_fem_inputs(soft):
+    mesh = grid2d(2, 2)
+    with pytest.raises(ValueError, match="thickness"):
+        FemModel(mesh, soft, unit="mm")
+    with pytest.raises(ValueError, match="unit"):
+        FemModel(mesh, soft, unit="furlong", thickness=1.0)
+    with pytest.raises(ValueError, match="mu"):
+        Material("bad", mu=-1.0, kappa=1.0)

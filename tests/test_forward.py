@@ -1,0 +1,85 @@
+"""Forward Newton solver: equilibrium, large deformation, failure reporting."""
+
+import numpy as np
+import pytest
+
+from characterdesign.fem import FemModel
+from characterdesign.forward import ForwardSolveError, Loading, StringLoad, simulate
+from tests.conftest import grid2d
+
+
+def _cantilever(soft):
+    mesh = grid2d(30, 3, 60.0, 6.0)
+    fem = FemModel(mesh, soft, unit="mm", thickness=5.0)
+    V = mesh.vertices
+    left = np.flatnonzero(np.isclose(V[:, 0], 0))
+    right = np.flatnonzero(np.isclose(V[:, 0], 60))
+    return fem, left, right
+
+
+def test_large_bend_reaches_equilibrium(soft):
+    fem, left, right = _cantilever(soft)
+    V = fem.mesh.vertices
+    f = np.zeros_like(V)
+    f[right, 1] = 0.3 * fem.force_scale / right.size
+    r = simulate(fem, Loading(forces=f, prescribed_vertices=left, prescribed_positions=V[left]))
+    assert r.residual <= r.tolerance
+    assert np.min(fem.jdet(r.x)) > 0
+    tip = r.x[right].mean(axis=0)
+    assert tip[1] > 20.0  # a large deflection of a 60 mm bar
+    # Equilibrium: free-vertex internal forces balance the load.
+    g = fem.grad(r.x).reshape(-1, 2) - f
+    free = np.setdiff1d(np.arange(len(V)), left)
+    assert np.max(np.abs(g[free])) <= r.tolerance
+
+
+def test_prescribed_rotation_half_turn_follows_path(soft):
+    """A clamp rotating the right end by 180 degrees, applied along its rigid path."""
+    fem, left, right = _cantilever(soft)
+    V = fem.mesh.vertices
+    c = V[right].mean(axis=0)
+
+    def path(t):
+        a = np.pi * t
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        return (V[right] - c) @ R.T + c + np.array([-30 * t, 25 * t])
+
+    r = simulate(fem, Loading(prescribed_vertices=np.r_[left, right],
+                              prescribed_positions=lambda t: np.r_[V[left], path(t)]))
+    np.testing.assert_allclose(r.x[right], path(1.0), atol=1e-12)
+    assert np.min(fem.jdet(r.x)) > 0
+
+
+def test_string_pulls_toward_anchor(soft):
+    fem, left, right = _cantilever(soft)
+    V = fem.mesh.vertices
+    tip = right[-1]
+    s = StringLoad(np.array([tip]), np.array([1.0]), np.array([60.0, 80.0]),
+                   0.2 * fem.force_scale)
+    r = simulate(fem, Loading(prescribed_vertices=left, prescribed_positions=V[left],
+                              strings=[s]))
+    g = fem.grad(r.x).reshape(-1, 2)
+    u = (s.anchor - r.x[tip]) / np.linalg.norm(s.anchor - r.x[tip])
+    np.testing.assert_allclose(g[tip], s.tension * u, atol=10 * r.tolerance)
+    assert r.x[tip, 1] > V[tip, 1] + 5
+
+
+def test_failure_is_an_error_not_a_state(soft):
+    fem, left, right = _cantilever(soft)
+    V = fem.mesh.vertices
+    f = np.zeros_like(V)
+    f[right, 1] = 5 * fem.force_scale / right.size
+    with pytest.raises(ForwardSolveError) as info:
+        simulate(fem, Loading(forces=f, prescribed_vertices=left, prescribed_positions=V[left]),
+                 max_iter=1, max_load_steps=3)
+    assert info.value.iterations >= 1
+    assert "residual" in str(info.value)
+
+
+def test_bad_loading_inputs(soft):
+    fem, left, _ = _cantilever(soft)
+    with pytest.raises(ValueError, match="forces must have shape"):
+        simulate(fem, Loading(forces=np.zeros((3, 2))))
+    with pytest.raises(ValueError, match="prescribed"):
+        simulate(fem, Loading(prescribed_vertices=np.array([10**6]),
+                              prescribed_positions=np.zeros((1, 2))))

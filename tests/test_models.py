@@ -1,0 +1,97 @@
+"""Model folders: validation of good and bad models, the design command end to end."""
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from characterdesign.cli import main
+from characterdesign.io import ModelError, load_model, validate_model
+from characterdesign.pipeline import design_user_layout
+
+BAR = Path(__file__).resolve().parents[1] / "models" / "bar2d"
+
+
+@pytest.fixture
+def bar(tmp_path):
+    d = tmp_path / "bar2d"
+    shutil.copytree(BAR, d)
+    return d
+
+
+def _edit(d: Path, old: str, new: str) -> None:
+    p = d / "model.toml"
+    text = p.read_text()
+    assert old in text
+    p.write_text(text.replace(old, new))
+
+
+def test_bundled_model_is_valid():
+    rep = validate_model(BAR)
+    assert rep.ok, rep.problems
+    assert main(["validate", str(BAR)]) == 0
+
+
+@pytest.mark.parametrize("breakage, message", [
+    (lambda d: (d / "pose2.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n"), "3 vertices"),
+    (lambda d: _edit(d, "vertices = [564, 277, 339, 48]", "vertices = [564, 99999]"),
+     "outside"),
+    (lambda d: (d / "pose3.obj").unlink(), "does not exist"),
+    (lambda d: _edit(d, 'soft = "silicone"', 'soft = "unobtainium"'), "unknown material"),
+    (lambda d: (d / "pose1.obj").write_text(
+        (d / "pose1.obj").read_text().replace("v ", "v nan ", 1).replace("nan ", "", 0)),
+     "pose1"),
+    (lambda d: _edit(d, 'unit = "mm"', 'unit = "parsec"'), "unit"),
+])
+def test_bad_models_give_clear_errors(bar, tmp_path, breakage, message):
+    breakage(bar)
+    rep = validate_model(bar)
+    assert not rep.ok
+    assert any(message in p for p in rep.problems), rep.problems
+    with pytest.raises(ModelError, match=message):
+        load_model(bar)
+    out = tmp_path / "out"
+    assert main(["design", str(bar), "--out", str(out)]) == 2
+    assert not out.exists()  # nothing written for an invalid model
+
+
+def test_nan_in_pose_is_named(bar):
+    lines = (bar / "pose1.obj").read_text().splitlines()
+    k = next(i for i, ln in enumerate(lines) if ln.startswith("v "))
+    lines[k] = "v nan 0 0"
+    (bar / "pose1.obj").write_text("\n".join(lines) + "\n")
+    rep = validate_model(bar)
+    assert any("non-finite" in p and "pose1" in p for p in rep.problems), rep.problems
+
+
+def test_stage1_request_is_refused_clearly(bar):
+    _edit(bar, "vertices = [564, 277, 339, 48]", "count = [3, 5]")
+    model = load_model(bar)
+    with pytest.raises(ValueError, match="stage 1"):
+        design_user_layout(model)
+
+
+def test_design_bar2d_end_to_end(tmp_path):
+    import json
+
+    out = tmp_path / "res"
+    assert main(["-q", "design", str(BAR), "--out", str(out)]) == 0
+    d = json.loads((out / "design.json").read_text())
+    stage = d["stages"][0]
+    assert stage["solver"]["success"]
+    assert stage["resimulation"]["relative"] < 1e-6
+    size = d["size"]
+    for e in stage["errors"]:
+        assert e["mean"] < 0.01 * size and e["max"] < 0.03 * size
+    assert (out / "poses.vtu").is_file()
+    assert not list(out.glob(".*tmp"))
+
+
+def test_ipopt_and_alm_agree_on_bar2d():
+    model = load_model(BAR)
+    a = design_user_layout(model, solver="ipopt-gn")
+    b = design_user_layout(model, solver="alm", tol=1e-7, constr_tol=1e-10)
+    assert a.result.success and b.result.success
+    assert b.result.objective == pytest.approx(a.result.objective, rel=1e-6)
+    assert np.isclose(a.errors[0]["max"], b.errors[0]["max"], rtol=1e-3)

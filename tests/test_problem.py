@@ -1,0 +1,184 @@
+"""The design problem (eq. 4): derivatives, planted recovery by both solvers, agreement."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from characterdesign.actuators import ClampActuators, PinActuators, TargetDistance
+from characterdesign.fem import FemModel
+from characterdesign.forward import Loading, simulate
+from characterdesign.problem import Block, ProblemError, Term, build_problem
+from characterdesign.solvers.alm import solve_alm
+from characterdesign.solvers.ipopt import solve_ipopt
+from tests.conftest import box3d, grid2d
+
+
+class FreeMaterial(Term):
+    """Test term: per-element material weights as variables (as stage 3 will add)."""
+
+    def blocks(self, ctx):
+        m = ctx.mesh.n_cells
+        return [Block("rho", m, init=np.full(m, 0.5), lb=np.zeros(m), ub=np.ones(m))]
+
+
+def _planted_2d(soft, stiff, n_poses=3):
+    mesh = grid2d(20, 3, 40.0, 6.0)
+    fem = FemModel(mesh, soft, stiff, unit="mm", thickness=5.0)
+    V = mesh.vertices
+    left = np.flatnonzero(np.isclose(V[:, 0], 0))
+    top = np.flatnonzero(np.isclose(V[:, 1], 6.0))
+    pins = top[[top.size // 2, -1]]
+    rng = np.random.default_rng(7)
+    Q = 0.15 * fem.force_scale * rng.standard_normal((n_poses, 2, 2))
+    X = []
+    for i in range(n_poses):
+        f = np.zeros_like(V)
+        f[pins] = Q[i]
+        X.append(simulate(fem, Loading(forces=f, prescribed_vertices=left,
+                                       prescribed_positions=V[left])).x)
+    return fem, np.array(X), pins, left, Q
+
+
+def _derivative_problem(soft, stiff, with_rho):
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    terms = [TargetDistance(X[:, B] + 0.3, B), PinActuators(pins), ClampActuators([left])]
+    if with_rho:
+        terms.append(FreeMaterial())
+    return build_problem(fem, terms, n_poses=2, x_init=X)
+
+
+def _full(H):
+    H = sp.csc_matrix(H)
+    return H + H.T - sp.diags(H.diagonal())
+
+
+@pytest.mark.parametrize("with_rho", [False, True])
+def test_taylor_jacobian_and_hessian(soft, stiff, with_rho, rng):
+    P = _derivative_problem(soft, stiff, with_rho)
+    z = P.z0 + 1e-3 * rng.standard_normal(P.n_variables)
+    dz = rng.standard_normal(P.n_variables) * 1e-3
+    lam = rng.standard_normal(P.n_constraints)
+    g0, J = P.functions["jac_g"](z)
+    g0, J = np.asarray(g0).ravel(), J.sparse()
+    f0, gf = P.functions["grad_f"](z)
+    H = _full(P.functions["hess_lag"](z, 1.0, lam).sparse())
+
+    def grad_L(zz):
+        _, gf_ = P.functions["grad_f"](zz)
+        _, J_ = P.functions["jac_g"](zz)
+        return np.asarray(gf_).ravel() + J_.sparse().T @ lam
+
+    gL = grad_L(z)
+    r_g, r_f, r_h = [], [], []
+    for h in 2.0 ** -np.arange(4):
+        r_g.append(np.max(np.abs(P.constraints(z + h * dz) - g0 - h * (J @ dz))))
+        r_f.append(abs(P.objective(z + h * dz) - float(f0) - h * float(np.asarray(gf).ravel() @ dz)))
+        r_h.append(np.max(np.abs(grad_L(z + h * dz) - gL - h * (H @ dz))))
+    for r in (r_g, r_f, r_h):
+        rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+        assert np.all(rates > 1.8), rates
+
+
+def test_gauss_newton_hessian_is_objective_curvature_only(soft, stiff, rng):
+    P = _derivative_problem(soft, stiff, False)
+    lam = rng.standard_normal(P.n_constraints)
+    z = P.z0
+    H0 = P.functions["hess_lag_gn"](z, 1.0, lam).sparse()
+    H1 = P.functions["hess_lag_gn"](z, 1.0, 0 * lam).sparse()
+    assert abs(H0 - H1).max() == 0
+    Hex = P.functions["hess_lag"](z, 1.0, 0 * lam).sparse()
+    assert abs(Hex - H1).max() < 1e-12 * abs(H1).max()
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "ipopt-gn", "alm"])
+def test_planted_pins_2d_recovered(soft, stiff, solver):
+    fem, X, pins, left, Q = _planted_2d(soft, stiff)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins),
+                            ClampActuators([left])], n_poses=3)
+    if solver == "alm":
+        r = solve_alm(P)
+    else:
+        r = solve_ipopt(P, hessian="exact" if solver == "ipopt" else "gauss-newton")
+    assert r.success, r.status
+    size = fem.mesh.bbox_size
+    err = np.linalg.norm(r.x[:, B] - X[:, B], axis=2).max()
+    assert err < 1e-6 * size
+    np.testing.assert_allclose(r.values["pin_forces"].reshape(Q.shape), Q,
+                               atol=1e-5 * fem.force_scale)
+
+
+def test_planted_pins_3d_recovered(soft, stiff):
+    mesh = box3d(6, 2, 2, (12.0, 2.0, 2.0))
+    fem = FemModel(mesh, soft, stiff, unit="mm")
+    V = mesh.vertices
+    left = np.flatnonzero(np.isclose(V[:, 0], 0))
+    tip = np.flatnonzero(np.isclose(V[:, 0], 12.0) & np.isclose(V[:, 2], 2.0))
+    pins = tip[[0, -1]]
+    f = np.zeros_like(V)
+    f[pins] = [[0, 0.1 * fem.force_scale, 0.05 * fem.force_scale],
+               [0.02 * fem.force_scale, -0.05 * fem.force_scale, 0.1 * fem.force_scale]]
+    X = simulate(fem, Loading(forces=f, prescribed_vertices=left,
+                              prescribed_positions=V[left])).x[None]
+    B = mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins),
+                            ClampActuators([left])], n_poses=1)
+    for r in (solve_ipopt(P, hessian="gauss-newton"), solve_alm(P)):
+        assert r.success, r.status
+        assert np.linalg.norm(r.x[0, B] - X[0, B], axis=1).max() < 1e-6 * mesh.bbox_size
+
+
+def test_planted_clamps_recovered(soft, stiff):
+    """Both ends clamped and moved rigidly (the Questionmark setting): targets from a forward
+    simulation with known clamp motions; the optimizer finds the motions."""
+    mesh = grid2d(24, 3, 48.0, 6.0)
+    fem = FemModel(mesh, soft, stiff, unit="mm", thickness=5.0)
+    V = mesh.vertices
+    left = np.flatnonzero(V[:, 0] <= 2.0 + 1e-9)
+    right = np.flatnonzero(V[:, 0] >= 46.0 - 1e-9)
+    c = V[right].mean(axis=0)
+    a = 1.2
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    moved = (V[right] - c) @ R.T + c + np.array([-14.0, 16.0])
+    X = simulate(fem, Loading(prescribed_vertices=np.r_[left, right],
+                              prescribed_positions=np.r_[V[left], moved])).x[None]
+    B = mesh.boundary_vertices
+    free_b = np.setdiff1d(B, np.r_[left, right])
+    P = build_problem(fem, [TargetDistance(X[:, free_b], free_b), ClampActuators([left, right])],
+                      n_poses=1)
+    for r in (solve_ipopt(P, hessian="gauss-newton"), solve_alm(P)):
+        assert r.success, r.status
+        assert np.linalg.norm(r.x[0] - X[0], axis=1).max() < 1e-6 * mesh.bbox_size
+        motion = r.values["clamp_motion"].reshape(2, 3)
+        assert motion[1, 0] == pytest.approx(a, abs=1e-6)
+
+
+def test_solvers_agree_on_unreachable_targets(soft, stiff):
+    """Targets made with 2 pins, designed with 1: a non-trivial optimum (E_d > 0)."""
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
+                            ClampActuators([left])], n_poses=2)
+    a = solve_ipopt(P, hessian="gauss-newton")
+    b = solve_alm(P, tol=1e-7, constr_tol=1e-9)
+    assert a.success and b.success, (a.status, b.status)
+    assert a.distance > 1e-3
+    assert b.objective == pytest.approx(a.objective, rel=1e-6)
+
+
+def test_problem_errors(fem2d):
+    mesh = fem2d.mesh
+    B = mesh.boundary_vertices
+    T = np.broadcast_to(mesh.vertices[B], (2, B.size, 2))
+    with pytest.raises(ProblemError, match="outside"):
+        build_problem(fem2d, [TargetDistance(T, B), PinActuators([10**6])], n_poses=2)
+    with pytest.raises(ProblemError, match="targets have shape"):
+        build_problem(fem2d, [TargetDistance(T, B), PinActuators([0])], n_poses=3)
+    bad = T.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ProblemError, match="non-finite"):
+        TargetDistance(bad, B)
+    with pytest.raises(ProblemError, match="overlap"):
+        build_problem(fem2d, [TargetDistance(T, B), ClampActuators([[0, 1], [1, 2]])],
+                      n_poses=2)

@@ -1,0 +1,426 @@
+"""Playback with the real dynamixel-sdk client against the emulator process over a pty."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from characterdesign.hardware.bus import DynamixelBus, GoalGuard, bus_for_rig
+from characterdesign.hardware.cli import build_parser, run
+from characterdesign.hardware.controller import (PlaybackOptions, ServoSession, calibrate, eeprom_settings, play,
+                                                 plan_playback, run_playback)
+from characterdesign.hardware.design import load_string_design
+from characterdesign.hardware.errors import DesignRefused, ServoAlarm, ServoCommError, ServoStateError
+from characterdesign.hardware.rig import load_rig, rig_to_toml
+from test_servo_support import emulator, expected_ticks, make_rig, rig, start_emulator, write_design  # noqa: F401
+
+REST = [100.0, 110.0, 120.0, 105.0, 95.0]
+POSES = [
+    ("lean", [90.0, 112.0, 100.0, 105.0, 80.0], [3.0, 1.0, 6.0, 0.5, 9.0]),
+    ("bow", [80.0, 104.0, 118.0, 96.0, 95.0], [7.0, 4.0, 1.0, 5.0, 0.0]),
+]
+FAST = PlaybackOptions(seconds_per_pose=0.3, hold_s=0.2, rate_hz=50)
+
+
+def _bus(rig, emu) -> DynamixelBus:
+    return bus_for_rig(rig, port=emu.port)
+
+
+def _design(tmp_path, poses=POSES, rest=REST):
+    return load_string_design(write_design(tmp_path / "result", rest, poses))
+
+
+def _read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_keyframes_play_and_goals_match_expected_ticks(tmp_path, rig, emulator):
+    design = _design(tmp_path)
+    log = tmp_path / "log.csv"
+    report = run_playback(design, rig, _bus(rig, emulator), FAST, log_path=log)
+    assert report.frames_sent == report.frames_planned > 50
+    assert report.clamped_goals == 0 and report.retries == 0
+
+    goals = emulator.goal_log()
+    per_servo = {sid: [e["value"] for e in goals if e["id"] == sid and e["instruction"] == "sync write"]
+                 for sid in rig.servo_ids}
+    assert all(e["accepted"] for e in goals)
+    for k, sid in enumerate(rig.servo_ids):
+        seq = per_servo[sid]
+        assert len(seq) == report.frames_sent
+        assert seq[0] == seq[-1] == rig.strings[k].zero_offset  # starts and ends at rest = calibrated zero
+    # each pose is held: hold frames equal the formula's ticks exactly
+    for name, lengths, _ in POSES:
+        want = expected_ticks(rig, REST, lengths)
+        frames = [tuple(per_servo[sid][j] for sid in rig.servo_ids) for j in range(report.frames_sent)]
+        assert frames.count(tuple(want)) >= int(FAST.hold_s * FAST.rate_hz), (name, want)
+
+    # the servos followed (simulated motion) and everything was logged
+    rows = _read_csv(log)
+    assert len(rows) == report.frames_sent
+    held = [r for r in rows if r["segment"] == "lean (hold)"]
+    want = expected_ticks(rig, REST, POSES[0][1])
+    last = held[-1]
+    for k, sid in enumerate(rig.servo_ids):
+        assert int(last[f"goal_{sid}"]) == want[k]
+        assert abs(int(last[f"position_{sid}"]) - want[k]) <= 3
+    assert float(rows[-1]["wall_s"]) == pytest.approx(float(rows[-1]["t_s"]), abs=0.1)  # real time
+
+    # the EEPROM holds the rig's limits, torque is off, watchdog disarmed
+    state = emulator.state()
+    for k, sid in enumerate(rig.servo_ids):
+        settings_ = eeprom_settings(rig, k)
+        s = state[sid]
+        assert s["torque_enable"] == 0 and s["bus_watchdog"] == 0
+        assert s["operating_mode"] == 5
+        assert (s["min_position_limit"], s["max_position_limit"]) == (settings_["min_position_limit"],
+                                                                      settings_["max_position_limit"])
+        assert s["current_limit"] == settings_["current_limit"]
+        assert s["goal_current"] == rig.goal_current_units(k)
+    assert emulator.torque_log()[-1]["value"] == 0
+
+
+def test_watchdog_is_armed_during_playback_and_stops_a_silent_controller(tmp_path, rig, emulator):
+    design = _design(tmp_path)
+    bus = _bus(rig, emulator)
+    seen = {}
+
+    def sleep(dt):
+        frame = len(emulator.goal_log()) // 5
+        if frame == 10 and "state" not in seen:
+            seen["state"] = emulator.state()
+            time.sleep(0.3)  # the controller "hangs" for longer than the 100 ms watchdog
+            seen["after"] = emulator.state()
+        time.sleep(dt)
+
+    with ServoSession(bus, rig) as session:
+        positions = session.present_positions()
+        plan = plan_playback(design, rig, FAST)
+        session.arm(positions)
+        play(bus, rig, plan, sleep=sleep)
+    during = seen["state"]
+    assert all(during[sid]["torque_enable"] == 1 and during[sid]["bus_watchdog"] == 5 for sid in rig.servo_ids)
+    assert all(seen["after"][sid]["watchdog_error"] for sid in rig.servo_ids)
+    refused = [e for e in emulator.goal_log() if not e["accepted"]]
+    assert refused, "goals after the watchdog tripped must be refused by the servos"
+    assert all(emulator.state()[sid]["torque_enable"] == 0 for sid in rig.servo_ids)
+
+
+def test_design_beyond_limits_is_refused_before_any_motion(tmp_path, rig, emulator):
+    design = _design(tmp_path, poses=POSES + [("reach", [100.0, 110.0, 70.0, 105.0, 95.0], [1.0] * 5)])
+    with pytest.raises(DesignRefused) as info:
+        run_playback(design, rig, _bus(rig, emulator), FAST)
+    msg = str(info.value)
+    assert "pose 'reach'" in msg and "string3 (servo 3)" in msg and "travel_mm limit is [-10.0, 40.0]" in msg
+    stats = emulator.stats()
+    assert stats["goal_writes"] == 0 and stats["counts"] == {}  # not a single packet
+    assert emulator.goal_log() == [] and emulator.torque_log() == []
+
+
+def test_cli_refuses_an_over_tension_design(tmp_path, rig, emulator):
+    folder = write_design(tmp_path / "result", REST, [("pull", REST, [1.0, 1.0, 1.0, 1.0, 25.0])])
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(rig_to_toml(rig))
+    args = build_parser().parse_args(["servo", "play", str(folder), "--rig", str(rig_file), "--port", emulator.port])
+    out, err = io.StringIO(), io.StringIO()
+    assert run(args, stdout=out, stderr=err) == 1
+    assert "pose 'pull'" in err.getvalue() and "string5 (servo 5)" in err.getvalue()
+    assert "max_tension_n = 20" in err.getvalue()
+    assert emulator.stats()["counts"] == {}
+
+
+def test_start_outside_travel_is_refused_with_torque_off(tmp_path, rig):
+    positions = tuple(s.zero_offset for s in rig.strings)
+    emu = start_emulator(rig, positions=(positions[0], positions[1] + 2000) + positions[2:])
+    try:
+        with pytest.raises(ServoStateError, match=r"string2 \(servo 2\) is at 4048 ticks, outside its travel"):
+            run_playback(_design(tmp_path), rig, _bus(rig, emu), FAST)
+        assert emu.goal_log() == [] and not any(e["value"] for e in emu.torque_log())
+    finally:
+        emu.stop()
+
+
+def test_configures_a_servo_left_with_torque_on(tmp_path, rig, emulator):
+    emulator.poke(1, "torque_enable", 1)  # EEPROM writes would be refused: the controller must switch off first
+    report = run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert report.frames_sent == report.frames_planned
+    assert emulator.state()[1]["operating_mode"] == 5
+
+
+# --- communication faults -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind, text", [("drop", "no status packet"), ("corrupt", "corrupt status packet")])
+def test_transient_bad_reply_is_retried(rig, emulator, kind, text, caplog):
+    bus = _bus(rig, emulator)
+    bus.open()
+    try:
+        emulator.clear_logs()
+        emulator.inject(kind=kind, servo_id=2, count=1, instruction="read")
+        assert bus.read(2, "present_position") == rig.strings[1].zero_offset
+        assert bus.retry_count == 1
+        assert emulator.stats()["counts"]["read"] == 2
+        assert text in caplog.text and "retrying" in caplog.text
+    finally:
+        bus.close()
+
+
+@pytest.mark.parametrize("kind, result, text", [("drop", -3001, "no status packet (timeout)"),
+                                                ("corrupt", -3002, "corrupt status packet")])
+def test_persistent_bad_reply_is_reported_after_retries(rig, emulator, kind, result, text):
+    bus = _bus(rig, emulator)
+    bus.open()
+    try:
+        emulator.clear_logs()
+        emulator.inject(kind=kind, servo_id=4, instruction="read")
+        with pytest.raises(ServoCommError) as info:
+            bus.read(4, "present_position")
+        e = info.value
+        assert e.servo_id == 4 and e.result == result and e.attempts == rig.bus.retries + 1
+        assert "string4 (servo 4)" in str(e) and text in str(e) and "3 attempts" in str(e)
+        assert emulator.stats()["counts"]["read"] == rig.bus.retries + 1
+    finally:
+        bus.close()
+
+
+def test_lost_servo_during_playback_stops_and_turns_torque_off(tmp_path, rig, emulator):
+    log = tmp_path / "log.csv"
+    emulator.inject(kind="drop", servo_id=4, instruction="sync read", skip=20)
+    with pytest.raises(ServoCommError) as info:
+        run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST, log_path=log)
+    assert info.value.servo_id == 4 and "sync read" in str(info.value)
+    assert len(_read_csv(log)) == 20 - 1  # the first 20 sync reads went through (one was at start-up)
+    assert all(s["torque_enable"] == 0 for s in emulator.state().values())
+
+
+# --- hardware error -------------------------------------------------------------------------------
+
+def test_hardware_alert_stops_playback_and_turns_torque_off(tmp_path, rig):
+    emu = start_emulator(rig, faults=({"kind": "hardware_error", "servo_id": 3, "bits": 0x20,
+                                       "after_goal_writes": 30},))
+    log = tmp_path / "log.csv"
+    try:
+        plan = plan_playback(_design(tmp_path), rig, FAST)
+        with pytest.raises(ServoAlarm) as info:
+            run_playback(_design(tmp_path), rig, _bus(rig, emu), FAST, log_path=log)
+        e = info.value
+        assert e.servo_id == 3 and e.status == 0x20
+        assert "string3 (servo 3)" in str(e) and "overload" in str(e)
+        goals3 = [g for g in emu.goal_log() if g["id"] == 3]
+        # servo 3 got its 30th goal (the set-up write counts as one), then at most one more frame went out
+        assert 30 <= len(goals3) <= 31 and len(goals3) < len(plan.times)
+        assert len(_read_csv(log)) <= 30
+        state = emu.state()
+        assert all(s["torque_enable"] == 0 for s in state.values())
+        assert state[3]["hardware_error_status"] == 0x20
+        last_torque = {}
+        for t in emu.torque_log():
+            last_torque[t["id"]] = t["value"]
+        assert last_torque == {sid: 0 for sid in rig.servo_ids}
+    finally:
+        emu.stop()
+
+
+def test_latched_hardware_error_refuses_to_start(tmp_path, rig, emulator):
+    emulator.inject(kind="hardware_error", servo_id=5, bits=0x04)
+    with pytest.raises(ServoStateError, match=r"string5 \(servo 5\): hardware error 0x04 \(overheating error\)"):
+        run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert emulator.goal_log() == []
+
+
+# --- the choke point, property-tested on the wire ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def wire():
+    base = make_rig()
+    emu = start_emulator(base)
+    yield emu
+    emu.stop()
+
+
+rigs = st.builds(
+    lambda zeros, dirs, lo, hi, radius: make_rig(zero=tuple(zeros), directions=tuple(dirs), travel=(-lo, hi),
+                                                 radius=radius),
+    zeros=st.lists(st.integers(1000, 3000), min_size=5, max_size=5),
+    dirs=st.lists(st.sampled_from([1, -1]), min_size=5, max_size=5),
+    lo=st.floats(0.5, 10.0), hi=st.floats(1.0, 40.0), radius=st.floats(10.0, 25.0))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(rig=rigs, goals=st.lists(st.lists(st.floats(-5e6, 5e6) | st.integers(-10_000, 10_000), min_size=5, max_size=5),
+                                min_size=1, max_size=4), single=st.integers(-10_000, 10_000))
+def test_property_no_goal_outside_the_limits_reaches_the_wire(wire, rig, goals, single):
+    """Any goal a caller hands the bus (sync or single write) arrives clamped inside the limits."""
+    wire.clear_logs()
+    bus = DynamixelBus(wire.port, 1000000, rig.servo.table, GoalGuard.from_rig(rig), labels=None)
+    bus.open()
+    try:
+        for frame in goals:
+            sent = bus.send_goal_positions(dict(zip(rig.servo_ids, frame)))
+            for k, sid in enumerate(rig.servo_ids):
+                lo, hi = rig.tick_limits(k)
+                assert sent[sid] == min(max(round(frame[k]), lo), hi)
+        try:
+            bus.set_goal_position(3, single)
+        except Exception:  # noqa: BLE001 - the emulator may refuse it; what matters is what arrived
+            pass
+    finally:
+        bus.close()
+    received = wire.goal_log()
+    assert len(received) == 5 * len(goals) + 1
+    for e in received:
+        lo, hi = rig.tick_limits(e["id"] - 1)
+        assert lo <= e["value"] <= hi, e
+
+
+def test_guarded_bus_refuses_raw_goal_writes(rig):
+    bus = bus_for_rig(rig, dry_run=True)
+    with pytest.raises(ValueError, match="goal guard"):
+        bus.write(1, "goal_position", 10_000)
+    with pytest.raises(ValueError, match="goal guard"):
+        bus.write(1, "goal_current", 10_000)
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(rig=rigs, data=st.data())
+def test_property_played_designs_never_put_an_out_of_range_goal_on_the_wire(wire, tmp_path_factory, rig, data):
+    """Random rigs and designs, played for real against the emulator."""
+    rest = data.draw(st.lists(st.floats(60.0, 150.0), min_size=5, max_size=5))
+    inside = data.draw(st.booleans())
+    poses = []
+    for j in range(data.draw(st.integers(1, 2))):
+        if inside:
+            winding = [data.draw(st.floats(*s.travel_mm)) for s in rig.strings]
+        else:
+            winding = [data.draw(st.floats(-12.0, 45.0)) for _ in range(5)]
+        poses.append((f"p{j}", [r - w for r, w in zip(rest, winding)], [1.0] * 5))
+    design = load_string_design(write_design(tmp_path_factory.mktemp("d"), rest, poses))
+    for k, s in enumerate(rig.strings):  # servos start at their zero
+        wire.poke(s.servo_id, "torque_enable", 0)
+        wire.poke(s.servo_id, "present_position", s.zero_offset)
+    wire.clear_logs()
+    options = PlaybackOptions(seconds_per_pose=0.1, hold_s=0.0, rate_hz=100, realtime=False)
+    try:
+        run_playback(design, rig, bus_for_rig(rig, port=wire.port), options)
+        played = True
+    except DesignRefused:
+        played = False
+    received = wire.goal_log()
+    event("played" if played else "refused")
+    assert played or not inside
+    if not played:
+        assert received == []
+        return
+    assert len(received) > 5
+    for e in received:
+        lo, hi = rig.tick_limits(e["id"] - 1)
+        assert lo <= e["value"] <= hi, e
+
+
+# --- calibrate, scan, dry run -------------------------------------------------------------------------
+
+def test_calibrate_takes_present_positions_as_zero(tmp_path, rig):
+    positions = (1500, 2200, 1900, 2600, 2048)
+    emu = start_emulator(rig, positions=positions)
+    try:
+        new_rig, notes = calibrate(_bus(rig, emu), rig)
+        assert [s.zero_offset for s in new_rig.strings] == list(positions)
+        state = emu.state()
+        for k, sid in enumerate(rig.servo_ids):
+            want = eeprom_settings(new_rig, k)
+            assert (state[sid]["min_position_limit"], state[sid]["max_position_limit"]) == (
+                want["min_position_limit"], want["max_position_limit"])
+            assert state[sid]["torque_enable"] == 0
+        assert emu.goal_log() == []  # nothing moved
+        # the CLI writes a rig file that loads and plays from the new zero
+        rig_file = tmp_path / "rig.toml"
+        rig_file.write_text(rig_to_toml(rig))
+        out_file = tmp_path / "calibrated.toml"
+        args = build_parser().parse_args(["servo", "calibrate", "--rig", str(rig_file), "--port", emu.port, "--yes",
+                                          "--output", str(out_file)])
+        assert run(args, stdout=io.StringIO(), stderr=io.StringIO()) == 0
+        assert [s.zero_offset for s in load_rig(out_file).strings] == list(positions)
+    finally:
+        emu.stop()
+
+
+def test_cli_scan_reports_missing_servo(tmp_path, rig):
+    emu = start_emulator(make_rig(n=4))  # servo 5 is not on the bus
+    try:
+        rig_file = tmp_path / "rig.toml"
+        rig_file.write_text(rig_to_toml(rig))
+        out = io.StringIO()
+        args = build_parser().parse_args(["servo", "scan", "--rig", str(rig_file), "--port", emu.port,
+                                          "--no-broadcast"])
+        assert run(args, stdout=out, stderr=io.StringIO()) == 1
+        lines = out.getvalue().splitlines()
+        assert any(line.strip().startswith("1 ") and "1020" in line for line in lines)
+        assert any(line.strip().startswith("5 ") and "NOT FOUND" in line for line in lines)
+        assert emu.goal_log() == []
+    finally:
+        emu.stop()
+
+
+def test_cli_dry_run_opens_no_port(tmp_path, rig):
+    folder = write_design(tmp_path / "result", REST, POSES)
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(rig_to_toml(rig))
+    out = io.StringIO()
+    args = build_parser().parse_args(["servo", "play", str(folder), "--rig", str(rig_file), "--port",
+                                      str(tmp_path / "no-such-device"), "--dry-run", "--seconds-per-pose", "0.3"])
+    t0 = time.perf_counter()
+    assert run(args, stdout=out, stderr=io.StringIO()) == 0
+    assert time.perf_counter() - t0 < 1.0  # not paced in real time
+    text = out.getvalue()
+    assert "dry run" in text and "ff ff fd 00" in text and "sync write goal_position" in text
+    rows = _read_csv(folder / "servo_dryrun.csv")
+    want = expected_ticks(rig, REST, POSES[1][1])
+    assert any([int(r[f"goal_{sid}"]) for sid in rig.servo_ids] == want for r in rows)
+
+
+# --- signals: playback in a subprocess ------------------------------------------------------------------
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_during_playback_leaves_every_servo_torque_off(tmp_path, rig, emulator, signum, code):
+    folder = write_design(tmp_path / "result", REST, POSES)
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(rig_to_toml(rig))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "characterdesign.hardware", "servo", "play", str(folder), "--rig", str(rig_file),
+         "--port", emulator.port, "--seconds-per-pose", "2", "--hold", "1"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            if len(emulator.goal_log()) >= 5 * 15 and all(s["torque_enable"] for s in emulator.state().values()):
+                break
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        else:
+            pytest.fail("playback did not start")
+        os.kill(proc.pid, signum)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == code, err
+    assert f"interrupted by {signal.Signals(signum).name}" in err
+    state = emulator.state()
+    assert all(s["torque_enable"] == 0 for s in state.values()), state
+    last = emulator.torque_log()[-len(rig.servo_ids):]
+    assert {t["id"] for t in last} == set(rig.servo_ids) and all(t["value"] == 0 for t in last)
+    n_goals = len(emulator.goal_log())
+    assert n_goals < 5 * len(plan_playback(load_string_design(folder), rig, PlaybackOptions(2.0, 1.0)).times)
+    time.sleep(0.1)
+    assert len(emulator.goal_log()) == n_goals  # nothing after the stop
