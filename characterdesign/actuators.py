@@ -12,6 +12,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
+from .fem import sparse_dm
 from .problem import Block, BuildContext, Contribution, ProblemError, Term
 
 __all__ = [
@@ -67,7 +68,7 @@ class TargetDistance(Term):
         for i in range(n_poses):
             v = ca.SX.sym("v", used.size * d)
             X = ca.reshape(v, d, used.size)  # (d, nu)
-            P = ca.mtimes(X, ca.DM(A_loc.T.tocsc()))  # (d, k)
+            P = ca.mtimes(X, sparse_dm(A_loc.T))  # (d, k)
             T = ca.DM(self.targets[i].T)
             e = 0.5 * w[i] * ca.sumsqr(P - T)
             out.append(Contribution(
@@ -150,7 +151,7 @@ class PinActuators(Term):
         for i in range(ctx.n_poses):
             v = ca.SX.sym("q", na * d)
             Q = ca.reshape(v, d, na)
-            F = ca.mtimes(Q, ca.DM(Wl.tocsc()))  # (d, nu) forces on used vertices
+            F = ca.mtimes(Q, sparse_dm(Wl))  # (d, nu) forces on used vertices
             idx = self.force_index(ctx, i)
             out.append(Contribution(kind="force", variables=idx,
                                     function=ca.Function("pin", [v], [ca.vec(F)]),

@@ -34,9 +34,21 @@ from .mesh import Mesh
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ElementKernels", "FemModel", "TripletAssembler", "dof_indices"]
+__all__ = ["ElementKernels", "FemModel", "TripletAssembler", "dof_indices", "sparse_dm"]
 
 UNIT_TO_METRE = {"m": 1.0, "dm": 0.1, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "in": 0.0254}
+
+
+def sparse_dm(A) -> ca.DM:
+    """A scipy sparse matrix as a casadi DM, built from its CSC arrays.
+
+    ``ca.DM(scipy_matrix)`` goes through a slow generic path (seconds for 1e6 nonzeros)."""
+    A = sp.csc_matrix(A)
+    A.sum_duplicates()
+    A.sort_indices()
+    spars = ca.Sparsity(A.shape[0], A.shape[1], A.indptr.astype(np.int64).tolist(),
+                        A.indices.astype(np.int64).tolist())
+    return ca.DM(spars, A.data.astype(float))
 
 
 def dof_indices(vertices: np.ndarray, dim: int) -> np.ndarray:
@@ -145,7 +157,7 @@ class TripletAssembler:
         scatter = sp.csc_matrix(
             (w[keep], (inv.ravel(), keep)), shape=(ukey.size, n_trip)
         )
-        self.scatter = ca.DM(scatter)
+        self.scatter = sparse_dm(scatter)
         self.rows, self.cols = ur, uc
 
     @property
@@ -226,7 +238,7 @@ class FemModel:
             self.force_scale = self.soft.mu * (float(np.sum(mesh.volumes)) * s**3) ** (2 / 3)
         # Global scatter of element vectors into dofs.
         m = mesh.n_cells
-        self._scatter_vec = ca.DM(
+        self._scatter_vec = sparse_dm(
             sp.csc_matrix(
                 (np.ones(m * nloc), (self.elem_dofs.ravel(), np.arange(m * nloc))),
                 shape=(self.n_dof, m * nloc),

@@ -27,7 +27,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from .fem import FemModel, TripletAssembler, dof_indices
+from .fem import FemModel, TripletAssembler, dof_indices, sparse_dm
 
 log = logging.getLogger(__name__)
 
@@ -470,7 +470,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         er = np.concatenate(g_extra_rows)
         ew = np.concatenate(g_extra_w)
         S = sp.csc_matrix((ew, (er, np.arange(er.size))), shape=(ncon, er.size))
-        g_extra = ca.mtimes(ca.DM(S), ca.vertcat(*g_extra_vals))
+        g_extra = ca.mtimes(sparse_dm(S), ca.vertcat(*g_extra_vals))
     else:
         g_extra = ca.DM.zeros(ncon)
     g_all = g_eq * ca.DM(row_scale) + g_extra

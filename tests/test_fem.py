@@ -7,7 +7,7 @@ from scipy.optimize import brentq
 
 from characterdesign.fem import FemModel
 from characterdesign.materials import Material
-from tests.conftest import box3d, grid2d
+from characterdesign.shapes import box3d, grid2d
 
 
 def _rot(dim, rng):

@@ -5,7 +5,7 @@ import pytest
 
 from characterdesign.fem import FemModel
 from characterdesign.forward import ForwardSolveError, Loading, StringLoad, simulate
-from tests.conftest import grid2d
+from characterdesign.shapes import grid2d
 
 
 def _cantilever(soft):

@@ -10,7 +10,7 @@ from characterdesign.forward import Loading, simulate
 from characterdesign.problem import Block, ProblemError, Term, build_problem
 from characterdesign.solvers.alm import solve_alm
 from characterdesign.solvers.ipopt import solve_ipopt
-from tests.conftest import box3d, grid2d
+from characterdesign.shapes import box3d, grid2d
 
 
 class FreeMaterial(Term):
