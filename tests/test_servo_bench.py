@@ -8,6 +8,8 @@ import pytest
 BENCH = pathlib.Path(__file__).resolve().parents[1] / "studies" / "bench_servo.py"
 
 
+# Timing-dependent (a loaded 2-core machine misses 50 Hz frames): not in the default suite.
+@pytest.mark.slow
 def test_bench_servo_coarse():
     measure = runpy.run_path(str(BENCH))["measure"]
     result = measure(cycles=200, seconds=1.0)

@@ -1,0 +1,23 @@
+"""Coarse runs of the benchmark scripts under studies/ (numbers asserted, not timed)."""
+
+import runpy
+from pathlib import Path
+
+import numpy as np
+
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
+
+
+def test_bench_fem_quick():
+    rows = runpy.run_path(str(STUDIES / "bench_fem.py"))["main"](["--quick"])
+    assert {r["dim"] for r in rows} == {2, 3}
+    for r in rows:
+        assert r["newton_iterations"] >= 1 and np.isfinite(r["forward_s"])
+
+
+def test_bench_solvers_quick():
+    rows = runpy.run_path(str(STUDIES / "bench_solvers.py"))["main"](
+        ["--quick", "--solvers", "ipopt-gn"])
+    assert len(rows) == 2
+    for r in rows:
+        assert r["success"] and r["max_residual"] < 1e-9 and r["objective"] > 0
