@@ -2,12 +2,12 @@
 
 Two measurements, both through the real dynamixel-sdk client over a pseudo-terminal:
 
-* free-running: Sync Write of 5 goals + Sync Read of present state, back to back, as fast as
+* free-running: Sync Write of 5 goals + Sync Read of goal and present state, back to back, as fast as
   the bus allows (the ceiling of the rate);
 * paced: a full ``run_playback`` of a small design at the rig's 50 Hz (set-up, arming, CSV
   log), reporting the achieved rate and the worst lateness of a frame.
 
-The emulator has no wire time: on a real bus at 1 Mbps add about 1.6 ms per frame for 5
+The emulator has no wire time: on a real bus at 1 Mbps add about 2.1 ms per frame for 5
 servos (:meth:`BusConfig.frame_wire_time_s`) plus the USB adapter's latency.
 
     python studies/bench_servo.py [--cycles 2000] [--seconds 4]

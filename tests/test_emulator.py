@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from characterdesign.hardware import protocol
 from characterdesign.hardware.emulator import Emulator, EmulatorConfig, EmulatorProcess, Fault
+from test_servo_support import LATENCY_TIMER_MS
 
 SDK = dxl.Protocol2PacketHandler()
 
@@ -176,6 +177,7 @@ def test_hardware_error_after_goal_writes():
 @pytest.fixture(scope="module")
 def bus():
     emu = EmulatorProcess(EmulatorConfig(servo_ids=(1, 2, 3), positions=(1000, 2000, 3000))).start()
+    dxl.port_handler.LATENCY_TIMER = LATENCY_TIMER_MS  # see test_servo_support
     port = dxl.PortHandler(emu.port)
     assert port.setBaudRate(1000000)
     ph = dxl.PacketHandler(2.0)

@@ -10,7 +10,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
@@ -22,7 +21,8 @@ from characterdesign.hardware.controller import (PlaybackOptions, ServoSession, 
 from characterdesign.hardware.design import load_string_design
 from characterdesign.hardware.errors import DesignRefused, ServoAlarm, ServoCommError, ServoStateError
 from characterdesign.hardware.rig import load_rig, rig_to_toml
-from test_servo_support import emulator, expected_ticks, make_rig, rig, start_emulator, write_design  # noqa: F401
+from test_servo_support import (WATCHDOG_MS, emulator, expected_ticks, make_rig, rig, start_emulator,  # noqa: F401
+                                write_design)
 
 REST = [100.0, 110.0, 120.0, 105.0, 95.0]
 POSES = [
@@ -92,6 +92,8 @@ def test_keyframes_play_and_goals_match_expected_ticks(tmp_path, rig, emulator):
 
 
 def test_watchdog_is_armed_during_playback_and_stops_a_silent_controller(tmp_path, rig, emulator):
+    """The controller stalls longer than the watchdog: the servos stop and refuse goals, and the
+    controller notices (the goal it sends is not taken), stops and switches torque off."""
     design = _design(tmp_path)
     bus = _bus(rig, emulator)
     seen = {}
@@ -100,21 +102,40 @@ def test_watchdog_is_armed_during_playback_and_stops_a_silent_controller(tmp_pat
         frame = len(emulator.goal_log()) // 5
         if frame == 10 and "state" not in seen:
             seen["state"] = emulator.state()
-            time.sleep(0.3)  # the controller "hangs" for longer than the 100 ms watchdog
+            time.sleep(2 * WATCHDOG_MS / 1e3)  # the controller "hangs"
             seen["after"] = emulator.state()
         time.sleep(dt)
 
-    with ServoSession(bus, rig) as session:
-        positions = session.present_positions()
-        plan = plan_playback(design, rig, FAST)
-        session.arm(positions)
-        play(bus, rig, plan, sleep=sleep)
+    with pytest.raises(ServoStateError) as info:
+        with ServoSession(bus, rig) as session:
+            positions = session.present_positions()
+            plan = plan_playback(design, rig, FAST)
+            session.arm(positions)
+            play(bus, rig, plan, sleep=sleep)
+    assert "bus watchdog expired" in str(info.value) and "string1 (servo 1)" in str(info.value)
     during = seen["state"]
-    assert all(during[sid]["torque_enable"] == 1 and during[sid]["bus_watchdog"] == 5 for sid in rig.servo_ids)
+    units = round(WATCHDOG_MS / 20)
+    assert all(during[sid]["torque_enable"] == 1 and during[sid]["bus_watchdog"] == units for sid in rig.servo_ids)
     assert all(seen["after"][sid]["watchdog_error"] for sid in rig.servo_ids)
     refused = [e for e in emulator.goal_log() if not e["accepted"]]
-    assert refused, "goals after the watchdog tripped must be refused by the servos"
+    assert len(refused) == 2 * len(rig.servo_ids)  # the frame and its one resend
     assert all(emulator.state()[sid]["torque_enable"] == 0 for sid in rig.servo_ids)
+
+
+def test_a_lost_goal_packet_is_sent_again(tmp_path, rig, emulator):
+    emulator.inject(kind="lose", servo_id=2, instruction="sync write", skip=10, count=1)
+    report = run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert report.frames_sent == report.frames_planned and report.retries == 1
+    assert emulator.stats()["lost"] == 1
+    goals2 = [e["value"] for e in emulator.goal_log() if e["id"] == 2 and e["instruction"] == "sync write"]
+    assert len(goals2) == report.frames_sent  # one lost, one resent
+
+
+def test_goals_that_never_arrive_stop_playback(tmp_path, rig, emulator):
+    emulator.inject(kind="lose", servo_id=2, instruction="sync write", skip=10)
+    with pytest.raises(ServoStateError, match=r"string2 \(servo 2\) holds goal .* refused or lost"):
+        run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert all(s["torque_enable"] == 0 for s in emulator.state().values())
 
 
 def test_design_beyond_limits_is_refused_before_any_motion(tmp_path, rig, emulator):
@@ -424,3 +445,50 @@ def test_signal_during_playback_leaves_every_servo_torque_off(tmp_path, rig, emu
     assert n_goals < 5 * len(plan_playback(load_string_design(folder), rig, PlaybackOptions(2.0, 1.0)).times)
     time.sleep(0.1)
     assert len(emulator.goal_log()) == n_goals  # nothing after the stop
+
+
+def test_eeprom_value_that_does_not_read_back_is_caught(rig):
+    from characterdesign.hardware.bus import DryRunBus
+    from characterdesign.hardware.controller import configure_eeprom
+    from characterdesign.hardware.errors import ConfigMismatch
+
+    class StubbornBus(DryRunBus):
+        """Acknowledges every write, but servo 4 keeps its old current limit."""
+
+        def _write_raw(self, servo_id, reg, value):
+            if servo_id == 4 and reg.name == "current_limit":
+                return 0, 0
+            return super()._write_raw(servo_id, reg, value)
+
+    bus = StubbornBus(rig.servo.table, GoalGuard.from_rig(rig), {s.servo_id: s.zero_offset for s in rig.strings})
+    with pytest.raises(ConfigMismatch, match=r"servo 4: current_limit reads back 0, expected 371"):
+        configure_eeprom(bus, rig)
+
+
+def test_emulator_launcher_script(rig):
+    import json
+    import pathlib
+
+    script = pathlib.Path(__file__).resolve().parents[1] / "hardware" / "emulator.py"
+    proc = subprocess.Popen([sys.executable, str(script), "--ids", "3,4", "--positions", "100,200"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        port = proc.stdout.readline().strip()
+        assert port.startswith("/dev/")
+        bus = DynamixelBus(port, 1000000, rig.servo.table, GoalGuard({3: (0, 4095)}, {3: 10}))
+        bus.open()
+        try:
+            assert bus.ping(3) == 1020 and bus.read(4, "present_position") == 200
+        finally:
+            bus.close()
+        proc.stdin.write(json.dumps({"cmd": "stats"}) + "\n")
+        proc.stdin.flush()
+        reply = json.loads(proc.stdout.readline())
+        assert reply["ok"] and reply["result"]["counts"] == {"ping": 1, "read": 1}
+        proc.stdin.write('{"cmd": "stop"}\n')
+        proc.stdin.flush()
+        assert proc.wait(5) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

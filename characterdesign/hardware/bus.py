@@ -124,8 +124,10 @@ class GoalGuard:
 
 @dataclasses.dataclass(frozen=True)
 class ServoState:
-    """Present state read back from one servo."""
+    """State read back from one servo."""
 
+    goal: int
+    """Goal Position register as the servo holds it [ticks] (shows whether the last goal was taken)."""
     position: int
     """Present Position [ticks]."""
     velocity: int
@@ -164,7 +166,7 @@ class ServoBus:
         """Transactions that needed another attempt."""
         self.last_goals: dict[int, int] = {}
         """Last goal position sent to each servo [ticks]."""
-        start = table.register("present_current")
+        start = table.register("goal_position")
         end = table.register("present_position")
         self._state_span = (start.address, end.address + end.size - start.address)
 
@@ -320,7 +322,7 @@ class ServoBus:
 
     # -- state ---------------------------------------------------------------------------------
     def read_state(self, ids: Iterable[int]) -> dict[int, ServoState]:
-        """Present current, velocity and position of several servos in one Sync Read.
+        """Goal position, present current, velocity and position of several servos in one Sync Read.
 
         Every reply's result and error byte are checked; a hardware alert raises
         :class:`ServoAlarm` for the first servo that reports it.
@@ -356,8 +358,8 @@ class ServoBus:
                 off = reg.address - address
                 return protocol.from_bytes(data[off:off + reg.size], reg.signed)
 
-            out[sid] = ServoState(position=field("present_position"), velocity=field("present_velocity"),
-                                  current=field("present_current"))
+            out[sid] = ServoState(goal=field("goal_position"), position=field("present_position"),
+                                  velocity=field("present_velocity"), current=field("present_current"))
         return out
 
     # -- safety --------------------------------------------------------------------------------
@@ -617,6 +619,8 @@ class DryRunBus(ServoBus):
             pos = mem.get("goal_position", 0) if mem.get("torque_enable") else mem["present_position"]
             off = self.table.addr_present_position - address
             data[off:off + 4] = protocol.to_bytes(pos, 4)
+            off = self.table.addr_goal_position - address
+            data[off:off + 4] = protocol.to_bytes(mem.get("goal_position", 0), 4)
             out[sid] = (bytes(data), 0, 0)
         return out
 

@@ -40,7 +40,7 @@ def add_servo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
         p.add_argument("--baud", type=int, default=None, help="baud rate (default: the rig's bus.baud_rate)")
         p.add_argument("--dry-run", action="store_true",
                        help="open no port; show what would be sent")
-        p.add_argument("-v", "--verbose", action="store_true", help="also show every packet (dry run)")
+        p.add_argument("--packets", action="store_true", help="with --dry-run: show every packet, not a summary")
         p.set_defaults(func=run)
 
     p = sub.add_parser("scan", help="ping the rig's servos and report their state (moves nothing)")
@@ -74,6 +74,7 @@ def add_servo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
 def build_parser() -> argparse.ArgumentParser:
     """A stand-alone parser (``python -m characterdesign.hardware``)."""
     parser = argparse.ArgumentParser(prog="python -m characterdesign.hardware")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="servo")
     sub.required = True
     add_servo_parser(sub)
@@ -148,7 +149,7 @@ def _print_packets(bus, out: TextIO, verbose: bool, limit: int = 12) -> None:
     for text, packet in shown:
         print(f"  {text:<48} {packet.hex(' ')}", file=out)
     if not verbose and len(setup) > limit:
-        print(f"  ... {len(setup) - limit} more writes (use -v for every packet)", file=out)
+        print(f"  ... {len(setup) - limit} more writes (--packets shows every packet)", file=out)
     sync = [(t, p) for t, p in packets if t.startswith("sync write")]
     if sync and not verbose:
         print(f"  first goal packet: {sync[0][0]}\n    {sync[0][1].hex(' ')}", file=out)
@@ -217,7 +218,7 @@ def _scan(args, out: TextIO) -> int:
               f"({rig.goal_current_units(k) * rig.servo.table.current_unit_ma:.0f} mA)", file=out)
     _check_result_dir(args, rig, out)
     if args.dry_run:
-        _print_packets(bus, out, args.verbose)
+        _print_packets(bus, out, args.packets)
     return 1 if bad else 0
 
 
@@ -242,7 +243,7 @@ def _calibrate(args, out: TextIO) -> int:
         pathlib.Path(args.rig).with_name(pathlib.Path(args.rig).stem + "_calibrated.toml")
     if args.dry_run:
         print(f"dry run: would write {output}", file=out)
-        _print_packets(bus, out, args.verbose)
+        _print_packets(bus, out, args.packets)
     else:
         output.write_text(rig_to_toml(new_rig, header=f"calibrated from {args.rig} by `servo calibrate`"),
                           encoding="utf-8")
@@ -274,7 +275,7 @@ def _play(args, out: TextIO) -> int:
 
     report = run_playback(design, rig, bus, options, log_path=log, on_plan=on_plan)
     if args.dry_run:
-        _print_packets(bus, out, args.verbose)
+        _print_packets(bus, out, args.packets)
         print(f"dry run: nothing was sent; goals logged to {report.log_path}", file=out)
     else:
         print(f"played {report.frames_sent}/{report.frames_planned} frames in {report.duration_s:.2f} s "
@@ -288,6 +289,6 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``python -m characterdesign.hardware``."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if getattr(args, "verbose", False) and not args.dry_run else logging.INFO,
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     return run(args)

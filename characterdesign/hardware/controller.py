@@ -11,8 +11,10 @@ Order of a playback (:func:`run_playback`):
    there (an approach to rest, within the speed and acceleration bounds);
 4. Goal Current (tension cap), Profile Velocity and goal = present are written, the bus
    watchdog is armed and torque switched on;
-5. :func:`play` sends goals with Sync Write at a fixed rate, reads present state with Sync
-   Read, checks every reply and logs a CSV row per frame;
+5. :func:`play` sends goals with Sync Write at a fixed rate, reads goal and present state with
+   Sync Read, checks every reply, checks that every servo holds the goal just sent (a Sync
+   Write has no reply; a refused or lost goal is sent once more, then playback stops), and logs a
+   CSV row per frame;
 6. whatever happens (end, exception, Ctrl-C, SIGTERM) torque is switched off on every servo
    and the watchdog disarmed; a second signal during that is ignored.
 """
@@ -417,6 +419,8 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
             sent_goals = bus.send_goal_positions(dict(zip(ids, plan.ticks[k].tolist())))
             sent += 1
             state = bus.read_state(ids)
+            if any(state[sid].goal != sent_goals[sid] for sid in ids):
+                state = _resend_goals(bus, rig, sent_goals, ids, state)
             if writer is not None:
                 row = [f"{plan.times[k]:.4f}", f"{clock() - t_start:.4f}", names[int(plan.segment[k])]]
                 for j, sid in enumerate(ids):
@@ -434,6 +438,28 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
     return PlaybackReport(sent, len(plan.times), elapsed, rate, max_late * 1e3, late,
                           bus.guard.clamped - clamped0, bus.retry_count - retries0,
                           str(log_path) if log_path is not None else None)
+
+
+def _resend_goals(bus: ServoBus, rig: Rig, goals: dict[int, int], ids: tuple[int, ...], state):
+    """A servo does not hold the goal just sent (Sync Write has no reply): send it once more, then stop."""
+    missed = [sid for sid in ids if state[sid].goal != goals[sid]]
+    bus.retry_count += 1
+    logger.warning("goal not taken by %s; sending it again", ", ".join(bus.name(sid) for sid in missed))
+    bus.send_goal_positions(goals)
+    state = bus.read_state(ids)
+    missed = [sid for sid in ids if state[sid].goal != goals[sid]]
+    if not missed:
+        return state
+    sid = missed[0]
+    reason = "the goal write was refused or lost"
+    try:
+        if bus.read(sid, "bus_watchdog", allow_alert=True) == -1:
+            reason = (f"its bus watchdog expired (no packet for more than {rig.bus.watchdog_ms:g} ms: the controller "
+                      "stalled), so it stopped and refuses goals")
+    except ServoError:
+        pass
+    raise ServoStateError(f"{bus.name(sid)} holds goal {state[sid].goal}, not the {goals[sid]} just sent: {reason}; "
+                          "playback stopped", sid)
 
 
 def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: PlaybackOptions,

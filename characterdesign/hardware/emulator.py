@@ -43,7 +43,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import math
 import os
 import random
 import select
@@ -156,18 +155,20 @@ class Fault:
 
     * ``"drop"``: matching replies are not sent;
     * ``"corrupt"``: matching replies are sent with a wrong CRC;
+    * ``"lose"``: matching instructions never reach the servo (noise on the wire); for a sync
+      write or sync read only that servo's part is lost;
     * ``"hardware_error"``: Hardware Error Status of ``servo_id`` gets ``bits`` once the
       servo has accepted ``after_goal_writes`` goal-position writes (0: at once).
     """
 
     kind: str
-    """``drop``, ``corrupt`` or ``hardware_error``."""
+    """``drop``, ``corrupt``, ``lose`` or ``hardware_error``."""
     servo_id: int | None = None
     """Servo affected; ``None`` means every servo (not for ``hardware_error``)."""
     count: int | None = None
-    """How many replies to affect; ``None`` means every one from now on."""
+    """How many replies (instructions for ``lose``) to affect; ``None`` means every one from now on."""
     skip: int = 0
-    """Matching replies to let through untouched before the fault starts."""
+    """Matching replies (instructions for ``lose``) to let through untouched before the fault starts."""
     probability: float = 1.0
     """Chance that a matching reply is affected (seeded by :attr:`EmulatorConfig.seed`)."""
     instruction: str | None = None
@@ -178,8 +179,8 @@ class Fault:
     """For ``hardware_error``: goal-position writes accepted before the error appears."""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("drop", "corrupt", "hardware_error"):
-            raise ValueError(f"fault kind = {self.kind!r}: must be 'drop', 'corrupt' or 'hardware_error'")
+        if self.kind not in ("drop", "corrupt", "lose", "hardware_error"):
+            raise ValueError(f"fault kind = {self.kind!r}: must be 'drop', 'corrupt', 'lose' or 'hardware_error'")
         if self.kind == "hardware_error" and self.servo_id is None:
             raise ValueError("fault kind = 'hardware_error' needs a servo_id")
         if self.count is not None and self.count < 0:
@@ -294,9 +295,9 @@ class _Servo:
         self.set("goal_position", int(round(self.pos)))
 
     # motion ---------------------------------------------------------------------------------
-    def step(self, dt: float, now: float) -> None:
+    def step(self, dt: float, now: float, watchdog: bool = True) -> None:
         wd = self.get("bus_watchdog")
-        if 1 <= wd <= 127 and not self.watchdog_error and now - self.last_comm > wd * 0.020:
+        if watchdog and 1 <= wd <= 127 and not self.watchdog_error and now - self.last_comm > wd * 0.020:
             self.watchdog_error = True
             self.set("bus_watchdog", -1)
             self.set("goal_position", int(round(self.pos)))
@@ -437,6 +438,7 @@ class Emulator:
         self.crc_errors = 0
         self.dropped = 0
         self.corrupted = 0
+        self.lost = 0
 
     # faults -------------------------------------------------------------------------------------
     def add_fault(self, fault: Fault | dict[str, Any]) -> None:
@@ -459,23 +461,38 @@ class Emulator:
         for s in self.servos.values():
             s.pending_hw.clear()
 
+    def _match(self, entry: dict[str, Any], servo_id: int, instruction: int) -> bool:
+        f: Fault = entry["fault"]
+        if f.servo_id is not None and f.servo_id != servo_id:
+            return False
+        if f.instruction is not None and f.instruction != protocol.INSTRUCTION_NAMES.get(instruction, ""):
+            return False
+        if entry["left"] is not None and entry["left"] <= 0:
+            return False
+        if entry["skip"] > 0:
+            entry["skip"] -= 1
+            return False
+        if f.probability < 1.0 and self.rng.random() >= f.probability:
+            return False
+        if entry["left"] is not None:
+            entry["left"] -= 1
+        return True
+
+    def _lost(self, servo_id: int, instruction: int) -> bool:
+        """Whether an instruction to this servo is lost on the wire (a ``lose`` fault)."""
+        for entry in self.faults:
+            if entry["fault"].kind == "lose" and self._match(entry, servo_id, instruction):
+                self.lost += 1
+                return True
+        return False
+
     def _apply_faults(self, servo_id: int, instruction: int, packet: bytes) -> bytes | None:
-        name = protocol.INSTRUCTION_NAMES.get(instruction, "")
         for entry in self.faults:
             f: Fault = entry["fault"]
-            if f.servo_id is not None and f.servo_id != servo_id:
+            if f.kind == "lose":
                 continue
-            if f.instruction is not None and f.instruction != name:
+            if not self._match(entry, servo_id, instruction):
                 continue
-            if entry["left"] is not None and entry["left"] <= 0:
-                continue
-            if entry["skip"] > 0:
-                entry["skip"] -= 1
-                continue
-            if f.probability < 1.0 and self.rng.random() >= f.probability:
-                continue
-            if entry["left"] is not None:
-                entry["left"] -= 1
             if f.kind == "drop":
                 self.dropped += 1
                 return None
@@ -484,19 +501,21 @@ class Emulator:
         return packet
 
     # time ---------------------------------------------------------------------------------------
-    def tick(self, now: float | None = None) -> None:
-        """Advance motion and watchdogs to ``now``."""
+    def tick(self, now: float | None = None, watchdog: bool = True) -> None:
+        """Advance motion (and, unless ``watchdog`` is False, the watchdogs) to ``now``."""
         now = self.clock() if now is None else now
         dt = max(0.0, now - self.last_tick)
         self.last_tick = now
         for s in self.servos.values():
-            s.step(dt, now)
+            s.step(dt, now, watchdog)
 
     # bytes in, bytes out ------------------------------------------------------------------------
     def receive(self, data: bytes, now: float | None = None) -> bytes:
         """Process received bytes; return every reply to send back."""
         now = self.clock() if now is None else now
-        self.tick(now)
+        # bytes waiting in the pty arrived at some time <= now: handle them before judging the
+        # watchdog, or a late wake-up of this process would look like a silent bus
+        self.tick(now, watchdog=False)
         out = bytearray()
         for pkt in self.parser.feed(data):
             if isinstance(pkt, CorruptPacket):
@@ -529,7 +548,7 @@ class Emulator:
                 address, length = p[0] | p[1] << 8, p[2] | p[3] << 8
                 for sid in p[4:]:
                     s = self.servos.get(sid)
-                    if s is None:
+                    if s is None or self._lost(sid, inst):
                         continue
                     s.last_comm = now
                     err, data = s.read(address, length)
@@ -543,7 +562,7 @@ class Emulator:
                 else:
                     for k in range(0, len(body), step):
                         s = self.servos.get(body[k])
-                        if s is None:
+                        if s is None or self._lost(s.id, inst):
                             continue
                         s.last_comm = now
                         self._write(s, address, body[k + 1:k + step], name, now)
@@ -554,7 +573,7 @@ class Emulator:
                     self._write(s, address, p[2:], name, now)
             return replies  # no status packets for other broadcasts
         s = self.servos.get(pkt.id)
-        if s is None:
+        if s is None or self._lost(s.id, inst):
             return replies
         s.last_comm = now
         level = s.get("status_return_level")
@@ -655,7 +674,7 @@ class Emulator:
             return list(self.rejected)
         if op == "stats":
             return {"counts": dict(self.counts), "crc_errors": self.crc_errors, "dropped": self.dropped,
-                    "corrupted": self.corrupted, "goal_writes": len(self.goal_log),
+                    "corrupted": self.corrupted, "lost": self.lost, "goal_writes": len(self.goal_log),
                     "goal_writes_accepted": sum(e["accepted"] for e in self.goal_log),
                     "rejected": len(self.rejected), "time": self.clock() - self.t0}
         if op == "inject":
@@ -669,7 +688,7 @@ class Emulator:
             self.torque_log.clear()
             self.rejected.clear()
             self.counts.clear()
-            self.crc_errors = self.dropped = self.corrupted = 0
+            self.crc_errors = self.dropped = self.corrupted = self.lost = 0
             return None
         raise ValueError(f"unknown emulator command {op!r}")
 
@@ -756,7 +775,8 @@ class EmulatorProcess:
         self._lock = threading.Lock()
 
     def _readline(self, timeout: float) -> str:
-        assert self._proc is not None and self._proc.stdout is not None
+        if self._proc is None or self._proc.stdout is None:
+            raise RuntimeError("emulator not running")
         fd = self._proc.stdout.fileno()
         deadline = time.monotonic() + timeout
         while b"\n" not in self._buffer:

@@ -96,8 +96,10 @@ class Register:
 class ControlTable:
     """Protocol 2.0 control table of one servo family (defaults: X-series, e.g. XM430-W350).
 
-    Addresses are from the ROBOTIS e-Manual of the X-series. Override any of them in the rig's
-    ``[servo.table_overrides]`` if your model differs.
+    Addresses are from the ROBOTIS e-Manual of the X-series. Each ``addr_<register>`` field is
+    the control-table address of that register (sizes and signedness in
+    :data:`REGISTER_SIZES`). Override any of them in the rig's ``[servo.table_overrides]``
+    (without the ``addr_`` prefix) if your model differs.
     """
 
     name: str = "X-series"
@@ -153,14 +155,15 @@ class ControlTable:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} = {value!r}: must be a finite number > 0")
-        # playback reads present current .. present position in one sync read
-        lo = self.addr_present_current
+        # playback reads goal position .. present position in one sync read
+        lo = self.addr_goal_position
         hi = self.addr_present_position + 4
-        if not lo < hi <= lo + 64:
+        if not (lo + 4 <= self.addr_present_current and self.addr_present_current + 2 <= self.addr_present_velocity
+                and self.addr_present_velocity + 4 <= self.addr_present_position and hi <= lo + 64):
             raise ValueError(
-                f"present_current = {lo}, present_position = {self.addr_present_position}: "
-                "present current must come before present position within 64 bytes "
-                "(they are read in one sync read)")
+                f"goal_position = {lo}, present_current = {self.addr_present_current}, present_velocity = "
+                f"{self.addr_present_velocity}, present_position = {self.addr_present_position}: must be in this "
+                "order within 64 bytes (they are read in one sync read every frame)")
 
     def register(self, name: str) -> Register:
         """The :class:`Register` called ``name`` (a key of :data:`REGISTER_SIZES`)."""
@@ -237,9 +240,10 @@ class BusConfig:
         """Time on the wire of one playback frame [s]: sync write of goals, sync read of state.
 
         10 bits per byte; sync write 14 + 5 n bytes, sync read 14 + n bytes, n status packets of
-        21 bytes. USB latency and the servos' return delay come on top.
+        31 bytes (goal position .. present position). USB latency and the servos' return delay
+        come on top.
         """
-        n_bytes = (14 + 5 * n_servos) + (14 + n_servos) + 21 * n_servos
+        n_bytes = (14 + 5 * n_servos) + (14 + n_servos) + 31 * n_servos
         return 10.0 * n_bytes / self.baud_rate
 
 
