@@ -33,14 +33,22 @@ def _cmd_validate(args) -> int:
     return 0 if rep.ok else 2
 
 
-def _cmd_design(args) -> int:
+def _load(model_dir):
+    """The model, or None after printing every problem in it to stderr."""
     from .io import ModelError, load_model
-    from .pipeline import UnsupportedModelError, design_user_layout, write_results
 
     try:
-        model = load_model(args.model_dir)
+        return load_model(model_dir)
     except ModelError as exc:
         print(str(exc), file=sys.stderr)
+        return None
+
+
+def _cmd_design(args) -> int:
+    from .pipeline import UnsupportedModelError, design_user_layout, write_results
+
+    model = _load(args.model_dir)
+    if model is None:
         return 2
     print(f"model {model.name}: {model.mesh}, {model.n_poses} poses, "
           f"{model.actuator_kind} actuators", flush=True)
@@ -71,12 +79,9 @@ def _cmd_simulate(args) -> int:
 
     from .fem import FemModel
     from .forward import ForwardSolveError, Loading, simulate
-    from .io import ModelError, load_model
 
-    try:
-        model = load_model(args.model_dir)
-    except ModelError as exc:
-        print(str(exc), file=sys.stderr)
+    model = _load(args.model_dir)
+    if model is None:
         return 2
     if model.full_targets is None:
         print("error: simulate needs poses given for every rest vertex", file=sys.stderr)

@@ -164,7 +164,7 @@ def _embed(points: np.ndarray, mesh: Mesh) -> sp.csr_matrix:
 
 
 def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
-    from .mesh_io import read_mesh, read_points, read_surface
+    from .mesh_io import read_mesh, read_points
 
     d = Path(model_dir)
     found: list[str] = []
@@ -195,20 +195,13 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
     else:
         path = d / rest
         try:
-            mesh = read_mesh(path)
+            surface_rest = _is_3d_surface(path)
+            if not surface_rest:
+                mesh = read_mesh(path)
         except FileNotFoundError:
             problems.append(f"rest mesh {path} does not exist")
-        except MeshError as exc:
-            if path.suffix.lower() in (".obj", ".ply", ".stl", ".off") and "z = 0" in str(exc):
-                surface_rest = True
-            else:
-                problems.append(f"rest mesh {path}: {exc}")
-        except ValueError as exc:
-            msg = str(exc)
-            if "surface" in msg or "z = 0" in msg or "z != 0" in msg:
-                surface_rest = True
-            else:
-                problems.append(f"rest mesh {path}: {exc}")
+        except ValueError as exc:  # MeshError, MeshFileError
+            problems.append(f"rest mesh {path}: {exc}")
         if surface_rest:
             try:
                 mesh, tracked = _tets_from_surface(d, path, cfg.get("meshing", {}), found)
@@ -343,6 +336,16 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
         actuator_kind=kind, actuator_vertices=verts, actuator_count=count, clamp_groups=groups,
         solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None)
     return model, found, problems
+
+
+def _is_3d_surface(path: Path) -> bool:
+    """True for a triangle file (OBJ/PLY/STL/OFF) whose vertices are not all in z = 0."""
+    from .mesh_io import read_surface
+
+    if path.suffix.lower() not in (".obj", ".ply", ".stl", ".off"):
+        return False
+    V, _ = read_surface(path)
+    return V.shape[1] == 3 and bool(np.any(V[:, 2] != 0))
 
 
 def _clamp_groups(act: dict, mesh: Mesh | None, problems: list[str]) -> list[np.ndarray]:

@@ -95,3 +95,20 @@ def test_ipopt_and_alm_agree_on_bar2d():
     assert a.result.success and b.result.success
     assert b.result.objective == pytest.approx(a.result.objective, rel=1e-6)
     assert np.isclose(a.errors[0]["max"], b.errors[0]["max"], rtol=1e-3)
+
+
+def test_simulate_command_holds_pins_at_targets(capsys):
+    assert main(["-q", "simulate", str(BAR)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("Newton iterations") == 3
+
+
+def test_rest_surface_out_of_plane_is_not_a_2d_mesh(bar):
+    lines = (bar / "rest.obj").read_text().splitlines()
+    k = next(i for i, ln in enumerate(lines) if ln.startswith("v "))
+    x, y, _ = lines[k].split()[1:4]
+    lines[k] = f"v {x} {y} 0.5"
+    (bar / "rest.obj").write_text("\n".join(lines) + "\n")
+    rep = validate_model(bar)
+    # An open triangle sheet out of z = 0 is read as a 3D surface, which is not closed.
+    assert not rep.ok and any("rest surface" in p for p in rep.problems), rep.problems
