@@ -26,7 +26,8 @@ A model folder holds::
 
 Target poses have the same vertex count and order as the rest mesh (for a surface rest shape:
 as the rest surface; the surface vertices are then embedded barycentrically in the tet mesh
-and errors are measured on them).
+and errors are measured on them). For a surface rest shape, ``[actuators].vertices`` are
+rest-surface vertex indices, mapped to the nearest boundary vertex of the generated tet mesh.
 """
 
 from __future__ import annotations
@@ -188,6 +189,7 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
     # ---------------- rest shape
     mesh = None
     tracked = None
+    surface_pts = None
     surface_rest = False
     rest = cfg.get("rest")
     if not isinstance(rest, str):
@@ -204,7 +206,8 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
             problems.append(f"rest mesh {path}: {exc}")
         if surface_rest:
             try:
-                mesh, tracked = _tets_from_surface(d, path, cfg.get("meshing", {}), found)
+                mesh, tracked, surface_pts = _tets_from_surface(d, path, cfg.get("meshing", {}),
+                                                                found)
             except (ValueError, RuntimeError) as exc:
                 problems.append(f"rest surface {path}: {exc}")
         if mesh is not None:
@@ -297,6 +300,17 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
                 problems.append("[actuators].vertices must be a non-empty list of vertex indices")
             else:
                 verts = np.asarray(v, dtype=np.int64)
+                if surface_rest and mesh is not None:
+                    nv = None
+                    ns = tracked.shape[0]
+                    bad = verts[(verts < 0) | (verts >= ns)]
+                    if bad.size:
+                        problems.append(f"[actuators].vertices: indices {bad.tolist()} outside "
+                                        f"the rest surface's [0, {ns - 1}]")
+                    else:
+                        verts = _surface_to_tet_vertices(verts, surface_pts, mesh)
+                        found.append("actuator vertices given on the rest surface, mapped to "
+                                     f"the nearest tet-mesh boundary vertices {verts.tolist()}")
                 if nv is not None:
                     bad = verts[(verts < 0) | (verts >= nv)]
                     if bad.size:
@@ -400,7 +414,16 @@ def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
             epsilon=float(meshing.get("epsilon", 1e-3)), coarsen=bool(meshing.get("coarsen", False)))
         write_mesh_vtu(cache, mesh)
         found.append(f"tetrahedralized the rest surface; cached as {cache.name}")
-    return mesh, _embed(V, mesh)
+    return mesh, _embed(V, mesh), V
+
+
+def _surface_to_tet_vertices(surface_idx: np.ndarray, surface_pts: np.ndarray,
+                             mesh: Mesh) -> np.ndarray:
+    """Nearest tet-mesh boundary vertex of each given rest-surface vertex."""
+    b = mesh.boundary_vertices
+    P = surface_pts[surface_idx]
+    dist = np.linalg.norm(mesh.vertices[b][None, :, :] - P[:, None, :], axis=2)
+    return b[np.argmin(dist, axis=1)].astype(np.int64)
 
 
 def validate_model(model_dir) -> ValidationReport:

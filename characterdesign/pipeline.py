@@ -117,7 +117,10 @@ class DesignRun:
 
 
 def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
-    """Targets where every vertex has one and no element is inverted there; else rest."""
+    """Start positions per pose: the full targets where every vertex has one (and no element
+    is inverted there); for embedded (surface) targets, the elastic extension of the surface
+    displacement (boundary vertices moved like their nearest surface points, interior by a
+    forward solve); the rest shape where neither works."""
     n, d = model.mesh.n_vertices, model.mesh.dim
     x = np.broadcast_to(model.mesh.vertices, (model.n_poses, n, d)).copy()
     if model.full_targets is not None:
@@ -127,6 +130,25 @@ def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
             else:
                 log.warning("pose %s has inverted elements; starting it from the rest shape",
                             model.pose_names[i])
+        return x
+    from scipy.spatial import cKDTree
+
+    A = model.tracked_matrix()
+    rest_pts = A @ model.mesh.vertices  # tracked points at rest (the input surface)
+    b = model.mesh.boundary_vertices
+    dist, idx = cKDTree(rest_pts).query(model.mesh.vertices[b], k=min(4, rest_pts.shape[0]))
+    w = 1.0 / np.maximum(dist, 1e-12 * model.size) ** 2
+    w /= w.sum(axis=1, keepdims=True)
+    for i in range(model.n_poses):
+        u = model.targets[i] - rest_pts
+        ub = np.einsum("bk,bkd->bd", w, u[idx])
+        try:
+            fr = simulate(fem, Loading(prescribed_vertices=b,
+                                       prescribed_positions=model.mesh.vertices[b] + ub))
+            x[i] = fr.x
+        except ForwardSolveError as exc:
+            log.warning("pose %s: elastic extension of the targets failed (%s); starting from "
+                        "the rest shape", model.pose_names[i], exc)
     return x
 
 

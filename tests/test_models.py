@@ -112,3 +112,65 @@ def test_rest_surface_out_of_plane_is_not_a_2d_mesh(bar):
     rep = validate_model(bar)
     # An open triangle sheet out of z = 0 is read as a 3D surface, which is not closed.
     assert not rep.ok and any("rest surface" in p for p in rep.problems), rep.problems
+
+
+def _write_surface_model(d: Path, kind="pin"):
+    """A closed box surface (the boundary of a structured tet box) bent by a curve rig."""
+    from characterdesign.mesh_io import write_obj
+    from characterdesign.shapes import box3d
+
+    box = box3d(6, 1, 1, (30.0, 6.0, 6.0))
+    F = box.boundary_facets
+    used = np.unique(F)
+    remap = np.full(box.n_vertices, -1)
+    remap[used] = np.arange(used.size)
+    V = box.vertices[used]
+    F = remap[F]
+    d.mkdir()
+    write_obj(d / "rest.obj", V, F)
+    for k, kappa in enumerate([1 / 60.0, -1 / 80.0]):
+        th = kappa * V[:, 0]
+        r = 1 / kappa
+        y = V[:, 1] - 3.0
+        P = V.copy()
+        P[:, 0] = (r - y) * np.sin(th)
+        P[:, 1] = 3.0 + r - (r - y) * np.cos(th)
+        write_obj(d / f"pose{k + 1}.obj", P, F)
+    ends = [int(np.argmin(np.linalg.norm(V - p, axis=1)))
+            for p in ([0, 0, 0], [0, 6, 6], [30, 0, 6], [30, 6, 0])]
+    (d / "model.toml").write_text(f"""
+name = "box3d"
+unit = "mm"
+rest = "rest.obj"
+poses = ["pose1.obj", "pose2.obj"]
+[materials]
+soft = "silicone"
+[actuators]
+kind = "pin"
+vertices = {ends}
+[meshing]
+edge_length_fac = 0.1
+""")
+    return V
+
+
+def test_surface_model_3d_embedded_targets(tmp_path):
+    d = tmp_path / "box3d"
+    V = _write_surface_model(d)
+    rep = validate_model(d)
+    assert rep.ok, rep.problems
+    assert any("tetrahedralized" in f for f in rep.found)
+    assert (d / "rest_tets.vtu").is_file()
+    model = load_model(d)  # second load reads the cached tet mesh
+    assert model.mesh.dim == 3 and np.all(model.mesh.volumes > 0)
+    assert model.targets.shape == (2, V.shape[0], 3)
+    A = model.tracked_matrix()
+    np.testing.assert_allclose(A.sum(axis=1), 1.0)
+    # The embedding reproduces the surface at rest (fTetWild's envelope is 1e-3 of the size).
+    assert np.max(np.linalg.norm(A @ model.mesh.vertices - V, axis=1)) < 5e-3 * model.size
+    run = design_user_layout(model, solver="ipopt-gn")
+    assert run.result.success, run.result.status
+    assert run.resim["ok"] and run.resim["relative"] < 1e-6
+    assert len(run.errors) == 2
+    for e in run.errors:
+        assert e["mean"] < 0.02 * model.size

@@ -182,3 +182,28 @@ def test_problem_errors(fem2d):
     with pytest.raises(ProblemError, match="overlap"):
         build_problem(fem2d, [TargetDistance(T, B), ClampActuators([[0, 1], [1, 2]])],
                       n_poses=2)
+
+
+def test_warm_start_from_a_solution_converges_at_once(soft, stiff):
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
+                            ClampActuators([left])], n_poses=2)
+    a = solve_ipopt(P, hessian="gauss-newton")
+    b = solve_ipopt(P, hessian="gauss-newton", warm_start=a)
+    c = solve_alm(P, warm_start=a, tol=1e-7)
+    assert a.success and b.success and c.success
+    assert b.iterations <= 5 < a.iterations
+    assert b.objective == pytest.approx(a.objective, rel=1e-8)
+    assert c.objective == pytest.approx(a.objective, rel=1e-6)
+
+
+def test_unconverged_solve_is_marked(soft, stiff):
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
+                            ClampActuators([left])], n_poses=2)
+    r = solve_ipopt(P, hessian="gauss-newton", max_iter=2)
+    assert not r.success and "Maximum" in r.status
+    r = solve_alm(P, max_iter=3)
+    assert not r.success and "maximum" in r.status
