@@ -91,17 +91,21 @@ class PinActuators(Term):
     init : (n_poses, n_a, d) initial forces [N], or ``"lsq"`` (default): least-squares forces
         balancing the internal forces at the initial positions.
     block : name of the variable block.
+    off : indices (into the pins) whose forces are fixed to zero by bounds.
     """
 
     name = "pins"
 
-    def __init__(self, vertices=None, *, weights=None, init="lsq", block: str = "pin_forces"):
+    def __init__(self, vertices=None, *, weights=None, init="lsq", block: str = "pin_forces",
+                 off=None):
         if (vertices is None) == (weights is None):
             raise ProblemError("give pin vertices or a weights matrix, not both")
         self.vertices = None if vertices is None else np.asarray(vertices, np.int64).ravel()
         self.weights = None if weights is None else sp.csr_matrix(weights)
         self.init = init
         self.block = block
+        # Pins whose forces are held at zero by their bounds (stage 1's pruned candidates).
+        self.off = np.zeros(0, np.int64) if off is None else np.asarray(off, np.int64).ravel()
 
     def weight_matrix(self, n_vertices: int) -> sp.csr_matrix:
         if self.weights is not None:
@@ -139,7 +143,14 @@ class PinActuators(Term):
             q = np.asarray(self.init, dtype=float)
             if q.shape != (npz, na, d):
                 raise ProblemError(f"initial pin forces must have shape {(npz, na, d)}")
-        return [Block(self.block, npz * na * d, init=q.ravel(), scale=ctx.fem.force_scale)]
+        lb = np.full((npz, na, d), -np.inf)
+        ub = np.full((npz, na, d), np.inf)
+        if self.off.size:
+            if self.off.min() < 0 or self.off.max() >= na:
+                raise ProblemError(f"'off' pin indices must lie in [0, {na - 1}]")
+            lb[:, self.off] = ub[:, self.off] = 0.0
+        return [Block(self.block, npz * na * d, init=q.ravel(), lb=lb.ravel(), ub=ub.ravel(),
+                      scale=ctx.fem.force_scale)]
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
         W = self.weight_matrix(ctx.mesh.n_vertices).tocsc()

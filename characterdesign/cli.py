@@ -45,7 +45,7 @@ def _load(model_dir):
 
 
 def _cmd_design(args) -> int:
-    from .pipeline import UnsupportedModelError, design_user_layout, write_results
+    from .pipeline import UnsupportedModelError, design_model, write_results
 
     model = _load(args.model_dir)
     if model is None:
@@ -53,7 +53,7 @@ def _cmd_design(args) -> int:
     print(f"model {model.name}: {model.mesh}, {model.n_poses} poses, "
           f"{model.actuator_kind} actuators", flush=True)
     try:
-        run = design_user_layout(model, solver=args.solver)
+        run = design_model(model, solver=args.solver)
     except UnsupportedModelError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

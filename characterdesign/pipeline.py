@@ -1,9 +1,9 @@
 """Designing a model folder: build the problem, solve, verify by re-simulation, write results.
 
-Implemented so far: the user-selected actuator layout (pins at given vertices, or clamps),
-solved by IPOPT or the augmented Lagrangian method. Automatic actuator selection (stage 1),
-sliding actuators and strings (stage 2) and material optimization (stage 3) are not built yet;
-a model asking for them gets a clear error.
+Implemented so far: the user-selected actuator layout (pins at given vertices, or clamps), or
+stage 1 (automatic pin selection for an admissible count range), solved by IPOPT or the
+augmented Lagrangian method. Sliding actuators and strings (stage 2) and material optimization
+(stage 3) are not built yet; a model asking for them gets a clear error.
 """
 
 from __future__ import annotations
@@ -23,32 +23,16 @@ from .fem import FemModel
 from .forward import ForwardSolveError, Loading, simulate
 from .io import Model
 from .problem import DesignProblem, build_problem
+from .solvers import SOLVERS, solve
 from .solvers.result import SolveResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DesignRun", "design_user_layout", "pose_errors", "resimulate", "write_results",
+__all__ = ["DesignRun", "design_model", "stage1_config", "pose_errors", "resimulate", "write_results",
            "SOLVERS", "solve"]
-
-SOLVERS = ("ipopt", "ipopt-gn", "alm")
-
 
 class UnsupportedModelError(ValueError):
     """The model asks for a feature that is not implemented yet."""
-
-
-def solve(problem: DesignProblem, solver: str = "ipopt", **kwargs) -> SolveResult:
-    """Solve with ``"ipopt"`` (exact Hessian), ``"ipopt-gn"`` (Gauss-Newton) or ``"alm"``."""
-    if solver == "ipopt":
-        from .solvers.ipopt import solve_ipopt
-        return solve_ipopt(problem, hessian="exact", **kwargs)
-    if solver == "ipopt-gn":
-        from .solvers.ipopt import solve_ipopt
-        return solve_ipopt(problem, hessian="gauss-newton", **kwargs)
-    if solver == "alm":
-        from .solvers.alm import solve_alm
-        return solve_alm(problem, **kwargs)
-    raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
 
 
 def pose_errors(model: Model, x: np.ndarray) -> list[dict]:
@@ -114,6 +98,7 @@ class DesignRun:
     resim: dict
     seconds: float
     terms: tuple
+    stage1: object = None
 
 
 def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
@@ -152,35 +137,62 @@ def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
     return x
 
 
-def design_user_layout(model: Model, *, solver: str | None = None, parallel: int = 1,
-                       **solver_options) -> DesignRun:
-    """Optimize the actuation of the user's actuator layout (no stage 1/2/3 yet)."""
-    if model.actuator_count is not None:
-        raise UnsupportedModelError(
-            f"model {model.name}: automatic actuator selection ([actuators].count, stage 1) is "
-            "not implemented yet; give [actuators].vertices instead")
+def stage1_config(model: Model, solver: str) -> "Stage1Config":
+    """Stage-1 settings from the model's ``[stage1]`` table (all keys optional)."""
+    from .stages import Stage1Config
+
+    allowed = {"k_init", "bracket_factor", "max_solves", "alpha", "eps_schedule",
+               "active_threshold", "max_candidates"}
+    cfg = dict(model.config.get("stage1", {}))
+    unknown = set(cfg) - allowed
+    if unknown:
+        raise ValueError(f"[stage1]: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
+    if "eps_schedule" in cfg:
+        cfg["eps_schedule"] = tuple(cfg["eps_schedule"])
+    return Stage1Config(count=model.actuator_count, solver=solver, **cfg)
+
+
+def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
+                 progress=None, **solver_options) -> DesignRun:
+    """Design a model: stage 1 if it gives an actuator count range, else the user's layout.
+
+    Stage 2 (sliding actuators, strings) and stage 3 (materials) are not implemented yet.
+    """
     if model.actuator_kind == "string":
         raise UnsupportedModelError(
             f"model {model.name}: string actuators (stage 2) are not implemented yet")
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness, parallel=parallel)
-    terms: list = [TargetDistance(model.targets, model.tracked)]
-    if model.actuator_kind == "pin":
-        terms.append(PinActuators(model.actuator_vertices))
-    else:
-        terms.append(ClampActuators(model.clamp_groups))
-    x0 = _initial_positions(model, fem)
-    problem = build_problem(fem, terms, n_poses=model.n_poses, x_init=x0)
-    name = solver or model.solver.get("name", "ipopt")
+    name = solver or model.solver.get("name", "ipopt-gn")
     opts = dict(solver_options)
     if "tol" in model.solver and "tol" not in opts:
         opts["tol"] = float(model.solver["tol"])
-    result = solve(problem, name, **opts)
+    x0 = _initial_positions(model, fem)
+    stage1 = None
+    if model.actuator_count is not None:
+        if model.actuator_kind != "pin":
+            raise UnsupportedModelError(
+                f"model {model.name}: automatic selection is implemented for pins only")
+        from .stages import initial_actuation
+
+        stage1 = initial_actuation(fem, model.targets, model.tracked,
+                                   stage1_config(model, name), x_init=x0, progress=progress)
+        problem, result = stage1.problem, stage1.result
+        terms: list = [TargetDistance(model.targets, model.tracked), stage1.pins]
+    else:
+        terms = [TargetDistance(model.targets, model.tracked)]
+        if model.actuator_kind == "pin":
+            terms.append(PinActuators(model.actuator_vertices))
+        else:
+            terms.append(ClampActuators(model.clamp_groups))
+        problem = build_problem(fem, terms, n_poses=model.n_poses, x_init=x0)
+        result = solve(problem, name, **opts)
     errors = pose_errors(model, result.x)
     resim = resimulate(fem, model, problem, result, terms)
     return DesignRun(model=model, fem=fem, problem=problem, result=result, errors=errors,
-                     resim=resim, seconds=time.perf_counter() - t0, terms=tuple(terms))
+                     resim=resim, seconds=time.perf_counter() - t0, terms=tuple(terms),
+                     stage1=stage1)
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -221,7 +233,8 @@ def design_dict(run: DesignRun) -> dict:
         "size": m.size,
         "elements": m.mesh.n_cells,
         "stages": [{
-            "name": "user_layout",
+            "name": "initial_actuation" if run.stage1 is not None else "user_layout",
+            **({"stage1": _stage1_dict(run.stage1)} if run.stage1 is not None else {}),
             "actuators": acts,
             "errors": run.errors,
             "solver": {"name": r.solver, "status": r.status, "success": r.success,
@@ -232,6 +245,14 @@ def design_dict(run: DesignRun) -> dict:
             "wall_seconds": run.seconds,
         }],
     }
+
+
+def _stage1_dict(st) -> dict:
+    return {"status": st.status, "in_range": st.in_range, "n_solves": st.n_solves,
+            "seconds": st.seconds, "candidates": st.candidates.tolist(),
+            "path": [{"k_sparse": p.k_sparse, "n_active": p.n_active,
+                      "active": p.active.tolist(), "distance": p.distance,
+                      "objective": p.objective, "success": p.success} for p in st.path]}
 
 
 def write_results(run: DesignRun, out_dir) -> Path:
@@ -253,5 +274,11 @@ def write_results(run: DesignRun, out_dir) -> Path:
                 if u.shape[1] == 2 else m.full_targets[i] - m.mesh.vertices)
     write_mesh_vtu(out / "poses.vtu", m.mesh, point_data=pdata,
                    cell_data={"material_rho": run.problem.rho(run.result.z)})
+    if run.stage1 is not None:
+        from .stages import plot_sparsity_path
+
+        tmp = out / ".sparsity_path.tmp.png"
+        plot_sparsity_path(m.mesh, run.stage1, tmp)
+        os.replace(tmp, out / "sparsity_path.png")
     _atomic_text(out / "design.json", json.dumps(design_dict(run), indent=2, allow_nan=True))
     return out

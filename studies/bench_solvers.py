@@ -21,7 +21,7 @@ from characterdesign.fem import FemModel
 from characterdesign.forward import Loading, simulate
 from characterdesign.materials import get_material
 from characterdesign.meshing import triangulate_outline
-from characterdesign.pipeline import solve
+from characterdesign.solvers import solve
 from characterdesign.problem import build_problem
 from characterdesign.shapes import box3d, grid2d
 

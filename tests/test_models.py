@@ -8,7 +8,7 @@ import pytest
 
 from characterdesign.cli import main
 from characterdesign.io import ModelError, load_model, validate_model
-from characterdesign.pipeline import design_user_layout
+from characterdesign.pipeline import design_model
 
 BAR = Path(__file__).resolve().parents[1] / "models" / "bar2d"
 
@@ -65,11 +65,23 @@ def test_nan_in_pose_is_named(bar):
     assert any("non-finite" in p and "pose1" in p for p in rep.problems), rep.problems
 
 
-def test_stage1_request_is_refused_clearly(bar):
+def test_stage1_on_bar2d_count_range(bar, tmp_path):
+    """[actuators].count runs stage 1; the chosen layout beats the hand-picked 4 pins."""
+    import json
+
     _edit(bar, "vertices = [564, 277, 339, 48]", "count = [3, 5]")
-    model = load_model(bar)
-    with pytest.raises(ValueError, match="stage 1"):
-        design_user_layout(model)
+    out = tmp_path / "res"
+    assert main(["-q", "design", str(bar), "--out", str(out)]) == 0
+    d = json.loads((out / "design.json").read_text())
+    st = d["stages"][0]
+    assert st["name"] == "initial_actuation" and st["stage1"]["in_range"]
+    n = len(st["actuators"]["vertices"])
+    assert 3 <= n <= 5
+    counts = [p["n_active"] for p in st["stage1"]["path"]]
+    assert all(a >= b for a, b in zip(counts, counts[1:]))
+    assert (out / "sparsity_path.png").stat().st_size > 1000
+    hand = design_model(load_model(BAR))
+    assert max(e["mean"] for e in st["errors"]) < max(e["mean"] for e in hand.errors)
 
 
 def test_design_bar2d_end_to_end(tmp_path):
@@ -90,8 +102,8 @@ def test_design_bar2d_end_to_end(tmp_path):
 
 def test_ipopt_and_alm_agree_on_bar2d():
     model = load_model(BAR)
-    a = design_user_layout(model, solver="ipopt-gn")
-    b = design_user_layout(model, solver="alm", tol=1e-7, constr_tol=1e-10)
+    a = design_model(model, solver="ipopt-gn")
+    b = design_model(model, solver="alm", tol=1e-7, constr_tol=1e-10)
     assert a.result.success and b.result.success
     assert b.result.objective == pytest.approx(a.result.objective, rel=1e-6)
     assert np.isclose(a.errors[0]["max"], b.errors[0]["max"], rtol=1e-3)
@@ -168,7 +180,7 @@ def test_surface_model_3d_embedded_targets(tmp_path):
     np.testing.assert_allclose(A.sum(axis=1), 1.0)
     # The embedding reproduces the surface at rest (fTetWild's envelope is 1e-3 of the size).
     assert np.max(np.linalg.norm(A @ model.mesh.vertices - V, axis=1)) < 5e-3 * model.size
-    run = design_user_layout(model, solver="ipopt-gn")
+    run = design_model(model, solver="ipopt-gn")
     assert run.result.success, run.result.status
     assert run.resim["ok"] and run.resim["relative"] < 1e-6
     assert len(run.errors) == 2

@@ -1,0 +1,314 @@
+"""Stage drivers. Stage 1 (paper section 4.3): choose the number and places of pin actuators by
+group-sparse regularization of forces at a dense set of boundary candidates.
+
+The driver solves a sequence of design problems over k_sparse: it brackets the admissible range
+of actuator counts by factors of ``bracket_factor`` in k_sparse and then bisects in log k_sparse
+(warm-starting every solve from the solved k nearest in log k), until the number of *active*
+candidates lies in the user's range. A candidate is active when its group force norm
+sqrt(sum_i ||q_j^i||^2) is at least ``active_threshold`` times the largest group norm. Each
+k_sparse is solved with a decreasing smoothing eps of the regularizer (``eps_schedule``). The
+selected layout is then *debiased*: re-solved with only the selected pins and no regularizer,
+so the reported error is that of the chosen layout.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .actuators import PinActuators, TargetDistance
+from .fem import FemModel
+from .problem import build_problem
+from .regularizers import SparseForces
+from .solvers import solve
+from .solvers.result import SolveResult
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Stage1Config", "Stage1Result", "PathPoint", "initial_actuation", "select_candidates",
+           "sparsity_path", "plot_sparsity_path"]
+
+
+@dataclass(frozen=True)
+class Stage1Config:
+    """Settings of stage 1 (initial actuation).
+
+    Attributes
+    ----------
+    count : (min, max) admissible number of actuators.
+    candidates : rest-mesh vertex indices of the candidates; None = boundary vertices.
+    max_candidates : if there are more candidates, a farthest-point subsample of this size.
+    k_init : first k_sparse (dimensionless: relative to E_d / L^2).
+    bracket_factor : factor between k_sparse values while bracketing the range.
+    max_solves : budget of k_sparse values.
+    alpha : eq. 7's exponent (> 2).
+    eps_schedule : regularizer smoothing values (relative to the force scale), solved in turn.
+    active_threshold : a candidate is active if its group norm is >= this x the largest.
+    solver : ``"ipopt-gn"``, ``"ipopt"`` or ``"alm"``.
+    """
+
+    count: tuple
+    candidates: np.ndarray | None = None
+    max_candidates: int = 300
+    k_init: float = 1e-3
+    bracket_factor: float = 10.0
+    max_solves: int = 16
+    alpha: float = 4.0
+    eps_schedule: tuple = (1e-2, 1e-4)
+    active_threshold: float = 0.05
+    solver: str = "ipopt-gn"
+
+    def __post_init__(self):
+        c = tuple(int(v) for v in self.count)
+        if len(c) != 2 or c[0] < 1 or c[0] > c[1]:
+            raise ValueError(f"count must be (min, max) with 1 <= min <= max, got {self.count!r}")
+        object.__setattr__(self, "count", c)
+        if not self.k_init > 0 or not self.bracket_factor > 1:
+            raise ValueError("k_init must be > 0 and bracket_factor > 1")
+        if self.max_solves < 1 or self.max_candidates < 1:
+            raise ValueError("max_solves and max_candidates must be >= 1")
+        if not 0 < self.active_threshold < 1:
+            raise ValueError(f"active_threshold must lie in (0, 1), got {self.active_threshold}")
+        if not self.eps_schedule or any(not e > 0 for e in self.eps_schedule):
+            raise ValueError("eps_schedule must be a non-empty sequence of positive numbers")
+
+
+@dataclass(frozen=True, eq=False)
+class PathPoint:
+    """One solved k_sparse: active count, E_d [unit^2], regularized objective, solver status."""
+
+    k_sparse: float
+    n_active: int
+    active: np.ndarray
+    distance: float
+    objective: float
+    success: bool
+    group_norms: np.ndarray
+    result: SolveResult = field(repr=False)
+
+
+@dataclass(frozen=True, eq=False)
+class Stage1Result:
+    """Stage 1 outcome.
+
+    Attributes
+    ----------
+    vertices : selected actuator vertices (rest-mesh indices).
+    forces : (n_poses, n_a, d) debiased forces [N].
+    result : debiased SolveResult (positions and forces of the chosen layout).
+    path : PathPoints sorted by k_sparse.
+    candidates : the candidate vertices used.
+    in_range : whether a k_sparse with an admissible count was found.
+    status : text (says when the range was not met within the budget).
+    seconds : wall time; n_solves : NLP solves (all eps steps and the debias solve).
+    problem, pins : the debias problem and its PinActuators term.
+    """
+
+    vertices: np.ndarray
+    forces: np.ndarray
+    result: SolveResult
+    path: list
+    candidates: np.ndarray
+    in_range: bool
+    status: str
+    seconds: float
+    n_solves: int
+    problem: object = None
+    pins: object = None
+
+
+def select_candidates(mesh, candidates=None, max_candidates: int = 300) -> np.ndarray:
+    """Candidate vertices: the given ones or the boundary, farthest-point subsampled."""
+    cand = mesh.boundary_vertices if candidates is None else np.asarray(candidates, np.int64)
+    if cand.size == 0:
+        raise ValueError("no candidate vertices")
+    if cand.min() < 0 or cand.max() >= mesh.n_vertices:
+        raise ValueError("candidate vertex indices out of range")
+    if cand.size <= max_candidates:
+        return np.unique(cand)
+    P = mesh.vertices[cand]
+    chosen = [0]
+    dist = np.linalg.norm(P - P[0], axis=1)
+    for _ in range(max_candidates - 1):
+        k = int(np.argmax(dist))
+        chosen.append(k)
+        dist = np.minimum(dist, np.linalg.norm(P - P[k], axis=1))
+    return np.unique(cand[chosen])
+
+
+class _SparsityPath:
+    """Solves the regularized problem for given k_sparse values, warm-starting each from the
+    solved k nearest in log k, with the eps schedule of the config."""
+
+    def __init__(self, fem, targets, tracked, cand, config, x_init, progress):
+        self.fem, self.cand, self.config = fem, cand, config
+        self.x_init, self.progress = x_init, progress
+        self.n_poses = targets.shape[0]
+        self.pins = PinActuators(cand)
+        self.distance = TargetDistance(targets, tracked)
+        self.path: list[PathPoint] = []
+        self.n_solves = 0
+
+    def note(self, msg: str) -> None:
+        log.info(msg)
+        if self.progress is not None:
+            self.progress(msg)
+
+    def solve(self, k: float) -> PathPoint:
+        cfg, fem, cand = self.config, self.fem, self.cand
+        smaller = [p for p in self.path if p.k_sparse < k]
+        if smaller:
+            # Path following: start from the nearest smaller k and keep its inactive
+            # candidates off, so the active set can only shrink as k grows.
+            base = max(smaller, key=lambda p: p.k_sparse)
+            warm = base.result
+            off = np.flatnonzero(~np.isin(cand, base.active))
+        else:
+            warm = (min(self.path, key=lambda p: abs(math.log(p.k_sparse / k))).result
+                    if self.path else None)
+            off = None
+        pins = PinActuators(cand, off=off)
+        res = None
+        for eps in cfg.eps_schedule:
+            reg = SparseForces(pins, k, alpha=cfg.alpha, eps=eps)
+            prob = build_problem(fem, [self.distance, pins, reg], n_poses=self.n_poses,
+                                 x_init=self.x_init)
+            res = solve(prob, cfg.solver, warm_start=warm)
+            self.n_solves += 1
+            warm = res
+        q = res.values[self.pins.block].reshape(self.n_poses, cand.size, fem.dim)
+        norms = np.sqrt(np.sum(q**2, axis=(0, 2)))
+        floor = 10.0 * cfg.eps_schedule[-1] * fem.force_scale
+        active = np.flatnonzero((norms >= cfg.active_threshold * norms.max()) & (norms > floor))
+        pt = PathPoint(k_sparse=k, n_active=int(active.size), active=cand[active],
+                       distance=res.distance, objective=res.objective, success=res.success,
+                       group_norms=norms, result=res)
+        self.path.append(pt)
+        self.note(f"stage 1: k_sparse {k:.3g}: {active.size} active actuators, "
+                  f"E_d {res.distance:.4g} ({'converged' if res.success else res.status})")
+        return pt
+
+
+def sparsity_path(fem: FemModel, targets: np.ndarray, tracked, k_values, config: Stage1Config,
+                  *, x_init: np.ndarray | None = None) -> list[PathPoint]:
+    """The regularized solutions for the given k_sparse values (in the given order, each
+    warm-started from the nearest solved one); the Fig. 3 sweep."""
+    cand = select_candidates(fem.mesh, config.candidates, config.max_candidates)
+    sp_ = _SparsityPath(fem, targets, tracked, cand, config, x_init, None)
+    for k in k_values:
+        sp_.solve(float(k))
+    return sorted(sp_.path, key=lambda p: p.k_sparse)
+
+
+def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage1Config, *,
+                      x_init: np.ndarray | None = None, progress=None) -> Stage1Result:
+    """Stage 1: sparse actuator selection (eq. 7), then the debiased layout.
+
+    Parameters
+    ----------
+    fem : FemModel
+    targets : (n_poses, k, d) target positions of the tracked points [unit].
+    tracked : tracked points (vertex indices or embedding matrix), as for TargetDistance.
+    config : Stage1Config.
+    x_init : (n_poses, n, d) start positions (default: rest).
+    progress : optional callable(str) told about each sub-solve.
+
+    Raises
+    ------
+    ValueError
+        If the admissible range cannot be met at all (its minimum exceeds the candidates).
+    """
+    t0 = time.perf_counter()
+    cand = select_candidates(fem.mesh, config.candidates, config.max_candidates)
+    nmin, nmax = config.count
+    if nmin > cand.size:
+        raise ValueError(f"the admissible range {nmin}-{nmax} needs more actuators than the "
+                         f"{cand.size} candidates")
+    n_poses = targets.shape[0]
+    sp_ = _SparsityPath(fem, targets, tracked, cand, config, x_init, progress)
+    path = sp_.path
+
+    lo = hi = None  # lo: k with too many actuators; hi: k with too few
+    k = config.k_init
+    found = None
+    for _ in range(config.max_solves):
+        pt = sp_.solve(k)
+        if nmin <= pt.n_active <= nmax:
+            found = pt
+            break
+        if pt.n_active > nmax:
+            lo = k if lo is None else max(lo, k)
+        else:
+            hi = k if hi is None else min(hi, k)
+        if lo is not None and hi is not None:
+            k = math.sqrt(lo * hi)
+        elif hi is None:
+            k = k * config.bracket_factor
+        else:
+            k = k / config.bracket_factor
+    if found is None:
+        # The closest count to the range, then the smallest E_d.
+        def gap(p):
+            return (max(nmin - p.n_active, p.n_active - nmax, 0), p.distance)
+
+        found = min(path, key=gap)
+        status = (f"range {nmin}-{nmax} not met within {config.max_solves} k_sparse values; "
+                  f"closest: {found.n_active} actuators at k_sparse {found.k_sparse:.3g}")
+        log.warning(status)
+    else:
+        status = f"{found.n_active} actuators at k_sparse {found.k_sparse:.3g}"
+    if found.n_active == 0:
+        raise ValueError("stage 1 found no active actuator at any k_sparse; lower k_init")
+    # Debias: only the selected pins, no regularizer, forces warm-started from the sparse one.
+    sel = found.active
+    q_all = found.result.values[sp_.pins.block].reshape(n_poses, cand.size, fem.dim)
+    q_sel = q_all[:, np.searchsorted(cand, sel)]
+    pins_sel = PinActuators(sel, init=q_sel)
+    prob = build_problem(fem, [sp_.distance, pins_sel], n_poses=n_poses,
+                         x_init=found.result.x)
+    deb = solve(prob, config.solver)
+    n_solves = sp_.n_solves + 1
+    sp_.note(f"stage 1 debiased: {sel.size} actuators, E_d {deb.distance:.4g}")
+    path.sort(key=lambda p: p.k_sparse)
+    return Stage1Result(
+        vertices=sel, forces=deb.values[pins_sel.block].reshape(n_poses, sel.size, fem.dim),
+        result=deb, path=path, candidates=cand, in_range=nmin <= found.n_active <= nmax,
+        status=status, seconds=time.perf_counter() - t0, n_solves=n_solves, problem=prob,
+        pins=pins_sel)
+
+
+def plot_sparsity_path(mesh, stage1: Stage1Result, path_png, *, max_panels: int = 4) -> None:
+    """A Fig. 3-like image: rest shape with the pose-1 force arrows of active candidates for
+    several k_sparse values (2D models; 3D models are projected on x-y)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = stage1.path
+    if len(pts) > max_panels:
+        pts = [pts[i] for i in np.linspace(0, len(pts) - 1, max_panels).round().astype(int)]
+    fig, axes = plt.subplots(1, len(pts), figsize=(4 * len(pts), 4), squeeze=False)
+    V = mesh.vertices[:, :2]
+    F = mesh.boundary_facets
+    scale = 0.15 * mesh.bbox_size
+    for ax, p in zip(axes[0], pts):
+        for f in F:
+            ax.plot(V[f[:2], 0], V[f[:2], 1], color="0.6", lw=0.6)
+        q = p.result.values["pin_forces"].reshape(-1, stage1.candidates.size, mesh.dim)[0]
+        qmax = np.linalg.norm(q, axis=1).max() or 1.0
+        on = np.isin(stage1.candidates, p.active)
+        c = V[stage1.candidates[on]]
+        ax.plot(c[:, 0], c[:, 1], "o", color="C3", ms=4)
+        ax.quiver(c[:, 0], c[:, 1], q[on, 0] / qmax * scale, q[on, 1] / qmax * scale,
+                  angles="xy", scale_units="xy", scale=1, color="k", width=0.006)
+        ax.set_title(f"k_sparse = {p.k_sparse:.2g}: {p.n_active} actuators")
+        ax.set_aspect("equal")
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path_png, dpi=110)
+    plt.close(fig)
