@@ -21,6 +21,7 @@ __all__ = [
     "ClampActuators",
     "rotation_matrix",
     "fit_rigid",
+    "unwrapped_element_angles",
 ]
 
 
@@ -229,6 +230,34 @@ def fit_rigid(X: np.ndarray, Y: np.ndarray, center: np.ndarray | None = None):
     return Rotation.from_matrix(R).as_rotvec(), t
 
 
+def unwrapped_element_angles(mesh, x: np.ndarray) -> np.ndarray:
+    """(m,) rotation angle of each 2D element's deformation (polar decomposition), unwrapped
+    across shared facets starting from element 0, so a bar curled by more than 180 degrees
+    gets angles beyond pi instead of jumps [rad]."""
+    from collections import deque
+
+    X = mesh.vertices[mesh.cells]
+    Dm = np.transpose(X[:, 1:] - X[:, :1], (0, 2, 1))
+    xe = np.asarray(x)[mesh.cells]
+    Ds = np.transpose(xe[:, 1:] - xe[:, :1], (0, 2, 1))
+    F = Ds @ np.linalg.inv(Dm)
+    raw = np.arctan2(F[:, 1, 0] - F[:, 0, 1], F[:, 0, 0] + F[:, 1, 1])
+    A = mesh.adjacency.tocsr()
+    out = np.full(raw.size, np.nan)
+    for seed in range(raw.size):
+        if not np.isnan(out[seed]):
+            continue
+        out[seed] = raw[seed]
+        queue = deque([seed])
+        while queue:
+            e = queue.popleft()
+            for nb in A.indices[A.indptr[e]:A.indptr[e + 1]]:
+                if np.isnan(out[nb]):
+                    out[nb] = raw[nb] + 2 * np.pi * np.round((out[e] - raw[nb]) / (2 * np.pi))
+                    queue.append(nb)
+    return out
+
+
 class ClampActuators(Term):
     """Clamps: groups of vertices moved rigidly per pose (a rotation and a translation each).
 
@@ -271,8 +300,15 @@ class ClampActuators(Term):
         if self.init is None:
             init = np.zeros((ctx.n_poses, nc, nr + d))
             for i in range(ctx.n_poses):
+                theta = unwrapped_element_angles(ctx.mesh, ctx.x_init[i]) if d == 2 else None
                 for k, g in enumerate(self.groups):
                     r, t = fit_rigid(X[g], ctx.x_init[i][g], X[g].mean(axis=0))
+                    if theta is not None:
+                        # Pick the turn (angle + 2 pi k) that the material around the clamp
+                        # made, so a rigid path t -> R(t r) follows the pose (not its mirror).
+                        near = np.flatnonzero(np.isin(ctx.mesh.cells, g).any(axis=1))
+                        ref = float(np.mean(theta[near]))
+                        r = r + 2 * np.pi * np.round((ref - r) / (2 * np.pi))
                     init[i, k] = np.concatenate([r, t])
         else:
             init = np.asarray(self.init, dtype=float)
@@ -304,6 +340,21 @@ class ClampActuators(Term):
                     pose=i, rows=(g[:, None] * d + np.arange(d)).ravel(),
                     label=f"clamp {k}[pose {i}]"))
         return out
+
+    def path(self, motions: np.ndarray, X: np.ndarray, dim: int):
+        """``t -> (k, d)`` positions of all clamp vertices (concatenated groups) along the rigid
+        path R(t r) (X - c) + c + t t_vec from the rest shape to ``motions`` (n_clamps, r + d)."""
+        nr = self._nr(dim)
+
+        def at(t: float) -> np.ndarray:
+            parts = []
+            for k, g in enumerate(self.groups):
+                c = X[g].mean(axis=0)
+                R = rotation_matrix(t * motions[k, :nr], dim)
+                parts.append((X[g] - c) @ R.T + c + t * motions[k, nr:])
+            return np.concatenate(parts)
+
+        return at
 
     def motions(self, values: dict, n_poses: int, dim: int) -> np.ndarray:
         """(n_poses, n_clamps, r + d) clamp motions from unpacked problem values."""

@@ -53,24 +53,33 @@ def _cmd_design(args) -> int:
     print(f"model {model.name}: {model.mesh}, {model.n_poses} poses, "
           f"{model.actuator_kind} actuators", flush=True)
     try:
-        run = design_model(model, solver=args.solver)
+        run = design_model(model, solver=args.solver,
+                           stages=args.stages.split(",") if args.stages else None,
+                           progress=lambda msg: print(msg, flush=True))
     except UnsupportedModelError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else Path("results") / model.name
     write_results(run, out)
-    r = run.result
-    print(f"\n{r.summary()}")
-    print(f"build {run.problem.build_seconds:.2f} s, total {run.seconds:.2f} s")
-    print(f"{'pose':<16}{'max err':>12}{'mean err':>12}   [{model.unit}, size "
-          f"{model.size:.4g}]")
-    for e in run.errors:
-        print(f"{e['pose']:<16}{e['max']:>12.4g}{e['mean']:>12.4g}")
-    rs = run.resim
-    print(f"re-simulation: max distance to the optimizer's poses {rs['max_distance']:.3g} "
-          f"{model.unit} ({rs['relative']:.2e} of size){'' if rs['ok'] else ' FAILED'}")
-    print(f"results written to {out}/")
-    return 0 if (r.success and rs["ok"]) else 1
+    print()
+    for st in run.stages:
+        r = st.result
+        print(f"[{st.name}] {r.summary()}; build {st.problem.build_seconds:.2f} s, "
+              f"stage {st.seconds:.1f} s")
+    names = [st.name for st in run.stages]
+    print(f"\n{'pose':<14}" + "".join(f"{n:>24}" for n in names)
+          + f"   max/mean error [{model.unit}], size {model.size:.4g}")
+    for i, pose in enumerate(model.pose_names):
+        cells = "".join(f"{st.errors[i]['max']:>12.4g}/{st.errors[i]['mean']:<11.4g}"
+                        for st in run.stages)
+        print(f"{pose:<14}{cells}")
+    for st in run.stages:
+        rs = st.resim
+        print(f"re-simulation [{st.name}]: max distance to the optimizer's poses "
+              f"{rs['max_distance']:.3g} {model.unit} ({rs['relative']:.2e} of size)"
+              f"{'' if rs['ok'] else ' FAILED'}")
+    print(f"total {run.seconds:.1f} s; results written to {out}/")
+    return 0 if run.ok else 1
 
 
 def _cmd_simulate(args) -> int:
@@ -123,7 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("model_dir")
     d.add_argument("--out", help="results folder (default results/MODEL)")
     d.add_argument("--solver", choices=["ipopt", "ipopt-gn", "alm"],
-                   help="solver (default: the model's [solver].name, else ipopt)")
+                   help="solver (default: the model's [solver].name, else ipopt-gn)")
+    d.add_argument("--stages", help="comma-separated stages, e.g. actuation,materials "
+                                    "(default: the model's 'stages', else actuation)")
     d.set_defaults(func=_cmd_design)
     s = sub.add_parser("simulate", help="forward-simulate a model with its actuated vertices "
                                         "held at the target positions")

@@ -13,8 +13,10 @@ Conventions
   dof ``d * v + k`` is coordinate ``k`` of vertex ``v``.
 * ``grad(x, rho)`` is dW/dx in newtons, i.e. ``-f_int`` of eq. 2; equilibrium is
   ``grad(x, rho) = f_ext``. Stiffness is d grad / dx [N per model unit].
-* ``rho`` is eq. 15's material weight per element, 1 = stiff, 0 = soft; the energy is
-  ``rho W_stiff + (1 - rho) W_soft``.
+* ``rho`` is the material weight per element, 1 = stiff, 0 = soft; the energy is eq. 15,
+  ``w W_stiff + (1 - w) W_soft`` with the interpolation weight ``w = rho`` (``"linear"``, the
+  paper's) or ``w = (c^rho - 1) / (c - 1)``, c = mu_stiff / mu_soft (``"geometric"``: the
+  moduli grow log-uniformly with rho, mu(rho) = mu_soft c^rho). Both agree at rho = 0 and 1.
 * Elements with det F <= 0 (inverted) give an infinite energy and NaN forces and stiffness:
   never a finite, misleading value.
 """
@@ -34,7 +36,8 @@ from .mesh import Mesh
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ElementKernels", "FemModel", "TripletAssembler", "dof_indices", "sparse_dm"]
+__all__ = ["ElementKernels", "FemModel", "TripletAssembler", "dof_indices", "sparse_dm",
+           "interpolation_weight", "INTERPOLATIONS"]
 
 UNIT_TO_METRE = {"m": 1.0, "dm": 0.1, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "in": 0.0254}
 
@@ -57,6 +60,21 @@ def dof_indices(vertices: np.ndarray, dim: int) -> np.ndarray:
     return v[..., None] * dim + np.arange(dim)
 
 
+INTERPOLATIONS = ("linear", "geometric")
+
+
+def interpolation_weight(rho, soft: Material, stiff: Material, interpolation: str):
+    """Eq. 15's interpolation weight w(rho) (casadi or numpy): rho, or (c^rho - 1)/(c - 1)."""
+    if interpolation == "linear":
+        return rho
+    if interpolation == "geometric":
+        c = stiff.mu / soft.mu
+        if abs(c - 1.0) < 1e-12:
+            return rho
+        return (c**rho - 1.0) / (c - 1.0)
+    raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+
+
 @dataclass(frozen=True)
 class ElementKernels:
     """Per-element casadi Functions for one element type and one pair of base materials.
@@ -66,7 +84,7 @@ class ElementKernels:
     ``rho`` material weight; ``lam`` (nloc,) multipliers.
 
     Functions: ``energy(xe, geo, rho) -> W``, ``grad -> (nloc,)``, ``hess -> (nloc, nloc)``,
-    ``grad_rho(xe, geo) -> (nloc,)`` (d grad / d rho), ``hess_lag(xe, geo, rho, lam) ->
+    ``grad_rho(xe, geo, rho) -> (nloc,)`` (d grad / d rho), ``hess_lag(xe, geo, rho, lam) ->
     (nloc+1, nloc+1)`` the Hessian of ``lam . grad`` in ``(xe, rho)``, ``jdet(xe, geo) -> det F``.
     """
 
@@ -83,7 +101,8 @@ class ElementKernels:
         return self.dim * (self.dim + 1)
 
     @classmethod
-    def build(cls, dim: int, soft: Material, stiff: Material) -> "ElementKernels":
+    def build(cls, dim: int, soft: Material, stiff: Material,
+              interpolation: str = "linear") -> "ElementKernels":
         d = dim
         nloc = d * (d + 1)
         xe = ca.SX.sym("xe", nloc)
@@ -102,10 +121,11 @@ class ElementKernels:
 
         w_soft = coef * psi(soft)
         w_stiff = coef * psi(stiff)
-        w = rho * w_stiff + (1.0 - rho) * w_soft
+        wt = interpolation_weight(rho, soft, stiff, interpolation)
+        w = wt * w_stiff + (1.0 - wt) * w_soft
         g = ca.gradient(w, xe)
         h = ca.jacobian(g, xe)
-        g_rho = ca.gradient(w_stiff - w_soft, xe)
+        g_rho = ca.jacobian(g, rho)
         z = ca.vertcat(xe, rho)
         hl = ca.hessian(ca.dot(lam, g), z)[0]
         ok = J > 0
@@ -120,7 +140,7 @@ class ElementKernels:
             energy=ca.Function("elem_energy", [xe, geo, rho], [guard(w, np.inf)], opts),
             grad=ca.Function("elem_grad", [xe, geo, rho], [guard(g)], opts),
             hess=ca.Function("elem_hess", [xe, geo, rho], [guard(h)], opts),
-            grad_rho=ca.Function("elem_grad_rho", [xe, geo], [guard(g_rho)], opts),
+            grad_rho=ca.Function("elem_grad_rho", [xe, geo, rho], [guard(g_rho)], opts),
             hess_lag=ca.Function("elem_hess_lag", [xe, geo, rho, lam], [guard(hl)], opts),
             jdet=ca.Function("elem_jdet", [xe, geo], [J], opts),
         )
@@ -190,10 +210,13 @@ class FemModel:
         Out-of-plane thickness of a 2D character [model unit]; required in 2D, forbidden in 3D.
     parallel : int
         Worker threads for the mapped element kernels (1 = serial).
+    interpolation : ``"linear"`` (eq. 15 in rho) or ``"geometric"`` (eq. 15 in w(rho), moduli
+        log-uniform in rho); see the module notes.
     """
 
     def __init__(self, mesh: Mesh, soft: Material, stiff: Material | None = None, *,
-                 unit: str = "mm", thickness: float | None = None, parallel: int = 1) -> None:
+                 unit: str = "mm", thickness: float | None = None, parallel: int = 1,
+                 interpolation: str = "linear") -> None:
         if unit not in UNIT_TO_METRE:
             raise ValueError(f"unknown length unit {unit!r}; use one of {sorted(UNIT_TO_METRE)}")
         if mesh.dim == 2:
@@ -213,7 +236,8 @@ class FemModel:
         d = mesh.dim
         self.dim = d
         self.n_dof = mesh.n_vertices * d
-        self.kernels = ElementKernels.build(d, self.soft, self.stiff)
+        self.interpolation = interpolation
+        self.kernels = ElementKernels.build(d, self.soft, self.stiff, interpolation)
         nloc = self.kernels.nloc
         self.nloc = nloc
         # Element gather indices, (m, nloc), element-local vertex-major.
@@ -249,6 +273,14 @@ class FemModel:
         b = np.repeat(np.arange(nloc), nloc)
         self.k_rows = self.elem_dofs[:, a].ravel()
         self.k_cols = self.elem_dofs[:, b].ravel()
+
+    def with_interpolation(self, interpolation: str) -> "FemModel":
+        """The same model with another material interpolation (self if unchanged)."""
+        if interpolation == self.interpolation:
+            return self
+        return FemModel(self.mesh, self.soft, self.stiff, unit=self.unit,
+                        thickness=self.thickness, parallel=self.parallel,
+                        interpolation=interpolation)
 
     # ------------------------------------------------------------------ symbolic pieces
     def _map(self, f: ca.Function) -> ca.Function:
@@ -286,9 +318,9 @@ class FemModel:
         # map horizontally concatenates the (nloc, nloc) blocks: element e in columns e*nloc..
         return ca.vec(ca.reshape(he, nloc * nloc, m))
 
-    def grad_rho_values(self, x: ca.MX) -> ca.MX:
+    def grad_rho_values(self, x: ca.MX, rho: ca.MX) -> ca.MX:
         """(m * nloc,) d grad / d rho_e values; row ``elem_dofs[e, a]``, column e."""
-        return ca.vec(self._maps["grad_rho"](self.gather(x), self.geo))
+        return ca.vec(self._maps["grad_rho"](self.gather(x), self.geo, self._rho_row(rho)))
 
     def hess_lag_values(self, x: ca.MX, rho: ca.MX, lam: ca.MX) -> ca.MX:
         """(m * (nloc+1)^2,) Hessian of lam . grad in (x, rho), element-local blocks.
@@ -316,8 +348,8 @@ class FemModel:
         keep = np.ones(rows.size, dtype=bool)
         if rho_offset is None:
             keep = ((a < nloc) & (b < nloc))[None, :].repeat(m, axis=0).ravel()
-        # The (rho, rho) entry is zero: the energy is linear in rho.
-        keep &= ~((a == nloc) & (b == nloc))[None, :].repeat(m, axis=0).ravel()
+        if self.interpolation == "linear":  # the energy is linear in rho: (rho, rho) is zero
+            keep &= ~((a == nloc) & (b == nloc))[None, :].repeat(m, axis=0).ravel()
         return rows, cols, keep
 
     # ------------------------------------------------------------------ numeric functions

@@ -28,7 +28,7 @@ from .solvers.result import SolveResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DesignRun", "design_model", "stage1_config", "pose_errors", "resimulate", "write_results",
+__all__ = ["DesignRun", "StageRecord", "design_model", "stage_config", "pose_errors", "resimulate", "write_results",
            "SOLVERS", "solve"]
 
 class UnsupportedModelError(ValueError):
@@ -48,57 +48,111 @@ def pose_errors(model: Model, x: np.ndarray) -> list[dict]:
 
 
 def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: SolveResult,
-               terms) -> dict:
+               terms, *, match_tol: float = 1e-6) -> dict:
     """Forward-simulate the design under its actuation and compare with the optimizer's poses.
 
     Pins are re-simulated as a fabricated character is posed: the pin points are held at the
-    optimized positions (pins in holes of a plate), the rest of the body finds its equilibrium
-    from the rest shape. Clamps hold their vertices at the optimized rigid motion.
+    optimized positions (pins in holes of a plate, moved there in straight lines), the rest of
+    the body finds its equilibrium from the rest shape. Clamps are moved along their rigid path
+    R(t r), t t_vec to the optimized motion.
 
     Returns a dict with the per-pose max distance [unit] between the optimizer's and the forward
-    equilibrium, its maximum relative to the model size, and forward-solver statistics.
+    equilibrium, its maximum relative to the model size, forward-solver statistics, and ``ok``:
+    every forward solve converged and landed within ``match_tol`` x size of the optimizer's
+    poses (otherwise the forward path found another equilibrium branch, or the design is not
+    what the optimizer claims).
     """
     rho = problem.rho(result.z)
-    fixed = []
-    for t in terms:
-        if isinstance(t, PinActuators) and t.vertices is not None:
-            fixed.append(t.vertices)
-        elif isinstance(t, ClampActuators):
-            fixed.extend(t.groups)
-    fixed_v = np.unique(np.concatenate(fixed)) if fixed else np.zeros(0, np.int64)
+    X = model.mesh.vertices
     per_pose = []
     for i in range(problem.n_poses):
         xi = result.x[i]
+        verts, paths = [], []
+        for t in terms:
+            if isinstance(t, PinActuators) and t.vertices is not None:
+                v = t.vertices
+                verts.append(v)
+                paths.append(lambda s, v=v: X[v] + s * (xi[v] - X[v]))
+            elif isinstance(t, ClampActuators):
+                verts.append(np.concatenate(t.groups))
+                paths.append(t.path(t.motions(result.values, problem.n_poses, fem.dim)[i],
+                                    X, fem.dim))
+        held = np.concatenate(verts) if verts else np.zeros(0, np.int64)
         try:
-            fr = simulate(fem, Loading(prescribed_vertices=fixed_v,
-                                       prescribed_positions=xi[fixed_v]), rho)
+            fr = simulate(fem, Loading(
+                prescribed_vertices=held,
+                prescribed_positions=lambda s: np.concatenate([p(s) for p in paths])), rho)
             dist = float(np.max(np.linalg.norm(fr.x - xi, axis=1)))
             per_pose.append({"pose": model.pose_names[i], "distance": dist,
                              "iterations": fr.iterations, "load_steps": fr.load_steps,
-                             "residual": fr.residual, "ok": True})
+                             "residual": fr.residual, "converged": True})
         except ForwardSolveError as exc:
             per_pose.append({"pose": model.pose_names[i], "distance": float("nan"),
                              "iterations": exc.iterations, "residual": exc.residual,
-                             "ok": False, "error": str(exc)})
+                             "converged": False, "error": str(exc)})
     worst = max((p["distance"] for p in per_pose), default=0.0)
-    return {"poses": per_pose, "max_distance": worst,
-            "relative": worst / model.size if np.isfinite(worst) else float("nan"),
-            "ok": all(p["ok"] for p in per_pose)}
+    rel = worst / model.size if np.isfinite(worst) else float("nan")
+    return {"poses": per_pose, "max_distance": worst, "relative": rel,
+            "tolerance": match_tol,
+            "ok": all(p["converged"] for p in per_pose) and bool(rel <= match_tol)}
 
 
 @dataclass(frozen=True, eq=False)
-class DesignRun:
-    """A finished design: model, problem, solver result, errors and verification."""
+class StageRecord:
+    """One finished stage: its problem, solver result, Table-1 errors, re-simulation check,
+    actuator terms and stage-specific details (stage 1 path, stage 3 steps)."""
 
-    model: Model
-    fem: FemModel
+    name: str
     problem: DesignProblem
     result: SolveResult
     errors: list
     resim: dict
-    seconds: float
     terms: tuple
-    stage1: object = None
+    seconds: float
+    details: object = None
+
+
+@dataclass(frozen=True, eq=False)
+class DesignRun:
+    """A finished design: the stages in order; the final stage's data at top level."""
+
+    model: Model
+    fem: FemModel
+    stages: tuple
+    seconds: float
+
+    @property
+    def final(self) -> StageRecord:
+        return self.stages[-1]
+
+    @property
+    def problem(self) -> DesignProblem:
+        return self.final.problem
+
+    @property
+    def result(self) -> SolveResult:
+        return self.final.result
+
+    @property
+    def errors(self) -> list:
+        return self.final.errors
+
+    @property
+    def resim(self) -> dict:
+        return self.final.resim
+
+    @property
+    def terms(self) -> tuple:
+        return self.final.terms
+
+    @property
+    def stage1(self):
+        return next((s.details for s in self.stages if s.name == "initial_actuation"), None)
+
+    @property
+    def ok(self) -> bool:
+        """Every stage's solver converged and its re-simulation matched."""
+        return all(s.result.success and s.resim["ok"] for s in self.stages)
 
 
 def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
@@ -137,30 +191,50 @@ def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
     return x
 
 
-def stage1_config(model: Model, solver: str) -> "Stage1Config":
-    """Stage-1 settings from the model's ``[stage1]`` table (all keys optional)."""
-    from .stages import Stage1Config
+def stage_config(model: Model, table: str, cls, **fixed):
+    """A stage config dataclass from the model's ``[table]`` (all keys optional)."""
+    import dataclasses
 
-    allowed = {"k_init", "bracket_factor", "max_solves", "alpha", "eps_schedule",
-               "active_threshold", "max_candidates"}
-    cfg = dict(model.config.get("stage1", {}))
+    allowed = {f.name for f in dataclasses.fields(cls)} - set(fixed) - {"count", "candidates"}
+    cfg = dict(model.config.get(table, {}))
     unknown = set(cfg) - allowed
     if unknown:
-        raise ValueError(f"[stage1]: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
+        raise ValueError(f"[{table}]: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
     if "eps_schedule" in cfg:
         cfg["eps_schedule"] = tuple(cfg["eps_schedule"])
-    return Stage1Config(count=model.actuator_count, solver=solver, **cfg)
+    return cls(**cfg, **fixed)
+
+
+def actuator_terms_with_solution(terms, values: dict, n_poses: int, dim: int) -> list:
+    """Copies of the actuator terms starting from a solution's actuation (for the next stage)."""
+    out = []
+    for t in terms:
+        if isinstance(t, PinActuators):
+            out.append(PinActuators(t.vertices, init=t.forces(values, len(values["x"][0]),
+                                                              n_poses, dim)))
+        elif isinstance(t, ClampActuators):
+            out.append(ClampActuators(t.groups, init=t.motions(values, n_poses, dim)))
+    return out
 
 
 def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
-                 progress=None, **solver_options) -> DesignRun:
-    """Design a model: stage 1 if it gives an actuator count range, else the user's layout.
+                 progress=None, stages=None, **solver_options) -> DesignRun:
+    """Design a model with the stages it asks for (``stages`` in model.toml, or the argument):
 
-    Stage 2 (sliding actuators, strings) and stage 3 (materials) are not implemented yet.
+    - ``"actuation"``: stage 1 if [actuators].count gives a range, else the user's layout;
+    - ``"materials"``: stage 3, the two-material layout for the actuators found before.
+
+    Stage 2 (sliding actuators, strings) is not implemented yet.
     """
     if model.actuator_kind == "string":
         raise UnsupportedModelError(
             f"model {model.name}: string actuators (stage 2) are not implemented yet")
+    wanted = list(stages if stages is not None else model.config.get("stages", ["actuation"]))
+    unknown = set(wanted) - {"actuation", "materials"}
+    if unknown or not wanted or wanted[0] != "actuation":
+        raise UnsupportedModelError(
+            f"model {model.name}: stages must start with 'actuation' and may add 'materials' "
+            f"(stage 2, 'locations', is not implemented yet); got {wanted}")
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness, parallel=parallel)
@@ -169,30 +243,48 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     if "tol" in model.solver and "tol" not in opts:
         opts["tol"] = float(model.solver["tol"])
     x0 = _initial_positions(model, fem)
-    stage1 = None
+    records = []
+    ts = time.perf_counter()
+    dist = TargetDistance(model.targets, model.tracked)
     if model.actuator_count is not None:
         if model.actuator_kind != "pin":
             raise UnsupportedModelError(
                 f"model {model.name}: automatic selection is implemented for pins only")
-        from .stages import initial_actuation
+        from .stages import Stage1Config, initial_actuation
 
-        stage1 = initial_actuation(fem, model.targets, model.tracked,
-                                   stage1_config(model, name), x_init=x0, progress=progress)
-        problem, result = stage1.problem, stage1.result
-        terms: list = [TargetDistance(model.targets, model.tracked), stage1.pins]
+        st1 = initial_actuation(fem, model.targets, model.tracked,
+                                stage_config(model, "stage1", Stage1Config,
+                                             count=model.actuator_count, solver=name),
+                                x_init=x0, progress=progress)
+        problem, result, terms, details = st1.problem, st1.result, (dist, st1.pins), st1
+        stage_name = "initial_actuation"
     else:
-        terms = [TargetDistance(model.targets, model.tracked)]
-        if model.actuator_kind == "pin":
-            terms.append(PinActuators(model.actuator_vertices))
-        else:
-            terms.append(ClampActuators(model.clamp_groups))
-        problem = build_problem(fem, terms, n_poses=model.n_poses, x_init=x0)
+        act = (PinActuators(model.actuator_vertices) if model.actuator_kind == "pin"
+               else ClampActuators(model.clamp_groups))
+        terms = (dist, act)
+        problem = build_problem(fem, list(terms), n_poses=model.n_poses, x_init=x0)
         result = solve(problem, name, **opts)
-    errors = pose_errors(model, result.x)
-    resim = resimulate(fem, model, problem, result, terms)
-    return DesignRun(model=model, fem=fem, problem=problem, result=result, errors=errors,
-                     resim=resim, seconds=time.perf_counter() - t0, terms=tuple(terms),
-                     stage1=stage1)
+        details, stage_name = None, "user_layout"
+    records.append(StageRecord(stage_name, problem, result, pose_errors(model, result.x),
+                               resimulate(fem, model, problem, result, terms), terms,
+                               time.perf_counter() - ts, details))
+    if "materials" in wanted:
+        from .stages import Stage3Config, material_optimization
+
+        ts = time.perf_counter()
+        prev = records[-1]
+        acts = actuator_terms_with_solution(prev.terms, prev.result.values, model.n_poses,
+                                            fem.dim)
+        st3 = material_optimization(fem, model.targets, model.tracked, acts,
+                                    stage_config(model, "stage3", Stage3Config),
+                                    x_init=prev.result.x, progress=progress)
+        terms = (dist, *acts)
+        records.append(StageRecord(
+            "materials", st3.problem, st3.result, pose_errors(model, st3.result.x),
+            resimulate(st3.problem.fem, model, st3.problem, st3.result, terms), terms,
+            time.perf_counter() - ts, st3))
+    return DesignRun(model=model, fem=fem, stages=tuple(records),
+                     seconds=time.perf_counter() - t0)
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -210,41 +302,55 @@ def _atomic_text(path: Path, text: str) -> None:
         raise
 
 
-def design_dict(run: DesignRun) -> dict:
-    """The ``design.json`` content (schema ``characterdesign.design/1``)."""
-    m, r, p = run.model, run.result, run.problem
+def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:
+    m = model
     acts: dict = {"kind": m.actuator_kind}
-    for t in run.terms:
+    for t in terms:
         if isinstance(t, PinActuators):
-            q = t.forces(r.values, m.mesh.n_vertices, m.n_poses, m.mesh.dim)
+            q = t.forces(values, m.mesh.n_vertices, m.n_poses, m.mesh.dim)
             acts["vertices"] = t.vertices.tolist()
             acts["rest_positions"] = m.mesh.vertices[t.vertices].tolist()
-            acts["poses"] = [{"name": m.pose_names[i], "positions": r.x[i][t.vertices].tolist(),
+            acts["poses"] = [{"name": m.pose_names[i], "positions": x[i][t.vertices].tolist(),
                               "forces_N": q[i].tolist()} for i in range(m.n_poses)]
         elif isinstance(t, ClampActuators):
-            mo = t.motions(r.values, m.n_poses, m.mesh.dim)
+            mo = t.motions(values, m.n_poses, m.mesh.dim)
             acts["groups"] = [g.tolist() for g in t.groups]
             acts["poses"] = [{"name": m.pose_names[i], "motions": mo[i].tolist()}
                              for i in range(m.n_poses)]
-    return {
-        "schema": "characterdesign.design/1",
-        "model": m.name,
-        "unit": m.unit,
-        "size": m.size,
-        "elements": m.mesh.n_cells,
-        "stages": [{
-            "name": "initial_actuation" if run.stage1 is not None else "user_layout",
-            **({"stage1": _stage1_dict(run.stage1)} if run.stage1 is not None else {}),
-            "actuators": acts,
-            "errors": run.errors,
-            "solver": {"name": r.solver, "status": r.status, "success": r.success,
-                       "iterations": r.iterations, "factorizations": r.factorizations,
-                       "seconds": r.seconds, "objective": r.objective,
-                       "max_residual": r.max_residual, "build_seconds": p.build_seconds},
-            "resimulation": run.resim,
-            "wall_seconds": run.seconds,
-        }],
-    }
+    return acts
+
+
+def _stage3_dict(st) -> dict:
+    return {"binary": st.binary, "steps": st.steps, "total_iterations": st.total_iterations,
+            "n_solves": st.n_solves, "seconds": st.seconds,
+            "stiff_elements": int(st.rho.sum()), "layout": "poses.vtu:material_rho",
+            "islands": [{"material": "stiff" if mat else "soft", "elements": e.tolist()}
+                        for mat, e in st.islands]}
+
+
+def design_dict(run: DesignRun) -> dict:
+    """The ``design.json`` content (schema ``characterdesign.design/1``)."""
+    m = run.model
+    stages = []
+    for st in run.stages:
+        r, p = st.result, st.problem
+        rec = {"name": st.name,
+               "actuators": _actuators_dict(m, st.terms, r.values, r.x),
+               "errors": st.errors,
+               "solver": {"name": r.solver, "status": r.status, "success": r.success,
+                          "iterations": r.iterations, "factorizations": r.factorizations,
+                          "seconds": r.seconds, "objective": r.objective,
+                          "max_residual": r.max_residual, "build_seconds": p.build_seconds},
+               "resimulation": st.resim,
+               "wall_seconds": st.seconds}
+        if st.name == "initial_actuation":
+            rec["stage1"] = _stage1_dict(st.details)
+        elif st.name == "materials":
+            rec["stage3"] = _stage3_dict(st.details)
+        stages.append(rec)
+    return {"schema": "characterdesign.design/1", "model": m.name, "unit": m.unit,
+            "size": m.size, "elements": m.mesh.n_cells, "poses": list(m.pose_names),
+            "stages": stages, "wall_seconds": run.seconds}
 
 
 def _stage1_dict(st) -> dict:

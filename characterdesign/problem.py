@@ -299,8 +299,8 @@ class DesignProblem:
 
 
 def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
-                  x_init: np.ndarray | None = None, fixed_rho: np.ndarray | None = None
-                  ) -> DesignProblem:
+                  x_init: np.ndarray | None = None, fixed_rho: np.ndarray | None = None,
+                  block_init: dict | None = None) -> DesignProblem:
     """Assemble the design NLP from the FEM model and terms.
 
     Parameters
@@ -311,6 +311,8 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     n_poses : number of target poses.
     x_init : (n_poses, n, d) initial positions [model unit] (default: the rest shape).
     fixed_rho : (m,) material layout used when no term declares a ``rho`` block (default soft).
+    block_init : optional {block name: physical values} overriding the terms' initial values
+        (e.g. the forces of a previous solve, ``SolveResult.values``); unknown names are ignored.
     """
     t0 = time.perf_counter()
     mesh = fem.mesh
@@ -337,9 +339,14 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     ub = np.full(nz, np.inf)
     init = np.empty(nz)
     init[:nx] = x_init.ravel()
+    block_init = block_init or {}
     for name, (off, blk) in ctx.blocks.items():
         sl = slice(off, off + blk.size)
-        for arr, val, what in ((init, blk.init, "init"), (lb, blk.lb, "lb"), (ub, blk.ub, "ub")):
+        start = block_init.get(name, blk.init)
+        if np.size(start) != blk.size:
+            raise ProblemError(f"block {name!r}: initial values of size {np.size(start)}, "
+                               f"expected {blk.size}")
+        for arr, val, what in ((init, start, "init"), (lb, blk.lb, "lb"), (ub, blk.ub, "ub")):
             if val is None:
                 continue
             val = np.broadcast_to(np.asarray(val, dtype=float), (blk.size,))
@@ -408,7 +415,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
             e_cols = np.repeat(np.arange(m), fem.nloc) + rho_off
             jr.append(e_rows)
             jc.append(e_cols)
-            jv.append(fem.grad_rho_values(xi))
+            jv.append(fem.grad_rho_values(xi, rho_mx))
         rows, cols, keep = fem.hess_lag_index(i * n_dof, rho_off)
         vals = fem.hess_lag_values(xi, rho_mx, lam_phys[i * n_dof:(i + 1) * n_dof])
         hr.append(rows[keep])

@@ -12,7 +12,7 @@ import numpy as np
 
 from .problem import BuildContext, Contribution, ProblemError, Term
 
-__all__ = ["SparseForces"]
+__all__ = ["SparseForces", "MaterialWeights", "BinaryPenalty", "SmoothMaterial", "SoftMaterial"]
 
 
 class SparseForces(Term):
@@ -67,3 +67,94 @@ class SparseForces(Term):
     def describe(self) -> dict:
         return {"term": "SparseForces", "k_sparse": self.weight, "alpha": self.alpha,
                 "eps": self.eps}
+
+
+class MaterialWeights(Term):
+    """Per-element material weights rho in [0, 1] as variables (eq. 15; 1 = stiff).
+
+    The bounds are enforced by the solver (never by clipping afterwards).
+
+    Parameters
+    ----------
+    init : (m,) or scalar initial rho.
+    """
+
+    name = "material_weights"
+
+    def __init__(self, init=0.05):
+        self.init = init
+
+    def blocks(self, ctx):
+        from .problem import Block
+
+        m = ctx.mesh.n_cells
+        init = np.broadcast_to(np.asarray(self.init, dtype=float), (m,)).copy()
+        if np.any(init < 0) or np.any(init > 1) or not np.all(np.isfinite(init)):
+            raise ProblemError("initial material weights must lie in [0, 1]")
+        return [Block("rho", m, init=init, lb=np.zeros(m), ub=np.ones(m), scale=1.0)]
+
+    def describe(self) -> dict:
+        return {"term": "MaterialWeights"}
+
+
+class _RhoRegularizer(Term):
+    """Base of the material regularizers: weight / m x sum over elements, times L^2."""
+
+    label = "R"
+
+    def __init__(self, weight: float):
+        if not np.isfinite(weight) or weight < 0:
+            raise ProblemError(f"{self.label} weight must be finite and >= 0, got {weight!r}")
+        self.weight = float(weight)
+
+    def expression(self, rho: ca.SX, ctx: BuildContext) -> ca.SX:
+        raise NotImplementedError
+
+    def contributions(self, ctx: BuildContext) -> list[Contribution]:
+        if not ctx.has_block("rho"):
+            raise ProblemError(f"{self.label} needs the material weights (MaterialWeights term)")
+        m = ctx.mesh.n_cells
+        v = ca.SX.sym("rho", m)
+        L2 = ctx.mesh.bbox_size ** 2
+        e = L2 * self.weight / m * self.expression(v, ctx)
+        return [Contribution(kind="objective", variables=ctx.block_index("rho"),
+                             function=ca.Function(self.label, [v], [e]), label=self.label)]
+
+    def describe(self) -> dict:
+        return {"term": type(self).__name__, "weight": self.weight}
+
+
+class BinaryPenalty(_RhoRegularizer):
+    """Eq. 16: R_mat = k_mat / m sum_e rho_e (1 - rho_e) (drives rho to 0 or 1)."""
+
+    label = "R_mat"
+
+    def expression(self, rho, ctx):
+        return ca.sum1(rho * (1 - rho))
+
+
+class SmoothMaterial(_RhoRegularizer):
+    """Eq. 17: R_smooth = k_smooth / m sum_j (rho_j - mean_{k in T_j} rho_k)^2 over the
+    elements T_j sharing a facet with j (discourages small islands)."""
+
+    label = "R_smooth"
+
+    def expression(self, rho, ctx):
+        import scipy.sparse as sp
+
+        A = ctx.mesh.adjacency
+        deg = np.asarray(A.sum(axis=1)).ravel()
+        M = sp.identity(A.shape[0], format="csr") - sp.diags(1.0 / np.maximum(deg, 1)) @ A
+        from .fem import sparse_dm
+
+        r = ca.mtimes(sparse_dm(M), rho)
+        return ca.sumsqr(r)
+
+
+class SoftMaterial(_RhoRegularizer):
+    """Eq. 18: R_soft = k_soft / m sum_e rho_e^2 (prefers the soft material, rho = 0)."""
+
+    label = "R_soft"
+
+    def expression(self, rho, ctx):
+        return ca.sumsqr(rho)

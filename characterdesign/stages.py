@@ -30,7 +30,8 @@ from .solvers.result import SolveResult
 log = logging.getLogger(__name__)
 
 __all__ = ["Stage1Config", "Stage1Result", "PathPoint", "initial_actuation", "select_candidates",
-           "sparsity_path", "plot_sparsity_path"]
+           "sparsity_path", "plot_sparsity_path", "Stage3Config", "Stage3Result",
+           "material_optimization", "material_islands"]
 
 
 @dataclass(frozen=True)
@@ -312,3 +313,170 @@ def plot_sparsity_path(mesh, stage1: Stage1Result, path_png, *, max_panels: int 
     fig.tight_layout()
     fig.savefig(path_png, dpi=110)
     plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# Stage 3: material optimization (paper section 4.5)
+
+
+@dataclass(frozen=True)
+class Stage3Config:
+    """Settings of stage 3 (two-material layout).
+
+    Attributes
+    ----------
+    k_soft, k_smooth : eq. 18 and eq. 17 weights (per element, relative to E_d / L^2).
+    k_mat_init, k_mat_factor : first eq. 16 weight and its growth per outer step.
+    max_outer : budget of k_mat steps.
+    binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
+    rho_init : initial material weight of every element (0 = soft).
+    island_size : material regions of at most this many elements are reported as islands.
+    interpolation : eq. 15's weight as a function of rho: ``"linear"`` (w = rho) or
+        ``"geometric"`` (w = (c^rho - 1)/(c - 1), c the stiffness contrast: moduli log-uniform
+        in rho). Identical for binary layouts; with contrasts of 1e3-1e4 (printed rubber vs
+        rigid plastic) the linear weight makes every rho above ~0.01 nearly rigid, and the
+        binarization then snaps the gray optimum to all-soft (see the stage-3 tests).
+    solver : solver name (the exact Hessian: the rho-x coupling lives in the constraint
+        curvature, which Gauss-Newton drops).
+    """
+
+    k_soft: float = 1e-5
+    k_smooth: float = 1e-2
+    k_mat_init: float = 1e-2
+    k_mat_factor: float = 1.5
+    max_outer: int = 40
+    binary_eps: float = 1e-3
+    rho_init: float = 0.5
+    island_size: int = 4
+    interpolation: str = "geometric"
+    solver: str = "ipopt"
+
+    def __post_init__(self):
+        from .fem import INTERPOLATIONS
+
+        if self.interpolation not in INTERPOLATIONS:
+            raise ValueError(f"interpolation must be one of {INTERPOLATIONS}")
+        for name in ("k_soft", "k_smooth"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        if not self.k_mat_init > 0 or not self.k_mat_factor > 1:
+            raise ValueError("k_mat_init must be > 0 and k_mat_factor > 1")
+        if not 0 < self.binary_eps < 0.25:
+            raise ValueError(f"binary_eps must lie in (0, 0.25), got {self.binary_eps}")
+        if not 0 <= self.rho_init <= 1:
+            raise ValueError(f"rho_init must lie in [0, 1], got {self.rho_init}")
+        if self.max_outer < 1 or self.island_size < 0:
+            raise ValueError("max_outer must be >= 1 and island_size >= 0")
+
+
+@dataclass(frozen=True, eq=False)
+class Stage3Result:
+    """Stage 3 outcome.
+
+    Attributes
+    ----------
+    rho : (m,) final binary layout (0 soft, 1 stiff).
+    rho_continuous : (m,) material weights before snapping.
+    result : SolveResult of the actuation re-optimized for the binary layout.
+    problem : its DesignProblem (``fixed_rho = rho``).
+    steps : per outer step: k_mat, max rho (1 - rho), E_d, iterations, solver status.
+    binary : whether rho (1 - rho) < binary_eps was reached before snapping.
+    islands : list of (material, element indices) regions of at most ``island_size`` elements.
+    total_iterations, n_solves, seconds.
+    """
+
+    rho: np.ndarray
+    rho_continuous: np.ndarray
+    result: SolveResult
+    problem: object
+    steps: list
+    binary: bool
+    islands: list
+    total_iterations: int
+    n_solves: int
+    seconds: float
+
+
+def material_islands(mesh, rho: np.ndarray, max_size: int) -> list[tuple[int, np.ndarray]]:
+    """Connected regions (through shared facets) of one material with <= max_size elements."""
+    from scipy.sparse.csgraph import connected_components
+
+    out = []
+    A = mesh.adjacency.tocsr()
+    for mat in (0, 1):
+        sel = np.flatnonzero(rho == mat)
+        if sel.size == 0:
+            continue
+        n, lab = connected_components(A[sel][:, sel], directed=False)
+        for c in range(n):
+            members = sel[lab == c]
+            if members.size <= max_size:
+                out.append((mat, members))
+    return out
+
+
+def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators: list,
+                          config: Stage3Config, *, x_init: np.ndarray | None = None,
+                          progress=None) -> Stage3Result:
+    """Stage 3: optimize a two-material layout for fixed actuators (eq. 15-18).
+
+    ``actuators`` are the actuator terms of the previous stage (e.g. PinActuators with their
+    forces as ``init``, ClampActuators with their motions); their actuation stays free. The
+    continuous layout is solved first (k_mat = 0), then k_mat grows by ``k_mat_factor``
+    (warm-started) until rho (1 - rho) < binary_eps everywhere or the budget ends; the layout is
+    then snapped to {0, 1} and the actuation re-optimized for it, so the reported result is a
+    truly two-material character.
+    """
+    from .regularizers import BinaryPenalty, MaterialWeights, SmoothMaterial, SoftMaterial
+
+    t0 = time.perf_counter()
+    fem = fem.with_interpolation(config.interpolation)
+    n_poses = targets.shape[0]
+    dist = TargetDistance(targets, tracked)
+    base = [dist, *actuators, MaterialWeights(config.rho_init),
+            SoftMaterial(config.k_soft), SmoothMaterial(config.k_smooth)]
+
+    def note(msg):
+        log.info(msg)
+        if progress is not None:
+            progress(msg)
+
+    steps = []
+    warm = None
+    total_it = 0
+    n_solves = 0
+    binary = False
+    k_mat = 0.0
+    for outer in range(config.max_outer + 1):
+        terms = base + ([BinaryPenalty(k_mat)] if k_mat > 0 else [])
+        prob = build_problem(fem, terms, n_poses=n_poses, x_init=x_init)
+        res = solve(prob, config.solver, warm_start=warm)
+        n_solves += 1
+        total_it += res.iterations
+        rho = res.values["rho"]
+        bin_err = float(np.max(rho * (1 - rho)))
+        steps.append({"k_mat": k_mat, "max_rho_1_minus_rho": bin_err, "distance": res.distance,
+                      "iterations": res.iterations, "status": res.status,
+                      "stiff_fraction": float(np.mean(rho > 0.5))})
+        note(f"stage 3: k_mat {k_mat:.3g}: max rho(1-rho) {bin_err:.2e}, E_d {res.distance:.4g}, "
+             f"{res.iterations} iterations ({'converged' if res.success else res.status})")
+        warm = res
+        if k_mat > 0 and bin_err < config.binary_eps:
+            binary = True
+            break
+        k_mat = config.k_mat_init if k_mat == 0 else k_mat * config.k_mat_factor
+    rho_c = warm.values["rho"]
+    rho_bin = (rho_c >= 0.5).astype(float)
+    # Re-optimize the actuation for the binary layout, starting from the last positions.
+    prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=warm.x,
+                         fixed_rho=rho_bin, block_init=warm.values)
+    final = solve(prob, config.solver)
+    n_solves += 1
+    total_it += final.iterations
+    islands = material_islands(fem.mesh, rho_bin, config.island_size)
+    note(f"stage 3 binary layout: {int(rho_bin.sum())} of {rho_bin.size} elements stiff, "
+         f"E_d {final.distance:.4g}, {len(islands)} small islands")
+    return Stage3Result(rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob,
+                        steps=steps, binary=binary, islands=islands, total_iterations=total_it,
+                        n_solves=n_solves, seconds=time.perf_counter() - t0)

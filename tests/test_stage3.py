@@ -1,0 +1,114 @@
+"""Stage 3: material optimization (eq. 15-18) on the bundled question mark and a planted
+two-material layout; material regularizers and islands."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from characterdesign.actuators import ClampActuators, PinActuators, TargetDistance
+from characterdesign.cli import main
+from characterdesign.fem import FemModel
+from characterdesign.forward import Loading, simulate
+from characterdesign.materials import Material, get_material
+from characterdesign.problem import build_problem
+from characterdesign.regularizers import (BinaryPenalty, MaterialWeights, SmoothMaterial,
+                                          SoftMaterial)
+from characterdesign.shapes import grid2d
+from characterdesign.solvers import solve
+from characterdesign.stages import Stage3Config, material_islands, material_optimization
+
+QM = Path(__file__).resolve().parents[1] / "models" / "questionmark2d"
+
+
+def test_questionmark_materials_halve_the_error(tmp_path):
+    out = tmp_path / "qm"
+    assert main(["-q", "design", str(QM), "--out", str(out)]) == 0
+    d = json.loads((out / "design.json").read_text())
+    homog, mat = d["stages"]
+    assert homog["name"] == "user_layout" and mat["name"] == "materials"
+    e0, e1 = homog["errors"][0], mat["errors"][0]
+    assert e1["max"] <= 0.5 * e0["max"] and e1["mean"] <= 0.5 * e0["mean"], (e0, e1)
+    assert mat["stage3"]["binary"]
+    assert 0 < mat["stage3"]["stiff_elements"] < d["elements"]
+    assert mat["resimulation"]["ok"] and mat["resimulation"]["relative"] < 1e-6
+    import pyvista as pv
+
+    rho = np.asarray(pv.read(out / "poses.vtu").cell_data["material_rho"])
+    assert set(np.unique(rho)) <= {0.0, 1.0}
+
+
+def test_planted_layout_is_approached():
+    """Targets from a known layout (stiff left half) and known pins: the material stage gets
+    to at most a quarter of the homogeneous error."""
+    soft = get_material("silicone")
+    stiff = Material("stiff", mu=30 * soft.mu, kappa=30 * soft.kappa)
+    mesh = grid2d(24, 3, 48.0, 6.0)
+    fem = FemModel(mesh, soft, stiff, unit="mm", thickness=5.0)
+    V = mesh.vertices
+    left = np.flatnonzero(np.isclose(V[:, 0], 0))
+    tip = np.flatnonzero(np.isclose(V[:, 0], 48.0))
+    centre = V[mesh.cells].mean(axis=1)
+    rho_true = (centre[:, 0] < 24.0).astype(float)
+    f = np.zeros_like(V)
+    f[tip, 1] = 0.4 * fem.force_scale / tip.size
+    X = simulate(fem, Loading(forces=f, prescribed_vertices=left, prescribed_positions=V[left]),
+                 rho_true).x[None]
+    B = mesh.boundary_vertices
+    pins = PinActuators(tip)
+    clamp = ClampActuators([left])
+    homog = solve(build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp], n_poses=1),
+                  "ipopt-gn")
+    e0 = np.linalg.norm(homog.x[0, B] - X[0, B], axis=1).max()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(), x_init=homog.x)
+    e1 = np.linalg.norm(st.result.x[0, B] - X[0, B], axis=1).max()
+    assert st.binary and st.result.success
+    assert e1 <= 0.25 * e0, (e0, e1)
+    assert set(np.unique(st.rho)) <= {0.0, 1.0}
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "geometric"])
+def test_material_terms_derivatives(interpolation, rng):
+    soft = get_material("silicone")
+    stiff = Material("stiff", mu=50 * soft.mu, kappa=50 * soft.kappa)
+    mesh = grid2d(8, 2, 16.0, 4.0)
+    fem = FemModel(mesh, soft, stiff, unit="mm", thickness=5.0, interpolation=interpolation)
+    V = mesh.vertices
+    left = np.flatnonzero(np.isclose(V[:, 0], 0))
+    B = mesh.boundary_vertices
+    T = (V[B] + 0.5 * rng.standard_normal(V[B].shape))[None]
+    terms = [TargetDistance(T, B), PinActuators(B[-2:]), ClampActuators([left]),
+             MaterialWeights(rng.uniform(0.2, 0.8, mesh.n_cells)), BinaryPenalty(0.3),
+             SmoothMaterial(0.2), SoftMaterial(0.1)]
+    P = build_problem(fem, terms, n_poses=1)
+    z = P.z0 + 1e-3 * rng.standard_normal(P.n_variables)
+    dz = 1e-2 * rng.standard_normal(P.n_variables)
+    lam = rng.standard_normal(P.n_constraints)
+
+    def grad_L(zz):
+        _, gf = P.functions["grad_f"](zz)
+        _, J = P.functions["jac_g"](zz)
+        return np.asarray(gf).ravel() + J.sparse().T @ lam
+
+    H = P.functions["hess_lag"](z, 1.0, lam).sparse()
+    H = H + H.T - np.diag(H.diagonal())
+    g0 = grad_L(z)
+    r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]
+    rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+    assert np.all(rates > 1.8), rates
+
+
+def test_islands_are_reported():
+    mesh = grid2d(6, 6, 6.0, 6.0)
+    rho = np.zeros(mesh.n_cells)
+    rho[[0, 1]] = 1.0  # a two-element stiff island in the corner
+    isl = material_islands(mesh, rho, max_size=4)
+    assert [(m, sorted(e.tolist())) for m, e in isl] == [(1, [0, 1])]
+
+
+def test_bad_stage3_settings():
+    with pytest.raises(ValueError, match="k_soft"):
+        Stage3Config(k_soft=-1.0)
+    with pytest.raises(ValueError, match="interpolation"):
+        Stage3Config(interpolation="cubic")
