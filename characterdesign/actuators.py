@@ -93,18 +93,21 @@ class PinActuators(Term):
         balancing the internal forces at the initial positions.
     block : name of the variable block.
     off : indices (into the pins) whose forces are fixed to zero by bounds.
+    locations : (n_a, d) rest locations of weighted pins (reported, not used).
     """
 
     name = "pins"
 
     def __init__(self, vertices=None, *, weights=None, init="lsq", block: str = "pin_forces",
-                 off=None):
+                 off=None, locations=None):
         if (vertices is None) == (weights is None):
             raise ProblemError("give pin vertices or a weights matrix, not both")
         self.vertices = None if vertices is None else np.asarray(vertices, np.int64).ravel()
         self.weights = None if weights is None else sp.csr_matrix(weights)
         self.init = init
         self.block = block
+        # Rest locations of weighted pins (stage 2), for reports.
+        self.locations = None if locations is None else np.asarray(locations, dtype=float)
         # Pins whose forces are held at zero by their bounds (stage 1's pruned candidates).
         self.off = np.zeros(0, np.int64) if off is None else np.asarray(off, np.int64).ravel()
 
@@ -173,6 +176,20 @@ class PinActuators(Term):
     def force_index(self, ctx: BuildContext, pose: int) -> np.ndarray:
         na, d = self.n_pins(ctx.mesh.n_vertices), ctx.dim
         return ctx.block_index(self.block, pose * na * d + np.arange(na * d))
+
+    def rest_positions(self, rest_vertices: np.ndarray) -> np.ndarray:
+        """(n_a, d) rest positions: the vertices, the given locations, or W X."""
+        if self.vertices is not None:
+            return rest_vertices[self.vertices]
+        if self.locations is not None:
+            return self.locations
+        return self.weights @ rest_vertices
+
+    def nodal_forces(self, values: dict, pose: int, n_vertices: int, dim: int) -> np.ndarray:
+        """(n, d) nodal loads [N] of pose ``pose``: W^T q."""
+        W = self.weight_matrix(n_vertices)
+        q = values[self.block].reshape(-1, W.shape[0], dim)[pose]
+        return W.T @ q
 
     def forces(self, values: dict, n_vertices: int, n_poses: int, dim: int) -> np.ndarray:
         """(n_poses, n_a, d) forces [N] from unpacked problem values."""

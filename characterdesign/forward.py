@@ -27,7 +27,8 @@ from .linalg import factor_positive_definite
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StringLoad", "Loading", "ForwardResult", "ForwardSolveError", "simulate"]
+__all__ = ["StringLoad", "Loading", "ForwardResult", "ForwardSolveError", "simulate",
+           "rigid_mode_matrix"]
 
 
 class ForwardSolveError(RuntimeError):
@@ -72,12 +73,46 @@ class Loading:
         load fraction ``t`` in [0, 1] (a clamp's rigid motion, so load steps do not cut through
         a collapsed state). Without a path, positions move linearly from the start.
     strings : sequence of StringLoad
+    rigid_reference : (n, d) array or None
+        For a body held by forces alone (no prescribed vertices): the rigid-body modes
+        (translation and linearized rotation about the centroid) of x - rigid_reference are
+        penalized. At an equilibrium x* of self-balanced loads, x* with the same rigid
+        components as the reference is still a stationary point, so the penalty selects one
+        equilibrium among its rigid motions without changing it.
+    held_points : (W, P) or None
+        Points x_w = W x (W a (k, n) sparse weight matrix, rows summing to 1) held at P (k, d)
+        [unit]: pins between vertices (stage 2), as pins in a plate hold them. Enforced
+        exactly by an augmented Lagrangian around the Newton solver (to 1e-10 of the model
+        size); their reaction forces are in ``ForwardResult.reactions``.
     """
 
     forces: np.ndarray | None = None
     prescribed_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     prescribed_positions: np.ndarray | Callable[[float], np.ndarray] | None = None
     strings: Sequence[StringLoad] = ()
+    rigid_reference: np.ndarray | None = None
+    held_points: tuple | None = None
+
+
+def rigid_mode_matrix(x_ref: np.ndarray) -> sp.csr_matrix:
+    """(r, n d) rows measuring the translation (mean) and the linearized rotation about the
+    centroid of a displacement from x_ref (r = 3 in 2D, 6 in 3D)."""
+    n, d = x_ref.shape
+    c = x_ref - x_ref.mean(axis=0)
+    rows = []
+    for k in range(d):
+        r = np.zeros((n, d))
+        r[:, k] = 1.0 / n
+        rows.append(r.ravel())
+    if d == 2:
+        r = np.stack([-c[:, 1], c[:, 0]], axis=1) / n
+        rows.append(r.ravel())
+    else:
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = 1.0
+            rows.append((np.cross(e, c) / n).ravel())
+    return sp.csr_matrix(np.array(rows))
 
 
 @dataclass(frozen=True)
@@ -92,6 +127,7 @@ class ForwardResult:
     residual : max-norm of the free-dof force residual [N].
     tolerance : the residual tolerance that was met [N].
     seconds : wall time.
+    reactions : (k, d) forces [N] the held points apply to the body (None without them).
     """
 
     x: np.ndarray
@@ -100,6 +136,7 @@ class ForwardResult:
     residual: float
     tolerance: float
     seconds: float
+    reactions: np.ndarray | None = None
 
 
 class _Potential:
@@ -114,13 +151,48 @@ class _Potential:
             raise ValueError("forces contain non-finite values")
         self.f = f.ravel()
         self.strings = list(loading.strings)
+        self.anchor = None
+        if loading.rigid_reference is not None:
+            xr = np.asarray(loading.rigid_reference, dtype=float)
+            if xr.shape != (n, d):
+                raise ValueError(f"rigid_reference must have shape {(n, d)}")
+            C = rigid_mode_matrix(xr)
+            K0 = fem.stiffness(fem.mesh.vertices, rho)
+            w = float(np.mean(np.abs(K0.diagonal()))) * n  # rows are means: scale up by n
+            self.anchor = (C, C @ xr.ravel(), w)
+        self.lin = None
+        if loading.held_points is not None:
+            W, P = loading.held_points
+            W = sp.csr_matrix(W)
+            P = np.asarray(P, dtype=float)
+            if W.shape[1] != n or P.shape != (W.shape[0], d):
+                raise ValueError(f"held_points: W must have {n} columns and P shape "
+                                 f"({W.shape[0]}, {d})")
+            A = sp.kron(W, sp.identity(d), format="csr")  # rows: point-major coordinates
+            K0 = fem.stiffness(fem.mesh.vertices, rho)
+            self.lin = {"A": A, "target": P.ravel(), "rho": 1e3 * float(np.mean(np.abs(
+                K0.diagonal()))), "mult": np.zeros(A.shape[0]), "start": None}
         for s in self.strings:
             if not np.isfinite(s.tension) or s.tension < 0:
                 raise ValueError(f"string tension must be finite and >= 0, got {s.tension}")
 
+    def lin_residual(self, x: np.ndarray, t: float) -> np.ndarray:
+        """Held-point violation A x - b(t), the targets moving linearly from the start."""
+        lin = self.lin
+        if lin["start"] is None:
+            lin["start"] = lin["A"] @ x
+        return lin["A"] @ x - (lin["start"] + t * (lin["target"] - lin["start"]))
+
     def value(self, x: np.ndarray, t: float) -> float:
         e = self.fem.energy(x, self.rho) / self.fem.energy_to_joule  # [N * unit]
         v = e - t * self.f @ x
+        if self.anchor is not None:
+            C, c0, w = self.anchor
+            r = C @ x - c0
+            v += 0.5 * w * float(r @ r)
+        if self.lin is not None:
+            r = self.lin_residual(x, t)
+            v += float(self.lin["mult"] @ r) + 0.5 * self.lin["rho"] * float(r @ r)
         xv = x.reshape(-1, self.fem.dim)
         for s in self.strings:
             p = s.weights @ xv[s.vertices]
@@ -130,6 +202,16 @@ class _Potential:
     def grad_hess(self, x: np.ndarray, t: float, need_hess: bool = True):
         g = self.fem.grad(x, self.rho) - t * self.f
         K = self.fem.stiffness(x, self.rho) if need_hess else None
+        if self.anchor is not None:
+            C, c0, w = self.anchor
+            g = g + w * (C.T @ (C @ x - c0))
+            if need_hess:
+                K = K + w * (C.T @ C)
+        if self.lin is not None:
+            A, rl = self.lin["A"], self.lin["rho"]
+            g = g + A.T @ (self.lin["mult"] + rl * self.lin_residual(x, t))
+            if need_hess:
+                K = K + rl * (A.T @ A)
         d = self.fem.dim
         xv = x.reshape(-1, d)
         extra = []
@@ -226,8 +308,9 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
     rho : (m,) material weights (default: all soft).
     x0 : (n, d) start positions [model unit]; default the rest shape. The load is applied from
         this state (prescribed positions move from their values in ``x0``).
-    rtol : residual tolerance relative to ``fem.force_scale``: converged when the max-norm of
-        the free-dof force residual is below ``rtol * fem.force_scale`` [N].
+    rtol : residual tolerance relative to ``fem.force_scale`` times the stiffness ratio of the
+        stiffest material present (mu(rho) / mu_soft): converged when the max-norm of the
+        free-dof force residual is below that [N].
     max_iter : Newton iterations per load step.
     max_load_steps : total load-step attempts before giving up.
 
@@ -266,7 +349,12 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
             raise ValueError(f"prescribed positions must have shape ({pv.size}, {d})")
         return p
 
-    tol = rtol * fem.force_scale
+    # Force scale of the stiffest material present: round-off grows with the stiffness.
+    from .fem import interpolation_weight
+
+    w_max = float(np.max(interpolation_weight(rho, fem.soft, fem.stiff, fem.interpolation)))
+    stiff_ratio = max(1.0, 1.0 + w_max * (fem.stiff.mu / fem.soft.mu - 1.0))
+    tol = rtol * fem.force_scale * stiff_ratio
     t_done, dt = 0.0, 1.0
     total_it, steps, attempts = 0, 0, 0
     res = np.inf
@@ -294,7 +382,29 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
         else:
             dt *= 0.5
             log.debug("load step to t=%.4g failed; halving increment to %.3g", t, dt)
+    reactions = None
+    if pot.lin is not None:
+        ptol = 1e-10 * mesh.bbox_size
+        for _ in range(50):
+            viol = float(np.max(np.abs(pot.lin_residual(x, 1.0))))
+            if viol <= ptol:
+                break
+            pot.lin["mult"] = pot.lin["mult"] + pot.lin["rho"] * pot.lin_residual(x, 1.0)
+            x, it, res, ok = _newton(pot, x, free, 1.0, tol, max_iter)
+            total_it += it
+            if not ok:
+                break
+        viol = float(np.max(np.abs(pot.lin_residual(x, 1.0))))
+        if viol > ptol:
+            raise ForwardSolveError(
+                f"held points off their targets by {viol:.3g} (tolerance {ptol:.3g})",
+                iterations=total_it, residual=res, load_fraction=1.0)
+        lam = pot.lin["mult"] + pot.lin["rho"] * pot.lin_residual(x, 1.0)
+        reactions = -lam.reshape(-1, d)
     g, _ = pot.grad_hess(x, 1.0, need_hess=False)
+    if pot.anchor is not None:  # report the physical residual, without the rigid-mode penalty
+        C, c0, w = pot.anchor
+        g = g - w * (C.T @ (C @ x - c0))
     res = float(np.max(np.abs(g[free]))) if free.size else 0.0
     jmin = float(np.min(fem.jdet(x)))
     if jmin <= 0 or not res <= tol:
@@ -305,4 +415,4 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
     log.info("forward solve: %d Newton iterations, %d load steps, residual %.2e N, %.3f s",
              total_it, steps, res, secs)
     return ForwardResult(x=x.reshape(n, d), iterations=total_it, load_steps=steps,
-                         residual=res, tolerance=tol, seconds=secs)
+                         residual=res, tolerance=tol, seconds=secs, reactions=reactions)

@@ -51,7 +51,7 @@ __all__ = ["Model", "ModelError", "load_model", "validate_model", "ValidationRep
 
 ACTUATOR_KINDS = ("pin", "string", "clamp")
 TOP_KEYS = {"name", "unit", "rest", "poses", "thickness", "materials", "actuators", "solver",
-            "meshing", "weights", "stages", "description", "pose_weights", "stage1", "stage3"}
+            "meshing", "weights", "stages", "description", "pose_weights", "stage1", "stage2", "stage3"}
 
 
 class ModelError(ValueError):

@@ -54,7 +54,8 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
     Pins are re-simulated as a fabricated character is posed: the pin points are held at the
     optimized positions (pins in holes of a plate, moved there in straight lines), the rest of
     the body finds its equilibrium from the rest shape. Clamps are moved along their rigid path
-    R(t r), t t_vec to the optimized motion.
+    R(t r), t t_vec to the optimized motion. Pins between vertices (stage 2, kernel weights)
+    hold their weighted points x_w = W x at the optimized positions (``Loading.held_points``).
 
     Returns a dict with the per-pose max distance [unit] between the optimizer's and the forward
     equilibrium, its maximum relative to the model size, forward-solver statistics, and ``ok``:
@@ -64,24 +65,32 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
     """
     rho = problem.rho(result.z)
     X = model.mesh.vertices
+    n, d = X.shape
     per_pose = []
     for i in range(problem.n_poses):
         xi = result.x[i]
         verts, paths = [], []
+        held_pts = None
         for t in terms:
             if isinstance(t, PinActuators) and t.vertices is not None:
                 v = t.vertices
                 verts.append(v)
                 paths.append(lambda s, v=v: X[v] + s * (xi[v] - X[v]))
+            elif isinstance(t, PinActuators):  # pins between vertices: held points
+                W = t.weight_matrix(n)
+                held_pts = (W, W @ xi)
             elif isinstance(t, ClampActuators):
                 verts.append(np.concatenate(t.groups))
                 paths.append(t.path(t.motions(result.values, problem.n_poses, fem.dim)[i],
                                     X, fem.dim))
         held = np.concatenate(verts) if verts else np.zeros(0, np.int64)
+        loading = Loading(
+            prescribed_vertices=held,
+            prescribed_positions=(lambda s: np.concatenate([p(s) for p in paths])) if paths
+            else None,
+            held_points=held_pts)
         try:
-            fr = simulate(fem, Loading(
-                prescribed_vertices=held,
-                prescribed_positions=lambda s: np.concatenate([p(s) for p in paths])), rho)
+            fr = simulate(fem, loading, rho)
             dist = float(np.max(np.linalg.norm(fr.x - xi, axis=1)))
             per_pose.append({"pose": model.pose_names[i], "distance": dist,
                              "iterations": fr.iterations, "load_steps": fr.load_steps,
@@ -210,8 +219,11 @@ def actuator_terms_with_solution(terms, values: dict, n_poses: int, dim: int) ->
     out = []
     for t in terms:
         if isinstance(t, PinActuators):
-            out.append(PinActuators(t.vertices, init=t.forces(values, len(values["x"][0]),
-                                                              n_poses, dim)))
+            q = t.forces(values, len(values["x"][0]), n_poses, dim)
+            if t.vertices is not None:
+                out.append(PinActuators(t.vertices, init=q))
+            else:
+                out.append(PinActuators(weights=t.weights, init=q, locations=t.locations))
         elif isinstance(t, ClampActuators):
             out.append(ClampActuators(t.groups, init=t.motions(values, n_poses, dim)))
     return out
@@ -222,19 +234,25 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     """Design a model with the stages it asks for (``stages`` in model.toml, or the argument):
 
     - ``"actuation"``: stage 1 if [actuators].count gives a range, else the user's layout;
+    - ``"locations"``: stage 2, pins slide along the surface (kept only if E_d does not grow);
     - ``"materials"``: stage 3, the two-material layout for the actuators found before.
 
-    Stage 2 (sliding actuators, strings) is not implemented yet.
+    String actuators are not implemented yet.
     """
     if model.actuator_kind == "string":
         raise UnsupportedModelError(
             f"model {model.name}: string actuators (stage 2) are not implemented yet")
     wanted = list(stages if stages is not None else model.config.get("stages", ["actuation"]))
-    unknown = set(wanted) - {"actuation", "materials"}
-    if unknown or not wanted or wanted[0] != "actuation":
+    order = ["actuation", "locations", "materials"]
+    if (not wanted or wanted[0] != "actuation" or set(wanted) - set(order)
+            or wanted != sorted(wanted, key=order.index) or len(set(wanted)) != len(wanted)):
         raise UnsupportedModelError(
-            f"model {model.name}: stages must start with 'actuation' and may add 'materials' "
-            f"(stage 2, 'locations', is not implemented yet); got {wanted}")
+            f"model {model.name}: stages must be 'actuation', then optionally 'locations' and "
+            f"'materials', in that order; got {wanted}")
+    if "locations" in wanted and model.actuator_kind != "pin":
+        raise UnsupportedModelError(
+            f"model {model.name}: stage 2 ('locations') slides pins; clamps keep their vertex "
+            "groups")
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness, parallel=parallel)
@@ -268,6 +286,29 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     records.append(StageRecord(stage_name, problem, result, pose_errors(model, result.x),
                                resimulate(fem, model, problem, result, terms), terms,
                                time.perf_counter() - ts, details))
+    if "locations" in wanted:
+        from .stages import Stage2Config, actuator_locations
+
+        ts = time.perf_counter()
+        prev = records[-1]
+        pins = next(t for t in prev.terms if isinstance(t, PinActuators))
+        q = pins.forces(prev.result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
+        st2 = actuator_locations(fem, model.targets, model.tracked,
+                                 pins.rest_positions(model.mesh.vertices), q,
+                                 stage_config(model, "stage2", Stage2Config, solver=name),
+                                 x_init=prev.result.x, start_distance=prev.result.distance,
+                                 progress=progress)
+        if st2.accepted:
+            terms = (dist, st2.pins)
+            records.append(StageRecord(
+                "locations", st2.problem, st2.result, pose_errors(model, st2.result.x),
+                resimulate(fem, model, st2.problem, st2.result, terms), terms,
+                time.perf_counter() - ts, st2))
+        else:
+            # Keep the previous layout, but record the attempt and why it was not taken.
+            records.append(StageRecord(
+                "locations", prev.problem, prev.result, prev.errors, prev.resim, prev.terms,
+                time.perf_counter() - ts, st2))
     if "materials" in wanted:
         from .stages import Stage3Config, material_optimization
 
@@ -308,9 +349,11 @@ def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:
     for t in terms:
         if isinstance(t, PinActuators):
             q = t.forces(values, m.mesh.n_vertices, m.n_poses, m.mesh.dim)
-            acts["vertices"] = t.vertices.tolist()
-            acts["rest_positions"] = m.mesh.vertices[t.vertices].tolist()
-            acts["poses"] = [{"name": m.pose_names[i], "positions": x[i][t.vertices].tolist(),
+            W = t.weight_matrix(m.mesh.n_vertices)
+            if t.vertices is not None:
+                acts["vertices"] = t.vertices.tolist()
+            acts["rest_positions"] = t.rest_positions(m.mesh.vertices).tolist()
+            acts["poses"] = [{"name": m.pose_names[i], "positions": (W @ x[i]).tolist(),
                               "forces_N": q[i].tolist()} for i in range(m.n_poses)]
         elif isinstance(t, ClampActuators):
             mo = t.motions(values, m.n_poses, m.mesh.dim)
@@ -345,6 +388,10 @@ def design_dict(run: DesignRun) -> dict:
                "wall_seconds": st.seconds}
         if st.name == "initial_actuation":
             rec["stage1"] = _stage1_dict(st.details)
+        elif st.name == "locations":
+            rec["stage2"] = {"accepted": st.details.accepted, "status": st.details.status,
+                             "rounds": st.details.rounds, "seconds": st.details.seconds,
+                             "locations": st.details.locations.tolist()}
         elif st.name == "materials":
             rec["stage3"] = _stage3_dict(st.details)
         stages.append(rec)

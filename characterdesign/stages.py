@@ -31,7 +31,8 @@ log = logging.getLogger(__name__)
 
 __all__ = ["Stage1Config", "Stage1Result", "PathPoint", "initial_actuation", "select_candidates",
            "sparsity_path", "plot_sparsity_path", "Stage3Config", "Stage3Result",
-           "material_optimization", "material_islands"]
+           "material_optimization", "material_islands", "Stage2Config", "Stage2Result",
+           "actuator_locations", "kernel_weight_matrix"]
 
 
 @dataclass(frozen=True)
@@ -480,3 +481,123 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     return Stage3Result(rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob,
                         steps=steps, binary=binary, islands=islands, total_iterations=total_it,
                         n_solves=n_solves, seconds=time.perf_counter() - t0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Stage 2: actuator locations (paper section 4.4), pins
+
+
+@dataclass(frozen=True)
+class Stage2Config:
+    """Settings of stage 2 (sliding pin actuators).
+
+    Attributes
+    ----------
+    k_imls : weight of eq. 9 (keeps locations on the surface).
+    k_rep : weight of eq. 11; eps_rep : repulsion distance [unit] (default 2 h).
+    h : kernel support radius [unit] (default 2.5 x mean boundary edge length).
+    max_rounds : re-centred solves (each lets actuators move by h / 2).
+    solver : solver name.
+    """
+
+    k_imls: float = 1e2
+    k_rep: float = 1.0
+    eps_rep: float | None = None
+    h: float | None = None
+    max_rounds: int = 8
+    solver: str = "ipopt-gn"
+
+    def __post_init__(self):
+        if self.k_imls < 0 or self.k_rep < 0:
+            raise ValueError("k_imls and k_rep must be >= 0")
+        if self.max_rounds < 1:
+            raise ValueError("max_rounds must be >= 1")
+        if self.h is not None and not self.h > 0:
+            raise ValueError(f"h must be > 0, got {self.h}")
+
+
+@dataclass(frozen=True, eq=False)
+class Stage2Result:
+    """Stage 2 outcome: final rest locations (n_a, d), forces (n_poses, n_a, d) [N], the
+    SolveResult and DesignProblem of the last round, the per-round history, the fixed-location
+    pin term for later stages (kernel weights at the final locations), and whether the result
+    was accepted (it never increases E_d of the layout it started from)."""
+
+    locations: np.ndarray
+    forces: np.ndarray
+    result: SolveResult
+    problem: object
+    rounds: list
+    pins: object
+    accepted: bool
+    status: str
+    seconds: float
+
+
+def kernel_weight_matrix(mesh, locations: np.ndarray, h: float | None = None):
+    """(n_a, n) sparse eq. 10 weights of actuators at rest ``locations``."""
+    import scipy.sparse as sp
+
+    from .sliding import kernel_weights
+
+    rows, cols, vals = [], [], []
+    for j, l in enumerate(locations):
+        idx, w = kernel_weights(mesh, l, h)
+        rows += [j] * idx.size
+        cols += idx.tolist()
+        vals += w.tolist()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(len(locations), mesh.n_vertices))
+
+
+def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.ndarray,
+                       forces: np.ndarray, config: Stage2Config, *, other_terms=(),
+                       x_init: np.ndarray | None = None, start_distance: float | None = None,
+                       progress=None) -> Stage2Result:
+    """Stage 2: let pin actuators slide on the surface (eq. 8-11).
+
+    Parameters
+    ----------
+    locations : (n_a, d) initial rest locations (e.g. the stage-1 vertices' positions).
+    forces : (n_poses, n_a, d) initial forces [N].
+    other_terms : further actuator terms kept as they are (e.g. clamps).
+    start_distance : E_d of the layout this stage starts from; if stage 2 ends above it, its
+        result is not accepted (``accepted = False``) and the caller keeps the old layout.
+    """
+    from .sliding import SlidingPins, support_radius
+
+    t0 = time.perf_counter()
+    n_poses = targets.shape[0]
+    h = support_radius(fem.mesh) if config.h is None else config.h
+    dist = TargetDistance(targets, tracked)
+    loc = np.asarray(locations, dtype=float).copy()
+    q = np.asarray(forces, dtype=float).copy()
+    x = x_init
+    rounds = []
+    res = prob = None
+    for rnd in range(config.max_rounds):
+        term = SlidingPins(loc, q, h=h, k_imls=config.k_imls, k_rep=config.k_rep,
+                           eps_rep=config.eps_rep)
+        prob = build_problem(fem, [dist, term, *other_terms], n_poses=n_poses, x_init=x,
+                             block_init=res.values if res is not None else None)
+        res = solve(prob, config.solver)
+        new = res.values["pin_locations"].reshape(loc.shape)
+        moved = float(np.max(np.linalg.norm(new - loc, axis=1)))
+        rounds.append({"round": rnd, "distance": res.distance, "max_move": moved,
+                       "success": res.success, "iterations": res.iterations})
+        log.info("stage 2 round %d: E_d %.4g, actuators moved up to %.3g", rnd, res.distance,
+                 moved)
+        if progress is not None:
+            progress(f"stage 2 round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}")
+        loc, q, x = new, res.values["pin_forces"].reshape(q.shape), res.x
+        if moved < 0.25 * h:  # well inside the move radius: not limited by the neighbourhood
+            break
+    accepted = start_distance is None or res.distance <= start_distance * (1 + 1e-9)
+    status = "converged" if res.success else f"solver: {res.status}"
+    if not accepted:
+        status = (f"stage 2 ended at E_d {res.distance:.4g} above the start {start_distance:.4g};"
+                  " the previous layout is kept")
+        log.warning(status)
+    pins = PinActuators(weights=kernel_weight_matrix(fem.mesh, loc, h), init=q, locations=loc)
+    return Stage2Result(locations=loc, forces=q, result=res, problem=prob, rounds=rounds,
+                        pins=pins, accepted=accepted, status=status,
+                        seconds=time.perf_counter() - t0)

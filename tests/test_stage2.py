@@ -1,0 +1,134 @@
+"""Stage 2: IMLS field (eq. 8), kernel force distribution (eq. 10), sliding pins (eq. 9-11)."""
+
+import numpy as np
+import pytest
+
+from characterdesign.actuators import ClampActuators, PinActuators, TargetDistance
+from characterdesign.fem import FemModel
+from characterdesign.forward import Loading, simulate
+from characterdesign.materials import get_material
+from characterdesign.problem import build_problem
+from characterdesign.shapes import box3d, grid2d
+from characterdesign.sliding import SlidingPins, imls_field, kernel_weights, support_radius
+from characterdesign.solvers import solve
+from characterdesign.stages import Stage2Config, actuator_locations
+
+
+@pytest.mark.parametrize("mesh", [grid2d(20, 3, 40.0, 6.0), box3d(10, 7, 10, (20.0, 14.0, 20.0))],
+                         ids=["2d", "3d"])
+def test_imls_is_zero_on_the_surface_and_grows_along_the_normal(mesh, rng):
+    B = mesh.boundary_vertices
+    # Points on flat faces away from edges: the top face y = max.
+    top = B[np.isclose(mesh.vertices[B, 1], mesh.vertices[:, 1].max())]
+    h = support_radius(mesh)
+    far = np.all([(mesh.vertices[top, k] > h) & (mesh.vertices[top, k] < mesh.vertices[:, k].max() - h)
+                  for k in [0] + ([2] if mesh.dim == 3 else [])], axis=0)
+    inner = top[far]
+    assert inner.size > 0
+    P = mesh.vertices[inner]
+    n = np.zeros(mesh.dim)
+    n[1] = 1.0
+    np.testing.assert_allclose(imls_field(mesh, P), 0.0, atol=1e-12)
+    for t in (0.2, 0.5, 1.0):
+        np.testing.assert_allclose(imls_field(mesh, P + t * n), t, rtol=1e-9)
+        np.testing.assert_allclose(imls_field(mesh, P - t * n), -t, rtol=1e-9)
+
+
+def test_kernel_distribution_sums_to_the_force(rng):
+    mesh = grid2d(20, 3, 40.0, 6.0)
+    for _ in range(5):
+        p = np.array([rng.uniform(5, 35), 6.0])
+        idx, w = kernel_weights(mesh, p)
+        assert np.all(w > 0) and w.sum() == pytest.approx(1.0, abs=1e-14)
+        q = rng.standard_normal(2)
+        np.testing.assert_allclose((w[:, None] * q).sum(axis=0), q, atol=1e-14)
+        # the weighted point of the rest vertices stays near p (smooth, local)
+        assert np.linalg.norm(w @ mesh.vertices[idx] - p) < support_radius(mesh)
+
+
+def _planted(point):
+    mesh = grid2d(20, 3, 40.0, 6.0)
+    fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+    V = mesh.vertices
+    left = np.flatnonzero(np.isclose(V[:, 0], 0))
+    idx, w = kernel_weights(mesh, point)
+    f = np.zeros_like(V)
+    f[idx] = np.outer(w, [0.1, 0.3]) * fem.force_scale
+    X = simulate(fem, Loading(forces=f, prescribed_vertices=left,
+                              prescribed_positions=V[left])).x[None]
+    return fem, X, left
+
+
+def test_stage2_moves_a_pin_between_vertices():
+    """Targets from a force at a point inside a boundary edge (x = 21, between vertices at 20
+    and 22); the pin starts at the nearest vertex and slides to the point."""
+    p = np.array([21.0, 6.0])
+    fem, X, left = _planted(p)
+    mesh = fem.mesh
+    B = mesh.boundary_vertices
+    start = int(B[np.argmin(np.linalg.norm(mesh.vertices[B] - [20.0, 6.0], axis=1))])
+    terms = [TargetDistance(X[:, B], B), PinActuators([start]), ClampActuators([left])]
+    r1 = solve(build_problem(fem, terms, n_poses=1), "ipopt-gn")
+    e1 = np.linalg.norm(r1.x[0, B] - X[0, B], axis=1).max()
+    st = actuator_locations(fem, X[:, B], B, mesh.vertices[[start]],
+                            r1.values["pin_forces"].reshape(1, 1, 2), Stage2Config(),
+                            other_terms=[ClampActuators([left])], x_init=r1.x,
+                            start_distance=r1.distance)
+    assert st.accepted and st.result.success
+    h_edge = mesh.boundary_edge_length
+    assert np.linalg.norm(st.locations[0] - p) < 0.1 * h_edge
+    e2 = np.linalg.norm(st.result.x[0, B] - X[0, B], axis=1).max()
+    assert e2 <= 0.1 * e1, (e1, e2)
+
+
+def test_sliding_pin_terms_derivatives(rng):
+    fem, X, left = _planted(np.array([21.0, 6.0]))
+    mesh = fem.mesh
+    B = mesh.boundary_vertices
+    locs = np.array([[19.3, 6.0], [24.0, 6.0]])
+    sp_ = SlidingPins(locs, 0.05 * fem.force_scale * rng.standard_normal((1, 2, 2)), k_rep=5.0,
+                      eps_rep=6.0)
+    P = build_problem(fem, [TargetDistance(X[:, B] + 0.2, B), sp_, ClampActuators([left])],
+                      n_poses=1, x_init=X)
+    z = P.z0 + 1e-4 * rng.standard_normal(P.n_variables)
+    dz = 1e-3 * rng.standard_normal(P.n_variables)
+    lam = rng.standard_normal(P.n_constraints)
+
+    def grad_L(zz):
+        _, gf = P.functions["grad_f"](zz)
+        _, J = P.functions["jac_g"](zz)
+        return np.asarray(gf).ravel() + J.sparse().T @ lam
+
+    H = P.functions["hess_lag"](z, 1.0, lam).sparse()
+    H = H + H.T - np.diag(H.diagonal())
+    g0 = grad_L(z)
+    r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]
+    rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+    assert np.all(rates > 1.8), rates
+
+
+def test_pin_off_the_surface_is_an_error():
+    fem, X, left = _planted(np.array([21.0, 6.0]))
+    B = fem.mesh.boundary_vertices
+    far = SlidingPins(np.array([[21.0, 40.0]]), np.zeros((1, 1, 2)))
+    from characterdesign.problem import ProblemError
+
+    with pytest.raises(ProblemError, match="not within"):
+        build_problem(fem, [TargetDistance(X[:, B], B), far], n_poses=1)
+
+
+def test_pipeline_locations_stage_on_bar2d(tmp_path):
+    """bar2d's 4 hand-placed pins slide (stage 2); E_d never grows, and the re-simulation
+    holding the pins' kernel-weighted points reproduces the optimizer's poses."""
+    from pathlib import Path
+
+    from characterdesign.io import load_model
+    from characterdesign.pipeline import design_model
+
+    model = load_model(Path(__file__).resolve().parents[1] / "models" / "bar2d")
+    run = design_model(model, stages=["actuation", "locations"])
+    first, second = run.stages
+    assert second.name == "locations" and second.details.accepted
+    assert second.result.distance <= first.result.distance
+    assert max(e["max"] for e in second.errors) < max(e["max"] for e in first.errors)
+    assert second.resim["ok"], second.resim
