@@ -409,7 +409,9 @@ def _stage1_dict(st) -> dict:
 
 
 def write_results(run: DesignRun, out_dir) -> Path:
-    """Write ``design.json`` and ``poses.vtu`` (rest mesh with simulated poses) atomically."""
+    """Write the results folder, every file atomically: ``design.json``, ``poses.vtu`` (rest
+    mesh with material and simulated/target displacements per pose), ``sparsity_path.png``
+    after stage 1, and ``fabrication/`` (export_fabrication) after stage 3."""
     from .mesh_io import write_mesh_vtu
 
     out = Path(out_dir)
@@ -433,5 +435,25 @@ def write_results(run: DesignRun, out_dir) -> Path:
         tmp = out / ".sparsity_path.tmp.png"
         plot_sparsity_path(m.mesh, run.stage1, tmp)
         os.replace(tmp, out / "sparsity_path.png")
-    _atomic_text(out / "design.json", json.dumps(design_dict(run), indent=2, allow_nan=True))
+    d = design_dict(run)
+    if run.final.name == "materials":
+        from .export import export_fabrication
+
+        pts = [t.rest_positions(m.mesh.vertices) for t in run.terms
+               if isinstance(t, PinActuators)]
+        rep = export_fabrication(m.mesh, run.final.details.rho, out / "fabrication", unit=m.unit,
+                                 actuator_points=np.concatenate(pts) if pts else None,
+                                 material_names=(m.soft.name, m.stiff.name),
+                                 # 2D: keep the optimized layout (loops split at pinch
+                                 # vertices); 3D: manifold shells need relabelling.
+                                 fix_labels=m.mesh.dim == 3)
+        if rep.relabelled.size:
+            log.warning("fabrication export relabelled %d elements to get manifold shells; "
+                        "the fabricated layout differs from the optimized one there",
+                        rep.relabelled.size)
+        d["fabrication"] = {"files": {k: str(Path(v).relative_to(out))
+                                      for k, v in rep.files.items()},
+                            "relabelled_elements": rep.relabelled.tolist(),
+                            "warnings": list(rep.warnings)}
+    _atomic_text(out / "design.json", json.dumps(d, indent=2, allow_nan=True))
     return out

@@ -37,6 +37,11 @@ def test_questionmark_materials_halve_the_error(tmp_path):
 
     rho = np.asarray(pv.read(out / "poses.vtu").cell_data["material_rho"])
     assert set(np.unique(rho)) <= {0.0, 1.0}
+    fab = d["fabrication"]
+    assert fab["relabelled_elements"] == []
+    for name in fab["files"].values():
+        assert (out / name).is_file()
+    assert any(name.endswith(".dxf") for name in fab["files"].values())
 
 
 def test_planted_layout_is_approached():
