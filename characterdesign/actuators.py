@@ -286,16 +286,18 @@ class ClampActuators(Term):
     groups : list of (k_c,) vertex index arrays (disjoint).
     init : optional (n_poses, n_clamps, r + d) initial motions (r = 1 in 2D, 3 in 3D),
         otherwise fitted to the initial positions of each group.
+    fixed : hold the groups at rest (zero motion): a base fixed to the ground.
     """
 
     name = "clamps"
 
-    def __init__(self, groups, *, init=None, block: str = "clamp_motion"):
+    def __init__(self, groups, *, init=None, block: str = "clamp_motion", fixed: bool = False):
         self.groups = [np.asarray(g, dtype=np.int64).ravel() for g in groups]
         if not self.groups:
             raise ProblemError("no clamp groups given")
         self.init = init
         self.block = block
+        self.fixed = bool(fixed)
 
     def _nr(self, dim):
         return 1 if dim == 2 else 3
@@ -333,6 +335,9 @@ class ClampActuators(Term):
                 raise ProblemError(f"clamp init must have shape {(ctx.n_poses, nc, nr + d)}")
         L = ctx.mesh.bbox_size
         scale = np.tile(np.r_[np.ones(nr), np.full(d, L)], ctx.n_poses * nc)
+        if self.fixed:  # held at rest (a fixed base): the motion is zero, by bounds
+            z = np.zeros(init.size)
+            return [Block(self.block, init.size, init=z, lb=z, ub=z, scale=scale)]
         return [Block(self.block, init.size, init=init.ravel(), scale=scale)]
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
@@ -378,4 +383,5 @@ class ClampActuators(Term):
         return values[self.block].reshape(n_poses, len(self.groups), self._nr(dim) + dim)
 
     def describe(self) -> dict:
-        return {"term": "ClampActuators", "groups": [g.tolist() for g in self.groups]}
+        return {"term": "ClampActuators", "groups": [g.tolist() for g in self.groups],
+                "fixed": self.fixed}

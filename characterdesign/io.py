@@ -17,6 +17,9 @@ A model folder holds::
     # count = [3, 5]                  # instead: admissible range for automatic selection
     # groups = [[0, 1, 2], [7, 8]]    # clamps: vertex groups, or
     # boxes = [[xmin, ymin, xmax, ymax], ...]   # clamps: rest vertices inside each box
+    # fixed_boxes = [[...]]          # pins/strings: rest vertices held at rest (a base)
+    # [actuators.ring]               # strings: support ring
+    # centre = [0, 120]; radius = 90; normal = [0, 0, 1] (3D)
     [solver]                          # optional
     name = "ipopt"                    # ipopt | ipopt-gn | alm
     tol = 1e-9
@@ -81,6 +84,8 @@ class Model:
     actuator_vertices : user-selected pin vertices (or None).
     actuator_count : admissible (min, max) count for automatic selection (or None).
     clamp_groups : list of vertex groups (clamps).
+    fixed_groups : vertex groups held at rest (``[actuators].fixed_boxes``, e.g. a base).
+    ring : string support ring ``{"centre", "radius", "normal"}`` (strings).
     solver : solver settings from the file.
     config : the raw TOML table.
     """
@@ -99,6 +104,8 @@ class Model:
     actuator_vertices: np.ndarray | None
     actuator_count: tuple | None
     clamp_groups: list = field(default_factory=list)
+    fixed_groups: list = field(default_factory=list)
+    ring: dict | None = None
     solver: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     full_targets: np.ndarray | None = None
@@ -284,7 +291,7 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
         problems.append("model.toml: thickness applies to 2D models only")
     # ---------------- actuators
     act = cfg.get("actuators")
-    kind, verts, count, groups = None, None, None, []
+    kind, verts, count, groups, fixed, ring = None, None, None, [], [], None
     if not isinstance(act, dict):
         problems.append("model.toml: [actuators] table is missing")
     else:
@@ -330,6 +337,15 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
             groups = _clamp_groups(act, mesh, problems)
             if groups:
                 found.append(f"{len(groups)} clamps with {[len(g) for g in groups]} vertices")
+        if kind in ("pin", "string") and "fixed_boxes" in act:
+            fixed = _clamp_groups({"boxes": act["fixed_boxes"]}, mesh, problems)
+            if fixed:
+                found.append(f"fixed base: {sum(len(g) for g in fixed)} vertices held at rest")
+        if kind == "string":
+            ring = _ring(act.get("ring"), mesh, problems)
+            if ring is not None:
+                found.append(f"string support ring: centre {ring['centre']}, radius "
+                             f"{ring['radius']}")
         elif kind in ("pin", "string") and verts is None and count is None:
             problems.append("[actuators]: give 'vertices' (user layout) or 'count' (range)")
         if verts is not None:
@@ -348,6 +364,7 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
         directory=d, name=str(name), unit=unit, mesh=mesh, targets=np.asarray(targets),
         tracked=tracked, pose_names=tuple(names), soft=soft, stiff=stiff, thickness=thickness,
         actuator_kind=kind, actuator_vertices=verts, actuator_count=count, clamp_groups=groups,
+        fixed_groups=fixed, ring=ring,
         solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None)
     return model, found, problems
 
@@ -360,6 +377,30 @@ def _is_3d_surface(path: Path) -> bool:
         return False
     V, _ = read_surface(path)
     return V.shape[1] == 3 and bool(np.any(V[:, 2] != 0))
+
+
+def _ring(spec, mesh: Mesh | None, problems: list[str]) -> dict | None:
+    """``[actuators.ring]``: centre (d), radius > 0, and in 3D the ring plane's normal."""
+    if not isinstance(spec, dict):
+        problems.append("string actuators need [actuators.ring] with centre and radius")
+        return None
+    d = mesh.dim if mesh is not None else len(spec.get("centre", []))
+    c, r, n = spec.get("centre"), spec.get("radius"), spec.get("normal")
+    ok = True
+    if not isinstance(c, list) or len(c) != d or not all(isinstance(v, (int, float)) for v in c):
+        problems.append(f"[actuators.ring].centre must be {d} numbers, got {c!r}")
+        ok = False
+    if not isinstance(r, (int, float)) or not r > 0:
+        problems.append(f"[actuators.ring].radius must be a positive number, got {r!r}")
+        ok = False
+    if d == 3 and (not isinstance(n, list) or len(n) != 3 or not any(n)):
+        problems.append("[actuators.ring].normal (3 numbers, the ring plane's normal) is "
+                        "needed in 3D")
+        ok = False
+    if not ok:
+        return None
+    return {"centre": [float(v) for v in c], "radius": float(r),
+            "normal": [float(v) for v in n] if n is not None else None}
 
 
 def _clamp_groups(act: dict, mesh: Mesh | None, problems: list[str]) -> list[np.ndarray]:

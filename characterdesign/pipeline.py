@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .actuators import ClampActuators, PinActuators, TargetDistance
+from .sliding import SlidingStrings
 from .fem import FemModel
 from .forward import ForwardSolveError, Loading, simulate
 from .io import Model
@@ -83,8 +84,13 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
                 verts.append(np.concatenate(t.groups))
                 paths.append(t.path(t.motions(result.values, problem.n_poses, fem.dim)[i],
                                     X, fem.dim))
+        strings = []
+        for t in terms:
+            if isinstance(t, SlidingStrings):
+                strings += t.string_loads(result.values, i, problem.n_poses, model.mesh)
         held = np.concatenate(verts) if verts else np.zeros(0, np.int64)
         loading = Loading(
+            strings=strings,
             prescribed_vertices=held,
             prescribed_positions=(lambda s: np.concatenate([p(s) for p in paths])) if paths
             else None,
@@ -225,7 +231,10 @@ def actuator_terms_with_solution(terms, values: dict, n_poses: int, dim: int) ->
             else:
                 out.append(PinActuators(weights=t.weights, init=q, locations=t.locations))
         elif isinstance(t, ClampActuators):
-            out.append(ClampActuators(t.groups, init=t.motions(values, n_poses, dim)))
+            out.append(ClampActuators(t.groups, init=t.motions(values, n_poses, dim),
+                                      fixed=t.fixed))
+        elif isinstance(t, SlidingStrings):
+            out.append(t.with_values(values, n_poses, dim))
     return out
 
 
@@ -239,20 +248,21 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
 
     String actuators are not implemented yet.
     """
-    if model.actuator_kind == "string":
-        raise UnsupportedModelError(
-            f"model {model.name}: string actuators (stage 2) are not implemented yet")
-    wanted = list(stages if stages is not None else model.config.get("stages", ["actuation"]))
+    default = ["actuation", "locations"] if model.actuator_kind == "string" else ["actuation"]
+    wanted = list(stages if stages is not None else model.config.get("stages", default))
     order = ["actuation", "locations", "materials"]
     if (not wanted or wanted[0] != "actuation" or set(wanted) - set(order)
             or wanted != sorted(wanted, key=order.index) or len(set(wanted)) != len(wanted)):
         raise UnsupportedModelError(
             f"model {model.name}: stages must be 'actuation', then optionally 'locations' and "
             f"'materials', in that order; got {wanted}")
-    if "locations" in wanted and model.actuator_kind != "pin":
+    if "locations" in wanted and model.actuator_kind == "clamp":
         raise UnsupportedModelError(
-            f"model {model.name}: stage 2 ('locations') slides pins; clamps keep their vertex "
-            "groups")
+            f"model {model.name}: stage 2 ('locations') slides pins and strings; clamps keep "
+            "their vertex groups")
+    if model.actuator_kind == "string" and "locations" not in wanted:
+        raise UnsupportedModelError(
+            f"model {model.name}: string actuators are made in stage 2: add 'locations'")
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness, parallel=parallel)
@@ -261,25 +271,27 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     if "tol" in model.solver and "tol" not in opts:
         opts["tol"] = float(model.solver["tol"])
     x0 = _initial_positions(model, fem)
+    base = [ClampActuators(model.fixed_groups, fixed=True)] if model.fixed_groups else []
     records = []
     ts = time.perf_counter()
     dist = TargetDistance(model.targets, model.tracked)
     if model.actuator_count is not None:
-        if model.actuator_kind != "pin":
+        if model.actuator_kind == "clamp":
             raise UnsupportedModelError(
-                f"model {model.name}: automatic selection is implemented for pins only")
+                f"model {model.name}: automatic selection is for pins and strings, not clamps")
         from .stages import Stage1Config, initial_actuation
 
         st1 = initial_actuation(fem, model.targets, model.tracked,
                                 stage_config(model, "stage1", Stage1Config,
                                              count=model.actuator_count, solver=name),
-                                x_init=x0, progress=progress)
-        problem, result, terms, details = st1.problem, st1.result, (dist, st1.pins), st1
+                                x_init=x0, progress=progress, other_terms=base)
+        problem, result, details = st1.problem, st1.result, st1
+        terms = (dist, st1.pins, *base)
         stage_name = "initial_actuation"
     else:
-        act = (PinActuators(model.actuator_vertices) if model.actuator_kind == "pin"
-               else ClampActuators(model.clamp_groups))
-        terms = (dist, act)
+        act = (ClampActuators(model.clamp_groups) if model.actuator_kind == "clamp"
+               else PinActuators(model.actuator_vertices))
+        terms = (dist, act, *base)
         problem = build_problem(fem, list(terms), n_poses=model.n_poses, x_init=x0)
         result = solve(problem, name, **opts)
         details, stage_name = None, "user_layout"
@@ -293,13 +305,21 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
         prev = records[-1]
         pins = next(t for t in prev.terms if isinstance(t, PinActuators))
         q = pins.forces(prev.result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
-        st2 = actuator_locations(fem, model.targets, model.tracked,
-                                 pins.rest_positions(model.mesh.vertices), q,
-                                 stage_config(model, "stage2", Stage2Config, solver=name),
-                                 x_init=prev.result.x, start_distance=prev.result.distance,
-                                 progress=progress)
+        cfg2 = stage_config(model, "stage2", Stage2Config, solver=name)
+        if model.actuator_kind == "string":
+            from .stages import string_locations
+
+            st2 = string_locations(fem, model.targets, model.tracked,
+                                   pins.rest_positions(model.mesh.vertices), q, prev.result.x,
+                                   model.ring, cfg2, other_terms=base,
+                                   start_distance=prev.result.distance, progress=progress)
+        else:
+            st2 = actuator_locations(fem, model.targets, model.tracked,
+                                     pins.rest_positions(model.mesh.vertices), q, cfg2,
+                                     other_terms=base, x_init=prev.result.x,
+                                     start_distance=prev.result.distance, progress=progress)
         if st2.accepted:
-            terms = (dist, st2.pins)
+            terms = (dist, st2.pins, *base)
             records.append(StageRecord(
                 "locations", st2.problem, st2.result, pose_errors(model, st2.result.x),
                 resimulate(fem, model, st2.problem, st2.result, terms), terms,
@@ -355,6 +375,12 @@ def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:
             acts["rest_positions"] = t.rest_positions(m.mesh.vertices).tolist()
             acts["poses"] = [{"name": m.pose_names[i], "positions": (W @ x[i]).tolist(),
                               "forces_N": q[i].tolist()} for i in range(m.n_poses)]
+        elif isinstance(t, SlidingStrings):
+            acts["strings"] = t.summary(values, m.n_poses, m.mesh, x)
+            for k, p in enumerate(acts["strings"]["poses"]):
+                p["name"] = m.pose_names[k]
+        elif isinstance(t, ClampActuators) and t.fixed:
+            acts["fixed_base"] = [g.tolist() for g in t.groups]
         elif isinstance(t, ClampActuators):
             mo = t.motions(values, m.n_poses, m.mesh.dim)
             acts["groups"] = [g.tolist() for g in t.groups]
@@ -395,9 +421,19 @@ def design_dict(run: DesignRun) -> dict:
         elif st.name == "materials":
             rec["stage3"] = _stage3_dict(st.details)
         stages.append(rec)
-    return {"schema": "characterdesign.design/1", "model": m.name, "unit": m.unit,
-            "size": m.size, "elements": m.mesh.n_cells, "poses": list(m.pose_names),
-            "stages": stages, "wall_seconds": run.seconds}
+    out = {"schema": "characterdesign.design/1", "model": m.name, "unit": m.unit,
+           "size": m.size, "elements": m.mesh.n_cells, "poses": list(m.pose_names),
+           "stages": stages, "wall_seconds": run.seconds}
+    final_strings = stages[-1]["actuators"].get("strings")
+    if final_strings is not None:
+        # The servo controller's input (characterdesign.hardware.design reads this block).
+        out["strings"] = {
+            "count": len(final_strings["anchors"]),
+            "anchors": [list(a) + [0.0] * (3 - len(a)) for a in final_strings["anchors"]],
+            "rest_length": final_strings["rest_length"],
+            "poses": [{"name": p["name"], "length": p["length"], "tension": p["tension_N"]}
+                      for p in final_strings["poses"]]}
+    return out
 
 
 def _stage1_dict(st) -> dict:

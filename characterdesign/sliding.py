@@ -27,7 +27,8 @@ from .problem import Block, BuildContext, Contribution, ProblemError, Term
 
 log = logging.getLogger(__name__)
 
-__all__ = ["H_FACTOR", "support_radius", "imls_field", "kernel_weights", "SlidingPins"]
+__all__ = ["H_FACTOR", "support_radius", "imls_field", "kernel_weights", "SlidingPins",
+           "SlidingStrings", "project_to_surface"]
 
 H_FACTOR = 2.5
 
@@ -209,3 +210,213 @@ class SlidingPins(Term):
 
     def describe(self) -> dict:
         return {"term": "SlidingPins", "k_imls": self.k_imls, "k_rep": self.k_rep}
+
+
+def _facet_area_normals_sx(Xf, dim):
+    """Area-weighted normals of boundary facets from their deformed vertex columns."""
+    if dim == 2:
+        a, b = Xf[0], Xf[1]
+        t = b - a
+        return ca.vertcat(t[1], -t[0])
+    a, b, c = Xf
+    return 0.5 * ca.cross(b - a, c - a)
+
+
+class SlidingStrings(Term):
+    """String actuators (eq. 12-14) attached at sliding rest locations l_j.
+
+    String j pulls its deformed attachment point x_w = sum_k w_k(l_j) x_k toward an anchor a_j
+    with tension k_j^i >= 0 (bounds): q = k (a - x_w) / ||a - x_w||, spread by eq. 10. The
+    direction depends on the deformed positions, so its derivatives enter the constraint
+    Jacobian exactly. Anchors are variables kept on the support ring by eq. 13,
+    k_ring ((||a - c|| - r)^2 [+ (m . (a - c))^2 in 3D, m the ring plane's normal]); eq. 14,
+    k_dir L^2 sum_i (1 - u . n_i(l))^2, prefers strings along the deformed boundary normal
+    n_i(l) = normalized sum_k w_k n_k^i (n_k^i: area-weighted normals of the deformed boundary
+    facets at vertex k). Eq. 9 and eq. 11 keep locations on the surface and apart, as for pins.
+
+    Variables: ``string_locations`` (n_a, d), ``string_anchors`` (n_a, d),
+    ``string_tensions`` (n_poses, n_a) [N].
+    """
+
+    name = "sliding_strings"
+
+    def __init__(self, locations, anchors, tensions, *, centre, radius, plane_normal=None,
+                 h=None, move=None, k_imls: float = 1e2, k_rep: float = 1.0, eps_rep=None,
+                 k_ring: float = 1e4, k_dir: float = 1e-3, fixed_locations: bool = False):
+        self.pins = SlidingPins(locations, np.zeros((1,) + np.shape(locations)), h=h, move=move,
+                                k_imls=k_imls, k_rep=k_rep, eps_rep=eps_rep)
+        self.locations = self.pins.locations
+        self.anchors = np.asarray(anchors, dtype=float)
+        self.tensions = np.asarray(tensions, dtype=float)
+        self.centre = np.asarray(centre, dtype=float)
+        if not radius > 0:
+            raise ProblemError(f"ring radius must be > 0, got {radius!r}")
+        self.radius = float(radius)
+        self.plane_normal = None if plane_normal is None else \
+            np.asarray(plane_normal, float) / np.linalg.norm(plane_normal)
+        self.k_ring, self.k_dir = float(k_ring), float(k_dir)
+        self.fixed_locations = bool(fixed_locations)
+
+    @property
+    def n_strings(self) -> int:
+        return self.locations.shape[0]
+
+    def blocks(self, ctx: BuildContext) -> list[Block]:
+        na, d = self.locations.shape
+        if self.anchors.shape != (na, d) or self.tensions.shape != (ctx.n_poses, na):
+            raise ProblemError(f"anchors must be ({na}, {d}) and tensions ({ctx.n_poses}, {na})")
+        if d == 3 and self.plane_normal is None:
+            raise ProblemError("a 3D string ring needs its plane normal")
+        if np.any(self.tensions < 0):
+            raise ProblemError("initial string tensions must be >= 0")
+        h, move, _ = self.pins._params(ctx.mesh)
+        if self.fixed_locations:
+            move = 0.0
+        L = ctx.mesh.bbox_size
+        return [Block("string_locations", na * d, init=self.locations.ravel(),
+                      lb=(self.locations - move).ravel(), ub=(self.locations + move).ravel(),
+                      scale=L),
+                Block("string_anchors", na * d, init=self.anchors.ravel(), scale=L),
+                Block("string_tensions", ctx.n_poses * na, init=self.tensions.ravel(),
+                      lb=np.zeros(ctx.n_poses * na), scale=ctx.fem.force_scale)]
+
+    def _facets_around(self, mesh, nb):
+        F = mesh.boundary_facets
+        touch = np.flatnonzero(np.isin(F, nb).any(axis=1))
+        return F[touch]
+
+    def contributions(self, ctx: BuildContext) -> list[Contribution]:
+        mesh, d = ctx.mesh, ctx.dim
+        h, _, eps = self.pins._params(mesh)
+        na = self.n_strings
+        L2 = mesh.bbox_size ** 2
+        nbs = self.pins.neighbourhoods(mesh)
+        out = []
+        B = mesh.boundary_vertices
+        for j, nb in enumerate(nbs):
+            Xk = ca.DM(mesh.vertices[nb].T)
+            lidx = ctx.block_index("string_locations", j * d + np.arange(d))
+            aidx = ctx.block_index("string_anchors", j * d + np.arange(d))
+            facets = self._facets_around(mesh, nb)
+            fv = np.unique(np.concatenate([nb, facets.ravel()]))  # vertices x is needed at
+            pos = {v: k for k, v in enumerate(fv)}
+            nb_local = [pos[v] for v in nb]
+            rows = (nb[:, None] * d + np.arange(d)).ravel()
+            for i in range(ctx.n_poses):
+                kidx = ctx.block_index("string_tensions", np.array([i * na + j]))
+                xidx = ctx.vertex_x_index(i, fv).ravel()
+                v = ca.SX.sym("v", 2 * d + 1 + fv.size * d)
+                lj, aj, kj = v[:d], v[d:2 * d], v[2 * d]
+                Xd = ca.reshape(v[2 * d + 1:], d, fv.size)  # deformed positions of fv
+                phi = _phi(lj, Xk, h)
+                w = phi / ca.sum2(phi)  # (1, s)
+                xnb = Xd[:, nb_local]
+                p = ca.mtimes(xnb, w.T)  # deformed attachment point
+                r = aj - p
+                u = r / ca.norm_2(r)
+                F = ca.mtimes(kj * u, w)  # (d, s)
+                varidx = np.concatenate([lidx, aidx, kidx, xidx])
+                out.append(Contribution(kind="force", variables=varidx,
+                                        function=ca.Function("string", [v], [ca.vec(F)]),
+                                        pose=i, rows=rows, label=f"string {j}[pose {i}]"))
+                if self.k_dir > 0:
+                    # Deformed vertex normals of nb from the facets around them (eq. 14).
+                    acc = [ca.DM.zeros(d, 1) for _ in nb]
+                    for f in facets:
+                        an = _facet_area_normals_sx([Xd[:, pos[q]] for q in f], d)
+                        for q in f:
+                            if q in pos and pos[q] in nb_local:
+                                acc[nb_local.index(pos[q])] = acc[nb_local.index(pos[q])] + an
+                    nk = ca.horzcat(*[a / ca.norm_2(a) for a in acc])  # (d, s)
+                    n_l = ca.mtimes(nk, w.T)
+                    n_l = n_l / ca.norm_2(n_l)
+                    e = self.k_dir * L2 * (1 - ca.dot(u, n_l)) ** 2
+                    # The same expression as a function of (l, a, x) only (it has no k).
+                    vv = ca.SX.sym("vv", v.numel() - 1)
+                    e2 = ca.substitute(e, v, ca.vertcat(vv[:2 * d], ca.SX(0), vv[2 * d:]))
+                    out.append(Contribution(
+                        kind="objective", variables=np.concatenate([lidx, aidx, xidx]),
+                        function=ca.Function("E_dir", [vv], [e2]), label=f"E_dir[{j},{i}]"))
+            # eq. 13: anchor on the ring
+            av = ca.SX.sym("a", d)
+            rel = av - ca.DM(self.centre)
+            if d == 2:
+                ering = (ca.norm_2(rel) - self.radius) ** 2
+            else:
+                m = ca.DM(self.plane_normal)
+                inplane = rel - ca.dot(rel, m) * m
+                ering = (ca.norm_2(inplane) - self.radius) ** 2 + ca.dot(rel, m) ** 2
+            out.append(Contribution(kind="objective", variables=aidx,
+                                    function=ca.Function("ring", [av], [self.k_ring * ering]),
+                                    label=f"E_string[{j}]"))
+            # eq. 9
+            near = B[np.linalg.norm(mesh.vertices[B] - self.locations[j], axis=1) < 3 * h]
+            lv = ca.SX.sym("l", d)
+            phi_val = imls_expr(lv, mesh.vertices[near], mesh.vertex_normals[near], h)
+            out.append(Contribution(kind="objective", variables=lidx,
+                                    function=ca.Function("imls", [lv],
+                                                         [self.pins.k_imls * phi_val**2]),
+                                    label=f"E_IMLS[s{j}]"))
+        if self.pins.k_rep > 0 and na > 1:
+            for j in range(na):
+                for k in range(j + 1, na):
+                    v = ca.SX.sym("v", 2 * d)
+                    dist = ca.sqrt(ca.sumsqr(v[:d] - v[d:]) + (1e-9 * eps) ** 2)
+                    e = self.pins.k_rep * L2 * ca.fmax(0, eps - dist) ** 3 / eps**3
+                    idx = np.concatenate([
+                        ctx.block_index("string_locations", j * d + np.arange(d)),
+                        ctx.block_index("string_locations", k * d + np.arange(d))])
+                    out.append(Contribution(kind="objective", variables=idx,
+                                            function=ca.Function("rep", [v], [e]),
+                                            label=f"E_rep[s{j},{k}]"))
+        return out
+
+    def values_of(self, values: dict, n_poses: int, dim: int):
+        """(locations (n_a, d), anchors (n_a, d), tensions (n_poses, n_a)) from a solution."""
+        na = self.n_strings
+        return (values["string_locations"].reshape(na, dim),
+                values["string_anchors"].reshape(na, dim),
+                values["string_tensions"].reshape(n_poses, na))
+
+    def with_values(self, values: dict, n_poses: int, dim: int) -> "SlidingStrings":
+        """The same strings at a solution's locations (held fixed), anchors and tensions."""
+        loc, anc, ten = self.values_of(values, n_poses, dim)
+        return SlidingStrings(loc, anc, np.maximum(ten, 0.0), centre=self.centre,
+                              radius=self.radius, plane_normal=self.plane_normal, h=self.pins.h,
+                              k_imls=self.pins.k_imls, k_rep=self.pins.k_rep,
+                              eps_rep=self.pins.eps_rep, k_ring=self.k_ring, k_dir=self.k_dir,
+                              fixed_locations=True)
+
+    def string_loads(self, values: dict, pose: int, n_poses: int, mesh) -> list:
+        """Forward-solver StringLoads of one pose (kernel weights at the locations)."""
+        from .forward import StringLoad
+
+        loc, anc, ten = self.values_of(values, n_poses, mesh.dim)
+        out = []
+        for j in range(self.n_strings):
+            idx, w = kernel_weights(mesh, loc[j], self.pins.h)
+            out.append(StringLoad(idx, w, anc[j], float(max(ten[pose, j], 0.0))))
+        return out
+
+    def summary(self, values: dict, n_poses: int, mesh, x: np.ndarray) -> dict:
+        """Locations, anchors, tensions and string lengths ||a - x_w|| per pose [unit]."""
+        loc, anc, ten = self.values_of(values, n_poses, mesh.dim)
+        rest, poses = [], [{"name": None, "length": [], "tension_N": [], "attachment": []}
+                           for _ in range(n_poses)]
+        for j in range(self.n_strings):
+            idx, w = kernel_weights(mesh, loc[j], self.pins.h)
+            rest.append(float(np.linalg.norm(anc[j] - w @ mesh.vertices[idx])))
+            for i in range(n_poses):
+                p = w @ x[i][idx]
+                poses[i]["length"].append(float(np.linalg.norm(anc[j] - p)))
+                poses[i]["tension_N"].append(float(ten[i, j]))
+                poses[i]["attachment"].append(p.tolist())
+        return {"locations": loc.tolist(), "anchors": anc.tolist(), "rest_length": rest,
+                "ring": {"centre": self.centre.tolist(), "radius": self.radius,
+                         "normal": None if self.plane_normal is None
+                         else self.plane_normal.tolist()},
+                "poses": poses}
+
+    def describe(self) -> dict:
+        return {"term": "SlidingStrings", "k_ring": self.k_ring, "k_dir": self.k_dir,
+                "centre": self.centre.tolist(), "radius": self.radius}

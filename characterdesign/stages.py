@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 __all__ = ["Stage1Config", "Stage1Result", "PathPoint", "initial_actuation", "select_candidates",
            "sparsity_path", "plot_sparsity_path", "Stage3Config", "Stage3Result",
            "material_optimization", "material_islands", "Stage2Config", "Stage2Result",
-           "actuator_locations", "kernel_weight_matrix"]
+           "actuator_locations", "kernel_weight_matrix", "string_locations", "ring_anchor"]
 
 
 @dataclass(frozen=True)
@@ -146,8 +146,9 @@ class _SparsityPath:
     """Solves the regularized problem for given k_sparse values, warm-starting each from the
     solved k nearest in log k, with the eps schedule of the config."""
 
-    def __init__(self, fem, targets, tracked, cand, config, x_init, progress):
+    def __init__(self, fem, targets, tracked, cand, config, x_init, progress, other_terms=()):
         self.fem, self.cand, self.config = fem, cand, config
+        self.other_terms = list(other_terms)
         self.x_init, self.progress = x_init, progress
         self.n_poses = targets.shape[0]
         self.pins = PinActuators(cand)
@@ -177,8 +178,8 @@ class _SparsityPath:
         res = None
         for eps in cfg.eps_schedule:
             reg = SparseForces(pins, k, alpha=cfg.alpha, eps=eps)
-            prob = build_problem(fem, [self.distance, pins, reg], n_poses=self.n_poses,
-                                 x_init=self.x_init)
+            prob = build_problem(fem, [self.distance, pins, reg, *self.other_terms],
+                                 n_poses=self.n_poses, x_init=self.x_init)
             res = solve(prob, cfg.solver, warm_start=warm)
             self.n_solves += 1
             warm = res
@@ -207,7 +208,8 @@ def sparsity_path(fem: FemModel, targets: np.ndarray, tracked, k_values, config:
 
 
 def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage1Config, *,
-                      x_init: np.ndarray | None = None, progress=None) -> Stage1Result:
+                      x_init: np.ndarray | None = None, progress=None,
+                      other_terms=()) -> Stage1Result:
     """Stage 1: sparse actuator selection (eq. 7), then the debiased layout.
 
     Parameters
@@ -218,6 +220,7 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
     config : Stage1Config.
     x_init : (n_poses, n, d) start positions (default: rest).
     progress : optional callable(str) told about each sub-solve.
+    other_terms : further terms kept in every solve (e.g. a fixed base).
 
     Raises
     ------
@@ -231,7 +234,7 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
         raise ValueError(f"the admissible range {nmin}-{nmax} needs more actuators than the "
                          f"{cand.size} candidates")
     n_poses = targets.shape[0]
-    sp_ = _SparsityPath(fem, targets, tracked, cand, config, x_init, progress)
+    sp_ = _SparsityPath(fem, targets, tracked, cand, config, x_init, progress, other_terms)
     path = sp_.path
 
     lo = hi = None  # lo: k with too many actuators; hi: k with too few
@@ -270,8 +273,10 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
     q_all = found.result.values[sp_.pins.block].reshape(n_poses, cand.size, fem.dim)
     q_sel = q_all[:, np.searchsorted(cand, sel)]
     pins_sel = PinActuators(sel, init=q_sel)
-    prob = build_problem(fem, [sp_.distance, pins_sel], n_poses=n_poses,
-                         x_init=found.result.x)
+    prob = build_problem(fem, [sp_.distance, pins_sel, *other_terms], n_poses=n_poses,
+                         x_init=found.result.x,
+                         block_init={k: v for k, v in found.result.values.items()
+                                     if k != sp_.pins.block})
     deb = solve(prob, config.solver)
     n_solves = sp_.n_solves + 1
     sp_.note(f"stage 1 debiased: {sel.size} actuators, E_d {deb.distance:.4g}")
@@ -497,7 +502,11 @@ class Stage2Config:
     k_rep : weight of eq. 11; eps_rep : repulsion distance [unit] (default 2 h).
     h : kernel support radius [unit] (default 2.5 x mean boundary edge length).
     max_rounds : re-centred solves (each lets actuators move by h / 2).
-    solver : solver name.
+    solver : solver name for sliding pins.
+    string_solver : solver name for strings; the exact Hessian by default, since the string
+        direction's curvature (it depends on the deformed attachment point) is what
+        Gauss-Newton drops: on toureiffel2d ipopt-gn stalled at 500 iterations, ipopt
+        converged in 23.
     """
 
     k_imls: float = 1e2
@@ -506,6 +515,7 @@ class Stage2Config:
     h: float | None = None
     max_rounds: int = 8
     solver: str = "ipopt-gn"
+    string_solver: str = "ipopt"
 
     def __post_init__(self):
         if self.k_imls < 0 or self.k_rep < 0:
@@ -600,4 +610,94 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
     pins = PinActuators(weights=kernel_weight_matrix(fem.mesh, loc, h), init=q, locations=loc)
     return Stage2Result(locations=loc, forces=q, result=res, problem=prob, rounds=rounds,
                         pins=pins, accepted=accepted, status=status,
+                        seconds=time.perf_counter() - t0)
+
+
+def ring_anchor(point: np.ndarray, direction: np.ndarray, centre, radius, normal=None):
+    """Where the ray point + t direction (t > 0) leaves the support ring's disc (or, in 3D, the
+    ring's cylinder after projecting onto its plane); the nearest ring point if it misses."""
+    c = np.asarray(centre, float)
+    p, u = np.asarray(point, float), np.asarray(direction, float)
+    if normal is not None:
+        m = np.asarray(normal, float) / np.linalg.norm(normal)
+        p = p - ((p - c) @ m) * m
+        u = u - (u @ m) * m
+    nu = np.linalg.norm(u)
+    if nu > 0:
+        u = u / nu
+        b = (p - c) @ u
+        disc = b * b - ((p - c) @ (p - c) - radius**2)
+        if disc >= 0:
+            t = -b + np.sqrt(disc)
+            if t > 0:
+                return p + t * u
+    rel = p - c
+    return c + radius * rel / (np.linalg.norm(rel) or 1.0)
+
+
+def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.ndarray,
+                     forces: np.ndarray, x_pins: np.ndarray, ring: dict, config: Stage2Config,
+                     *, other_terms=(), start_distance: float | None = None, k_dir: float = 1e-3,
+                     progress=None) -> Stage2Result:
+    """Stage 2 for strings (eq. 12-14): pins become strings to anchors on the support ring.
+
+    Each pin's initial anchor is where its largest force, from its deformed point, meets the
+    ring; initial tensions are the force components toward that anchor (clipped at 0). The
+    locations slide as for pins (re-centred rounds); anchors and tensions are free (tension
+    >= 0 by bounds, anchors on the ring by eq. 13).
+    """
+    from .sliding import SlidingStrings, support_radius
+
+    t0 = time.perf_counter()
+    n_poses, d = targets.shape[0], fem.dim
+    h = support_radius(fem.mesh) if config.h is None else config.h
+    W = kernel_weight_matrix(fem.mesh, locations, h).toarray()
+    na = locations.shape[0]
+    anchors = np.zeros((na, d))
+    tens = np.zeros((n_poses, na))
+    for j in range(na):
+        i = int(np.argmax(np.linalg.norm(forces[:, j], axis=1)))
+        pj = W[j] @ x_pins[i]
+        anchors[j] = ring_anchor(pj, forces[i, j], ring["centre"], ring["radius"],
+                                 ring.get("normal"))
+        for i in range(n_poses):
+            u = anchors[j] - W[j] @ x_pins[i]
+            tens[i, j] = max(0.0, float(forces[i, j] @ u / np.linalg.norm(u)))
+    dist = TargetDistance(targets, tracked)
+    loc, x, res = np.asarray(locations, float).copy(), x_pins, None
+    rounds = []
+    prob = None
+    for rnd in range(config.max_rounds):
+        term = SlidingStrings(loc, anchors, tens, centre=ring["centre"], radius=ring["radius"],
+                              plane_normal=ring.get("normal"), h=h, k_imls=config.k_imls,
+                              k_rep=config.k_rep, eps_rep=config.eps_rep, k_dir=k_dir)
+        prob = build_problem(fem, [dist, term, *other_terms], n_poses=n_poses, x_init=x,
+                             block_init=res.values if res is not None else None)
+        res = solve(prob, config.string_solver)
+        new = res.values["string_locations"].reshape(loc.shape)
+        moved = float(np.max(np.linalg.norm(new - loc, axis=1)))
+        rounds.append({"round": rnd, "distance": res.distance, "max_move": moved,
+                       "success": res.success, "iterations": res.iterations})
+        msg = f"stage 2 (strings) round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}"
+        log.info(msg)
+        if progress is not None:
+            progress(msg)
+        loc, x = new, res.x
+        anchors = res.values["string_anchors"].reshape(na, d)
+        tens = np.maximum(res.values["string_tensions"].reshape(n_poses, na), 0.0)
+        if moved < 0.25 * h:
+            break
+    # Strings are what the model asks for, so the result is kept even when it is worse than
+    # the free pin forces it started from (strings only pull, along one direction each).
+    accepted = True
+    status = "converged" if res.success else f"solver: {res.status}"
+    if start_distance is not None and res.distance > start_distance:
+        status += (f"; strings reach E_d {res.distance:.4g}, above the free pins' "
+                   f"{start_distance:.4g} (strings only pull)")
+    final = SlidingStrings(loc, anchors, tens, centre=ring["centre"], radius=ring["radius"],
+                           plane_normal=ring.get("normal"), h=h, k_imls=config.k_imls,
+                           k_rep=config.k_rep, eps_rep=config.eps_rep, k_dir=k_dir,
+                           fixed_locations=True)
+    return Stage2Result(locations=loc, forces=tens, result=res, problem=prob, rounds=rounds,
+                        pins=final, accepted=accepted, status=status,
                         seconds=time.perf_counter() - t0)

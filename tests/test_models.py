@@ -186,3 +186,31 @@ def test_surface_model_3d_embedded_targets(tmp_path):
     assert len(run.errors) == 2
     for e in run.errors:
         assert e["mean"] < 0.02 * model.size
+
+
+TE = Path(__file__).resolve().parents[1] / "models" / "toureiffel2d"
+
+
+def test_toureiffel_strings_end_to_end_and_servo_dry_run(tmp_path):
+    """Stage 1 picks 5 string places, stage 2 makes them strings to the ring; the servo
+    controller reads the design and plans the playback (dry run, no port)."""
+    import json
+
+    out = tmp_path / "te"
+    assert main(["-q", "design", str(TE), "--out", str(out)]) == 0
+    d = json.loads((out / "design.json").read_text())
+    strings = d["strings"]
+    assert strings["count"] == 5
+    ring = d["stages"][-1]["actuators"]["strings"]["ring"]
+    for a in strings["anchors"]:
+        assert np.hypot(a[0] - ring["centre"][0], a[1] - ring["centre"][1]) == pytest.approx(
+            ring["radius"], rel=1e-6)
+    for p in strings["poses"]:
+        assert min(p["tension"]) >= 0
+    for e in d["stages"][-1]["errors"]:
+        assert e["mean"] <= 0.005 * d["size"] and e["max"] <= 0.03 * d["size"]
+    assert d["stages"][-1]["resimulation"]["ok"]
+    from characterdesign.hardware.design import load_string_design
+
+    design = load_string_design(out)
+    assert design.count == 5 and len(design.poses) == 5

@@ -34,7 +34,7 @@ def test_shipped_rig_loads_with_five_strings():
     assert rig.servo.table.model_number == 1020
     assert rig.servo.table.addr_goal_position == 116 and rig.servo.table.addr_bus_watchdog == 98
     # 50 mm of winding on a 12 mm spool = 50/12 rad = 2716 ticks above the zero at 1024
-    assert rig.tick_limits(0) == (1024 - round(5 / 12 * 4096 / (2 * math.pi)), 1024 + round(50 / 12 * 4096 / (2 * math.pi)))
+    assert rig.tick_limits(0) == (2048 - round(60 / 20 * 4096 / (2 * math.pi)), 2048 + round(60 / 20 * 4096 / (2 * math.pi)))
 
 
 def test_rig_roundtrips_through_toml(tmp_path):

@@ -132,3 +132,73 @@ def test_pipeline_locations_stage_on_bar2d(tmp_path):
     assert second.result.distance <= first.result.distance
     assert max(e["max"] for e in second.errors) < max(e["max"] for e in first.errors)
     assert second.resim["ok"], second.resim
+
+
+def test_planted_strings_recovered():
+    """Targets from known string tensions and anchors on a ring (a tower, base fixed); the
+    strings start at the nearest vertices with anchors 9 degrees off and half the tensions."""
+    from characterdesign.forward import StringLoad
+    from characterdesign.sliding import SlidingStrings
+
+    mesh = grid2d(4, 20, 8.0, 40.0)
+    fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+    V, B = mesh.vertices, mesh.boundary_vertices
+    base = np.flatnonzero(np.isclose(V[:, 1], 0))
+    c, R = np.array([4.0, 20.0]), 40.0
+    L_true = np.array([[0.0, 35.0], [8.0, 29.0]])
+    ang = np.deg2rad([170.0, 10.0])
+    A_true = c + R * np.c_[np.cos(ang), np.sin(ang)]
+    K_true = np.array([[0.3, 0.05], [0.02, 0.25]]) * fem.force_scale
+    X = []
+    for i in range(2):
+        loads = [StringLoad(*kernel_weights(mesh, L_true[j]), A_true[j], K_true[i, j])
+                 for j in range(2)]
+        X.append(simulate(fem, Loading(prescribed_vertices=base, prescribed_positions=V[base],
+                                       strings=loads)).x)
+    X = np.array(X)
+    l0 = np.array([V[B][np.argmin(np.linalg.norm(V[B] - p, axis=1))] for p in L_true])
+    a0 = c + R * np.c_[np.cos(ang + 0.15), np.sin(ang + 0.15)]
+    ss = SlidingStrings(l0, a0, 0.5 * K_true, centre=c, radius=R, k_dir=0.0)
+    P = build_problem(fem, [TargetDistance(X[:, B], B), ss, ClampActuators([base], fixed=True)],
+                      n_poses=2, x_init=X)
+    for solver in ("ipopt-gn", "ipopt"):
+        r = solve(P, solver)
+        assert r.success, r.status
+        loc, anc, ten = ss.values_of(r.values, 2, 2)
+        assert np.all(ten >= 0)
+        np.testing.assert_allclose(np.linalg.norm(anc - c, axis=1), R, rtol=1e-6)
+        assert np.linalg.norm(r.x[:, B] - X[:, B], axis=2).max() < 1e-4 * mesh.bbox_size
+        np.testing.assert_allclose(loc, L_true, atol=1e-3)
+        np.testing.assert_allclose(ten, K_true, rtol=1e-3)
+
+
+def test_string_terms_derivatives(rng):
+    from characterdesign.sliding import SlidingStrings
+
+    mesh = grid2d(4, 10, 8.0, 20.0)
+    fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+    V, B = mesh.vertices, mesh.boundary_vertices
+    base = np.flatnonzero(np.isclose(V[:, 1], 0))
+    ss = SlidingStrings(np.array([[0.0, 17.0], [8.0, 13.0]]),
+                        np.array([[-20.0, 25.0], [28.0, 18.0]]),
+                        np.full((1, 2), 0.1 * fem.force_scale), centre=[4.0, 10.0],
+                        radius=26.0, k_dir=1e-2, k_rep=1.0, eps_rep=6.0)
+    T = (V[B] + 0.3 * rng.standard_normal(V[B].shape))[None]
+    P = build_problem(fem, [TargetDistance(T, B), ss, ClampActuators([base], fixed=True)],
+                      n_poses=1)
+    z = P.z0 + 1e-4 * rng.standard_normal(P.n_variables)
+    dz = 1e-3 * rng.standard_normal(P.n_variables)
+    dz[P.lbz == P.ubz] = 0.0
+    lam = rng.standard_normal(P.n_constraints)
+
+    def grad_L(zz):
+        _, gf = P.functions["grad_f"](zz)
+        _, J = P.functions["jac_g"](zz)
+        return np.asarray(gf).ravel() + J.sparse().T @ lam
+
+    H = P.functions["hess_lag"](z, 1.0, lam).sparse()
+    H = H + H.T - np.diag(H.diagonal())
+    g0 = grad_L(z)
+    r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]
+    rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+    assert np.all(rates > 1.8), rates

@@ -25,6 +25,7 @@ IPOPT_DEFAULTS = {
     "linear_solver": "mumps",
     "mumps_pivot_order": 5,
     "nlp_scaling_method": "none",
+    "bound_relax_factor": 0.0,  # bounds hold exactly (tensions >= 0, 0 <= rho <= 1)
     "print_level": 0,
     "sb": "yes",
 }
