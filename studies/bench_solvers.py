@@ -88,16 +88,19 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--solvers", default="ipopt,ipopt-gn,alm")
+    ap.add_argument("--cases", default="2d,3d", help="which cases: 2d, 3d or both")
     args = ap.parse_args(argv)
     solvers = args.solvers.split(",")
     rng = np.random.default_rng(0)
     sizes = [1000] if args.quick else [1000, 3000, 10000]
+    cases = args.cases.split(",")
     rows = []
-    for n in sizes:
-        rows += run_case(f"strip ~{n}", strip(n), 3, solvers, rng)
-        rows += run_case(f"character ~{n}", character(n), 3, solvers, rng)
-    if not args.quick:
-        rows += run_case("3D bar ~5k", box3d(16, 3, 3, (80.0, 15.0, 15.0)), 1, solvers, rng)
+    if "2d" in cases:
+        for n in sizes:
+            rows += run_case(f"strip ~{n}", strip(n), 3, solvers, rng)
+            rows += run_case(f"character ~{n}", character(n), 3, solvers, rng)
+    if not args.quick and "3d" in cases:
+        rows += run_case("3D bar ~5k", box3d(24, 6, 6, (80.0, 20.0, 20.0)), 1, solvers, rng)
     print("| case | elements | poses | solver | build [s] | solve [s] | iterations | objective "
           "| max residual | converged |")
     print("|---|---|---|---|---|---|---|---|---|---|")
