@@ -21,3 +21,9 @@ def test_bench_solvers_quick():
     assert len(rows) == 2
     for r in rows:
         assert r["success"] and r["max_residual"] < 1e-9 and r["objective"] > 0
+
+
+def test_bench_stages_quick():
+    rows = runpy.run_path(str(STUDIES / "bench_stages.py"))["main"](["--quick"])
+    assert [r["stage"] for r in rows] == ["1 (initial actuation)", "2 (locations)"]
+    assert rows[0]["sub_solves"] >= 2 and "actuators" in rows[0]["result"]
