@@ -12,6 +12,7 @@ from characterdesign.shapes import box3d, grid2d
 from characterdesign.sliding import SlidingPins, imls_field, kernel_weights, support_radius
 from characterdesign.solvers import solve
 from characterdesign.stages import Stage2Config, actuator_locations
+from tests.conftest import lagrangian_hessian_taylor_rates
 
 
 @pytest.mark.parametrize("mesh", [grid2d(20, 3, 40.0, 6.0), box3d(10, 7, 10, (20.0, 14.0, 20.0))],
@@ -90,20 +91,7 @@ def test_sliding_pin_terms_derivatives(rng):
                       eps_rep=6.0)
     P = build_problem(fem, [TargetDistance(X[:, B] + 0.2, B), sp_, ClampActuators([left])],
                       n_poses=1, x_init=X)
-    z = P.z0 + 1e-4 * rng.standard_normal(P.n_variables)
-    dz = 1e-3 * rng.standard_normal(P.n_variables)
-    lam = rng.standard_normal(P.n_constraints)
-
-    def grad_L(zz):
-        _, gf = P.functions["grad_f"](zz)
-        _, J = P.functions["jac_g"](zz)
-        return np.asarray(gf).ravel() + J.sparse().T @ lam
-
-    H = P.functions["hess_lag"](z, 1.0, lam).sparse()
-    H = H + H.T - np.diag(H.diagonal())
-    g0 = grad_L(z)
-    r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]
-    rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+    rates = lagrangian_hessian_taylor_rates(P, rng, z_noise=1e-4, step=1e-3)
     assert np.all(rates > 1.8), rates
 
 
@@ -186,19 +174,5 @@ def test_string_terms_derivatives(rng):
     T = (V[B] + 0.3 * rng.standard_normal(V[B].shape))[None]
     P = build_problem(fem, [TargetDistance(T, B), ss, ClampActuators([base], fixed=True)],
                       n_poses=1)
-    z = P.z0 + 1e-4 * rng.standard_normal(P.n_variables)
-    dz = 1e-3 * rng.standard_normal(P.n_variables)
-    dz[P.lbz == P.ubz] = 0.0
-    lam = rng.standard_normal(P.n_constraints)
-
-    def grad_L(zz):
-        _, gf = P.functions["grad_f"](zz)
-        _, J = P.functions["jac_g"](zz)
-        return np.asarray(gf).ravel() + J.sparse().T @ lam
-
-    H = P.functions["hess_lag"](z, 1.0, lam).sparse()
-    H = H + H.T - np.diag(H.diagonal())
-    g0 = grad_L(z)
-    r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]
-    rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+    rates = lagrangian_hessian_taylor_rates(P, rng, z_noise=1e-4, step=1e-3)
     assert np.all(rates > 1.8), rates

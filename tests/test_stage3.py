@@ -18,6 +18,7 @@ from characterdesign.regularizers import (BinaryPenalty, MaterialWeights, Smooth
 from characterdesign.shapes import grid2d
 from characterdesign.solvers import solve
 from characterdesign.stages import Stage3Config, material_islands, material_optimization
+from tests.conftest import lagrangian_hessian_taylor_rates
 
 QM = Path(__file__).resolve().parents[1] / "models" / "questionmark2d"
 
@@ -87,20 +88,7 @@ def test_material_terms_derivatives(interpolation, rng):
              MaterialWeights(rng.uniform(0.2, 0.8, mesh.n_cells)), BinaryPenalty(0.3),
              SmoothMaterial(0.2), SoftMaterial(0.1)]
     P = build_problem(fem, terms, n_poses=1)
-    z = P.z0 + 1e-3 * rng.standard_normal(P.n_variables)
-    dz = 1e-2 * rng.standard_normal(P.n_variables)
-    lam = rng.standard_normal(P.n_constraints)
-
-    def grad_L(zz):
-        _, gf = P.functions["grad_f"](zz)
-        _, J = P.functions["jac_g"](zz)
-        return np.asarray(gf).ravel() + J.sparse().T @ lam
-
-    H = P.functions["hess_lag"](z, 1.0, lam).sparse()
-    H = H + H.T - np.diag(H.diagonal())
-    g0 = grad_L(z)
-    r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]
-    rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+    rates = lagrangian_hessian_taylor_rates(P, rng, z_noise=1e-3, step=1e-2)
     assert np.all(rates > 1.8), rates
 
 
