@@ -444,10 +444,11 @@ def _stage1_dict(st) -> dict:
                       "objective": p.objective, "success": p.success} for p in st.path]}
 
 
-def write_results(run: DesignRun, out_dir) -> Path:
+def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     """Write the results folder, every file atomically: ``design.json``, ``poses.vtu`` (rest
     mesh with material and simulated/target displacements per pose), ``sparsity_path.png``
-    after stage 1, and ``fabrication/`` (export_fabrication) after stage 3."""
+    after stage 1, ``fabrication/`` (export_fabrication) after stage 3, and with ``render``
+    off-screen renders (``render_*.png``) and ``report.html``."""
     from .mesh_io import write_mesh_vtu
 
     out = Path(out_dir)
@@ -491,5 +492,12 @@ def write_results(run: DesignRun, out_dir) -> Path:
                                       for k, v in rep.files.items()},
                             "relabelled_elements": rep.relabelled.tolist(),
                             "warnings": list(rep.warnings)}
+    if render:
+        from .viz import render_design, write_report
+
+        images = render_design(run, out)
+        if run.stage1 is not None:
+            images.append(out / "sparsity_path.png")
+        write_report(run, out, images)
     _atomic_text(out / "design.json", json.dumps(d, indent=2, allow_nan=True))
     return out

@@ -97,7 +97,11 @@ def test_design_bar2d_end_to_end(tmp_path):
     for e in stage["errors"]:
         assert e["mean"] < 0.01 * size and e["max"] < 0.03 * size
     assert (out / "poses.vtu").is_file()
-    assert not list(out.glob(".*tmp"))
+    for name in ("render_rest.png", "render_pose1.png", "render_pose3.png"):
+        assert (out / name).stat().st_size > 5000  # a picture, not an empty frame
+    report = (out / "report.html").read_text()
+    assert "Table 1" in report and "pose3" in report and "render_rest.png" in report
+    assert not list(out.glob(".*tmp*"))
 
 
 def test_ipopt_and_alm_agree_on_bar2d():

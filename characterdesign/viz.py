@@ -1,0 +1,146 @@
+"""Off-screen renders of a design (pyvista) and the results report (``report.html``).
+
+Paper style: the rest shape coloured by material (soft blue, stiff grey), simulated poses in
+blue over the target poses in red, pins as arrows, strings as lines to their anchors.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["render_design", "write_report"]
+
+SOFT, STIFF, TARGET = "#4a7fd0", "#9a9a9a", "#d04a4a"
+
+
+def _grid(mesh, x=None):
+    import pyvista as pv
+
+    pts = mesh.vertices if x is None else np.asarray(x)
+    if pts.shape[1] == 2:
+        pts = np.c_[pts, np.zeros(len(pts))]
+    cell_type = pv.CellType.TRIANGLE if mesh.dim == 2 else pv.CellType.TETRA
+    k = mesh.cells.shape[1]
+    cells = np.hstack([np.full((mesh.n_cells, 1), k), mesh.cells]).ravel()
+    return pv.UnstructuredGrid(cells, np.full(mesh.n_cells, cell_type), pts)
+
+
+def _pad3(a):
+    a = np.atleast_2d(np.asarray(a, dtype=float))
+    return np.c_[a, np.zeros((len(a), 3 - a.shape[1]))] if a.shape[1] < 3 else a
+
+
+def _save(plotter, path: Path, dim: int) -> None:
+    if dim == 2:
+        plotter.view_xy()
+    else:
+        plotter.view_isometric()
+    plotter.reset_camera()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    plotter.screenshot(str(tmp))
+    plotter.close()
+    os.replace(tmp, path)
+
+
+def _plotter(mesh):
+    import pyvista as pv
+
+    p = pv.Plotter(off_screen=True, window_size=(900, 700))
+    p.set_background("white")
+    return p
+
+
+def render_design(run, out_dir) -> list[Path]:
+    """Render the final stage of a DesignRun: ``render_rest.png`` and ``render_<pose>.png``."""
+    from .actuators import PinActuators
+    from .sliding import SlidingStrings
+
+    out = Path(out_dir)
+    m = run.model
+    mesh = m.mesh
+    rho = run.problem.rho(run.result.z)
+    files = []
+    acts_rest, strings = [], []
+    for t in run.terms:
+        if isinstance(t, PinActuators):
+            acts_rest.append(t.rest_positions(mesh.vertices))
+        elif isinstance(t, SlidingStrings):
+            strings.append(t)
+    p = _plotter(mesh)
+    g = _grid(mesh)
+    g.cell_data["material"] = rho
+    p.add_mesh(g, scalars="material", cmap=[SOFT, STIFF], clim=[0, 1], show_edges=False,
+               show_scalar_bar=False)
+    if acts_rest:
+        p.add_points(_pad3(np.concatenate(acts_rest)), color="black", point_size=12,
+                     render_points_as_spheres=True)
+    p.add_text(f"{m.name}: rest shape (soft blue, stiff grey)", font_size=10, color="black")
+    path = out / "render_rest.png"
+    _save(p, path, mesh.dim)
+    files.append(path)
+    A = m.tracked_matrix()
+    for i, name in enumerate(m.pose_names):
+        p = _plotter(mesh)
+        xi = run.result.x[i]
+        p.add_mesh(_grid(mesh, xi), color=SOFT, opacity=0.85)
+        p.add_points(_pad3(m.targets[i]), color=TARGET, point_size=5,
+                     render_points_as_spheres=True)
+        for t in run.terms:
+            if isinstance(t, PinActuators):
+                W = t.weight_matrix(mesh.n_vertices)
+                q = t.forces(run.result.values, mesh.n_vertices, m.n_poses, mesh.dim)[i]
+                scale = 0.15 * mesh.bbox_size / max(np.linalg.norm(q, axis=1).max(), 1e-30)
+                p.add_arrows(_pad3(W @ xi), _pad3(q), mag=scale, color="black")
+        for s in strings:
+            summ = s.summary(run.result.values, m.n_poses, mesh, run.result.x)
+            for a, att in zip(summ["anchors"], summ["poses"][i]["attachment"]):
+                import pyvista as pv
+
+                p.add_mesh(pv.Line(_pad3(att)[0], _pad3(a)[0]), color="black", line_width=2)
+        err = run.errors[i]
+        p.add_text(f"{name}: simulated (blue) vs target (red); max {err['max']:.3g} "
+                   f"mean {err['mean']:.3g} {m.unit}", font_size=10, color="black")
+        path = out / f"render_{name}.png"
+        _save(p, path, mesh.dim)
+        files.append(path)
+    return files
+
+
+def write_report(run, out_dir, images: list[Path]) -> Path:
+    """``report.html``: Table 1 (errors per stage and pose), Table 2 (elements, actuators,
+    time), and the renders."""
+    out = Path(out_dir)
+    m = run.model
+    esc = html.escape
+    rows = []
+    for st in run.stages:
+        cells = "".join(f"<td>{e['max']:.3g} / {e['mean']:.3g}</td>" for e in st.errors)
+        rows.append(f"<tr><th>{esc(m.name)} ({esc(st.name)})</th>{cells}<td>{m.size:.4g}</td>"
+                    f"</tr>")
+    head = "".join(f"<th>{esc(n)}</th>" for n in m.pose_names)
+    n_act = next((len(t.rest_positions(m.mesh.vertices)) for t in run.terms
+                  if hasattr(t, "rest_positions")), None)
+    ok = "all stages converged and re-simulated" if run.ok else "NOT all stages verified"
+    imgs = "".join(f'<figure><img src="{esc(p.name)}" width="600"><figcaption>{esc(p.stem)}'
+                   f"</figcaption></figure>" for p in images)
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>{esc(m.name)}</title>
+<style>body{{font-family:sans-serif;margin:2em}}td,th{{border:1px solid #aaa;padding:4px 8px}}
+table{{border-collapse:collapse;margin-bottom:1.5em}}figure{{display:inline-block}}</style>
+</head><body><h1>{esc(m.name)}</h1><p>{esc(ok)}; total {run.seconds:.1f} s.</p>
+<h2>Table 1: max / mean distance to the targets [{esc(m.unit)}]</h2>
+<table><tr><th>stage</th>{head}<th>size</th></tr>{''.join(rows)}</table>
+<h2>Table 2</h2><table><tr><th>elements</th><th>actuators</th><th>time [s]</th></tr>
+<tr><td>{m.mesh.n_cells}</td><td>{n_act if n_act is not None else 'clamps'}</td>
+<td>{run.seconds:.1f}</td></tr></table>{imgs}</body></html>"""
+    path = out / "report.html"
+    tmp = path.with_name(".report.html.tmp")
+    tmp.write_text(doc)
+    os.replace(tmp, path)
+    return path
