@@ -103,9 +103,11 @@ def stage3_bar_3d() -> dict:
 def main(argv=None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--stages", default="1,3", help="which benchmarks: 1 (stages 1-2), 3")
     args = ap.parse_args(argv)
-    rows = stage1_and_2(1000 if args.quick else 3000)
-    if not args.quick:
+    which = args.stages.split(",")
+    rows = stage1_and_2(1000 if args.quick else 3000) if "1" in which else []
+    if not args.quick and "3" in which:
         rows.append(stage3_questionmark_2d())
         rows.append(stage3_bar_3d())
     print("| stage | model | elements | time [s] | sub-solves | result |")

@@ -4,6 +4,7 @@ import runpy
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 
@@ -23,6 +24,7 @@ def test_bench_solvers_quick():
         assert r["success"] and r["max_residual"] < 1e-9 and r["objective"] > 0
 
 
+@pytest.mark.slow  # ~1-2 min: stage 1 on a 1.6k-triangle character
 def test_bench_stages_quick():
     rows = runpy.run_path(str(STUDIES / "bench_stages.py"))["main"](["--quick"])
     assert [r["stage"] for r in rows] == ["1 (initial actuation)", "2 (locations)"]
