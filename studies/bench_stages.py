@@ -1,6 +1,6 @@
 """Stage benchmarks: stage-1 time and sub-solves on a ~3k-triangle 2D character (3 poses),
 stage-2 rounds, and stage-3 time, k_mat steps and IPOPT iterations on the 2D question mark and
-a ~5k-tet 3D bar with clamped end caps. One run, side by side.
+a 1.3k-tet 3D bar with clamped end caps. One run, side by side.
 
     python studies/bench_stages.py           # full
     python studies/bench_stages.py --quick   # ~1k triangles, 2D only (used by the tests)
@@ -74,7 +74,7 @@ def stage3_questionmark_2d() -> dict:
 
 
 def stage3_bar_3d() -> dict:
-    mesh = box3d(24, 3, 3, (80.0, 8.0, 8.0))  # 1,296 tets per 8 columns: 5,184 tets
+    mesh = box3d(24, 3, 3, (80.0, 8.0, 8.0))  # 1,296 tets (5k tets: box3d(24, 6, 6), slower)
     fem = FemModel(mesh, get_material("tangoblack"), get_material("veroclear"), unit="mm")
     V = mesh.vertices
     left = np.flatnonzero(V[:, 0] <= 3.4)
