@@ -107,8 +107,9 @@ class _RhoRegularizer(Term):
             raise ProblemError(f"{self.label} weight must be finite and >= 0, got {weight!r}")
         self.weight = float(weight)
 
-    def expression(self, rho: ca.SX, ctx: BuildContext) -> ca.SX:
-        raise NotImplementedError
+    def expression(self, rho: ca.SX, ctx: BuildContext) -> ca.SX:  # pragma: no cover
+        """The regularizer's sum over elements (subclasses define it)."""
+        raise TypeError(f"{type(self).__name__} does not define its expression")
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
         if not ctx.has_block("rho"):
