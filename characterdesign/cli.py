@@ -52,20 +52,26 @@ def _cmd_design(args) -> int:
         return 2
     print(f"model {model.name}: {model.mesh}, {model.n_poses} poses, "
           f"{model.actuator_kind} actuators", flush=True)
+    out = Path(args.out) if args.out else Path("results") / model.name
     try:
         run = design_model(model, solver=args.solver,
                            stages=args.stages.split(",") if args.stages else None,
-                           progress=lambda msg: print(msg, flush=True))
-    except UnsupportedModelError as exc:
+                           progress=lambda msg: print(msg, flush=True),
+                           checkpoint_dir=out, restart=args.restart)
+    except (UnsupportedModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path("results") / model.name
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; finished stages are checkpointed in {out}/checkpoints/ and a "
+              "rerun of the same command resumes after them", file=sys.stderr)
+        return 130
     write_results(run, out)
     print()
     for st in run.stages:
         r = st.result
-        print(f"[{st.name}] {r.summary()}; build {st.problem.build_seconds:.2f} s, "
-              f"stage {st.seconds:.1f} s")
+        how = (" (restored from checkpoint)" if st.restored
+               else f"; build {st.build_seconds:.2f} s")
+        print(f"[{st.name}] {r.summary()}{how}, stage {st.seconds:.1f} s")
     names = [st.name for st in run.stages]
     print(f"\n{'pose':<14}" + "".join(f"{n:>24}" for n in names)
           + f"   max/mean error [{model.unit}], size {model.size:.4g}")
@@ -135,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="solver (default: the model's [solver].name, else ipopt-gn)")
     d.add_argument("--stages", help="comma-separated stages, e.g. actuation,materials "
                                     "(default: the model's 'stages', else actuation)")
+    d.add_argument("--restart", action="store_true",
+                   help="recompute every stage instead of resuming from the checkpoints in "
+                        "the results folder")
     d.set_defaults(func=_cmd_design)
     s = sub.add_parser("simulate", help="forward-simulate a model with its actuated vertices "
                                         "held at the target positions")
@@ -146,6 +155,12 @@ def build_parser() -> argparse.ArgumentParser:
         pass
     else:
         add_servo_parser(sub)
+    from .bench import add_bench_parser  # bench (solver comparison)
+
+    add_bench_parser(sub)
+    from .sweep import add_sweep_parsers  # sweep, sweep-plot (dask imported when run)
+
+    add_sweep_parsers(sub)
     return p
 
 

@@ -31,13 +31,18 @@ Target poses have the same vertex count and order as the rest mesh (for a surfac
 as the rest surface; the surface vertices are then embedded barycentrically in the tet mesh
 and errors are measured on them). For a surface rest shape, ``[actuators].vertices`` are
 rest-surface vertex indices, mapped to the nearest boundary vertex of the generated tet mesh.
+
+``load_model(d, overrides={"stage1.k_init": 1e-2, "solver.name": "ipopt"})`` sets dotted keys
+on the parsed model.toml before validation (a weight sweep's runs), without touching the file.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -171,12 +176,67 @@ def _embed(points: np.ndarray, mesh: Mesh) -> sp.csr_matrix:
     return sp.csr_matrix((vals, (rows, cols)), shape=(len(points), mesh.n_vertices))
 
 
-def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
+def _toml_value(value):
+    """``value`` as TOML could hold it (numpy scalars and tuples converted), else None."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, (bool, int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (list, tuple, np.ndarray)):
+        items = [_toml_value(v) for v in value]
+        return None if any(v is None for v in items) else items
+    if isinstance(value, Mapping):
+        items = {k: _toml_value(v) for k, v in value.items()}
+        return None if any(not isinstance(k, str) or v is None for k, v in items.items()) \
+            else items
+    return None
+
+
+def _apply_overrides(cfg: dict, overrides) -> tuple[dict, list[str]]:
+    """A copy of the parsed model.toml ``cfg`` with dotted keys set (``"stage1.k_init"`` is
+    ``k_init`` in ``[stage1]``; ``"thickness"`` a top-level key), and the problems found."""
+    if not overrides:
+        return cfg, []
+    if not isinstance(overrides, Mapping):
+        return cfg, [f"overrides must map dotted keys to values, got {type(overrides).__name__}"]
+    out = copy.deepcopy(cfg)
+    problems = []
+    for key, value in overrides.items():
+        parts = key.split(".") if isinstance(key, str) else []
+        if not parts or not all(p and p.strip() == p for p in parts):
+            problems.append(f"override {key!r}: keys are dotted names, e.g. 'stage1.k_init'")
+            continue
+        if parts[0] not in TOP_KEYS:
+            problems.append(f"override {key!r}: unknown table or key {parts[0]!r} (model.toml "
+                            f"knows {sorted(TOP_KEYS)})")
+            continue
+        v = _toml_value(value)
+        if v is None:
+            problems.append(f"override {key!r}: {value!r} is not a TOML value (a finite number, "
+                            "bool, string, list or table)")
+            continue
+        node = out
+        for i, p in enumerate(parts[:-1]):
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                problems.append(f"override {key!r}: {'.'.join(parts[:i + 1])!r} is a value, "
+                                "not a table")
+                break
+        else:
+            if isinstance(node.get(parts[-1]), dict) and not isinstance(v, dict):
+                problems.append(f"override {key!r}: [{key}] is a table; override its keys")
+            else:
+                node[parts[-1]] = v
+    return out, problems
+
+
+def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], list[str]]:
     from .mesh_io import read_mesh, read_points
 
     d = Path(model_dir)
     found: list[str] = []
-    problems: list[str] = []
     toml = d / "model.toml"
     if not d.is_dir():
         return None, found, [f"model folder {d} does not exist"]
@@ -186,6 +246,7 @@ def _read_model(model_dir) -> tuple[Model | None, list[str], list[str]]:
         cfg = tomllib.loads(toml.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         return None, found, [f"{toml}: not valid TOML ({exc})"]
+    cfg, problems = _apply_overrides(cfg, overrides)
     unknown = set(cfg) - TOP_KEYS
     if unknown:
         problems.append(f"model.toml: unknown keys {sorted(unknown)}")
@@ -467,22 +528,30 @@ def _surface_to_tet_vertices(surface_idx: np.ndarray, surface_pts: np.ndarray,
     return b[np.argmin(dist, axis=1)].astype(np.int64)
 
 
-def validate_model(model_dir) -> ValidationReport:
-    """Check a model folder; never raises for problems in the model, lists them instead."""
-    _, found, problems = _read_model(model_dir)
+def validate_model(model_dir, overrides: Mapping | None = None) -> ValidationReport:
+    """Check a model folder (with ``overrides`` as in :func:`load_model`); never raises for
+    problems in the model, lists them instead."""
+    _, found, problems = _read_model(model_dir, overrides)
     return ValidationReport(found=found, problems=problems)
 
 
-def load_model(model_dir) -> Model:
+def load_model(model_dir, overrides: Mapping | None = None) -> Model:
     """Load a model folder.
+
+    Parameters
+    ----------
+    model_dir : the folder holding model.toml.
+    overrides : optional dotted keys set on the parsed model.toml before validation, e.g.
+        ``{"stage1.k_init": 1e-2, "stage3.k_smooth": 0.1, "solver.name": "ipopt"}``; the
+        file is not changed. ``Model.config`` holds the result.
 
     Raises
     ------
     ModelError
         Listing every problem found (missing files, wrong vertex counts, bad indices, unknown
-        materials, NaN in poses, ...).
+        materials, NaN in poses, ...), overrides of unknown tables or below a value included.
     """
-    model, _, problems = _read_model(model_dir)
+    model, _, problems = _read_model(model_dir, overrides)
     if problems or model is None:
         raise ModelError(model_dir, problems or ["model could not be read"])
     return model

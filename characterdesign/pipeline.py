@@ -1,13 +1,14 @@
-"""Designing a model folder: build the problem, solve, verify by re-simulation, write results.
+"""Designing a model folder: the stages it asks for, each verified by re-simulation and
+checkpointed, then the results folder.
 
-Implemented so far: the user-selected actuator layout (pins at given vertices, or clamps), or
-stage 1 (automatic pin selection for an admissible count range), solved by IPOPT or the
-augmented Lagrangian method. Sliding actuators and strings (stage 2) and material optimization
-(stage 3) are not built yet; a model asking for them gets a clear error.
+Stages: initial actuation (the user's pins or clamps, or stage 1's automatic selection for an
+admissible count range), locations (stage 2: sliding pins, or strings to a support ring) and
+materials (stage 3: a two-material layout), each warm-started from the one before.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -29,7 +30,8 @@ from .solvers.result import SolveResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DesignRun", "StageRecord", "design_model", "stage_config", "pose_errors", "resimulate", "write_results",
+__all__ = ["DesignRun", "StageRecord", "design_model", "stage_config", "stage_key",
+           "save_checkpoint", "load_checkpoint", "pose_errors", "resimulate", "write_results",
            "SOLVERS", "solve"]
 
 class UnsupportedModelError(ValueError):
@@ -115,16 +117,31 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
 @dataclass(frozen=True, eq=False)
 class StageRecord:
     """One finished stage: its problem, solver result, Table-1 errors, re-simulation check,
-    actuator terms and stage-specific details (stage 1 path, stage 3 steps)."""
+    actuator terms and stage-specific details (stage 1 path, stage 3 steps).
+
+    ``rho`` is the per-element material weight of the stage's solution and ``build_seconds``
+    the problem's build time. A record restored from a checkpoint (``restored``) has
+    ``problem`` None (casadi functions are not stored; every result is), and its details have
+    no ``problem`` either.
+    """
 
     name: str
-    problem: DesignProblem
+    problem: DesignProblem | None
     result: SolveResult
     errors: list
     resim: dict
     terms: tuple
     seconds: float
     details: object = None
+    rho: np.ndarray | None = None
+    build_seconds: float = float("nan")
+    restored: bool = False
+
+
+def _record(name, problem, result, errors, resim, terms, seconds, details=None) -> StageRecord:
+    return StageRecord(name, problem, result, errors, resim, tuple(terms), seconds, details,
+                       rho=np.asarray(problem.rho(result.z), float),
+                       build_seconds=float(problem.build_seconds))
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,8 +158,14 @@ class DesignRun:
         return self.stages[-1]
 
     @property
-    def problem(self) -> DesignProblem:
+    def problem(self) -> DesignProblem | None:
+        """The final stage's problem (None if that stage was restored from a checkpoint)."""
         return self.final.problem
+
+    @property
+    def rho(self) -> np.ndarray:
+        """(m,) material weight per element of the final design."""
+        return self.final.rho
 
     @property
     def result(self) -> SolveResult:
@@ -208,8 +231,6 @@ def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
 
 def stage_config(model: Model, table: str, cls, **fixed):
     """A stage config dataclass from the model's ``[table]`` (all keys optional)."""
-    import dataclasses
-
     allowed = {f.name for f in dataclasses.fields(cls)} - set(fixed) - {"count", "candidates"}
     cfg = dict(model.config.get(table, {}))
     unknown = set(cfg) - allowed
@@ -238,19 +259,122 @@ def actuator_terms_with_solution(terms, values: dict, n_poses: int, dim: int) ->
     return out
 
 
+STAGE_TABLES = {"actuation": "stage1", "locations": "stage2", "materials": "stage3"}
+CHECKPOINT_DIR = "checkpoints"
+CHECKPOINT_SCHEMA = "characterdesign.checkpoint/1"
+
+
+def _digest(h, obj) -> None:
+    """Feed arrays, sparse matrices and JSON-able data into a hash, deterministically."""
+    import scipy.sparse as sp
+
+    if isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    elif sp.issparse(obj):
+        c = sp.csr_matrix(obj)
+        for part in (c.indptr, c.indices, c.data, np.asarray(c.shape)):
+            _digest(h, part)
+    else:
+        h.update(json.dumps(obj, sort_keys=True, default=str).encode())
+
+
+def stage_key(model: Model, solver: str, options: dict, stages: list[str]) -> str:
+    """The checkpoint key of the last of ``stages``: a hash of everything its result depends
+    on (package version, mesh, targets, the model's settings without the tables of later
+    stages, solver and options, the stages run so far)."""
+    import hashlib
+
+    from . import __version__
+
+    later = [STAGE_TABLES[n] for n in STAGE_TABLES if n not in stages]
+    cfg = {k: v for k, v in model.config.items()
+           if k not in later and k not in ("stages", "name", "description")}
+    h = hashlib.sha256()
+    for part in (__version__, model.mesh.vertices, model.mesh.cells, model.targets,
+                 model.tracked, cfg, solver, options, list(stages)):
+        _digest(h, part)
+    return h.hexdigest()[:20]
+
+
+def _strip(details):
+    """Stage details without their DesignProblem (not stored in checkpoints)."""
+    if dataclasses.is_dataclass(details) and any(f.name == "problem"
+                                                 for f in dataclasses.fields(details)):
+        return dataclasses.replace(details, problem=None)
+    return details
+
+
+def _checkpoint_path(directory: Path, index: int, name: str) -> Path:
+    return Path(directory) / CHECKPOINT_DIR / f"{index + 1}-{name}.pkl"
+
+
+def save_checkpoint(directory, index: int, name: str, key: str, record: StageRecord) -> Path:
+    """Store a finished stage (atomically) as ``checkpoints/N-NAME.pkl`` under ``directory``."""
+    import pickle
+
+    path = _checkpoint_path(directory, index, name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rec = dataclasses.replace(record, problem=None, details=_strip(record.details))
+    data = pickle.dumps({"schema": CHECKPOINT_SCHEMA, "key": key, "name": name, "record": rec},
+                        protocol=pickle.HIGHEST_PROTOCOL)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_checkpoint(directory, index: int, name: str, key: str) -> StageRecord | None:
+    """The stored stage if its checkpoint exists and was made with the same inputs (``key``),
+    else None (a stale or unreadable checkpoint is logged and ignored, never trusted).
+    Checkpoints are pickles: only load results folders you made yourself."""
+    import pickle
+
+    path = _checkpoint_path(directory, index, name)
+    if not path.is_file():
+        return None
+    try:
+        data = pickle.loads(path.read_bytes())
+    except Exception as exc:  # truncated or from an incompatible version
+        log.warning("checkpoint %s unreadable (%s); recomputing stage %s", path, exc, name)
+        return None
+    if not isinstance(data, dict) or data.get("schema") != CHECKPOINT_SCHEMA:
+        log.warning("checkpoint %s has an unknown format; recomputing stage %s", path, name)
+        return None
+    if data.get("key") != key:
+        log.info("checkpoint %s was made with other inputs; recomputing stage %s", path, name)
+        return None
+    return dataclasses.replace(data["record"], restored=True)
+
+
 def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
-                 progress=None, stages=None, **solver_options) -> DesignRun:
+                 progress=None, stages=None, checkpoint_dir=None, restart: bool = False,
+                 **solver_options) -> DesignRun:
     """Design a model with the stages it asks for (``stages`` in model.toml, or the argument):
 
     - ``"actuation"``: stage 1 if [actuators].count gives a range, else the user's layout;
-    - ``"locations"``: stage 2, pins slide along the surface (kept only if E_d does not grow);
+    - ``"locations"``: stage 2, pins slide along the surface (kept only if E_d does not grow),
+      or the stage-1 places become strings to the support ring;
     - ``"materials"``: stage 3, the two-material layout for the actuators found before.
 
-    String actuators are not implemented yet.
+    With ``checkpoint_dir`` every finished stage is stored there (``checkpoints/N-NAME.pkl``,
+    written atomically), and a later call with the same inputs restores finished stages
+    instead of recomputing them, so an interrupted run resumes at the first unfinished stage.
+    A checkpoint made with other inputs (mesh, targets, settings of this or an earlier stage,
+    solver) is ignored. ``restart=True`` recomputes every stage (and replaces the checkpoints).
     """
     default = ["actuation", "locations"] if model.actuator_kind == "string" else ["actuation"]
     wanted = list(stages if stages is not None else model.config.get("stages", default))
-    order = ["actuation", "locations", "materials"]
+    order = list(STAGE_TABLES)
     if (not wanted or wanted[0] != "actuation" or set(wanted) - set(order)
             or wanted != sorted(wanted, key=order.index) or len(set(wanted)) != len(wanted)):
         raise UnsupportedModelError(
@@ -263,6 +387,9 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     if model.actuator_kind == "string" and "locations" not in wanted:
         raise UnsupportedModelError(
             f"model {model.name}: string actuators are made in stage 2: add 'locations'")
+    if model.actuator_count is not None and model.actuator_kind == "clamp":
+        raise UnsupportedModelError(
+            f"model {model.name}: automatic selection is for pins and strings, not clamps")
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness, parallel=parallel)
@@ -270,82 +397,94 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     opts = dict(solver_options)
     if "tol" in model.solver and "tol" not in opts:
         opts["tol"] = float(model.solver["tol"])
-    x0 = _initial_positions(model, fem)
     base = [ClampActuators(model.fixed_groups, fixed=True)] if model.fixed_groups else []
-    records = []
-    ts = time.perf_counter()
     dist = TargetDistance(model.targets, model.tracked)
+    runners = {"actuation": _stage_actuation, "locations": _stage_locations,
+               "materials": _stage_materials}
+    records: list[StageRecord] = []
+    for i, stage in enumerate(wanted):
+        key = stage_key(model, name, opts, wanted[:i + 1])
+        if checkpoint_dir is not None and not restart:
+            rec = load_checkpoint(checkpoint_dir, i, stage, key)
+            if rec is not None:
+                msg = (f"stage {stage}: restored from the checkpoint "
+                       f"({rec.name}, computed in {rec.seconds:.1f} s)")
+                log.info(msg)
+                if progress is not None:
+                    progress(msg)
+                records.append(rec)
+                continue
+        ts = time.perf_counter()
+        rec = runners[stage](model, fem, name, opts, base, dist, records, progress)
+        rec = dataclasses.replace(rec, seconds=time.perf_counter() - ts)
+        if checkpoint_dir is not None:
+            save_checkpoint(checkpoint_dir, i, stage, key, rec)
+        records.append(rec)
+    return DesignRun(model=model, fem=fem, stages=tuple(records),
+                     seconds=time.perf_counter() - t0)
+
+
+def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> StageRecord:
+    x0 = _initial_positions(model, fem)
     if model.actuator_count is not None:
-        if model.actuator_kind == "clamp":
-            raise UnsupportedModelError(
-                f"model {model.name}: automatic selection is for pins and strings, not clamps")
         from .stages import Stage1Config, initial_actuation
 
         st1 = initial_actuation(fem, model.targets, model.tracked,
                                 stage_config(model, "stage1", Stage1Config,
                                              count=model.actuator_count, solver=name),
                                 x_init=x0, progress=progress, other_terms=base)
-        problem, result, details = st1.problem, st1.result, st1
         terms = (dist, st1.pins, *base)
-        stage_name = "initial_actuation"
+        return _record("initial_actuation", st1.problem, st1.result,
+                       pose_errors(model, st1.result.x),
+                       resimulate(fem, model, st1.problem, st1.result, terms), terms, 0.0, st1)
+    act = (ClampActuators(model.clamp_groups) if model.actuator_kind == "clamp"
+           else PinActuators(model.actuator_vertices))
+    terms = (dist, act, *base)
+    problem = build_problem(fem, list(terms), n_poses=model.n_poses, x_init=x0)
+    result = solve(problem, name, **opts)
+    return _record("user_layout", problem, result, pose_errors(model, result.x),
+                   resimulate(fem, model, problem, result, terms), terms, 0.0)
+
+
+def _stage_locations(model, fem, name, opts, base, dist, records, progress) -> StageRecord:
+    from .stages import Stage2Config, actuator_locations
+
+    prev = records[-1]
+    pins = next(t for t in prev.terms if isinstance(t, PinActuators))
+    q = pins.forces(prev.result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
+    cfg2 = stage_config(model, "stage2", Stage2Config, solver=name)
+    if model.actuator_kind == "string":
+        from .stages import string_locations
+
+        st2 = string_locations(fem, model.targets, model.tracked,
+                               pins.rest_positions(model.mesh.vertices), q, prev.result.x,
+                               model.ring, cfg2, other_terms=base,
+                               start_distance=prev.result.distance, progress=progress)
     else:
-        act = (ClampActuators(model.clamp_groups) if model.actuator_kind == "clamp"
-               else PinActuators(model.actuator_vertices))
-        terms = (dist, act, *base)
-        problem = build_problem(fem, list(terms), n_poses=model.n_poses, x_init=x0)
-        result = solve(problem, name, **opts)
-        details, stage_name = None, "user_layout"
-    records.append(StageRecord(stage_name, problem, result, pose_errors(model, result.x),
-                               resimulate(fem, model, problem, result, terms), terms,
-                               time.perf_counter() - ts, details))
-    if "locations" in wanted:
-        from .stages import Stage2Config, actuator_locations
+        st2 = actuator_locations(fem, model.targets, model.tracked,
+                                 pins.rest_positions(model.mesh.vertices), q, cfg2,
+                                 other_terms=base, x_init=prev.result.x,
+                                 start_distance=prev.result.distance, progress=progress)
+    if st2.accepted:
+        terms = (dist, st2.pins, *base)
+        return _record("locations", st2.problem, st2.result, pose_errors(model, st2.result.x),
+                       resimulate(fem, model, st2.problem, st2.result, terms), terms, 0.0, st2)
+    # Keep the previous layout, but record the attempt and why it was not taken.
+    return dataclasses.replace(prev, name="locations", details=st2, restored=False)
 
-        ts = time.perf_counter()
-        prev = records[-1]
-        pins = next(t for t in prev.terms if isinstance(t, PinActuators))
-        q = pins.forces(prev.result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
-        cfg2 = stage_config(model, "stage2", Stage2Config, solver=name)
-        if model.actuator_kind == "string":
-            from .stages import string_locations
 
-            st2 = string_locations(fem, model.targets, model.tracked,
-                                   pins.rest_positions(model.mesh.vertices), q, prev.result.x,
-                                   model.ring, cfg2, other_terms=base,
-                                   start_distance=prev.result.distance, progress=progress)
-        else:
-            st2 = actuator_locations(fem, model.targets, model.tracked,
-                                     pins.rest_positions(model.mesh.vertices), q, cfg2,
-                                     other_terms=base, x_init=prev.result.x,
-                                     start_distance=prev.result.distance, progress=progress)
-        if st2.accepted:
-            terms = (dist, st2.pins, *base)
-            records.append(StageRecord(
-                "locations", st2.problem, st2.result, pose_errors(model, st2.result.x),
-                resimulate(fem, model, st2.problem, st2.result, terms), terms,
-                time.perf_counter() - ts, st2))
-        else:
-            # Keep the previous layout, but record the attempt and why it was not taken.
-            records.append(StageRecord(
-                "locations", prev.problem, prev.result, prev.errors, prev.resim, prev.terms,
-                time.perf_counter() - ts, st2))
-    if "materials" in wanted:
-        from .stages import Stage3Config, material_optimization
+def _stage_materials(model, fem, name, opts, base, dist, records, progress) -> StageRecord:
+    from .stages import Stage3Config, material_optimization
 
-        ts = time.perf_counter()
-        prev = records[-1]
-        acts = actuator_terms_with_solution(prev.terms, prev.result.values, model.n_poses,
-                                            fem.dim)
-        st3 = material_optimization(fem, model.targets, model.tracked, acts,
-                                    stage_config(model, "stage3", Stage3Config),
-                                    x_init=prev.result.x, progress=progress)
-        terms = (dist, *acts)
-        records.append(StageRecord(
-            "materials", st3.problem, st3.result, pose_errors(model, st3.result.x),
-            resimulate(st3.problem.fem, model, st3.problem, st3.result, terms), terms,
-            time.perf_counter() - ts, st3))
-    return DesignRun(model=model, fem=fem, stages=tuple(records),
-                     seconds=time.perf_counter() - t0)
+    prev = records[-1]
+    acts = actuator_terms_with_solution(prev.terms, prev.result.values, model.n_poses, fem.dim)
+    st3 = material_optimization(fem, model.targets, model.tracked, acts,
+                                stage_config(model, "stage3", Stage3Config),
+                                x_init=prev.result.x, progress=progress)
+    terms = (dist, *acts)
+    return _record("materials", st3.problem, st3.result, pose_errors(model, st3.result.x),
+                   resimulate(st3.problem.fem, model, st3.problem, st3.result, terms), terms,
+                   0.0, st3)
 
 
 def _atomic_text(path: Path, text: str) -> None:
@@ -402,14 +541,14 @@ def design_dict(run: DesignRun) -> dict:
     m = run.model
     stages = []
     for st in run.stages:
-        r, p = st.result, st.problem
+        r = st.result
         rec = {"name": st.name,
                "actuators": _actuators_dict(m, st.terms, r.values, r.x),
                "errors": st.errors,
                "solver": {"name": r.solver, "status": r.status, "success": r.success,
                           "iterations": r.iterations, "factorizations": r.factorizations,
                           "seconds": r.seconds, "objective": r.objective,
-                          "max_residual": r.max_residual, "build_seconds": p.build_seconds},
+                          "max_residual": r.max_residual, "build_seconds": st.build_seconds},
                "resimulation": st.resim,
                "wall_seconds": st.seconds}
         if st.name == "initial_actuation":
@@ -465,7 +604,7 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
                            np.zeros((u.shape[0], 3 - u.shape[1]))])
                 if u.shape[1] == 2 else m.full_targets[i] - m.mesh.vertices)
     write_mesh_vtu(out / "poses.vtu", m.mesh, point_data=pdata,
-                   cell_data={"material_rho": run.problem.rho(run.result.z)})
+                   cell_data={"material_rho": run.rho})
     if run.stage1 is not None:
         from .stages import plot_sparsity_path
 

@@ -20,7 +20,8 @@ class SparseForces(Term):
 
         R = k_sparse sum_j [ (sum_i ||q_j^i / F0||^2 + eps^2)^(1/alpha) - eps^(2/alpha) ]
 
-    F0 is the problem's force scale, so the forces enter dimensionless; one group per
+    F0 is ``force_scale`` (default: the problem's force scale), so the forces enter
+    dimensionless; one group per
     candidate collects its forces of every pose, so a candidate is off only if it is zero in
     all poses. eq. 7's derivative is unbounded at zero; the epsilon inside the power makes R
     twice differentiable with R(0) = 0, and the stage driver solves with decreasing eps
@@ -32,17 +33,23 @@ class SparseForces(Term):
     weight : k_sparse (>= 0).
     alpha : exponent, > 2 (the paper's alpha; 1/alpha < 1/2 makes R concave in ||q||).
     eps : smoothing, relative to F0.
+    force_scale : F0 [N]; None = the FEM model's force scale. Stage 1 passes the largest
+        force of a dense reference solution, so eps means the same on every model.
     """
 
     name = "sparse_forces"
 
-    def __init__(self, pins, weight: float, *, alpha: float = 4.0, eps: float = 1e-3):
+    def __init__(self, pins, weight: float, *, alpha: float = 4.0, eps: float = 1e-3,
+                 force_scale: float | None = None):
         if not np.isfinite(weight) or weight < 0:
             raise ProblemError(f"k_sparse must be finite and >= 0, got {weight!r}")
         if not alpha > 2:
             raise ProblemError(f"alpha must be > 2 (eq. 6-7), got {alpha!r}")
         if not eps > 0:
             raise ProblemError(f"eps must be > 0, got {eps!r}")
+        if force_scale is not None and not (np.isfinite(force_scale) and force_scale > 0):
+            raise ProblemError(f"force_scale must be finite and > 0, got {force_scale!r}")
+        self.force_scale = None if force_scale is None else float(force_scale)
         self.pins = pins
         self.weight = float(weight)
         self.alpha = float(alpha)
@@ -51,7 +58,7 @@ class SparseForces(Term):
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
         na = self.pins.n_pins(ctx.mesh.n_vertices)
         d, npz = ctx.dim, ctx.n_poses
-        F0 = ctx.fem.force_scale
+        F0 = ctx.fem.force_scale if self.force_scale is None else self.force_scale
         L2 = ctx.mesh.bbox_size ** 2
         idx = np.concatenate([self.pins.force_index(ctx, i) for i in range(npz)])
         v = ca.SX.sym("q", idx.size)
@@ -66,7 +73,7 @@ class SparseForces(Term):
 
     def describe(self) -> dict:
         return {"term": "SparseForces", "k_sparse": self.weight, "alpha": self.alpha,
-                "eps": self.eps}
+                "eps": self.eps, "force_scale": self.force_scale}
 
 
 class MaterialWeights(Term):

@@ -5,10 +5,26 @@ The driver solves a sequence of design problems over k_sparse: it brackets the a
 of actuator counts by factors of ``bracket_factor`` in k_sparse and then bisects in log k_sparse
 (warm-starting every solve from the solved k nearest in log k), until the number of *active*
 candidates lies in the user's range. A candidate is active when its group force norm
-sqrt(sum_i ||q_j^i||^2) is at least ``active_threshold`` times the largest group norm. Each
-k_sparse is solved with a decreasing smoothing eps of the regularizer (``eps_schedule``). The
-selected layout is then *debiased*: re-solved with only the selected pins and no regularizer,
-so the reported error is that of the chosen layout.
+sqrt(sum_i ||q_j^i||^2) is at least ``active_threshold`` times the largest group norm (and above
+10 x the last eps).
+
+Forces enter eq. 7 relative to the FEM model's force scale F0. Each k_sparse is solved with a
+decreasing smoothing eps (``eps_schedule``), each step warm-started from the previous one.
+Between eps steps, candidates whose group norm is
+still inside the smoothing zone (below ``prune_factor`` x eps x F0, where the smoothed penalty is
+nearly quadratic and does not drive forces to zero) are switched off by bounds for the rest of
+that k_sparse. Without pruning, the small-eps solve starts with hundreds of candidates on the
+steep, concave part of eq. 7: on a 4,764-triangle character (294 candidates) one such solve took
+IPOPT 500+ iterations (340 s) and ended in a worse local minimum (36 actives); with pruning the
+whole stage took 19-32 s and selected the planted pins. Where every force is still inside the
+zone (bar2d's forces are ~1e-2 F0), nothing is pruned and the next, 10x smaller eps separates
+them: on bar2d the schedule (1e-2, 1e-4) took 63 s (283 iterations in one solve) for a 3-pin
+layout with E_d 54 mm^2; (1e-2, 1e-3, 1e-4) took 8 s for 4 pins with E_d 1.4 mm^2. (A reference
+force from a dense least-norm solve instead of F0 was tried too: faster on the swaying tower,
+but it selected a wrong layout on the planted 3-pin bar, so it is not used.)
+
+The selected layout is then *debiased*: re-solved with only the selected pins and no
+regularizer, so the reported error is that of the chosen layout.
 """
 
 from __future__ import annotations
@@ -48,7 +64,11 @@ class Stage1Config:
     bracket_factor : factor between k_sparse values while bracketing the range.
     max_solves : budget of k_sparse values.
     alpha : eq. 7's exponent (> 2).
-    eps_schedule : regularizer smoothing values (relative to the force scale), solved in turn.
+    eps_schedule : regularizer smoothing values (relative to the force scale F0), solved in
+        turn.
+    prune_factor : after each eps step but the last, candidates with group norm below
+        ``prune_factor`` x eps x F0 are switched off for the rest of this k_sparse (unless that
+        is every candidate: then a warning); 0 disables pruning.
     active_threshold : a candidate is active if its group norm is >= this x the largest.
     solver : ``"ipopt-gn"``, ``"ipopt"`` or ``"alm"``.
     """
@@ -60,7 +80,8 @@ class Stage1Config:
     bracket_factor: float = 10.0
     max_solves: int = 16
     alpha: float = 4.0
-    eps_schedule: tuple = (1e-2, 1e-4)
+    eps_schedule: tuple = (1e-2, 1e-3, 1e-4)
+    prune_factor: float = 3.0
     active_threshold: float = 0.05
     solver: str = "ipopt-gn"
 
@@ -77,6 +98,8 @@ class Stage1Config:
             raise ValueError(f"active_threshold must lie in (0, 1), got {self.active_threshold}")
         if not self.eps_schedule or any(not e > 0 for e in self.eps_schedule):
             raise ValueError("eps_schedule must be a non-empty sequence of positive numbers")
+        if not (np.isfinite(self.prune_factor) and self.prune_factor >= 0):
+            raise ValueError(f"prune_factor must be finite and >= 0, got {self.prune_factor!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,6 +184,10 @@ class _SparsityPath:
         if self.progress is not None:
             self.progress(msg)
 
+    def _norms(self, res: SolveResult) -> np.ndarray:
+        q = res.values[self.pins.block].reshape(self.n_poses, self.cand.size, self.fem.dim)
+        return np.sqrt(np.sum(q**2, axis=(0, 2)))
+
     def solve(self, k: float) -> PathPoint:
         cfg, fem, cand = self.config, self.fem, self.cand
         smaller = [p for p in self.path if p.k_sparse < k]
@@ -174,18 +201,30 @@ class _SparsityPath:
             warm = (min(self.path, key=lambda p: abs(math.log(p.k_sparse / k))).result
                     if self.path else None)
             off = None
-        pins = PinActuators(cand, off=off)
+        off = np.zeros(cand.size, bool) if off is None else np.isin(np.arange(cand.size), off)
         res = None
-        for eps in cfg.eps_schedule:
+        F0 = fem.force_scale
+        for step, eps in enumerate(cfg.eps_schedule):
+            pins = PinActuators(cand, off=np.flatnonzero(off) if off.any() else None)
             reg = SparseForces(pins, k, alpha=cfg.alpha, eps=eps)
             prob = build_problem(fem, [self.distance, pins, reg, *self.other_terms],
                                  n_poses=self.n_poses, x_init=self.x_init)
             res = solve(prob, cfg.solver, warm_start=warm)
             self.n_solves += 1
             warm = res
-        q = res.values[self.pins.block].reshape(self.n_poses, cand.size, fem.dim)
-        norms = np.sqrt(np.sum(q**2, axis=(0, 2)))
-        floor = 10.0 * cfg.eps_schedule[-1] * fem.force_scale
+            norms = self._norms(res)
+            log.debug("k_sparse %.3g eps %.3g: %d iterations, %d candidates on, E_d %.4g", k, eps,
+                      res.iterations, int((~off).sum()), res.distance)
+            if step + 1 < len(cfg.eps_schedule) and cfg.prune_factor > 0:
+                small = norms < cfg.prune_factor * eps * F0
+                if small.all():
+                    log.warning("k_sparse %.3g: every candidate force is within the smoothing "
+                                "zone of eps %.3g (largest group norm %.3g F0): nothing "
+                                "pruned; a smaller first eps_schedule value may suit this "
+                                "model", k, eps, norms.max() / F0)
+                else:
+                    off |= small
+        floor = 10.0 * cfg.eps_schedule[-1] * F0
         active = np.flatnonzero((norms >= cfg.active_threshold * norms.max()) & (norms > floor))
         pt = PathPoint(k_sparse=k, n_active=int(active.size), active=cand[active],
                        distance=res.distance, objective=res.objective, success=res.success,
@@ -256,9 +295,10 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
         else:
             k = k / config.bracket_factor
     if found is None:
-        # The closest count to the range, then the smallest E_d.
+        # The closest count to the range (a layout with no actuator only if there is no
+        # other), then the smallest E_d.
         def gap(p):
-            return (max(nmin - p.n_active, p.n_active - nmax, 0), p.distance)
+            return (p.n_active == 0, max(nmin - p.n_active, p.n_active - nmax, 0), p.distance)
 
         found = min(path, key=gap)
         status = (f"range {nmin}-{nmax} not met within {config.max_solves} k_sparse values; "

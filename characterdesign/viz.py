@@ -65,7 +65,7 @@ def render_design(run, out_dir) -> list[Path]:
     out = Path(out_dir)
     m = run.model
     mesh = m.mesh
-    rho = run.problem.rho(run.result.z)
+    rho = run.rho
     files = []
     acts_rest, strings = [], []
     for t in run.terms:

@@ -58,3 +58,29 @@ def lagrangian_hessian_taylor_rates(P, rng, *, z_noise=1e-4, step=1e-3):
     g0 = grad_L(z)
     r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]
     return np.log2(np.array(r[:-1]) / np.array(r[1:]))
+
+
+def write_pinned_bar_model(d, toml: str, *, nx: int = 8, pin_points=([0, 4], [40, 4]),
+                           displacements=(((0, 0), (0, 4)), ((0, 0), (-1, -3)))):
+    """A model folder with a 40 x 8 mm bar of 2 x nx x 2 triangles posed by pins held at
+    planted displacements (forward-simulated, so the targets are reachable); ``toml`` is the
+    model.toml text (rest.obj, pose1.obj, pose2.obj, ...)."""
+    from pathlib import Path
+
+    from characterdesign.forward import Loading, simulate
+    from characterdesign.mesh_io import write_obj
+
+    d = Path(d)
+    d.mkdir(parents=True)
+    mesh = grid2d(nx, 2, 40.0, 8.0)
+    fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+    V, B = mesh.vertices, mesh.boundary_vertices
+    pins = [int(B[np.argmin(np.linalg.norm(V[B] - p, axis=1))]) for p in pin_points]
+    z = np.zeros((len(V), 1))
+    write_obj(d / "rest.obj", np.c_[V, z], mesh.cells)
+    for k, u in enumerate(displacements):
+        x = simulate(fem, Loading(prescribed_vertices=np.array(pins),
+                                  prescribed_positions=V[pins] + np.array(u, float))).x
+        write_obj(d / f"pose{k + 1}.obj", np.c_[x, z], mesh.cells)
+    (d / "model.toml").write_text(toml)
+    return d

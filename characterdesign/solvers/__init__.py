@@ -1,15 +1,17 @@
-"""Solvers of the design problem: IPOPT (exact or Gauss-Newton Hessian) and the paper's
-augmented Lagrangian method, all returning a :class:`~.result.SolveResult`."""
+"""Solvers of the design problem: IPOPT (exact or Gauss-Newton Hessian), the paper's
+augmented Lagrangian method and a reduced-space L-BFGS-B baseline, all returning a
+:class:`~.result.SolveResult`."""
 
 from .result import SolveResult
 
 __all__ = ["SOLVERS", "SolveResult", "solve"]
 
-SOLVERS = ("ipopt", "ipopt-gn", "alm")
+SOLVERS = ("ipopt", "ipopt-gn", "alm", "lbfgsb")
 
 
 def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
-    """Solve with ``"ipopt"`` (exact Hessian), ``"ipopt-gn"`` (Gauss-Newton) or ``"alm"``."""
+    """Solve with ``"ipopt"`` (exact Hessian), ``"ipopt-gn"`` (Gauss-Newton), ``"alm"`` or
+    ``"lbfgsb"`` (reduced space: forward solves, adjoint gradients, L-BFGS-B)."""
     if solver == "ipopt":
         from .ipopt import solve_ipopt
         return solve_ipopt(problem, hessian="exact", **kwargs)
@@ -19,4 +21,7 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     if solver == "alm":
         from .alm import solve_alm
         return solve_alm(problem, **kwargs)
+    if solver == "lbfgsb":
+        from .lbfgsb import solve_lbfgsb
+        return solve_lbfgsb(problem, **kwargs)
     raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")

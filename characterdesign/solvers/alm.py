@@ -45,7 +45,8 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
               constr_tol: float | None = None, mu0: float = 10.0, mu_factor: float = 10.0,
               mu_max: float = 1e6, decrease: float = 0.25, max_outer: int = 60,
               max_inner: int = 200,
-              max_iter: int = 2000, hessian: str = "exact") -> SolveResult:
+              max_iter: int = 2000, hessian: str = "exact",
+              history: list | None = None) -> SolveResult:
     """Solve ``problem`` with the augmented Lagrangian method of section 4.2.
 
     Parameters
@@ -62,6 +63,11 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     max_outer, max_inner, max_iter : iteration limits (outer updates, Newton steps per inner
         minimization, Newton steps in total).
     hessian : ``"exact"`` or ``"gauss-newton"`` (drops sum_k (mu g_k - lambda_k) hess g_k).
+    history : optional list that receives the per-iteration records as they are made (the
+        same records as ``SolveResult.history``), so a caller that interrupts the solve keeps
+        them. Each record: iteration, outer, time [s since start], objective, residual
+        (max |g|), stationarity (projected gradient of Lambda, i.e. of the Lagrangian with the
+        multiplier estimate lambda - mu g), mu.
     """
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
@@ -77,7 +83,7 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     z = np.clip(z, lb, ub)
     mu = mu0
     t0 = time.perf_counter()
-    history: list[dict] = []
+    history = [] if history is None else history
     total_it = 0
     n_fact = 0
     hess_fn = fns["hess_lag"] if hessian == "exact" else fns["hess_lag_gn"]
@@ -102,6 +108,8 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     c_prev = float(np.max(np.abs(g))) if g.size else 0.0
     status = "maximum outer iterations reached"
     success = False
+    z_recorded = None
+    outer = 0
     for outer in range(max_outer):
         # ---------------- inner: minimize Lambda(z; lam, mu) over the box
         for inner in range(max_inner):
@@ -112,6 +120,7 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
             history.append({"iteration": total_it, "outer": outer, "objective": f,
                             "residual": cviol, "stationarity": pg_norm, "mu": mu,
                             "time": time.perf_counter() - t0})
+            z_recorded = z
             if pg_norm <= max(omega, tol) or total_it >= max_iter:
                 break
             total_it += 1
@@ -181,6 +190,13 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         else:
             mu = min(mu * mu_factor, mu_max)
         omega = max(0.1 * omega, tol)
+    if z is not z_recorded:  # the final point (the last Newton step ended the inner loop)
+        lam_est = lam if success else lam - mu * g
+        grad_L = gf - J.T @ lam_est
+        pg_end = float(np.max(np.abs(np.clip(z - grad_L, lb, ub) - z))) if z.size else 0.0
+        history.append({"iteration": total_it, "outer": outer, "objective": f,
+                        "residual": float(np.max(np.abs(g))) if g.size else 0.0,
+                        "stationarity": pg_end, "mu": mu, "time": time.perf_counter() - t0})
     secs = time.perf_counter() - t0
     res = SolveResult(
         solver="alm" if hessian == "exact" else "alm-gn", z=z, values=problem.unpack(z),

@@ -15,6 +15,43 @@ log = logging.getLogger(__name__)
 
 __all__ = ["solve_ipopt", "IPOPT_DEFAULTS"]
 
+
+class _IterationClock(ca.Callback):
+    """IPOPT iteration callback that only notes the wall time of every iteration (for the
+    per-iteration history; IPOPT's own statistics have no per-iteration times)."""
+
+    def __init__(self, nx: int, ng: int, t0: float):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.t0 = nx, ng, t0
+        self.times: list[float] = []
+        self.construct("iteration_clock", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        self.times.append(time.perf_counter() - self.t0)
+        return [0]
+
 IPOPT_DEFAULTS = {
     "tol": 1e-9,
     "constr_viol_tol": 1e-9,
@@ -81,6 +118,8 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         "show_eval_warnings": False,
     }
     t0 = time.perf_counter()
+    clock = _IterationClock(problem.n_variables, problem.n_constraints, t0)
+    opts["iteration_callback"] = clock
     solver = ca.nlpsol("design", "ipopt", {"x": zs, "f": f, "g": g}, opts)
     sol = solver(**args)
     secs = time.perf_counter() - t0
@@ -89,7 +128,11 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     it = stats.get("iterations", {})
     history = []
     for k in range(len(it.get("obj", []))):
-        history.append({"iteration": k, "objective": float(it["obj"][k]),
+        # time: wall seconds since the start (nlpsol creation included) at the end of the
+        # iteration; stationarity: IPOPT's dual infeasibility of the scaled NLP.
+        history.append({"iteration": k,
+                        "time": clock.times[k] if k < len(clock.times) else secs,
+                        "objective": float(it["obj"][k]),
                         "residual": float(it["inf_pr"][k]),
                         "stationarity": float(it["inf_du"][k])})
     name = "ipopt" if hessian == "exact" else "ipopt-gn"

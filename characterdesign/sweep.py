@@ -1,0 +1,910 @@
+"""Weight sweeps: many design runs of one model folder, each with model.toml overrides, on Dask.
+
+::
+
+    from characterdesign.sweep import parse_grid, plot_sweep, run_sweep
+
+    grids = [parse_grid("stage1.k_init=1e-3:1e1:9:log"), parse_grid("solver.name=ipopt,alm")]
+    table = run_sweep("models/bar2d", grids, "sweeps/bar2d")   # a pandas.DataFrame
+    plot_sweep(table, "sweeps/bar2d/sweep.png", x="stage1.k_init")
+
+A run is :func:`~characterdesign.pipeline.design_model` on
+``load_model(model_dir, overrides=...)`` for one point of the grids' cartesian product. The
+sweep folder holds::
+
+    runs.parquet    one row per run (rebuilt from runs/*.json, never edited in place)
+    runs/KEY.json   a run's summary: overrides, status, error, per-stage errors, actuator
+                    count, iterations, times
+    runs/KEY.npz    its arrays: final x per pose, actuator rest positions, positions and
+                    forces per pose, rho after stage 3, and the design.json text
+    sweep.json      the last sweep's model folder, grids and stages
+
+KEY is a hash of the run's full config: the content of the model folder's files that
+model.toml names, the overrides, the stages and the package version. Every file is written to
+a temporary file and then ``os.replace``'d, the summary last, so a summary exists only for a
+finished run. A rerun skips keys whose summary exists: an interrupted sweep resumes where it
+stopped; a failed run (an exception in the run, e.g. the ValueError of a negative weight) is
+recorded with status ``"failed"`` and its message, and is rerun only with ``retry_failed``.
+
+Runs go to a local Dask cluster by default (``n_workers`` processes, one thread each), or to an
+existing cluster (``scheduler="tcp://HOST:PORT"``). The workers read the model folder and write
+``runs/`` themselves, so with a remote cluster both paths must be on a file system the workers
+share, and the workers need characterdesign installed. The local cluster's workers are
+started as new processes, so a script calling :func:`run_sweep` needs the usual
+``if __name__ == "__main__":`` guard. Dask, pandas and pyarrow are the ``sweeps`` extra; they
+are imported where used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import socket
+import tempfile
+import time
+import tomllib
+import traceback
+from collections.abc import Iterable, Mapping
+from datetime import datetime, timezone
+from itertools import product
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["parse_value", "parse_grid", "grid_product", "check_override_keys", "model_hash",
+           "run_key", "run_sweep", "read_sweep", "rebuild_table", "plot_sweep",
+           "add_sweep_parsers", "STATUSES"]
+
+STATUSES = ("ok", "not_converged", "failed")
+"""Run statuses: every stage converged and re-simulated to the optimizer's poses; finished but
+some stage did not; an exception stopped the run (its message is in ``error``)."""
+
+SUMMARY_SCHEMA = "characterdesign.sweep-run/1"
+TABLE = "runs.parquet"
+RUNS = "runs"
+MANIFEST = "sweep.json"
+
+# Keys of the stage tables: the config dataclass fields that pipeline.stage_config accepts
+# (design_model passes count, candidates and solver of stages 1 and 2 itself).
+_STAGE_TABLES = {"stage1": ("Stage1Config", {"count", "candidates", "solver"}),
+                 "stage2": ("Stage2Config", {"solver"}),
+                 "stage3": ("Stage3Config", set())}
+
+# Columns first in the table, after the override columns.
+_LEAD = ["key", "status", "error"]
+_MAIN = ["n_actuators", "max_error", "mean_error", "iterations", "seconds"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Grids
+
+
+def parse_value(text: str):
+    """A grid value as TOML reads it (``1e-3``, ``4``, ``true``, ``"a b"``, ``[1, 3]``); a bare
+    word (``ipopt``) stays a string."""
+    text = text.strip()
+    if not text:
+        raise ValueError("empty grid value")
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        pass
+    try:
+        return float(text)  # ".5", "1.", which TOML refuses
+    except ValueError:
+        return text
+
+
+def _split_top(text: str) -> list[str]:
+    """Split at commas outside brackets and quotes."""
+    parts, depth, quote, cur = [], 0, None, ""
+    for ch in text:
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append(cur)
+            cur = ""
+            continue
+        cur += ch
+    parts.append(cur)
+    return parts
+
+
+def _is_int(text: str) -> bool:
+    try:
+        int(text)
+    except ValueError:
+        return False
+    return True
+
+
+def parse_grid(spec: str) -> tuple[str, list]:
+    """One grid axis from ``KEY=SPEC``.
+
+    SPEC is a range ``lo:hi:n[:log|lin]`` (n values from lo to hi, both included, spaced
+    evenly or log-evenly; ``lin`` by default; a ``lin`` range of integers stays integer) or an
+    explicit list ``a,b,c`` of TOML values (bare words are strings).
+
+    >>> parse_grid("stage1.k_init=1e-3:1e-1:3:log")
+    ('stage1.k_init', [0.001, 0.01, 0.1])
+    >>> parse_grid("solver.name=ipopt,alm")
+    ('solver.name', ['ipopt', 'alm'])
+    """
+    if not isinstance(spec, str) or "=" not in spec:
+        raise ValueError(f"grid {spec!r}: expected KEY=SPEC, e.g. stage1.k_init=1e-3:1e1:9:log")
+    key, _, rhs = spec.partition("=")
+    key, rhs = key.strip(), rhs.strip()
+    if not key or not all(p.strip() for p in key.split(".")):
+        raise ValueError(f"grid {spec!r}: KEY must be a dotted model.toml key, e.g. "
+                         "stage1.k_init")
+    if not rhs:
+        raise ValueError(f"grid {spec!r}: no values after '='")
+    fields = rhs.split(":")
+    if len(fields) in (3, 4) and "[" not in rhs and '"' not in rhs:
+        lo_s, hi_s, n_s = (f.strip() for f in fields[:3])
+        mode = fields[3].strip().lower() if len(fields) == 4 else "lin"
+        try:
+            lo, hi, n = float(lo_s), float(hi_s), int(n_s)
+        except ValueError:
+            raise ValueError(f"grid {spec!r}: a range is lo:hi:n[:log|lin] with numbers lo, hi "
+                             "and an integer n") from None
+        if n < 1:
+            raise ValueError(f"grid {spec!r}: n must be >= 1, got {n}")
+        if mode not in ("lin", "log"):
+            raise ValueError(f"grid {spec!r}: spacing must be 'lin' or 'log', got {mode!r}")
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError(f"grid {spec!r}: lo and hi must be finite")
+        if mode == "log":
+            if lo <= 0 or hi <= 0:
+                raise ValueError(f"grid {spec!r}: a log range needs lo, hi > 0")
+            vals = np.logspace(math.log10(lo), math.log10(hi), n) if n > 1 else np.array([lo])
+        else:
+            vals = np.linspace(lo, hi, n) if n > 1 else np.array([lo])
+        if mode == "lin" and _is_int(lo_s) and _is_int(hi_s) and np.allclose(vals, vals.round()):
+            return key, [int(round(v)) for v in vals]
+        return key, [float(f"{v:.12g}") for v in vals]
+    if len(fields) > 1 and "[" not in rhs and '"' not in rhs and "'" not in rhs:
+        raise ValueError(f"grid {spec!r}: a range is lo:hi:n[:log|lin]")
+    values = [parse_value(v) for v in _split_top(rhs)]
+    if _numeric(values) and any(isinstance(v, float) for v in values):
+        values = [float(v) for v in values]  # one number type per axis: "1e-3,-1" is two floats
+    return key, values
+
+
+def _as_grids(grids) -> list[tuple[str, list]]:
+    """Grids given as a mapping {key: values}, or an iterable of ``KEY=SPEC`` strings and
+    (key, values) pairs."""
+    if isinstance(grids, Mapping):
+        items = list(grids.items())
+    elif isinstance(grids, str):
+        items = [parse_grid(grids)]
+    else:
+        items = [parse_grid(g) if isinstance(g, str) else tuple(g) for g in grids]
+    out, seen = [], set()
+    for key, values in items:
+        if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+            values = [values]
+        values = list(values)
+        if key in seen:
+            raise ValueError(f"grid key {key!r} given twice; list all its values in one grid")
+        if not values:
+            raise ValueError(f"grid {key!r} has no values")
+        seen.add(key)
+        out.append((key, values))
+    return out
+
+
+def grid_product(grids) -> list[dict]:
+    """The cartesian product of the grids: one ``{key: value}`` overrides dict per run, the
+    last grid varying fastest. ``grids`` as for :func:`run_sweep`."""
+    g = _as_grids(grids)
+    if not g:
+        return [{}]
+    keys = [k for k, _ in g]
+    return [dict(zip(keys, combo)) for combo in product(*(v for _, v in g))]
+
+
+def check_override_keys(keys: Iterable[str], model_dir=None) -> None:
+    """Refuse override keys of unknown tables, and unknown keys of the stage tables
+    ([stage1], [stage2], [stage3]) before any run starts.
+
+    Raises
+    ------
+    ModelError
+        Listing every unknown key (a model.toml with these keys would fail the same way).
+    """
+    import dataclasses
+
+    from . import stages
+    from .io import TOP_KEYS, ModelError
+
+    problems = []
+    for key in keys:
+        parts = key.split(".")
+        if parts[0] not in TOP_KEYS:
+            problems.append(f"override {key!r}: unknown table or key {parts[0]!r} (model.toml "
+                            f"knows {sorted(TOP_KEYS)})")
+        elif parts[0] in _STAGE_TABLES:
+            cls_name, fixed = _STAGE_TABLES[parts[0]]
+            allowed = {f.name for f in dataclasses.fields(getattr(stages, cls_name))} - fixed
+            if len(parts) != 2 or parts[1] not in allowed:
+                problems.append(f"override {key!r}: [{parts[0]}] has no key "
+                                f"{'.'.join(parts[1:])!r}; allowed: {sorted(allowed)}")
+    if problems:
+        raise ModelError(model_dir if model_dir is not None else "(overrides)", problems)
+
+
+# ---------------------------------------------------------------------------------------------
+# Keys
+
+
+def _named_files(d: Path, cfg) -> set[Path]:
+    """Files in ``d`` that a string anywhere in model.toml names."""
+    out = set()
+    if isinstance(cfg, str):
+        p = d / cfg
+        try:
+            if p.is_file():
+                out.add(p.resolve())
+        except (OSError, ValueError):
+            pass
+    elif isinstance(cfg, dict):
+        for v in cfg.values():
+            out |= _named_files(d, v)
+    elif isinstance(cfg, list):
+        for v in cfg:
+            out |= _named_files(d, v)
+    return out
+
+
+def model_hash(model_dir) -> str:
+    """SHA-256 of a model folder's model.toml and of the files it names (meshes, poses, a
+    tet-mesh cache; ``rest_tets.vtu``, the default cache, if present), by relative path."""
+    d = Path(model_dir).resolve()
+    toml = d / "model.toml"
+    cfg = tomllib.loads(toml.read_text())
+    files = {toml.resolve()} | _named_files(d, cfg)
+    if (d / "rest_tets.vtu").is_file():
+        files.add((d / "rest_tets.vtu").resolve())
+    h = hashlib.sha256()
+    for p in sorted(files):
+        rel = os.path.relpath(p, d)
+        h.update(rel.encode() + b"\0")
+        h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def _canonical(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True)
+
+
+def run_key(model_digest: str, overrides: Mapping, stages=None, version: str | None = None) -> str:
+    """The key of one run: 16 hex digits of SHA-256 over its full config."""
+    if version is None:
+        from . import __version__ as version
+    cfg = {"model": model_digest, "overrides": {k: _jsonable(v) for k, v in overrides.items()},
+           "stages": list(stages) if stages is not None else None, "version": version}
+    return hashlib.sha256(_canonical(cfg).encode()).hexdigest()[:16]
+
+
+def _jsonable(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, (tuple, np.ndarray)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, list):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, Mapping):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    return v
+
+
+# ---------------------------------------------------------------------------------------------
+# Atomic files
+
+
+def _atomic_write(path: Path, write) -> None:
+    """``write(fh)`` into a temporary file beside ``path`` (binary), then replace ``path``."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _write_json(path: Path, obj) -> None:
+    text = json.dumps(obj, indent=1, allow_nan=True).encode()
+    _atomic_write(path, lambda fh: fh.write(text))
+
+
+# ---------------------------------------------------------------------------------------------
+# One run (executed on a worker)
+
+
+def _stage_iterations(st) -> int:
+    """Solver iterations of a stage: its final solve, plus stage 1's path solves; stage 3's
+    total over its outer steps."""
+    det = st.details
+    total = getattr(det, "total_iterations", None)
+    if total is not None:
+        return int(total)
+    it = int(st.result.iterations)
+    for p in getattr(det, "path", None) or []:
+        r = getattr(p, "result", None)
+        it += int(getattr(r, "iterations", 0) or 0)
+    return it
+
+
+def _actuator_count(acts: dict) -> int:
+    if "strings" in acts:
+        return len(acts["strings"]["anchors"])
+    if "rest_positions" in acts:
+        return len(acts["rest_positions"])
+    if "groups" in acts:
+        return len(acts["groups"])
+    return 0
+
+
+def _summary_of(run) -> tuple[dict, dict]:
+    """The metrics row and the arrays of a finished DesignRun."""
+    from .pipeline import design_dict
+
+    d = design_dict(run)
+    m = run.model
+    row: dict = {"model": m.name, "unit": m.unit, "size": m.size,
+                 "elements": int(m.mesh.n_cells),
+                 "stages": ",".join(st.name for st in run.stages)}
+    total_it = 0
+    for st, rec in zip(run.stages, d["stages"]):
+        s = st.name
+        it = _stage_iterations(st)
+        total_it += it
+        row[f"max_error[{s}]"] = max(e["max"] for e in st.errors)
+        row[f"mean_error[{s}]"] = float(np.mean([e["mean"] for e in st.errors]))
+        row[f"n_actuators[{s}]"] = _actuator_count(rec["actuators"])
+        row[f"iterations[{s}]"] = it
+        row[f"seconds[{s}]"] = float(st.seconds)
+        row[f"converged[{s}]"] = bool(st.result.success)
+        row[f"resim_ok[{s}]"] = bool(st.resim["ok"])
+        row[f"solver_status[{s}]"] = str(st.result.status)
+        if "stage1" in rec:
+            row[f"in_range[{s}]"] = bool(rec["stage1"]["in_range"])
+            row[f"n_solves[{s}]"] = int(rec["stage1"]["n_solves"])
+            row[f"note[{s}]"] = str(rec["stage1"]["status"])
+        if "stage2" in rec:
+            row[f"accepted[{s}]"] = bool(rec["stage2"]["accepted"])
+        if "stage3" in rec:
+            row[f"binary[{s}]"] = bool(rec["stage3"]["binary"])
+            row[f"stiff_elements[{s}]"] = int(rec["stage3"]["stiff_elements"])
+    final = d["stages"][-1]
+    row["n_actuators"] = _actuator_count(final["actuators"])
+    row["max_error"] = max(e["max"] for e in run.errors)
+    row["mean_error"] = float(np.mean([e["mean"] for e in run.errors]))
+    row["iterations"] = total_it
+    row["solver"] = final["solver"]["name"]
+    row["design_seconds"] = float(run.seconds)
+    row["resim_ok"] = bool(run.resim["ok"])
+    arrays = {"x": np.asarray(run.result.x)}  # (n_poses, n, d) [unit]
+    acts = final["actuators"]
+    if "rest_positions" in acts:
+        arrays["actuator_rest_positions"] = np.asarray(acts["rest_positions"], float)
+        arrays["actuator_positions"] = np.asarray([p["positions"] for p in acts["poses"]], float)
+        arrays["forces"] = np.asarray([p["forces_N"] for p in acts["poses"]], float)  # [N]
+    elif "strings" in acts:
+        s = acts["strings"]
+        arrays["actuator_rest_positions"] = np.asarray(s["locations"], float)
+        arrays["actuator_positions"] = np.asarray([p["attachment"] for p in s["poses"]], float)
+        arrays["forces"] = np.asarray([p["tension_N"] for p in s["poses"]], float)  # [N]
+        arrays["string_anchors"] = np.asarray(s["anchors"], float)
+        arrays["string_lengths"] = np.asarray([p["length"] for p in s["poses"]], float)
+    elif "groups" in acts:
+        arrays["clamp_motions"] = np.asarray([p["motions"] for p in acts["poses"]], float)
+    if run.final.name == "materials":
+        arrays["rho"] = np.asarray(run.final.details.rho, float)  # (m,) 0 soft, 1 stiff
+    arrays["design_json"] = np.array(json.dumps(d, allow_nan=True))
+    return row, arrays
+
+
+def _run_one(spec: dict) -> dict:
+    """Load the model with the run's overrides, design it, write ``runs/KEY.npz`` and then
+    ``runs/KEY.json``; return the summary. Exceptions are recorded, not raised."""
+    from .io import load_model
+    from .pipeline import design_model
+
+    t0 = time.perf_counter()
+    rec = {"schema": SUMMARY_SCHEMA, "key": spec["key"], "status": "failed", "error": None,
+           "overrides": spec["overrides"], "config": spec["config"],
+           "started_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+           "worker": f"{socket.gethostname()}:{os.getpid()}",
+           "metrics": {"model": spec["config"].get("model"), "unit": spec["config"].get("unit")}}
+    runs = Path(spec["out_dir"]) / RUNS
+    try:
+        model = load_model(spec["model_dir"], overrides=spec["overrides"])
+        rec["metrics"]["load_seconds"] = time.perf_counter() - t0
+        run = design_model(model, stages=spec["config"]["stages"])
+        row, arrays = _summary_of(run)
+        rec["metrics"].update(row)
+        rec["status"] = "ok" if run.ok else "not_converged"
+        _atomic_write(runs / f"{spec['key']}.npz", lambda fh: np.savez_compressed(fh, **arrays))
+    except Exception as exc:  # a failed run is a result: recorded, the sweep goes on
+        rec["error"] = f"{type(exc).__name__}: {exc}"
+        rec["traceback"] = traceback.format_exc()
+        log.info("run %s %s failed: %s", spec["key"], spec["overrides"], rec["error"])
+    rec["metrics"]["seconds"] = time.perf_counter() - t0
+    rec["finished_at"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    _write_json(runs / f"{spec['key']}.json", rec)
+    return rec
+
+
+# ---------------------------------------------------------------------------------------------
+# The table
+
+
+def _read_summaries(out: Path) -> dict[str, dict]:
+    recs = {}
+    for p in sorted((out / RUNS).glob("*.json")):
+        if p.name.startswith("."):
+            continue
+        try:
+            rec = json.loads(p.read_text())
+        except (OSError, ValueError) as exc:  # not expected: summaries are replaced whole
+            log.warning("skipping unreadable run summary %s: %s", p, exc)
+            continue
+        if rec.get("schema") == SUMMARY_SCHEMA and rec.get("key") == p.stem:
+            recs[p.stem] = rec
+    return recs
+
+
+def _cell(v):
+    """A table cell: lists and tables as JSON text (Parquet columns need one type)."""
+    if isinstance(v, (list, dict)):
+        return json.dumps(v)
+    return v
+
+
+def _table(recs: Iterable[dict]):
+    """The runs table of summaries: key, status, error, the overrides, the main metrics, the
+    rest alphabetically. ``attrs["overrides"]`` lists the override columns."""
+    import pandas as pd
+
+    recs = list(recs)
+    okeys: list[str] = []
+    for r in recs:
+        okeys += [k for k in r["overrides"] if k not in okeys]
+    rows = []
+    for r in recs:
+        row = {"key": r["key"], "status": r["status"], "error": r.get("error")}
+        row.update({k: _cell(r["overrides"].get(k)) for k in okeys})
+        row.update({k: v for k, v in r["metrics"].items() if k not in row})
+        row["version"] = r["config"].get("version")
+        row["started_at"] = r.get("started_at")
+        row["worker"] = r.get("worker")
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    if df.empty:
+        df = pd.DataFrame(columns=_LEAD + okeys + _MAIN)
+    for c in _MAIN:
+        if c not in df:
+            df[c] = np.nan
+    rest = sorted(c for c in df.columns if c not in _LEAD + okeys + _MAIN)
+    df = df[_LEAD + okeys + _MAIN + rest]
+    for c in df.columns:
+        if df[c].dtype == object:
+            vals = df[c].dropna()
+            kinds = {type(v) for v in vals}
+            if kinds <= {int, float} and kinds:
+                df[c] = df[c].astype(float)
+            elif len(kinds) > 1:
+                df[c] = df[c].map(lambda v: None if v is None or v != v else str(v))
+            else:
+                df[c] = df[c].map(lambda v: None if isinstance(v, float) and v != v else v)
+    df = df.sort_values(okeys + ["key"] if okeys else ["key"], kind="stable",
+                        ignore_index=True)
+    df.attrs["overrides"] = okeys
+    return df
+
+
+def _write_table(out: Path, recs: Iterable[dict]):
+    df = _table(recs)
+    _atomic_write(out / TABLE, lambda fh: df.to_parquet(fh, index=False))
+    return df
+
+
+def rebuild_table(out_dir):
+    """Rewrite ``out_dir/runs.parquet`` from the run summaries ``runs/*.json``; return it."""
+    out = Path(out_dir)
+    return _write_table(out, _read_summaries(out).values())
+
+
+def read_sweep(out_dir):
+    """The runs table of a sweep folder (a pandas.DataFrame, one row per finished run); rebuilt
+    from the run summaries if ``runs.parquet`` is missing or does not list every run."""
+    import pandas as pd
+
+    out = Path(out_dir)
+    recs = _read_summaries(out)
+    if (out / TABLE).is_file():
+        df = pd.read_parquet(out / TABLE)
+        if set(df["key"]) == set(recs):
+            return df
+    if not recs and not (out / RUNS).is_dir():
+        raise FileNotFoundError(f"{out} is not a sweep folder (no {RUNS}/ and no {TABLE})")
+    return _write_table(out, recs.values())
+
+
+# ---------------------------------------------------------------------------------------------
+# The sweep
+
+
+class _Cluster:
+    """A Dask client on a new LocalCluster, or on an existing scheduler; closes what it
+    opened."""
+
+    def __init__(self, scheduler, n_workers):
+        self.scheduler, self.n_workers = scheduler, n_workers
+        self.cluster = self.client = None
+
+    def __enter__(self):
+        from distributed import Client, LocalCluster
+
+        if self.scheduler is None:
+            self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
+                                        processes=True, dashboard_address=None,
+                                        silence_logs=logging.WARNING)
+            self.client = Client(self.cluster)
+            log.info("local Dask cluster with %d worker processes", self.n_workers)
+        else:
+            self.client = Client(self.scheduler, timeout="30s")
+            log.info("Dask scheduler %s: %d workers", self.scheduler,
+                     len(self.client.scheduler_info().get("workers", {})))
+        return self.client
+
+    def __exit__(self, *exc):
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        return False
+
+
+def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_workers: int = 2,
+              stages=None, progress=None, retry_failed: bool = False,
+              table_interval: float = 1.0):
+    """Design a model for every point of a grid of model.toml overrides, on Dask.
+
+    Parameters
+    ----------
+    model_dir : model folder.
+    grids : ``{key: values}``, or a list of ``"KEY=SPEC"`` strings (:func:`parse_grid`) and
+        ``(key, values)`` pairs; the runs are their cartesian product.
+    out_dir : sweep folder (created); finished runs in it are skipped.
+    scheduler : address of an existing Dask scheduler (``"tcp://HOST:PORT"``); None starts a
+        local cluster of ``n_workers`` processes with one thread each.
+    stages : stages to run (as ``design_model(stages=...)``), None for the model's own.
+    progress : optional ``callable(done, total, row)`` after each run computed in this call
+        (``row`` is the run's table row as a dict); an exception in it stops the sweep (the
+        runs finished so far are kept).
+    retry_failed : rerun keys whose summary says ``"failed"``.
+    table_interval : rewrite ``runs.parquet`` at most this often while runs finish [s]
+        (always at the end).
+
+    Returns
+    -------
+    pandas.DataFrame
+        The rows of this sweep's runs, in grid order (``runs.parquet`` lists every run in the
+        folder, earlier sweeps' included).
+
+    Raises
+    ------
+    ModelError
+        The model folder is invalid, or an override key is unknown (before any run starts).
+    ValueError
+        A malformed grid.
+    """
+    from . import __version__
+    from .io import load_model
+
+    model_dir = Path(model_dir).resolve()
+    out = Path(out_dir).resolve()
+    g = _as_grids(grids)
+    combos = grid_product(g)
+    check_override_keys([k for k, _ in g], model_dir)
+    stages = list(stages) if stages is not None else None
+    base = load_model(model_dir)  # validates the folder (and caches a 3D tet mesh) once
+    digest = model_hash(model_dir)
+    config = {"model_dir": str(model_dir), "model_hash": digest, "stages": stages,
+              "version": __version__, "model": base.name, "unit": base.unit}
+    specs: dict[str, dict] = {}
+    for ov in combos:
+        ov = {k: _jsonable(v) for k, v in ov.items()}
+        key = run_key(digest, ov, stages, __version__)
+        specs.setdefault(key, {"key": key, "overrides": ov, "config": config,
+                               "model_dir": str(model_dir), "out_dir": str(out)})
+    (out / RUNS).mkdir(parents=True, exist_ok=True)
+    _write_json(out / MANIFEST, {**config,
+                                 "grids": {k: [_jsonable(v) for v in vals] for k, vals in g},
+                                 "keys": list(specs)})
+    recs = _read_summaries(out)
+    todo = [k for k in specs
+            if k not in recs or (retry_failed and recs[k]["status"] == "failed")]
+    log.info("sweep of %s: %d runs, %d finished before, %d to run", base.name, len(specs),
+             len(specs) - len(todo), len(todo))
+    if todo:
+        with _Cluster(scheduler, n_workers) as client:
+            _compute(client, [specs[k] for k in todo], out, recs, progress, table_interval)
+    df = _write_table(out, recs.values())
+    mine = df.set_index("key").loc[[k for k in specs if k in recs]].reset_index()
+    mine.attrs = dict(df.attrs)
+    return mine
+
+
+def _compute(client, specs: list[dict], out: Path, recs: dict, progress,
+             table_interval: float) -> None:
+    """Submit the runs, collect summaries as they finish, keep the table current."""
+    from distributed import as_completed
+
+    futures = {client.submit(_run_one, s, key=f"characterdesign-sweep-{s['key']}", pure=False,
+                             retries=0): s for s in specs}
+    last = time.monotonic()
+    done = 0
+    try:
+        for fut in as_completed(futures):
+            s = futures[fut]
+            try:
+                rec = fut.result()
+            except Exception as exc:  # the worker died (KilledWorker) or the task was lost
+                rec = {"schema": SUMMARY_SCHEMA, "key": s["key"], "status": "failed",
+                       "error": f"{type(exc).__name__}: {exc}", "overrides": s["overrides"],
+                       "config": s["config"],
+                       "metrics": {"model": s["config"].get("model"),
+                                   "unit": s["config"].get("unit")}}
+                _write_json(out / RUNS / f"{s['key']}.json", rec)
+            recs[s["key"]] = rec
+            done += 1
+            log.debug("run %s %s: %s", s["key"], s["overrides"], rec["status"])
+            if time.monotonic() - last >= table_interval:
+                _write_table(out, recs.values())
+                last = time.monotonic()
+            if progress is not None:
+                progress(done, len(specs), _table([rec]).iloc[0].to_dict())
+    finally:
+        pending = [f for f in futures if not f.done()]
+        if pending:
+            log.warning("sweep stopped: cancelling %d runs; rerun to resume", len(pending))
+            client.cancel(pending)
+        _write_table(out, recs.values())
+
+
+# ---------------------------------------------------------------------------------------------
+# Plot
+
+
+def _numeric(values) -> bool:
+    return all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+               for v in values)
+
+
+def _wide(values) -> bool:
+    """Positive values over more than a decade: a log axis."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return v.size > 0 and v.min() > 0 and v.max() / v.min() > 10
+
+
+def plot_sweep(table, out_png, *, x: str | None = None, y: str = "max_error",
+               count: str = "n_actuators", group: str | None = None,
+               title: str | None = None) -> Path:
+    """Error and actuator count against a swept weight, and error against actuator count
+    (the paper's Fig. 3): a PNG written atomically with matplotlib's Agg canvas.
+
+    Parameters
+    ----------
+    table : the runs table (:func:`run_sweep`, :func:`read_sweep`).
+    out_png : image path.
+    x : the swept column; default the first override column with more than one value.
+    y : error column (``max_error``, ``mean_error``, ``max_error[STAGE]``, ...) [model unit].
+    count : actuator-count column.
+    group : a second override column drawn as one line per value (default: the next override
+        column with more than one value, if any).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
+    df = table
+    okeys = list(df.attrs.get("overrides") or
+                 [c for c in df.columns if c not in _LEAD + _MAIN and "[" not in c
+                  and c.split(".")[0] in _override_tables()])
+    varied = [c for c in okeys if c in df and df[c].nunique(dropna=True) > 1]
+    if x is None:
+        if not varied:
+            raise ValueError("the table has no override column with more than one value; "
+                             "name the x column")
+        x = varied[0]
+    for c in (x, y, count):
+        if c not in df:
+            raise ValueError(f"no column {c!r} in the runs table; columns: {list(df.columns)}")
+    if group is None:
+        group = next((c for c in varied if c != x), None)
+    done = df[df["status"] != "failed"]
+    failed = df[df["status"] == "failed"]
+    xs_all = df[x].dropna().tolist()
+    numeric = _numeric(xs_all)
+    cats = sorted(set(map(str, xs_all))) if not numeric else None
+
+    def xpos(col):
+        return col.astype(float) if numeric else col.astype(str).map(cats.index).astype(float)
+
+    unit = done["unit"].dropna().iloc[0] if "unit" in done and done["unit"].notna().any() else ""
+    fig = Figure(figsize=(11, 4.2))
+    FigureCanvasAgg(fig)
+    ax, ax_r = fig.subplots(1, 2)
+    ax_n = ax.twinx()
+    groups = [(None, done)] if group is None else list(done.groupby(group, dropna=False))
+    for i, (gv, part) in enumerate(groups):
+        part = part.sort_values(x, key=xpos)
+        label = "" if gv is None else f"{group}={gv}"
+        ax.plot(xpos(part[x]), part[y], "o-", color=f"C{i}", label=f"{y} {label}".strip())
+        ax_n.plot(xpos(part[x]), part[count], "s--", color=f"C{i}", alpha=0.5, ms=4,
+                  label=f"{count} {label}".strip())
+    if len(failed):  # at the bottom of the axes
+        fx = xpos(failed[x].dropna())
+        ax.plot(fx, np.full(len(fx), 0.03), "x", color="red", ms=8,
+                transform=ax.get_xaxis_transform(), label=f"failed ({len(failed)})")
+    if numeric and _wide(xs_all):
+        ax.set_xscale("log")
+    if not numeric:
+        ax.set_xticks(range(len(cats)), cats)
+    if _wide(done[y]):
+        ax.set_yscale("log")
+    ax.set_xlabel(x)
+    ax.set_ylabel(f"{y} [{unit}]" if unit else y)
+    ax_n.set_ylabel(count)
+    ax_n.yaxis.set_major_locator(MaxNLocator(integer=True))
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax_n.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
+    cx = xpos(done[x]).to_numpy()
+    norm = (LogNorm(cx.min(), cx.max()) if numeric and _wide(cx) and cx.size
+            else Normalize(*(cx.min(), cx.max()) if cx.size else (0, 1)))
+    sc = ax_r.scatter(done[count], done[y], c=cx, cmap="viridis", norm=norm, s=36)
+    cb = fig.colorbar(sc, ax=ax_r)
+    cb.set_label(x)
+    if not numeric:
+        cb.set_ticks(range(len(cats)), labels=cats)
+    ax_r.set_xlabel(count)
+    ax_r.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax_r.set_ylabel(f"{y} [{unit}]" if unit else y)
+    if _wide(done[y]):
+        ax_r.set_yscale("log")
+    model = done["model"].dropna().iloc[0] if "model" in done and done["model"].notna().any() \
+        else ""
+    fig.suptitle(title or f"{model}: sweep over {x} ({len(done)} runs"
+                 f"{f', {len(failed)} failed' if len(failed) else ''})")
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(out_png, lambda fh: fig.savefig(fh, format="png", dpi=110))
+    return out_png
+
+
+def _override_tables():
+    from .io import TOP_KEYS
+
+    return TOP_KEYS
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line (registered by characterdesign.cli.build_parser)
+
+
+def add_sweep_parsers(sub) -> None:
+    """Add ``sweep`` and ``sweep-plot`` to the CLI's subparsers."""
+    s = sub.add_parser("sweep", help="design a model over a grid of model.toml overrides, on "
+                                     "Dask (resumable)")
+    s.add_argument("model_dir")
+    s.add_argument("--grid", action="append", required=True, metavar="KEY=SPEC",
+                   help="e.g. stage1.k_init=1e-3:1e1:9:log, stage3.k_smooth=0:1:5:lin or "
+                        "solver.name=ipopt,alm; several --grid give their product")
+    s.add_argument("--out", required=True, help="sweep folder (finished runs are skipped)")
+    s.add_argument("--scheduler", help="existing Dask scheduler, tcp://HOST:PORT (default: a "
+                                       "local cluster)")
+    s.add_argument("--workers", type=int, default=2, help="local cluster worker processes "
+                                                          "(default 2)")
+    s.add_argument("--stages", help="comma-separated stages, as for design")
+    s.add_argument("--retry-failed", action="store_true", help="rerun runs recorded as failed")
+    s.set_defaults(func=_cmd_sweep)
+    p = sub.add_parser("sweep-plot", help="plot error and actuator count vs a swept weight")
+    p.add_argument("sweep_dir")
+    p.add_argument("--x", help="swept column (default: the first varied override)")
+    p.add_argument("--y", default="max_error", help="error column (default max_error)")
+    p.add_argument("--out", help="image (default SWEEP_DIR/sweep.png)")
+    p.set_defaults(func=_cmd_sweep_plot)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _cmd_sweep(args) -> int:
+    import sys
+
+    from .io import ModelError
+
+    if getattr(args, "verbose", 0) < 1:  # the scheduler's and nannies' start/stop chatter
+        import distributed  # noqa: F401  (its import sets its loggers to INFO)
+
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+    try:
+        grids = [parse_grid(g) for g in args.grid]
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+    def show(done, total, row):
+        ov = " ".join(f"{k}={_fmt(row.get(k))}" for k, _ in grids)
+        if row["status"] == "failed":
+            what = f"FAILED: {row['error']}"
+        else:
+            what = (f"{row['status']}, {int(row['n_actuators'])} actuators, max error "
+                    f"{row['max_error']:.4g} {row.get('unit') or ''}, {row['seconds']:.1f} s")
+        print(f"[{done}/{total}] {row['key']} {ov}: {what}", flush=True)
+
+    try:
+        table = run_sweep(args.model_dir, grids, args.out, scheduler=args.scheduler,
+                          n_workers=args.workers,
+                          stages=args.stages.split(",") if args.stages else None,
+                          progress=show, retry_failed=args.retry_failed)
+    except (ModelError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted; finished runs are kept: run the same command again to resume",
+              file=sys.stderr)
+        return 130
+    cols = ["key"] + [k for k, _ in grids] + ["status", *_MAIN]
+    print()
+    print(table[[c for c in cols if c in table]].to_string(index=False))
+    for _, r in table[table["status"] == "failed"].iterrows():
+        print(f"{r['key']}: {r['error']}")
+    counts = table["status"].value_counts().to_dict()
+    print(f"\n{len(table)} runs: " + ", ".join(f"{counts.get(s, 0)} {s}" for s in STATUSES)
+          + f"; table {Path(args.out) / TABLE}")
+    return 0 if counts.get("ok", 0) == len(table) else 1
+
+
+def _cmd_sweep_plot(args) -> int:
+    import sys
+
+    try:
+        table = read_sweep(args.sweep_dir)
+        out = plot_sweep(table, args.out or Path(args.sweep_dir) / "sweep.png", x=args.x,
+                         y=args.y)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,154 @@
+"""Checkpointed stages: an interrupted design resumes at the first unfinished stage and ends
+with the same design as an uninterrupted run; stale checkpoints are not trusted.
+
+The model is a 40 x 8 mm bar (64 triangles, tests/conftest.py) posed by two planted pins; stage 1 picks the pins,
+stage 2 slides them."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import write_pinned_bar_model
+
+from characterdesign.io import load_model
+from characterdesign.pipeline import design_model, write_results
+
+MODEL_TOML = """name = "resumebar"
+unit = "mm"
+rest = "rest.obj"
+poses = ["pose1.obj", "pose2.obj"]
+thickness = 5.0
+stages = ["actuation", "locations"]
+
+[actuators]
+kind = "pin"
+count = [1, 3]
+
+[solver]
+name = "ipopt-gn"
+"""
+
+
+def _write_model(d: Path) -> Path:
+    # The second pin sits mid-way along the top, so stage 2 has work.
+    return write_pinned_bar_model(d, MODEL_TOML, nx=16, pin_points=([0, 4], [27, 8]),
+                                  displacements=(((0, 0), (2, 5)), ((0, 0), (-1, -4))))
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    return _write_model(tmp_path_factory.mktemp("resume") / "resumebar")
+
+
+@pytest.fixture(scope="module")
+def reference(model_dir, tmp_path_factory):
+    """An uninterrupted run (no checkpoints)."""
+    return design_model(load_model(model_dir))
+
+
+def _same_design(a, b):
+    assert [s.name for s in a.stages] == [s.name for s in b.stages]
+    for sa, sb in zip(a.stages, b.stages):
+        size = a.model.size
+        assert np.max(np.abs(sa.result.x - sb.result.x)) < 1e-6 * size, sa.name
+        assert abs(sa.result.distance - sb.result.distance) <= 1e-6 * max(sa.result.distance,
+                                                                         1e-12)
+    ta = next(t for t in a.final.terms if hasattr(t, "rest_positions"))
+    tb = next(t for t in b.final.terms if hasattr(t, "rest_positions"))
+    np.testing.assert_allclose(ta.rest_positions(a.model.mesh.vertices),
+                               tb.rest_positions(b.model.mesh.vertices), atol=1e-6)
+
+
+class _Stop(KeyboardInterrupt):
+    pass
+
+
+def test_interrupted_in_stage_2_resumes_at_stage_2(model_dir, reference, tmp_path):
+    out = tmp_path / "out"
+    seen = []
+
+    def ctrl_c_in_stage_2(msg):
+        seen.append(msg)
+        if msg.startswith("stage 2"):
+            raise _Stop  # as if Ctrl-C arrived during stage 2
+
+    with pytest.raises(_Stop):
+        design_model(load_model(model_dir), checkpoint_dir=out, progress=ctrl_c_in_stage_2)
+    ck = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert ck == ["1-actuation.pkl"]  # stage 1 kept, nothing of stage 2, no temporary file
+
+    msgs = []
+    run = design_model(load_model(model_dir), checkpoint_dir=out, progress=msgs.append)
+    assert run.stages[0].restored and not run.stages[1].restored
+    assert any("restored from the checkpoint" in m for m in msgs)
+    assert not any(m.startswith("stage 1:") for m in msgs)  # stage 1 not recomputed
+    assert any(m.startswith("stage 2") for m in msgs)
+    _same_design(run, reference)
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == [
+        "1-actuation.pkl", "2-locations.pkl"]
+    # A restored run writes a complete results folder.
+    again = design_model(load_model(model_dir), checkpoint_dir=out)
+    assert all(s.restored for s in again.stages)
+    write_results(again, out, render=False)
+    d = json.loads((out / "design.json").read_text())
+    assert [s["name"] for s in d["stages"]] == ["initial_actuation", "locations"]
+    assert (out / "poses.vtu").is_file() and (out / "sparsity_path.png").is_file()
+
+
+def test_restart_and_changed_inputs_recompute(model_dir, tmp_path):
+    out = tmp_path / "out"
+    design_model(load_model(model_dir), checkpoint_dir=out, stages=["actuation"])
+    first = (out / "checkpoints" / "1-actuation.pkl").stat().st_mtime_ns
+    run = design_model(load_model(model_dir), checkpoint_dir=out, stages=["actuation"],
+                       restart=True)
+    assert not run.stages[0].restored
+    assert (out / "checkpoints" / "1-actuation.pkl").stat().st_mtime_ns > first
+    # Another stage-1 setting: the checkpoint is stale and not used.
+    other = load_model(model_dir, overrides={"stage1.max_candidates": 20})
+    run = design_model(other, checkpoint_dir=out, stages=["actuation"])
+    assert not run.stages[0].restored
+    # A stage-2 setting does not touch stage 1's checkpoint.
+    run = design_model(load_model(model_dir, overrides={"stage2.max_rounds": 2,
+                                                        "stage1.max_candidates": 20}),
+                       checkpoint_dir=out)
+    assert run.stages[0].restored and not run.stages[1].restored
+    # A corrupt checkpoint is ignored with a warning, never trusted.
+    (out / "checkpoints" / "2-locations.pkl").write_bytes(b"not a pickle")
+    run = design_model(load_model(model_dir, overrides={"stage2.max_rounds": 2,
+                                                        "stage1.max_candidates": 20}),
+                       checkpoint_dir=out)
+    assert run.stages[0].restored and not run.stages[1].restored
+
+
+def test_cli_killed_with_sigkill_resumes(model_dir, reference, tmp_path):
+    """kill -9 of `characterdesign design` as soon as stage 1 is checkpointed; the rerun of
+    the same command finishes with the uninterrupted run's design."""
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "characterdesign.cli", "design", str(model_dir), "--out",
+           str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    ck = out / "checkpoints" / "1-actuation.pkl"
+    t0 = time.monotonic()
+    while not ck.exists() and proc.poll() is None and time.monotonic() - t0 < 120:
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert ck.exists(), proc.stdout.read().decode()
+    assert not (out / "design.json").exists() or (out / "checkpoints" / "2-locations.pkl").exists()
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "restored from checkpoint" in res.stdout
+    d = json.loads((out / "design.json").read_text())
+    ref_final = reference.final
+    x = np.array(d["stages"][-1]["actuators"]["rest_positions"])
+    np.testing.assert_allclose(
+        x, next(t for t in ref_final.terms if hasattr(t, "rest_positions")).rest_positions(
+            reference.model.mesh.vertices), atol=1e-6)
+    assert abs(d["stages"][-1]["errors"][0]["max"] - ref_final.errors[0]["max"]) < 1e-6
