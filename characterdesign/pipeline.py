@@ -50,6 +50,34 @@ def pose_errors(model: Model, x: np.ndarray) -> list[dict]:
     return out
 
 
+def _clamp_path_branches(motions: list, dim: int):
+    """Rigid clamp motions to try for the forward path: as optimized, then (3D) with a clamp's
+    rotation vector r of angle theta replaced by the same end rotation turned the other way
+    round, r (1 - 2 pi / theta), one clamp at a time (largest rotation first), then all. A
+    rotation vector from a fit has |r| <= pi, so a clamp that turns by more than half a turn
+    needs the other way round: the path t r would twist the character the wrong way and land
+    on another equilibrium branch."""
+    yield motions
+    if dim != 3 or not motions:
+        return
+    flipped = []
+    for m in motions:
+        f = m.copy()
+        th = np.linalg.norm(m[:, :3], axis=1)
+        big = th > 1e-9
+        f[big, :3] = m[big, :3] * (1.0 - 2.0 * np.pi / th[big])[:, None]
+        flipped.append(f)
+    items = [(c, k, float(np.linalg.norm(m[k, :3])))
+             for c, m in enumerate(motions) for k in range(m.shape[0])]
+    items = [it for it in items if it[2] > 1e-9]
+    for c, k, _ in sorted(items, key=lambda it: -it[2]):
+        mos = [m.copy() for m in motions]
+        mos[c][k] = flipped[c][k]
+        yield mos
+    if len(items) > 1:
+        yield flipped
+
+
 def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: SolveResult,
                terms, *, match_tol: float = 1e-6) -> dict:
     """Forward-simulate the design under its actuation and compare with the optimizer's poses.
@@ -70,43 +98,54 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
     X = model.mesh.vertices
     n, d = X.shape
     per_pose = []
+    clamps = [t for t in terms if isinstance(t, ClampActuators)]
     for i in range(problem.n_poses):
         xi = result.x[i]
-        verts, paths = [], []
-        held_pts = None
-        for t in terms:
-            if isinstance(t, PinActuators) and t.vertices is not None:
-                v = t.vertices
-                verts.append(v)
-                paths.append(lambda s, v=v: X[v] + s * (xi[v] - X[v]))
-            elif isinstance(t, PinActuators):  # pins between vertices: held points
-                W = t.weight_matrix(n)
-                held_pts = (W, W @ xi)
-            elif isinstance(t, ClampActuators):
+        motions = [t.motions(result.values, problem.n_poses, fem.dim)[i] for t in clamps]
+
+        def loading_with(clamp_motions):
+            verts, paths = [], []
+            held_pts = None
+            for t in terms:
+                if isinstance(t, PinActuators) and t.vertices is not None:
+                    v = t.vertices
+                    verts.append(v)
+                    paths.append(lambda s, v=v: X[v] + s * (xi[v] - X[v]))
+                elif isinstance(t, PinActuators):  # pins between vertices: held points
+                    W = t.weight_matrix(n)
+                    held_pts = (W, W @ xi)
+            for t, mo in zip(clamps, clamp_motions):
                 verts.append(np.concatenate(t.groups))
-                paths.append(t.path(t.motions(result.values, problem.n_poses, fem.dim)[i],
-                                    X, fem.dim))
-        strings = []
-        for t in terms:
-            if isinstance(t, SlidingStrings):
-                strings += t.string_loads(result.values, i, problem.n_poses, model.mesh)
-        held = np.concatenate(verts) if verts else np.zeros(0, np.int64)
-        loading = Loading(
-            strings=strings,
-            prescribed_vertices=held,
-            prescribed_positions=(lambda s: np.concatenate([p(s) for p in paths])) if paths
-            else None,
-            held_points=held_pts)
-        try:
-            fr = simulate(fem, loading, rho)
-            dist = float(np.max(np.linalg.norm(fr.x - xi, axis=1)))
-            per_pose.append({"pose": model.pose_names[i], "distance": dist,
-                             "iterations": fr.iterations, "load_steps": fr.load_steps,
-                             "residual": fr.residual, "converged": True})
-        except ForwardSolveError as exc:
-            per_pose.append({"pose": model.pose_names[i], "distance": float("nan"),
-                             "iterations": exc.iterations, "residual": exc.residual,
-                             "converged": False, "error": str(exc)})
+                paths.append(t.path(mo, X, fem.dim))
+            strings = []
+            for t in terms:
+                if isinstance(t, SlidingStrings):
+                    strings += t.string_loads(result.values, i, problem.n_poses, model.mesh)
+            held = np.concatenate(verts) if verts else np.zeros(0, np.int64)
+            return Loading(
+                strings=strings, prescribed_vertices=held,
+                prescribed_positions=(lambda s: np.concatenate([p(s) for p in paths]))
+                if paths else None,
+                held_points=held_pts)
+
+        rec = None
+        for branch, mos in enumerate(_clamp_path_branches(motions, d)):
+            try:
+                fr = simulate(fem, loading_with(mos), rho)
+                dist = float(np.max(np.linalg.norm(fr.x - xi, axis=1)))
+                if rec is None or not rec["converged"] or dist < rec["distance"]:
+                    rec = {"pose": model.pose_names[i], "distance": dist,
+                           "iterations": fr.iterations, "load_steps": fr.load_steps,
+                           "residual": fr.residual, "converged": True, "path_branch": branch}
+            except ForwardSolveError as exc:
+                if rec is None or not rec["converged"]:
+                    rec = {"pose": model.pose_names[i], "distance": float("nan"),
+                           "iterations": exc.iterations, "residual": exc.residual,
+                           "converged": False, "error": str(exc), "path_branch": branch}
+                continue
+            if dist <= match_tol * model.size:
+                break
+        per_pose.append(rec)
     worst = max((p["distance"] for p in per_pose), default=0.0)
     rel = worst / model.size if np.isfinite(worst) else float("nan")
     return {"poses": per_pose, "max_distance": worst, "relative": rel,

@@ -374,6 +374,10 @@ class Stage3Config:
     k_soft, k_smooth : eq. 18 and eq. 17 weights (per element, relative to E_d / L^2).
     k_mat_init, k_mat_factor : first eq. 16 weight and its growth per outer step.
     max_outer : budget of k_mat steps.
+    step_tol : stationarity tolerance of the continuous and k_mat solves (IPOPT's ``tol`` and
+        ``dual_inf_tol``; equilibrium stays at the solver's tight default): they only lead
+        the continuation, and the binary layout's final re-optimization uses the solver's
+        default tolerance. None = the default for every solve.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
     rho_init : initial material weight of every element (0 = soft).
     island_size : material regions of at most this many elements are reported as islands.
@@ -389,8 +393,9 @@ class Stage3Config:
     k_soft: float = 1e-5
     k_smooth: float = 1e-2
     k_mat_init: float = 1e-2
-    k_mat_factor: float = 1.5
+    k_mat_factor: float = 3.0
     max_outer: int = 40
+    step_tol: float | None = 1e-5
     binary_eps: float = 1e-3
     rho_init: float = 0.5
     island_size: int = 4
@@ -412,6 +417,8 @@ class Stage3Config:
             raise ValueError(f"binary_eps must lie in (0, 0.25), got {self.binary_eps}")
         if not 0 <= self.rho_init <= 1:
             raise ValueError(f"rho_init must lie in [0, 1], got {self.rho_init}")
+        if self.step_tol is not None and not (np.isfinite(self.step_tol) and self.step_tol > 0):
+            raise ValueError(f"step_tol must be None or > 0, got {self.step_tol!r}")
         if self.max_outer < 1 or self.island_size < 0:
             raise ValueError("max_outer must be >= 1 and island_size >= 0")
 
@@ -488,6 +495,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         if progress is not None:
             progress(msg)
 
+    step_options = {}
+    if config.step_tol is not None and config.solver.startswith("ipopt"):
+        step_options = {"options": {"tol": config.step_tol, "dual_inf_tol": config.step_tol}}
     steps = []
     warm = None
     total_it = 0
@@ -497,7 +507,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     for outer in range(config.max_outer + 1):
         terms = base + ([BinaryPenalty(k_mat)] if k_mat > 0 else [])
         prob = build_problem(fem, terms, n_poses=n_poses, x_init=x_init)
-        res = solve(prob, config.solver, warm_start=warm)
+        res = solve(prob, config.solver, warm_start=warm, **step_options)
         n_solves += 1
         total_it += res.iterations
         rho = res.values["rho"]
@@ -542,6 +552,9 @@ class Stage2Config:
     k_rep : weight of eq. 11; eps_rep : repulsion distance [unit] (default 2 h).
     h : kernel support radius [unit] (default 2.5 x mean boundary edge length).
     max_rounds : re-centred solves (each lets actuators move by h / 2).
+    min_decrease : stop when a round lowers the objective by less than this fraction of the
+        previous round's (0: only ``max_rounds`` and the move test stop). On palmy2d rounds
+        6-8 each gained 0.8-2 %.
     solver : solver name for sliding pins.
     string_solver : solver name for strings; the exact Hessian by default, since the string
         direction's curvature (it depends on the deformed attachment point) is what
@@ -554,6 +567,7 @@ class Stage2Config:
     eps_rep: float | None = None
     h: float | None = None
     max_rounds: int = 8
+    min_decrease: float = 0.02
     solver: str = "ipopt-gn"
     string_solver: str = "ipopt"
 
@@ -562,6 +576,8 @@ class Stage2Config:
             raise ValueError("k_imls and k_rep must be >= 0")
         if self.max_rounds < 1:
             raise ValueError("max_rounds must be >= 1")
+        if not 0 <= self.min_decrease < 1:
+            raise ValueError(f"min_decrease must lie in [0, 1), got {self.min_decrease!r}")
         if self.h is not None and not self.h > 0:
             raise ValueError(f"h must be > 0, got {self.h}")
 
@@ -632,14 +648,17 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
         res = solve(prob, config.solver)
         new = res.values["pin_locations"].reshape(loc.shape)
         moved = float(np.max(np.linalg.norm(new - loc, axis=1)))
-        rounds.append({"round": rnd, "distance": res.distance, "max_move": moved,
-                       "success": res.success, "iterations": res.iterations})
+        rounds.append({"round": rnd, "distance": res.distance, "objective": res.objective,
+                       "max_move": moved, "success": res.success,
+                       "iterations": res.iterations})
         log.info("stage 2 round %d: E_d %.4g, actuators moved up to %.3g", rnd, res.distance,
                  moved)
         if progress is not None:
             progress(f"stage 2 round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}")
         loc, q, x = new, res.values["pin_forces"].reshape(q.shape), res.x
         if moved < 0.25 * h:  # well inside the move radius: not limited by the neighbourhood
+            break
+        if _small_gain(rounds, config.min_decrease):
             break
     accepted = start_distance is None or res.distance <= start_distance * (1 + 1e-9)
     status = "converged" if res.success else f"solver: {res.status}"
@@ -651,6 +670,15 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
     return Stage2Result(locations=loc, forces=q, result=res, problem=prob, rounds=rounds,
                         pins=pins, accepted=accepted, status=status,
                         seconds=time.perf_counter() - t0)
+
+
+def _small_gain(rounds: list, min_decrease: float) -> bool:
+    """Whether the last round lowered the objective by less than ``min_decrease`` of the one
+    before (the objective, not E_d: for strings E_d alone need not fall every round)."""
+    if len(rounds) < 2 or min_decrease <= 0:
+        return False
+    prev, last = rounds[-2]["objective"], rounds[-1]["objective"]
+    return prev - last < min_decrease * abs(prev)
 
 
 def ring_anchor(point: np.ndarray, direction: np.ndarray, centre, radius, normal=None):
@@ -716,8 +744,9 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         res = solve(prob, config.string_solver)
         new = res.values["string_locations"].reshape(loc.shape)
         moved = float(np.max(np.linalg.norm(new - loc, axis=1)))
-        rounds.append({"round": rnd, "distance": res.distance, "max_move": moved,
-                       "success": res.success, "iterations": res.iterations})
+        rounds.append({"round": rnd, "distance": res.distance, "objective": res.objective,
+                       "max_move": moved, "success": res.success,
+                       "iterations": res.iterations})
         msg = f"stage 2 (strings) round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}"
         log.info(msg)
         if progress is not None:
@@ -725,7 +754,7 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         loc, x = new, res.x
         anchors = res.values["string_anchors"].reshape(na, d)
         tens = np.maximum(res.values["string_tensions"].reshape(n_poses, na), 0.0)
-        if moved < 0.25 * h:
+        if moved < 0.25 * h or _small_gain(rounds, config.min_decrease):
             break
     # Strings are what the model asks for, so the result is kept even when it is worse than
     # the free pin forces it started from (strings only pull, along one direction each).

@@ -5,7 +5,12 @@ Cases: a 2D strip and a character-like 2D shape (a "T" with a hole) at ~1k, ~3k 
 triangles, and a 3D bar at ~5k tets; 3 poses (1 in 3D), 4 pins. Targets: forward simulations
 under known pin forces, plus a smooth bend the pins cannot reproduce (so E_d > 0 at the optimum).
 
-    python studies/bench_solvers.py            # full table
+Case ``stage1``: the whole stage 1 (sparse selection over k_sparse, count range 3-5, then the
+debias solve) on the ~3k-character with 3 poses and its 294 boundary candidates, per solver:
+time, number of NLP sub-solves, chosen pins and E_d.
+
+    python studies/bench_solvers.py            # full table (2d, 3d)
+    python studies/bench_solvers.py --cases stage1 --solvers ipopt-gn,ipopt
     python studies/bench_solvers.py --quick    # ~1k triangles only (used by the tests)
 """
 
@@ -84,11 +89,35 @@ def run_case(name, mesh, n_poses, solvers, rng):
     return rows
 
 
+def stage1_rows(n_tri, solvers, rng):
+    """Stage 1 on the character: time and sub-solves per solver, same targets."""
+    from characterdesign.stages import Stage1Config, initial_actuation
+
+    mesh = character(n_tri)
+    fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+    B, V = mesh.boundary_vertices, mesh.vertices
+    c = V.mean(axis=0)
+    pins = np.unique([B[np.argmax((V[B] - c) @ d)] for d in ([1, 0], [-1, 0], [0, 1], [0, -1])])
+    X = make_targets(fem, pins, 3, rng)
+    rows = []
+    for solver in solvers:
+        t0 = time.perf_counter()
+        st = initial_actuation(fem, X[:, B], B, Stage1Config(count=(3, 5), solver=solver),
+                               x_init=X)
+        rows.append({"case": f"stage 1, character ~{n_tri}", "elements": mesh.n_cells,
+                     "solver": solver, "seconds": time.perf_counter() - t0,
+                     "sub_solves": st.n_solves, "k_values": len(st.path),
+                     "pins": st.vertices.size, "planted": pins.size,
+                     "same_as_planted": bool(np.array_equal(np.sort(st.vertices), pins)),
+                     "distance": st.result.distance, "status": st.status})
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--solvers", default="ipopt,ipopt-gn,alm")
-    ap.add_argument("--cases", default="2d,3d", help="which cases: 2d, 3d or both")
+    ap.add_argument("--cases", default="2d,3d", help="which cases: 2d, 3d, stage1")
     args = ap.parse_args(argv)
     solvers = args.solvers.split(",")
     rng = np.random.default_rng(0)
@@ -101,6 +130,17 @@ def main(argv=None):
             rows += run_case(f"character ~{n}", character(n), 3, solvers, rng)
     if not args.quick and "3d" in cases:
         rows += run_case("3D bar ~5k", box3d(24, 6, 6, (80.0, 20.0, 20.0)), 1, solvers, rng)
+    if "stage1" in cases:
+        s1 = stage1_rows(1000 if args.quick else 3000, [v for v in solvers if v != "alm"], rng)
+        print("| case | elements | solver | time [s] | sub-solves | k values | pins (planted) "
+              "| planted pins found | E_d [mm^2] | status |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for r in s1:
+            print(f"| {r['case']} | {r['elements']} | {r['solver']} | {r['seconds']:.1f} | "
+                  f"{r['sub_solves']} | {r['k_values']} | {r['pins']} ({r['planted']}) | "
+                  f"{r['same_as_planted']} | {r['distance']:.4g} | {r['status']} |")
+        if not rows:
+            return s1
     print("| case | elements | poses | solver | build [s] | solve [s] | iterations | objective "
           "| max residual | converged |")
     print("|---|---|---|---|---|---|---|---|---|---|")

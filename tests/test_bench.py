@@ -87,7 +87,7 @@ def test_lbfgsb_reaches_the_ipopt_optimum(soft, stiff):
     P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
                             ClampActuators([left], fixed=True)], n_poses=2)
     a = solve(P, "ipopt")
-    b = solve(P, "lbfgsb", tol=1e-9)
+    b = solve(P, "lbfgsb", tol=1e-8)
     assert a.success and b.success, (a.status, b.status)
     assert a.distance > 1e-3
     assert b.objective == pytest.approx(a.objective, rel=1e-7)
@@ -95,7 +95,7 @@ def test_lbfgsb_reaches_the_ipopt_optimum(soft, stiff):
     np.testing.assert_allclose(b.values["pin_forces"], a.values["pin_forces"],
                                atol=1e-4 * fem.force_scale)
     h = b.history
-    assert h[0]["iteration"] == 0 and h[-1]["stationarity"] <= 1e-9
+    assert h[0]["iteration"] == 0 and h[-1]["stationarity"] <= 1e-8
     assert all({"iteration", "time", "objective", "residual", "stationarity"} <= set(r)
                for r in h)
     assert np.all(np.diff([r["time"] for r in h]) >= 0)

@@ -307,8 +307,9 @@ def test_bundled_poses_come_from_the_documented_rig(name):
         assert s.min() > 0.45 and s.max() < 1.8, (s.min(), s.max())
 
 
-# Coarse runs slower than ~20 s on a 2-core machine are slow-marked.
-_SLOW_COARSE = {"palmy2d", "questionmark3d", "palmy3d", "grampolo3d"}
+# A coarse run (build + all stages) took 13-20 s on a 2-core machine shared with other jobs,
+# 15-31 s when it was busier; those above ~20 s there are slow-marked.
+_SLOW_COARSE = ("palmy2d", "wormeye2d", "palmy3d")
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in _SLOW_COARSE
@@ -340,12 +341,10 @@ def test_coarse_character_through_all_its_stages(name, tmp_path):
         assert e["mean"] < 0.02 * model.size and e["max"] < 0.06 * model.size, e
     if model.actuator_count is not None:
         lo, hi = model.actuator_count
-        pins = [t for t in run.stages[0].terms if type(t).__name__ == "PinActuators"][0]
+        from characterdesign.actuators import PinActuators
+
+        pins = next(t for t in run.stages[0].terms if isinstance(t, PinActuators))
         assert lo <= len(pins.rest_positions(model.mesh.vertices)) <= hi
     # Every stage's design, re-simulated forward from the rest shape, lands on its poses.
     bad = [(st.name, st.resim["max_distance"]) for st in run.stages if not st.resim["ok"]]
-    if bad and name == "questionmark3d":
-        pytest.xfail(f"re-simulation lands on another branch {bad}: a 3D clamp turning more "
-                     "than 180 degrees gets a rotation vector of norm < pi (fit_rigid), and "
-                     "the forward path t r turns it the other way round")
     assert not bad, bad

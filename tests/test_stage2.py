@@ -160,6 +160,45 @@ def test_planted_strings_recovered():
         np.testing.assert_allclose(ten, K_true, rtol=1e-3)
 
 
+def test_planted_strings_recovered_3d():
+    """3D: a 6 x 6 x 24 mm column, base fixed, two strings to anchors on a horizontal ring
+    (plane normal z) above it; targets from known tensions and anchors, recovered from anchors
+    10 degrees off and half the tensions (attachment points at vertices)."""
+    from characterdesign.forward import StringLoad
+    from characterdesign.sliding import SlidingStrings
+
+    mesh = box3d(2, 2, 8, (6.0, 6.0, 24.0))
+    fem = FemModel(mesh, get_material("silicone"), unit="mm")
+    V, B = mesh.vertices, mesh.boundary_vertices
+    base = np.flatnonzero(np.isclose(V[:, 2], 0))
+    c, R, m = np.array([3.0, 3.0, 30.0]), 30.0, np.array([0.0, 0.0, 1.0])
+    L_true = np.array([[0.0, 3.0, 21.0], [6.0, 3.0, 18.0]])
+    ang = np.deg2rad([160.0, 20.0])
+    A_true = c + R * np.c_[np.cos(ang), np.sin(ang), np.zeros(2)]
+    K_true = np.array([[0.05, 0.01], [0.005, 0.04]]) * fem.force_scale
+    X = []
+    for i in range(2):
+        loads = [StringLoad(*kernel_weights(mesh, L_true[j]), A_true[j], K_true[i, j])
+                 for j in range(2)]
+        X.append(simulate(fem, Loading(prescribed_vertices=base, prescribed_positions=V[base],
+                                       strings=loads)).x)
+    X = np.array(X)
+    assert np.linalg.norm(X - V, axis=2).max() > 1.0  # the strings do move the column
+    a0 = c + R * np.c_[np.cos(ang + 0.17), np.sin(ang + 0.17), np.zeros(2)]
+    ss = SlidingStrings(L_true, a0, 0.5 * K_true, centre=c, radius=R, plane_normal=m,
+                        k_dir=0.0, fixed_locations=True)
+    P = build_problem(fem, [TargetDistance(X[:, B], B), ss, ClampActuators([base], fixed=True)],
+                      n_poses=2, x_init=X)
+    r = solve(P, "ipopt")
+    assert r.success, r.status
+    loc, anc, ten = ss.values_of(r.values, 2, 3)
+    assert np.all(ten >= 0)
+    np.testing.assert_allclose(np.linalg.norm((anc - c)[:, :2], axis=1), R, rtol=1e-6)
+    np.testing.assert_allclose((anc - c)[:, 2], 0.0, atol=1e-6 * R)
+    assert np.linalg.norm(r.x[:, B] - X[:, B], axis=2).max() < 1e-4 * mesh.bbox_size
+    np.testing.assert_allclose(ten, K_true, rtol=1e-3, atol=1e-6 * fem.force_scale)
+
+
 def test_string_terms_derivatives(rng):
     from characterdesign.sliding import SlidingStrings
 

@@ -1,0 +1,159 @@
+"""The paper's Tables 1 and 2 for the bundled models: errors after stages (1), (2), (3) per pose,
+and elements, actuators, time and regularization weights per model.
+
+Each model runs through `design_model` with the stages its model.toml asks for, checkpointed in
+``--results/MODEL`` (a rerun resumes; ``--restart`` recomputes). Writes
+``paper_tables.md``, ``table1.csv`` and ``table2.csv`` to ``--out``.
+
+    python studies/paper_tables.py                         # every folder under models/
+    python studies/paper_tables.py models/palmy2d models/wormeye2d --out studies/tables
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+COLUMNS = {"initial_actuation": 1, "user_layout": 1, "locations": 2, "materials": 3}
+
+
+def _atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def _weights(run) -> str:
+    """k_sparse (stage 1's chosen value) / k_soft / k_smooth (stage 3), '-' where unused."""
+    ks = soft = smooth = "-"
+    for st in run.stages:
+        if st.name == "initial_actuation" and st.details is not None:
+            ks = f"{st.details.status.rsplit('k_sparse ', 1)[-1]}"
+        if st.name == "materials":
+            from characterdesign.pipeline import stage_config
+            from characterdesign.stages import Stage3Config
+
+            c = stage_config(run.model, "stage3", Stage3Config)
+            soft, smooth = f"{c.k_soft:g}", f"{c.k_smooth:g}"
+    return f"{ks}/{soft}/{smooth}"
+
+
+def _n_actuators(run) -> str:
+    from characterdesign.actuators import ClampActuators, PinActuators
+    from characterdesign.sliding import SlidingStrings
+
+    for t in run.final.terms:
+        if isinstance(t, SlidingStrings):
+            return f"{t.n_strings} strings"
+        if isinstance(t, PinActuators):
+            return str(t.n_pins(run.model.mesh.n_vertices))
+        if isinstance(t, ClampActuators) and not t.fixed:
+            return f"{len(t.groups)} clamps"
+    return "-"
+
+
+def run_models(model_dirs, results: Path, restart: bool = False):
+    from characterdesign.io import load_model
+    from characterdesign.pipeline import design_model, write_results
+
+    runs = []
+    for d in model_dirs:
+        model = load_model(d)
+        out = results / model.name
+        print(f"== {model.name}: {model.mesh}, {model.n_poses} poses", flush=True)
+        t0 = time.perf_counter()
+        run = design_model(model, checkpoint_dir=out, restart=restart,
+                           progress=lambda m: print(f"   {m}", flush=True))
+        write_results(run, out)
+        print(f"   done in {time.perf_counter() - t0:.1f} s "
+              f"(stages computed now or before: {sum(s.seconds for s in run.stages):.1f} s)",
+              flush=True)
+        runs.append(run)
+    return runs
+
+
+def tables(runs):
+    t1, t2 = [], []
+    for run in runs:
+        m = run.model
+        for i, pose in enumerate(m.pose_names):
+            row = {"model": m.name, "pose": pose, "size": round(m.size, 4)}
+            for c in (1, 2, 3):
+                row[f"({c}) max"] = row[f"({c}) mean"] = ""
+            for st in run.stages:
+                c = COLUMNS[st.name]
+                row[f"({c}) max"] = f"{st.errors[i]['max']:.3g}"
+                row[f"({c}) mean"] = f"{st.errors[i]['mean']:.3g}"
+            fin = run.final.errors[i]
+            row["final max % size"] = f"{100 * fin['max'] / m.size:.2f}"
+            row["final mean % size"] = f"{100 * fin['mean'] / m.size:.2f}"
+            t1.append(row)
+        t2.append({"model": m.name, "elements": m.mesh.n_cells, "dim": m.mesh.dim,
+                   "actuation points": _n_actuators(run),
+                   "time [s]": f"{sum(s.seconds for s in run.stages):.1f}",
+                   "stages": ",".join(s.name for s in run.stages),
+                   "weights k_sparse/k_soft/k_smooth": _weights(run),
+                   "converged": run.ok})
+    return t1, t2
+
+
+def _markdown(rows) -> str:
+    if not rows:
+        return "(none)\n"
+    keys = list(rows[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _csv(path: Path, rows) -> None:
+    import io
+
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    _atomic(path, buf.getvalue())
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("models", nargs="*", help="model folders (default: all under models/)")
+    ap.add_argument("--out", default=str(ROOT / "studies" / "tables"))
+    ap.add_argument("--results", default=str(ROOT / "results"),
+                    help="results folders (and checkpoints) per model")
+    ap.add_argument("--restart", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
+    dirs = [Path(p) for p in args.models] or sorted(
+        p for p in (ROOT / "models").iterdir() if (p / "model.toml").is_file())
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = run_models(dirs, Path(args.results), args.restart)
+    t1, t2 = tables(runs)
+    md = ("# Paper tables on this machine\n\n"
+          f"Generated by `studies/paper_tables.py` on {time.strftime('%Y-%m-%d %H:%M')}; "
+          f"{os.cpu_count()} cores. Errors in each model's unit (max/mean distance between "
+          "simulated and target positions of the tracked points after stage (1) initial "
+          "actuation, (2) actuator locations, (3) materials). Times are the stages' wall "
+          "times (from their checkpoints where restored).\n\n"
+          "## Table 1: errors\n\n" + _markdown(t1) + "\n## Table 2: statistics\n\n"
+          + _markdown(t2))
+    _atomic(out / "paper_tables.md", md)
+    _csv(out / "table1.csv", t1)
+    _csv(out / "table2.csv", t2)
+    print(md)
+    return t1, t2
+
+
+if __name__ == "__main__":
+    main()
