@@ -68,7 +68,7 @@ class Stage1Config:
         turn.
     prune_factor : after each eps step but the last, candidates with group norm below
         ``prune_factor`` x eps x F0 are switched off for the rest of this k_sparse (unless that
-        is every candidate: then a warning); 0 disables pruning.
+        is every candidate: then none is); 0 disables pruning.
     active_threshold : a candidate is active if its group norm is >= this x the largest.
     solver : ``"ipopt-gn"``, ``"ipopt"`` or ``"alm"``.
     """
@@ -218,10 +218,11 @@ class _SparsityPath:
             if step + 1 < len(cfg.eps_schedule) and cfg.prune_factor > 0:
                 small = norms < cfg.prune_factor * eps * F0
                 if small.all():
-                    log.warning("k_sparse %.3g: every candidate force is within the smoothing "
-                                "zone of eps %.3g (largest group norm %.3g F0): nothing "
-                                "pruned; a smaller first eps_schedule value may suit this "
-                                "model", k, eps, norms.max() / F0)
+                    # Normal for small forces (bar2d, toureiffel2d): the next, smaller eps
+                    # separates them.
+                    log.info("k_sparse %.3g: every candidate force is within the smoothing "
+                             "zone of eps %.3g (largest group norm %.3g F0): nothing pruned",
+                             k, eps, norms.max() / F0)
                 else:
                     off |= small
         floor = 10.0 * cfg.eps_schedule[-1] * F0
