@@ -392,7 +392,12 @@ def load_checkpoint(directory, index: int, name: str, key: str) -> StageRecord |
     if data.get("key") != key:
         log.info("checkpoint %s was made with other inputs; recomputing stage %s", path, name)
         return None
-    return dataclasses.replace(data["record"], restored=True)
+    try:
+        return dataclasses.replace(data["record"], restored=True)
+    except (TypeError, AttributeError) as exc:  # a record of another code version
+        log.warning("checkpoint %s does not hold a usable stage record (%s); recomputing "
+                    "stage %s", path, exc, name)
+        return None
 
 
 def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,

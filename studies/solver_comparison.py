@@ -1,0 +1,166 @@
+"""Solver comparison on the bundled models (issue 8): IPOPT with the exact Hessian, IPOPT with
+the Gauss-Newton Hessian, the paper's augmented Lagrangian method and a reduced-space L-BFGS-B
+baseline, on each model's first-stage problem, in one run, side by side.
+
+Writes ``solver_comparison.md`` (table, findings, plots), ``solver_comparison.csv`` and
+``solver_comparison_<model>.png`` into ``--out`` (default: this folder). Stage 1's pin
+selections (models with an actuator count range) are kept in ``solver_comparison_cache/``.
+
+    python studies/solver_comparison.py                       # the default models
+    python studies/solver_comparison.py models/palmy2d ...    # given model folders
+    python studies/solver_comparison.py --time-limit 120 --solvers ipopt,lbfgsb
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+
+from characterdesign.bench import BENCH_SOLVERS, bench_models, write_bench
+
+HERE = Path(__file__).resolve().parent
+MODELS = HERE.parent / "models"
+# Always run (if present), then the larger ones the issue asks for.
+DEFAULT_MODELS = ("bar2d", "questionmark2d", "palmy2d", "questionmark3d", "palmy3d",
+                  "grampolo3d")
+
+METHOD = """\
+Each model's first-stage problem (eq. 4 with the actuators fixed: the user's pins or clamps,
+or for models with an actuator count range the pins stage 1 selects, then re-posed from a cold
+start like a user layout) is built once; every solver gets that same `DesignProblem`, the
+same start `z0` (positions from the targets, least-squares forces or fitted clamp motions) and
+the same tolerances. **Time to tol** is the wall time, from the solver's start (setup such as
+IPOPT's `nlpsol` creation included), of the first iterate in the solver's own history with
+max |g| <= constr_tol and stationarity <= tol on the scaled NLP. Stationarity is the max-norm
+of the projected Lagrangian gradient with the solver's multiplier estimate (IPOPT: its dual
+infeasibility; ALM: lambda - mu g; L-BFGS-B: the adjoint multipliers). The column
+*stationarity (adjoint)* recomputes it at every solver's final point with one common estimate,
+the adjoint multipliers. *success* is each solver's own verdict; *objective* is the scaled NLP
+objective (E_d / L^2), *E_d* eq. 3 in model units^2.
+
+Solvers:
+- `ipopt`: IPOPT 3.14 (MUMPS), exact Lagrangian Hessian.
+- `ipopt-gn`: IPOPT, Gauss-Newton Hessian (objective curvature only); IPOPT still tests the
+  exact first-order conditions.
+- `alm`: the paper's augmented Lagrangian method (section 4.2), projected Newton inner solves.
+- `lbfgsb`: reduced space. The positions are eliminated by a forward Newton solve of all
+  constraint rows for the current design (clamp rows included), warm-started with a tangent
+  prediction from the previous design and continued in the design when Newton fails; the
+  gradient comes from one adjoint solve with the same LU; scipy's L-BFGS-B (memory 20) works
+  on the design variables and their bounds. A pose held by forces alone (bar2d) has no
+  equilibrium for unbalanced forces, so d + rotations of its force components become state and
+  its rigid placement (mean translation, rotation angle) becomes design: the same feasible
+  manifold, exactly. A forward solve that fails at a trial design returns a value above every
+  objective seen, so the line search backtracks.
+"""
+
+
+def default_models() -> list[Path]:
+    return [MODELS / m for m in DEFAULT_MODELS if (MODELS / m / "model.toml").exists()]
+
+
+def findings(df, tol: float, ctol: float) -> str:
+    """Facts read off the table, per model: who reached the tolerance first, by how much."""
+    lines = []
+    for model in dict.fromkeys(df["model"]):
+        sub = df[df["model"] == model]
+        r0 = sub.iloc[0]
+        size = (f"{r0['elements']} {'tetrahedra' if r0['dim'] == 3 else 'triangles'}, "
+                f"{r0['poses']} pose{'s' if r0['poses'] > 1 else ''}, {r0['variables']} "
+                f"variables, {r0['constraints']} constraints, {r0['layout']}")
+        reached = sub[sub["reached_tol"]].sort_values("time_to_tol_s")
+        if not len(reached):
+            lines.append(f"- **{model}** ({size}): no solver reached the common tolerance.")
+            continue
+        best = reached.iloc[0]
+        parts = [f"fastest to tolerance: `{best['solver']}` ({best['time_to_tol_s']:.2f} s)"]
+        for r in sub.to_dict("records"):
+            if r["solver"] == best["solver"]:
+                continue
+            if r["reached_tol"]:
+                parts.append(f"`{r['solver']}` {r['time_to_tol_s']:.2f} s "
+                             f"({r['time_to_tol_s'] / best['time_to_tol_s']:.1f}x)")
+            else:
+                gap = (r["objective"] - best["objective"]) / abs(best["objective"])
+                parts.append(f"`{r['solver']}` did not reach it in {r['total_s']:.1f} s "
+                             f"(final residual {r['max_residual']:.1e}, stationarity "
+                             f"{r['stationarity']:.1e}, objective {gap:+.1e} relative to the "
+                             f"fastest)")
+        ip = sub[sub["solver"].isin(["ipopt", "ipopt-gn"]) & sub["reached_tol"]]
+        verdict = ("an IPOPT variant is the fastest" if best["solver"] in ("ipopt", "ipopt-gn")
+                   else "IPOPT is **not** the fastest here" if len(ip)
+                   else "IPOPT did **not** reach the tolerance")
+        lines.append(f"- **{model}** ({size}): {verdict}; " + "; ".join(parts) + ".")
+    ipopt_first = all(
+        (lambda s: len(s) and s.sort_values("time_to_tol_s").iloc[0]["solver"]
+         in ("ipopt", "ipopt-gn"))(df[(df["model"] == m) & df["reached_tol"]])
+        for m in dict.fromkeys(df["model"]))
+    lines.append("")
+    lines.append("Goal (an IPOPT variant fastest to the common tolerance on every model): "
+                 + ("**met** on every model above." if ipopt_first else
+                    "**not met** on every model; see above."))
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("models", nargs="*", help="model folders (default: the bundled ones: "
+                                              + ", ".join(DEFAULT_MODELS) + ", if present)")
+    ap.add_argument("--solvers", default=",".join(BENCH_SOLVERS))
+    ap.add_argument("--time-limit", type=float, default=600.0, help="per run [s]")
+    ap.add_argument("--tol", type=float, default=1e-8)
+    ap.add_argument("--constr-tol", type=float, default=None)
+    ap.add_argument("--out", default=str(HERE))
+    args = ap.parse_args(argv)
+    dirs = [Path(m) for m in args.models] or default_models()
+    ctol = args.tol if args.constr_tol is None else args.constr_tol
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    load0 = _load()
+    df = bench_models(dirs, [s for s in args.solvers.split(",") if s], tol=args.tol,
+                      constr_tol=ctol, time_limit=args.time_limit,
+                      progress=lambda m: print(m, flush=True),
+                      cache_dir=out / "solver_comparison_cache")
+    wall = time.perf_counter() - t0
+    missing = [m for m in DEFAULT_MODELS if not (MODELS / m / "model.toml").exists()]
+    big = df[df["elements"] >= 10_000]
+    env = (f"Generated by `studies/solver_comparison.py` on {time.strftime('%Y-%m-%d')}, "
+           f"{platform.machine()} with {_cpus()} cores, Python {platform.python_version()}; "
+           f"all runs in one process, one after the other, {wall / 60:.1f} min in total; "
+           f"load average {load0} at the start, {_load()} at the end (other jobs shared "
+           "the cores: read the times as +-30% or worse).")
+    notes = [f"Models: {', '.join(dict.fromkeys(df['model']))}."]
+    if missing and not args.models:
+        notes.append(f"Not present when this was generated: {', '.join(missing)}.")
+    if not len(big):
+        notes.append("No model with 10k+ elements was available, so the table has no such "
+                     "case yet.")
+    pre = "\n\n".join([env, " ".join(notes), "## Method", METHOD,
+                       "## Findings", findings(df, args.tol, ctol), "## Table"])
+    paths = write_bench(df, out, stem="solver_comparison",
+                        title="Solver comparison on the design problem (eq. 4)", preamble=pre)
+    print(f"\nwritten: {', '.join(str(p) for p in paths.values())}")
+    return df
+
+
+def _load() -> str:
+    import os
+
+    try:
+        return f"{os.getloadavg()[0]:.1f}"
+    except OSError:
+        return "?"
+
+
+def _cpus() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
+if __name__ == "__main__":
+    main()
