@@ -39,7 +39,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 __all__ = ["BENCH_SOLVERS", "StageProblem", "stage_problem", "bench_problem", "bench_models",
-           "time_to_tolerance", "write_bench", "plot_convergence", "markdown_table",
+           "time_to_tolerance", "write_bench", "read_bench", "plot_convergence",
+           "markdown_table",
            "add_bench_parser"]
 
 BENCH_SOLVERS = ("ipopt", "ipopt-gn", "alm", "lbfgsb")
@@ -317,6 +318,27 @@ def _fmt(v, spec):
     return format(v, spec)
 
 
+def read_bench(out, stem: str = "bench"):
+    """The DataFrame written by :func:`write_bench` (CSV, with histories and settings from
+    the JSON file when present), e.g. to rewrite the report without rerunning."""
+    import json
+
+    import pandas as pd
+
+    out = Path(out)
+    df = pd.read_csv(out / f"{stem}.csv")
+    df["status"] = df["status"].fillna("")
+    df["iterations_to_tol"] = df["iterations_to_tol"].astype(object).where(
+        df["iterations_to_tol"].notna(), None)
+    hp = out / f"{stem}_histories.json"
+    if hp.exists():
+        data = json.loads(hp.read_text())
+        df.attrs["settings"] = data.get("settings", {})
+        df.attrs["histories"] = {(r["model"], r["solver"]): r["history"]
+                                 for r in data["runs"]}
+    return df
+
+
 def markdown_table(df) -> str:
     """The comparison table as Markdown (sizes, outcome, times, final values)."""
     lines = ["| model | elements | variables | constraints | solver | success | iterations "
@@ -334,15 +356,23 @@ def markdown_table(df) -> str:
 
 
 def write_bench(df, out, *, stem: str = "bench", title: str = "Solver comparison",
-                preamble: str = "") -> dict:
-    """Write ``{stem}.md`` (table, settings, solver statuses, plot links), ``{stem}.csv`` and
-    one convergence plot per model; returns {kind: path}."""
+                preamble: str = "", plots: bool = True) -> dict:
+    """Write ``{stem}.md`` (table, settings, solver statuses, plot links), ``{stem}.csv``,
+    ``{stem}_histories.json`` (per-iteration histories and settings, for redrawing) and, with
+    ``plots``, one convergence plot per model; returns {kind: path}."""
+    import json
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"csv": out / f"{stem}.csv", "md": out / f"{stem}.md"}
     df.to_csv(paths["csv"], index=False)
     st = df.attrs.get("settings", {})
     hist = df.attrs.get("histories", {})
+    if hist:
+        paths["histories"] = out / f"{stem}_histories.json"
+        paths["histories"].write_text(json.dumps(
+            {"settings": st, "runs": [{"model": m, "solver": s, "history": h}
+                                      for (m, s), h in hist.items()]}, default=float))
     lines = [f"# {title}", ""]
     if preamble:
         lines += [preamble.rstrip(), ""]
@@ -357,13 +387,15 @@ def write_bench(df, out, *, stem: str = "bench", title: str = "Solver comparison
     for model in dict.fromkeys(df["model"]):
         png = out / f"{stem}_{model}.png"
         sub = df[df["model"] == model]
+        lines.append(f"![{model}]({png.name})")
+        if not plots:
+            continue
         plot_convergence({s: hist.get((model, s), []) for s in sub["solver"]}, png,
                          title=f"{model}: {int(sub['elements'].iloc[0])} elements, "
                                f"{int(sub['variables'].iloc[0])} variables",
                          tol=st.get("tol"), constr_tol=st.get("constr_tol"),
                          fstar=_reference_objective(sub))
         paths[f"png:{model}"] = png
-        lines.append(f"![{model}]({png.name})")
     paths["md"].write_text("\n".join(lines) + "\n")
     return paths
 
@@ -404,6 +436,8 @@ def plot_convergence(histories: dict, path, *, title: str = "", tol=None,
             for col, x in enumerate((it, tt)):
                 axes[row, col].semilogy(x, y, "-o", ms=2.5, lw=1.2, color=f"C{k}",
                                         label=solver)
+    for row in range(3):  # seconds span 0.1 s (IPOPT, 2D) to the time limit: log axis
+        axes[row, 1].set_xscale("log")
     labels = ["|f - f*| / |f*|" if fstar is not None else "objective",
               "max residual |g|", "stationarity"]
     for row in range(3):

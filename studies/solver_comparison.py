@@ -2,9 +2,12 @@
 the Gauss-Newton Hessian, the paper's augmented Lagrangian method and a reduced-space L-BFGS-B
 baseline, on each model's first-stage problem, in one run, side by side.
 
-Writes ``solver_comparison.md`` (table, findings, plots), ``solver_comparison.csv`` and
-``solver_comparison_<model>.png`` into ``--out`` (default: this folder). Stage 1's pin
-selections (models with an actuator count range) are kept in ``solver_comparison_cache/``.
+Writes ``solver_comparison.md`` (table, findings, plots), ``solver_comparison.csv``,
+``solver_comparison_<model>.png``, the per-iteration histories
+(``solver_comparison_histories.json``) and the run's facts (``solver_comparison_run.json``)
+into ``--out`` (default: this folder); ``--report-only`` rewrites the report from those.
+Stage 1's pin selections (models with an actuator count range) are kept in
+``solver_comparison_cache/``.
 
     python studies/solver_comparison.py                       # the default models
     python studies/solver_comparison.py models/palmy2d ...    # given model folders
@@ -14,12 +17,13 @@ selections (models with an actuator count range) are kept in ``solver_comparison
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import time
 from pathlib import Path
 
 
-from characterdesign.bench import BENCH_SOLVERS, bench_models, write_bench
+from characterdesign.bench import BENCH_SOLVERS, bench_models, read_bench, write_bench
 
 HERE = Path(__file__).resolve().parent
 MODELS = HERE.parent / "models"
@@ -65,6 +69,7 @@ def default_models() -> list[Path]:
 def findings(df, tol: float, ctol: float) -> str:
     """Facts read off the table, per model: who reached the tolerance first, by how much."""
     lines = []
+    ipopt_first, other_first, nobody = [], [], []
     for model in dict.fromkeys(df["model"]):
         sub = df[df["model"] == model]
         r0 = sub.iloc[0]
@@ -73,9 +78,15 @@ def findings(df, tol: float, ctol: float) -> str:
                 f"variables, {r0['constraints']} constraints, {r0['layout']}")
         reached = sub[sub["reached_tol"]].sort_values("time_to_tol_s")
         if not len(reached):
-            lines.append(f"- **{model}** ({size}): no solver reached the common tolerance.")
+            nobody.append(model)
+            lowest = sub.sort_values("max_residual").iloc[0]
+            lines.append(f"- **{model}** ({size}): no solver reached the common tolerance "
+                         f"within the time limit; the most feasible end point is "
+                         f"`{lowest['solver']}`'s (residual {lowest['max_residual']:.1e}, "
+                         f"objective {lowest['objective']:.4g}).")
             continue
         best = reached.iloc[0]
+        (ipopt_first if best["solver"] in ("ipopt", "ipopt-gn") else other_first).append(model)
         parts = [f"fastest to tolerance: `{best['solver']}` ({best['time_to_tol_s']:.2f} s)"]
         for r in sub.to_dict("records"):
             if r["solver"] == best["solver"]:
@@ -83,26 +94,33 @@ def findings(df, tol: float, ctol: float) -> str:
             if r["reached_tol"]:
                 parts.append(f"`{r['solver']}` {r['time_to_tol_s']:.2f} s "
                              f"({r['time_to_tol_s'] / best['time_to_tol_s']:.1f}x)")
-            else:
+                continue
+            text = (f"`{r['solver']}` did not reach it in {r['total_s']:.1f} s (final residual "
+                    f"{r['max_residual']:.1e}, stationarity {_e(r['stationarity'])}")
+            if r["max_residual"] <= ctol:  # objectives compare only between feasible points
                 gap = (r["objective"] - best["objective"]) / abs(best["objective"])
-                parts.append(f"`{r['solver']}` did not reach it in {r['total_s']:.1f} s "
-                             f"(final residual {r['max_residual']:.1e}, stationarity "
-                             f"{r['stationarity']:.1e}, objective {gap:+.1e} relative to the "
-                             f"fastest)")
-        ip = sub[sub["solver"].isin(["ipopt", "ipopt-gn"]) & sub["reached_tol"]]
-        verdict = ("an IPOPT variant is the fastest" if best["solver"] in ("ipopt", "ipopt-gn")
-                   else "IPOPT is **not** the fastest here" if len(ip)
-                   else "IPOPT did **not** reach the tolerance")
-        lines.append(f"- **{model}** ({size}): {verdict}; " + "; ".join(parts) + ".")
-    ipopt_first = all(
-        (lambda s: len(s) and s.sort_values("time_to_tol_s").iloc[0]["solver"]
-         in ("ipopt", "ipopt-gn"))(df[(df["model"] == m) & df["reached_tol"]])
-        for m in dict.fromkeys(df["model"]))
+                text += f", objective {gap:+.1e} relative"
+            parts.append(text + ")")
+        lines.append(f"- **{model}** ({size}): " + "; ".join(parts) + ".")
     lines.append("")
-    lines.append("Goal (an IPOPT variant fastest to the common tolerance on every model): "
-                 + ("**met** on every model above." if ipopt_first else
-                    "**not met** on every model; see above."))
+    goal = "Goal (an IPOPT variant is the fastest to the common tolerance on every model): "
+    if not other_first and not nobody:
+        goal += "**met** on every model above."
+    else:
+        goal += "**not met**. "
+        if ipopt_first:
+            goal += f"IPOPT is the fastest on {', '.join(ipopt_first)}. "
+        if other_first:
+            goal += f"Another solver is faster on {', '.join(other_first)}. "
+        if nobody:
+            goal += (f"No solver, IPOPT included, reaches the tolerance within the time limit "
+                     f"on {', '.join(nobody)}.")
+    lines.append(goal.strip())
     return "\n".join(lines)
+
+
+def _e(v) -> str:
+    return "-" if v is None or v != v else f"{v:.1e}"
 
 
 def main(argv=None):
@@ -115,34 +133,50 @@ def main(argv=None):
     ap.add_argument("--tol", type=float, default=1e-8)
     ap.add_argument("--constr-tol", type=float, default=None)
     ap.add_argument("--out", default=str(HERE))
+    ap.add_argument("--report-only", action="store_true",
+                    help="rewrite the report (and plots) from the CSV and histories of the "
+                         "last run, without solving")
     args = ap.parse_args(argv)
-    dirs = [Path(m) for m in args.models] or default_models()
-    ctol = args.tol if args.constr_tol is None else args.constr_tol
     out = Path(args.out)
-    t0 = time.perf_counter()
-    load0 = _load()
-    df = bench_models(dirs, [s for s in args.solvers.split(",") if s], tol=args.tol,
-                      constr_tol=ctol, time_limit=args.time_limit,
-                      progress=lambda m: print(m, flush=True),
-                      cache_dir=out / "solver_comparison_cache")
-    wall = time.perf_counter() - t0
-    missing = [m for m in DEFAULT_MODELS if not (MODELS / m / "model.toml").exists()]
-    big = df[df["elements"] >= 10_000]
-    env = (f"Generated by `studies/solver_comparison.py` on {time.strftime('%Y-%m-%d')}, "
-           f"{platform.machine()} with {_cpus()} cores, Python {platform.python_version()}; "
-           f"all runs in one process, one after the other, {wall / 60:.1f} min in total; "
-           f"load average {load0} at the start, {_load()} at the end (other jobs shared "
-           "the cores: read the times as +-30% or worse).")
+    run_file = out / "solver_comparison_run.json"
+    if args.report_only:
+        df = read_bench(out, "solver_comparison")
+        run = json.loads(run_file.read_text())
+    else:
+        dirs = [Path(m) for m in args.models] or default_models()
+        ctol = args.tol if args.constr_tol is None else args.constr_tol
+        t0 = time.perf_counter()
+        load0 = _load()
+        df = bench_models(dirs, [s for s in args.solvers.split(",") if s], tol=args.tol,
+                          constr_tol=ctol, time_limit=args.time_limit,
+                          progress=lambda m: print(m, flush=True),
+                          cache_dir=out / "solver_comparison_cache")
+        run = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.machine(),
+               "cores": _cpus(), "python": platform.python_version(),
+               "minutes": (time.perf_counter() - t0) / 60, "load_start": load0,
+               "load_end": _load(),
+               "missing": [] if args.models else
+               [m for m in DEFAULT_MODELS if not (MODELS / m / "model.toml").exists()]}
+        out.mkdir(parents=True, exist_ok=True)
+        run_file.write_text(json.dumps(run, indent=1))
+    st = df.attrs.get("settings", {})
+    tol, ctol = st.get("tol", args.tol), st.get("constr_tol", args.tol)
+    env = (f"Generated by `studies/solver_comparison.py` on {run['date']}, {run['machine']} "
+           f"with {run['cores']} cores, Python {run['python']}; all runs in one process, one "
+           f"after the other, {run['minutes']:.1f} min in total; load average "
+           f"{run['load_start']} at the start, {run['load_end']} at the end (other jobs "
+           "shared the cores: read the times as +-30% or worse).")
     notes = [f"Models: {', '.join(dict.fromkeys(df['model']))}."]
-    if missing and not args.models:
-        notes.append(f"Not present when this was generated: {', '.join(missing)}.")
-    if not len(big):
+    if run["missing"]:
+        notes.append(f"Not present when this was generated: {', '.join(run['missing'])}.")
+    if not len(df[df["elements"] >= 10_000]):
         notes.append("No model with 10k+ elements was available, so the table has no such "
                      "case yet.")
     pre = "\n\n".join([env, " ".join(notes), "## Method", METHOD,
-                       "## Findings", findings(df, args.tol, ctol), "## Table"])
+                        "## Findings", findings(df, tol, ctol), "## Table"])
     paths = write_bench(df, out, stem="solver_comparison",
-                        title="Solver comparison on the design problem (eq. 4)", preamble=pre)
+                        title="Solver comparison on the design problem (eq. 4)", preamble=pre,
+                        plots=bool(df.attrs.get("histories")))
     print(f"\nwritten: {', '.join(str(p) for p in paths.values())}")
     return df
 

@@ -117,7 +117,7 @@ def test_forward_failure_at_the_start_is_reported(soft, stiff):
     B = fem.mesh.boundary_vertices
     P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins),
                             ClampActuators([left], fixed=True)], n_poses=1, x_init=X + 0.01)
-    r = solve_lbfgsb(P, forward_tol=1e-300)  # unreachable: every forward solve fails
+    r = solve_lbfgsb(P, constr_tol=1e-300, forward_tol=1e-300)  # every forward solve fails
     assert not r.success and "forward solve failed at the start" in r.status
 
 
@@ -244,3 +244,7 @@ def test_solver_comparison_study_coarse(tmp_path):
     assert "## Findings" in md and "fastest to tolerance" in md and "| tiny | 40 |" in md
     assert (out / "solver_comparison.csv").exists()
     assert (out / "solver_comparison_tiny.png").exists()
+    (out / "solver_comparison.md").unlink()
+    df2 = runpy.run_path(str(script))["main"](["--report-only", "--out", str(out)])
+    assert (out / "solver_comparison.md").read_text() == md
+    assert df2.attrs["histories"][("tiny", "ipopt")]

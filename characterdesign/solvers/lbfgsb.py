@@ -23,9 +23,10 @@ Forward solve: Newton's method on G(u; y) = 0 (sparse LU of the state Jacobian, 
 Armijo backtracking on ||G||^2 that rejects non-finite values, i.e. inverted elements), started from
 a tangent prediction off the previous state. If Newton fails, the design is moved from the
 last converged one in continuation steps (halved on failure). The very first solve tries
-Newton from the start positions, then the Newton homotopy G(u; y) - (1 - t) G(u_0; y) from
-them, then :func:`~characterdesign.forward.simulate` (pins and clamps: load stepping on the
-potential from the rest shape), then load stepping in the design from the rest shape. Gradient: one transposed solve with the same LU,
+Newton from the start positions, then :func:`~characterdesign.forward.simulate` (pins and
+clamps: load stepping on the potential from the rest shape), then the Newton homotopy
+G(u; y) - (1 - t) G(u_0; y) from the start positions, then load stepping in the design from
+the rest shape. Gradient: one transposed solve with the same LU,
 dG/du^T lambda = df/du, dF/dy = df/dy - dG/dy^T lambda. The stopping test is the one the other
 solvers get: max |g| (the state residual) and the projected gradient of the NLP's Lagrangian
 with the adjoint multipliers lambda, both on the scaled NLP.
@@ -134,6 +135,8 @@ class ReducedSpace:
     z_start : (n_variables,) scaled start; its design part is the start design, its positions
         the first guess of the state (and the gauge reference of force-held poses).
     forward_tol : max |G| at which a forward solve counts as converged (scaled rows).
+    accept_tol : a Newton solve that stalls (round-off) below this also counts as converged
+        (default 100 forward_tol).
     newton_iter : Newton iterations per continuation step.
     max_steps : continuation step attempts per forward solve.
 
@@ -146,7 +149,7 @@ class ReducedSpace:
     """
 
     def __init__(self, problem, z_start: np.ndarray, *, forward_tol: float = 1e-10,
-                 newton_iter: int = 25, max_steps: int = 16):
+                 accept_tol: float | None = None, newton_iter: int = 25, max_steps: int = 16):
         P = problem
         self.problem = P
         self.fns = P.functions
@@ -158,6 +161,7 @@ class ReducedSpace:
                              f"problem has {ncon} rows for {nx} positions")
         self.nx = nx
         self.forward_tol = float(forward_tol)
+        self.accept_tol = 100.0 * self.forward_tol if accept_tol is None else float(accept_tol)
         self.newton_iter = int(newton_iter)
         self.max_steps = int(max_steps)
         z_start = np.clip(np.asarray(z_start, dtype=float).ravel(), P.lbz, P.ubz)
@@ -330,11 +334,16 @@ class ReducedSpace:
         R = G - shift
         it = 0
         recent = []  # merit values of the last iterates (non-monotone acceptance)
+        residuals = []
         while True:
             if self.deadline is not None and time.perf_counter() > self.deadline:
                 raise TimeLimitReached("time limit reached during a forward solve")
             res = float(np.max(np.abs(R))) if R.size else 0.0
-            if res <= self.forward_tol:
+            residuals.append(res)
+            # Converged, or stuck at the round-off floor below the acceptable tolerance.
+            stalled = len(residuals) > 3 and res > 0.5 * residuals[-4]
+            if res <= self.forward_tol or (res <= self.accept_tol and
+                                           (stalled or it == self.newton_iter)):
                 return u, z, g, J, (self._factor(Ju) if want_lu else None), it
             if it == self.newton_iter:
                 raise ForwardFailure(f"Newton did not converge in {self.newton_iter} "
@@ -359,6 +368,8 @@ class ReducedSpace:
                         break
                 alpha *= 0.5
                 if alpha < 1e-8:
+                    if res <= self.accept_tol:  # no decrease left: round-off floor
+                        return u, z, g, J, (self._factor(Ju) if want_lu else None), it
                     raise ForwardFailure(f"Newton line search failed at residual {res:.3g}")
             u = ut
             z, G, g, J, Ju = self._system(u, y)
@@ -407,22 +418,17 @@ class ReducedSpace:
 
     def solve_start(self, y):
         """The first forward solve, at the start design: Newton from the start positions;
-        if that fails, the Newton homotopy G(u; y) - (1 - t) G(u_0; y) from them (its path
-        stays near the start positions, e.g. the targets); then the package's forward solver
-        (pins and clamps only); last, load stepping in the design from the rest shape, when
-        the rest shape with a zero design is an equilibrium (unloaded pins, clamps at rest)."""
+        if that fails, the package's forward solver (pins and clamps only: load stepping on
+        the potential from the rest shape); then the Newton homotopy
+        G(u; y) - (1 - t) G(u_0; y) from the start positions (its path stays near them, e.g.
+        near the targets); last, load stepping in the design from the rest shape, when the
+        rest shape with a zero design is an equilibrium (unloaded pins, clamps at rest)."""
         y = np.asarray(y, dtype=float)
         errors = []
         try:
             return self._newton(self.u0, y, 0.0, want_lu=True)
         except ForwardFailure as exc:
             errors.append(f"Newton from the start positions: {exc}")
-        _, G, _, _, _ = self._system(self.u0, y, need_jac=False)
-        if G is not None:
-            try:
-                return self.solve_state(y, self.u0, r_start=G)
-            except ForwardFailure as exc:
-                errors.append(f"Newton homotopy from the start positions: {exc}")
         try:
             sim = self._simulated_state(y)
         except ForwardFailure as exc:
@@ -430,6 +436,12 @@ class ReducedSpace:
         else:
             if sim is not None:
                 return sim
+        _, G, _, _, _ = self._system(self.u0, y, need_jac=False)
+        if G is not None:
+            try:
+                return self.solve_state(y, self.u0, r_start=G)
+            except ForwardFailure as exc:
+                errors.append(f"Newton homotopy from the start positions: {exc}")
         rest = self._rest_pair()
         if rest is None:
             errors.append("the rest shape is no equilibrium of the zero design")
@@ -557,7 +569,8 @@ def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
     z_start = np.array(problem.z0 if z0 is None else z0, dtype=float)
     if warm_start is not None:
         z_start = np.array(warm_start.z, dtype=float)
-    rs = ReducedSpace(problem, z_start, forward_tol=ftol_fwd)
+    rs = ReducedSpace(problem, z_start, forward_tol=ftol_fwd,
+                      accept_tol=max(ftol_fwd, 0.1 * ctol))
     if time_limit is not None:
         rs.deadline = t0 + float(time_limit)
     history: list[dict] = []
