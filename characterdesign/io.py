@@ -146,34 +146,31 @@ class ValidationReport:
 
 
 def _embed(points: np.ndarray, mesh: Mesh) -> sp.csr_matrix:
-    """Barycentric weights of ``points`` in the tets of ``mesh`` (nearest tet if outside)."""
+    """Barycentric weights of ``points`` in the tets of ``mesh``: among the 16 tets with the
+    nearest centroids, the first (nearest) that contains the point, else the one it is least
+    outside of (weights clipped at 0 and renormalized). Vectorized over points and candidates."""
     from scipy.spatial import cKDTree
 
     X = mesh.vertices
     T = mesh.cells
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
     cent = X[T].mean(axis=1)
-    tree = cKDTree(cent)
     k = min(16, T.shape[0])
-    _, cand = tree.query(points, k=k)
-    cand = np.atleast_2d(cand)
-    rows, cols, vals = [], [], []
-    for i, p in enumerate(points):
-        best, best_b = None, None
-        for t in cand[i]:
-            v = X[T[t]]
-            A = (v[1:] - v[0]).T
-            lam = np.linalg.solve(A, p - v[0])
-            b = np.r_[1 - lam.sum(), lam]
-            if best is None or b.min() > best_b.min():
-                best, best_b = t, b
-            if b.min() >= -1e-9:
-                break
-        b = np.clip(best_b, 0, None)
-        b /= b.sum()
-        rows += [i] * 4
-        cols += T[best].tolist()
-        vals += b.tolist()
-    return sp.csr_matrix((vals, (rows, cols)), shape=(len(points), mesh.n_vertices))
+    _, cand = cKDTree(cent).query(points, k=k)
+    cand = cand.reshape(len(points), k)
+    v0 = X[T[cand, 0]]  # (N, k, 3)
+    A = np.stack([X[T[cand, j]] - v0 for j in (1, 2, 3)], axis=-1)  # (N, k, 3, 3) columns
+    lam = np.linalg.solve(A, (points[:, None, :] - v0)[..., None])[..., 0]
+    bary = np.concatenate([1.0 - lam.sum(axis=-1, keepdims=True), lam], axis=-1)  # (N, k, 4)
+    worst = bary.min(axis=-1)  # (N, k)
+    inside = worst >= -1e-9
+    pick = np.where(inside.any(axis=1), inside.argmax(axis=1), worst.argmax(axis=1))
+    rows = np.arange(len(points))
+    b = np.clip(bary[rows, pick], 0.0, None)
+    b /= b.sum(axis=1, keepdims=True)
+    tets = cand[rows, pick]
+    return sp.csr_matrix((b.ravel(), (np.repeat(rows, 4), T[tets].ravel())),
+                         shape=(len(points), mesh.n_vertices))
 
 
 def _toml_value(value):

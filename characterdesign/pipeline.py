@@ -575,6 +575,9 @@ def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:
 def _stage3_dict(st) -> dict:
     return {"binary": st.binary, "steps": st.steps, "total_iterations": st.total_iterations,
             "n_solves": st.n_solves, "seconds": st.seconds,
+            "chosen": getattr(st, "chosen", ""),
+            "homogeneous_distance": getattr(st, "start_distance", float("nan")),
+            "stopped": getattr(st, "stopped", ""),
             "stiff_elements": int(st.rho.sum()), "layout": "poses.vtu:material_rho",
             "islands": [{"material": "stiff" if mat else "soft", "elements": e.tolist()}
                         for mat, e in st.islands]}
@@ -601,6 +604,10 @@ def design_dict(run: DesignRun) -> dict:
             rec["stage2"] = {"accepted": st.details.accepted, "status": st.details.status,
                              "rounds": st.details.rounds, "seconds": st.details.seconds,
                              "locations": st.details.locations.tolist()}
+            start = getattr(st.details, "start", None)
+            if start is not None:  # strings at the stage-1 points: what the rounds start from
+                rec["stage2"]["start"] = {"distance": start.distance, "success": start.success,
+                                          "errors": pose_errors(m, start.x)}
         elif st.name == "materials":
             rec["stage3"] = _stage3_dict(st.details)
         stages.append(rec)

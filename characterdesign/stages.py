@@ -373,12 +373,24 @@ class Stage3Config:
     Attributes
     ----------
     k_soft, k_smooth : eq. 18 and eq. 17 weights (per element, relative to E_d / L^2).
-    k_mat_init, k_mat_factor : first eq. 16 weight and its growth per outer step.
+    k_mat_rel : the first eq. 16 weight, relative to the continuous solution: R_mat of an
+        all-gray layout (rho = 0.5) equals ``k_mat_rel`` times the continuous objective. Scale
+        free: on coarse palmy2d an absolute first weight of 1e-2 was already 7x the objective,
+        and every snapped layout of that path was worse than the homogeneous one.
+    k_mat_init : an absolute first eq. 16 weight instead (None: use ``k_mat_rel``).
+    k_mat_factor : growth of k_mat per outer step.
     max_outer : budget of k_mat steps.
     step_tol : stationarity tolerance of the continuous and k_mat solves (IPOPT's ``tol`` and
         ``dual_inf_tol``; equilibrium stays at the solver's tight default): they only lead
         the continuation, and the binary layout's final re-optimization uses the solver's
         default tolerance. None = the default for every solve.
+    step_max_iter : iteration cap of the k_mat > 0 solves (None: the solver's limit; the
+        continuous solve always has the solver's own limit). A step that
+        reaches it near an equilibrium (max scaled residual below 0.1) still leads the path;
+        any other failed step ends the continuation (its point is not used). If even the
+        continuous solve fails, the homogeneous start is kept (``stopped`` says why). Off
+        by default: on coarse palmy2d (268 triangles) a cap of 100 left the k_mat 4e-3 step
+        at residual 1.2 (uncapped it converges in 129 iterations), which ended the path.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
     rho_init : initial material weight of every element (0 = soft).
     island_size : material regions of at most this many elements are reported as islands.
@@ -387,20 +399,28 @@ class Stage3Config:
         in rho). Identical for binary layouts; with contrasts of 1e3-1e4 (printed rubber vs
         rigid plastic) the linear weight makes every rho above ~0.01 nearly rigid, and the
         binarization then snaps the gray optimum to all-soft (see the stage-3 tests).
+    track_best : snap the layout of every k_mat step to {0, 1} (once the mean rho (1 - rho) is
+        below 0.05), re-optimize its actuation and keep the best binary layout seen, the homogeneous (all-soft) start included, so stage 3
+        never ends above the layout it started from. Off: only the last step is snapped (the
+        paper's scheme).
     solver : solver name (the exact Hessian: the rho-x coupling lives in the constraint
-        curvature, which Gauss-Newton drops).
+        curvature, which Gauss-Newton drops; on questionmark3d ipopt-gn kept the equilibrium
+        residual near 1 for 150 iterations).
     """
 
     k_soft: float = 1e-5
     k_smooth: float = 1e-2
-    k_mat_init: float = 1e-2
+    k_mat_rel: float = 1.0
+    k_mat_init: float | None = None
     k_mat_factor: float = 3.0
-    max_outer: int = 40
+    max_outer: int = 20
     step_tol: float | None = 1e-5
+    step_max_iter: int | None = None
     binary_eps: float = 1e-3
     rho_init: float = 0.5
     island_size: int = 4
     interpolation: str = "geometric"
+    track_best: bool = True
     solver: str = "ipopt"
 
     def __post_init__(self):
@@ -412,14 +432,20 @@ class Stage3Config:
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
-        if not self.k_mat_init > 0 or not self.k_mat_factor > 1:
-            raise ValueError("k_mat_init must be > 0 and k_mat_factor > 1")
+        if self.k_mat_init is not None and not self.k_mat_init > 0:
+            raise ValueError(f"k_mat_init must be None or > 0, got {self.k_mat_init!r}")
+        if not (np.isfinite(self.k_mat_rel) and self.k_mat_rel > 0):
+            raise ValueError(f"k_mat_rel must be > 0, got {self.k_mat_rel!r}")
+        if not self.k_mat_factor > 1:
+            raise ValueError(f"k_mat_factor must be > 1, got {self.k_mat_factor!r}")
         if not 0 < self.binary_eps < 0.25:
             raise ValueError(f"binary_eps must lie in (0, 0.25), got {self.binary_eps}")
         if not 0 <= self.rho_init <= 1:
             raise ValueError(f"rho_init must lie in [0, 1], got {self.rho_init}")
         if self.step_tol is not None and not (np.isfinite(self.step_tol) and self.step_tol > 0):
             raise ValueError(f"step_tol must be None or > 0, got {self.step_tol!r}")
+        if self.step_max_iter is not None and self.step_max_iter < 1:
+            raise ValueError(f"step_max_iter must be None or >= 1, got {self.step_max_iter!r}")
         if self.max_outer < 1 or self.island_size < 0:
             raise ValueError("max_outer must be >= 1 and island_size >= 0")
 
@@ -431,12 +457,17 @@ class Stage3Result:
     Attributes
     ----------
     rho : (m,) final binary layout (0 soft, 1 stiff).
-    rho_continuous : (m,) material weights before snapping.
+    rho_continuous : (m,) material weights of the continuation step the layout was snapped
+        from (zeros when the homogeneous start was kept).
     result : SolveResult of the actuation re-optimized for the binary layout.
     problem : its DesignProblem (``fixed_rho = rho``).
-    steps : per outer step: k_mat, max rho (1 - rho), E_d, iterations, solver status.
+    steps : per outer step: k_mat, max and mean rho (1 - rho), E_d, iterations, solver status,
+        and with ``track_best`` E_d of its snapped layout (``snapped_distance``).
     binary : whether rho (1 - rho) < binary_eps was reached before snapping.
     islands : list of (material, element indices) regions of at most ``island_size`` elements.
+    chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
+    start_distance : E_d of the homogeneous (all-soft) layout, actuation re-optimized.
+    stopped : why the continuation ended early (a failed step), else "".
     total_iterations, n_solves, seconds.
     """
 
@@ -450,6 +481,20 @@ class Stage3Result:
     total_iterations: int
     n_solves: int
     seconds: float
+    chosen: str = ""
+    start_distance: float = float("nan")
+    stopped: str = ""
+
+
+# track_best snaps a step's layout only once most elements have chosen (mean rho (1 - rho)
+# below this, i.e. rho within ~0.05 of 0 or 1 on average): snapping the all-gray continuous
+# layout of coarse palmy2d gave E_d 1.3e5 and its re-optimization took half the stage's time.
+_SNAP_MEAN = 0.05
+# A continuation step stopped by ``step_max_iter`` still leads the path if its equilibrium rows
+# (scaled by the force scale) are below this; its layout is re-solved exactly when snapped.
+# The continuous solve on palmy2d (2,728 triangles, 3 poses) was at E_d 1.46 (homogeneous:
+# 30.7) after 150 iterations, residual 0.05, and still not converged after 300.
+_STEP_RESIDUAL = 0.1
 
 
 def material_islands(mesh, rho: np.ndarray, max_size: int) -> list[tuple[int, np.ndarray]]:
@@ -478,65 +523,129 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     ``actuators`` are the actuator terms of the previous stage (e.g. PinActuators with their
     forces as ``init``, ClampActuators with their motions); their actuation stays free. The
     continuous layout is solved first (k_mat = 0), then k_mat grows by ``k_mat_factor``
-    (warm-started) until rho (1 - rho) < binary_eps everywhere or the budget ends; the layout is
-    then snapped to {0, 1} and the actuation re-optimized for it, so the reported result is a
-    truly two-material character.
+    (warm-started) until rho (1 - rho) < binary_eps everywhere, the budget ends, or a step
+    fails. Layouts are snapped to {0, 1} and the actuation re-optimized for them, so the
+    reported result is a truly two-material character; with ``track_best`` every step's
+    snapped layout and the homogeneous start compete, and the lowest E_d wins.
     """
     from .regularizers import BinaryPenalty, MaterialWeights, SmoothMaterial, SoftMaterial
 
     t0 = time.perf_counter()
     fem = fem.with_interpolation(config.interpolation)
-    n_poses = targets.shape[0]
+    n_poses, m = targets.shape[0], fem.mesh.n_cells
     dist = TargetDistance(targets, tracked)
     base = [dist, *actuators, MaterialWeights(config.rho_init),
             SoftMaterial(config.k_soft), SmoothMaterial(config.k_smooth)]
+    counts = {"iterations": 0, "solves": 0}
 
     def note(msg):
         log.info(msg)
         if progress is not None:
             progress(msg)
 
-    step_options = {}
-    if config.step_tol is not None and config.solver.startswith("ipopt"):
-        step_options = {"options": {"tol": config.step_tol, "dual_inf_tol": config.step_tol}}
+    def run(prob, **kw):
+        res = solve(prob, config.solver, **kw)
+        counts["iterations"] += res.iterations
+        counts["solves"] += 1
+        return res
+
+    def snapped(rho_bin, x, values):
+        """The actuation re-optimized for a binary layout (default tolerance)."""
+        prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=x,
+                             fixed_rho=rho_bin, block_init=values)
+        return prob, run(prob)
+
+    def step_options(k_mat):
+        opts, kw = {}, {}
+        cap = config.step_max_iter if k_mat > 0 else None
+        if config.solver.startswith("ipopt"):
+            if config.step_tol is not None:
+                opts.update(tol=config.step_tol, dual_inf_tol=config.step_tol)
+            if cap is not None:
+                opts["max_iter"] = int(cap)
+            kw["options"] = opts
+        elif cap is not None:
+            kw["max_iter"] = int(cap)
+        return kw
+
+    # Candidates: (E_d, success, label, rho_bin, rho_continuous, problem, result).
+    candidates = []
+    seen = set()
+
+    def consider(rho_bin, rho_c, x, values, label):
+        key = rho_bin.astype(bool).tobytes()
+        if key in seen:
+            return None
+        seen.add(key)
+        prob, res = snapped(rho_bin, x, values)
+        candidates.append((res.distance, res.success, label, rho_bin, rho_c, prob, res))
+        return res
+
+    start = None
+    if config.track_best:
+        start = consider(np.zeros(m), np.zeros(m), x_init, None, "homogeneous start")
+        note(f"stage 3: homogeneous start E_d {start.distance:.4g}")
     steps = []
-    warm = None
-    total_it = 0
-    n_solves = 0
+    warm, warm_step = None, -1
     binary = False
+    stopped = ""
     k_mat = 0.0
     for outer in range(config.max_outer + 1):
         terms = base + ([BinaryPenalty(k_mat)] if k_mat > 0 else [])
         prob = build_problem(fem, terms, n_poses=n_poses, x_init=x_init)
-        res = solve(prob, config.solver, warm_start=warm, **step_options)
-        n_solves += 1
-        total_it += res.iterations
+        res = run(prob, warm_start=warm, **step_options(k_mat))
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))
-        steps.append({"k_mat": k_mat, "max_rho_1_minus_rho": bin_err, "distance": res.distance,
-                      "iterations": res.iterations, "status": res.status,
-                      "stiff_fraction": float(np.mean(rho > 0.5))})
-        note(f"stage 3: k_mat {k_mat:.3g}: max rho(1-rho) {bin_err:.2e}, E_d {res.distance:.4g}, "
-             f"{res.iterations} iterations ({'converged' if res.success else res.status})")
-        warm = res
-        if k_mat > 0 and bin_err < config.binary_eps:
+        capped = k_mat > 0 and res.iterations >= (config.step_max_iter or np.inf)
+        usable = res.success or (capped and res.max_residual < _STEP_RESIDUAL)
+        step = {"k_mat": k_mat, "max_rho_1_minus_rho": bin_err,
+                "mean_rho_1_minus_rho": float(np.mean(rho * (1 - rho))),
+                "distance": res.distance, "objective": res.objective,
+                "iterations": res.iterations, "status": res.status,
+                "stiff_fraction": float(np.mean(rho > 0.5))}
+        steps.append(step)
+        if not usable:
+            stopped = (f"the k_mat {k_mat:.3g} step failed ({res.status}, max residual "
+                       f"{res.max_residual:.2g}); the continuation stops at the step before")
+            note(f"stage 3: {stopped}")
+            break
+        warm, warm_step = res, outer
+        done = k_mat > 0 and bin_err < config.binary_eps
+        if config.track_best and k_mat > 0 and step["mean_rho_1_minus_rho"] < _SNAP_MEAN:
+            r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
+                         f"k_mat step {outer}")
+            step["snapped_distance"] = (r.distance if r is not None else None)
+        note(f"stage 3: k_mat {k_mat:.3g}: max rho(1-rho) {bin_err:.2e}, E_d {res.distance:.4g}"
+             + (f", snapped E_d {step['snapped_distance']:.4g}"
+                if step.get("snapped_distance") is not None else "")
+             + f", {res.iterations} iterations ({'converged' if res.success else res.status})")
+        if done:
             binary = True
             break
-        k_mat = config.k_mat_init if k_mat == 0 else k_mat * config.k_mat_factor
-    rho_c = warm.values["rho"]
-    rho_bin = (rho_c >= 0.5).astype(float)
-    # Re-optimize the actuation for the binary layout, starting from the last positions.
-    prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=warm.x,
-                         fixed_rho=rho_bin, block_init=warm.values)
-    final = solve(prob, config.solver)
-    n_solves += 1
-    total_it += final.iterations
+        if k_mat == 0:
+            if config.k_mat_init is not None:
+                k_mat = config.k_mat_init
+            else:  # R_mat of an all-gray layout = k_mat / 4 (objective units)
+                k_mat = 4.0 * config.k_mat_rel * max(res.objective, 1e-12)
+        else:
+            k_mat *= config.k_mat_factor
+    if warm is None and not candidates:
+        raise RuntimeError(f"stage 3: the continuous layout solve failed ({steps[0]['status']})")
+    if warm is not None:  # the paper's scheme: snap the last usable step (if not seen yet)
+        consider((warm.values["rho"] >= 0.5).astype(float), warm.values["rho"], warm.x,
+                 warm.values, f"k_mat step {warm_step}")
+    ok = [c for c in candidates if c[1]] or candidates
+    best = min(ok, key=lambda c: c[0])
+    _, _, chosen, rho_bin, rho_c, prob, final = best
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
-    note(f"stage 3 binary layout: {int(rho_bin.sum())} of {rho_bin.size} elements stiff, "
-         f"E_d {final.distance:.4g}, {len(islands)} small islands")
+    start_d = start.distance if start is not None else float("nan")
+    note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "
+         f"E_d {final.distance:.4g} (homogeneous {start_d:.4g}), {len(islands)} small islands")
     return Stage3Result(rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob,
-                        steps=steps, binary=binary, islands=islands, total_iterations=total_it,
-                        n_solves=n_solves, seconds=time.perf_counter() - t0)
+                        steps=steps, binary=binary, islands=islands,
+                        total_iterations=counts["iterations"], n_solves=counts["solves"],
+                        seconds=time.perf_counter() - t0, chosen=chosen,
+                        start_distance=start_d, stopped=stopped)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -588,7 +697,8 @@ class Stage2Result:
     """Stage 2 outcome: final rest locations (n_a, d), forces (n_poses, n_a, d) [N], the
     SolveResult and DesignProblem of the last round, the per-round history, the fixed-location
     pin term for later stages (kernel weights at the final locations), and whether the result
-    was accepted (it never increases E_d of the layout it started from)."""
+    was accepted (it never increases E_d of the layout it started from). For strings,
+    ``start`` is the solve at the stage-1 points that the rounds start from (None for pins)."""
 
     locations: np.ndarray
     forces: np.ndarray
@@ -599,6 +709,7 @@ class Stage2Result:
     accepted: bool
     status: str
     seconds: float
+    start: SolveResult | None = None
 
 
 def kernel_weight_matrix(mesh, locations: np.ndarray, h: float | None = None):
@@ -711,9 +822,13 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
     """Stage 2 for strings (eq. 12-14): pins become strings to anchors on the support ring.
 
     Each pin's initial anchor is where its largest force, from its deformed point, meets the
-    ring; initial tensions are the force components toward that anchor (clipped at 0). The
-    locations slide as for pins (re-centred rounds); anchors and tensions are free (tension
-    >= 0 by bounds, anchors on the ring by eq. 13).
+    ring; initial tensions are the force components toward that anchor (clipped at 0). First
+    the strings are solved at the stage-1 points (anchors and tensions free): that is the
+    start, ``Stage2Result.start``. Then the locations slide as for pins (re-centred rounds);
+    anchors and tensions are free (tension >= 0 by bounds, anchors on the ring by eq. 13). If
+    sliding ends above the start's E_d, the start is returned (``status`` says so), so stage 2
+    never makes the strings' layout worse. ``start_distance`` (the free pin forces' E_d) is
+    only compared in the status: strings may not reach it.
     """
     from .sliding import SlidingStrings, support_radius
 
@@ -733,15 +848,35 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
             u = anchors[j] - W[j] @ x_pins[i]
             tens[i, j] = max(0.0, float(forces[i, j] @ u / np.linalg.norm(u)))
     dist = TargetDistance(targets, tracked)
-    loc, x, res = np.asarray(locations, float).copy(), x_pins, None
-    rounds = []
-    prob = None
-    for rnd in range(config.max_rounds):
-        term = SlidingStrings(loc, anchors, tens, centre=ring["centre"], radius=ring["radius"],
+    loc0 = np.asarray(locations, float).copy()
+
+    def strings(loc, anchors, tens, fixed):
+        return SlidingStrings(loc, anchors, tens, centre=ring["centre"], radius=ring["radius"],
                               plane_normal=ring.get("normal"), h=h, k_imls=config.k_imls,
-                              k_rep=config.k_rep, eps_rep=config.eps_rep, k_dir=k_dir)
+                              k_rep=config.k_rep, eps_rep=config.eps_rep, k_dir=k_dir,
+                              fixed_locations=fixed)
+
+    # The start: strings at the stage-1 points (anchors and tensions free). This, not the
+    # free pin forces, is the layout the sliding rounds must not make worse.
+    prob = build_problem(fem, [dist, strings(loc0, anchors, tens, True), *other_terms],
+                         n_poses=n_poses, x_init=x_pins)
+    start = solve(prob, config.string_solver)
+    msg = (f"stage 2 (strings) at the stage-1 points: E_d {start.distance:.4g}"
+           + (f" (free pin forces: {start_distance:.4g})" if start_distance is not None else ""))
+    log.info(msg)
+    if progress is not None:
+        progress(msg)
+    rounds = [{"round": "start", "distance": start.distance, "objective": start.objective,
+               "max_move": 0.0, "success": start.success, "iterations": start.iterations}]
+    start_prob = prob
+    anchors = start.values["string_anchors"].reshape(na, d)
+    tens = np.maximum(start.values["string_tensions"].reshape(n_poses, na), 0.0)
+    loc, x, res = loc0.copy(), start.x, start
+    start_state = (anchors, tens)
+    for rnd in range(config.max_rounds):
+        term = strings(loc, anchors, tens, False)
         prob = build_problem(fem, [dist, term, *other_terms], n_poses=n_poses, x_init=x,
-                             block_init=res.values if res is not None else None)
+                             block_init=res.values)
         res = solve(prob, config.string_solver)
         new = res.values["string_locations"].reshape(loc.shape)
         moved = float(np.max(np.linalg.norm(new - loc, axis=1)))
@@ -755,19 +890,22 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         loc, x = new, res.x
         anchors = res.values["string_anchors"].reshape(na, d)
         tens = np.maximum(res.values["string_tensions"].reshape(n_poses, na), 0.0)
-        if moved < 0.25 * h or _small_gain(rounds, config.min_decrease):
+        if moved < 0.25 * h or _small_gain(rounds[1:], config.min_decrease):
             break
-    # Strings are what the model asks for, so the result is kept even when it is worse than
-    # the free pin forces it started from (strings only pull, along one direction each).
-    accepted = True
     status = "converged" if res.success else f"solver: {res.status}"
+    accepted = res.distance <= start.distance * (1 + 1e-9) or not start.success
+    if not accepted:
+        status = (f"sliding ended at E_d {res.distance:.4g} above the strings at the stage-1 "
+                  f"points ({start.distance:.4g}); those are kept")
+        log.warning(status)
+        loc, res, prob = loc0, start, start_prob
+        anchors, tens = start_state
     if start_distance is not None and res.distance > start_distance:
+        # Strings are what the model asks for, so the result is kept even when it is worse
+        # than the free pin forces of stage 1 (strings only pull, along one line each).
         status += (f"; strings reach E_d {res.distance:.4g}, above the free pins' "
                    f"{start_distance:.4g} (strings only pull)")
-    final = SlidingStrings(loc, anchors, tens, centre=ring["centre"], radius=ring["radius"],
-                           plane_normal=ring.get("normal"), h=h, k_imls=config.k_imls,
-                           k_rep=config.k_rep, eps_rep=config.eps_rep, k_dir=k_dir,
-                           fixed_locations=True)
+    final = strings(loc, anchors, tens, True)
     return Stage2Result(locations=loc, forces=tens, result=res, problem=prob, rounds=rounds,
-                        pins=final, accepted=accepted, status=status,
-                        seconds=time.perf_counter() - t0)
+                        pins=final, accepted=True, status=status,
+                        seconds=time.perf_counter() - t0, start=start)

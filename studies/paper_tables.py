@@ -81,6 +81,8 @@ def run_models(model_dirs, results: Path, restart: bool = False):
 
 
 def tables(runs):
+    from characterdesign.pipeline import pose_errors
+
     t1, t2 = [], []
     for run in runs:
         m = run.model
@@ -88,10 +90,15 @@ def tables(runs):
             row = {"model": m.name, "pose": pose, "size": round(m.size, 4)}
             for c in (1, 2, 3):
                 row[f"({c}) max"] = row[f"({c}) mean"] = ""
+            row["(1s) max"] = row["(1s) mean"] = ""
             for st in run.stages:
                 c = COLUMNS[st.name]
                 row[f"({c}) max"] = f"{st.errors[i]['max']:.3g}"
                 row[f"({c}) mean"] = f"{st.errors[i]['mean']:.3g}"
+                start = getattr(st.details, "start", None) if st.name == "locations" else None
+                if start is not None:  # strings at the stage-1 points (stage 2's start)
+                    e = pose_errors(m, start.x)[i]
+                    row["(1s) max"], row["(1s) mean"] = f"{e['max']:.3g}", f"{e['mean']:.3g}"
             fin = run.final.errors[i]
             row["final max % size"] = f"{100 * fin['max'] / m.size:.2f}"
             row["final mean % size"] = f"{100 * fin['mean'] / m.size:.2f}"

@@ -72,6 +72,36 @@ def test_planted_layout_is_approached():
     assert st.binary and st.result.success
     assert e1 <= 0.25 * e0, (e0, e1)
     assert set(np.unique(st.rho)) <= {0.0, 1.0}
+    # The first k_mat is relative: R_mat of an all-gray layout = k_mat_rel x the continuous
+    # objective; the homogeneous start competed and lost.
+    s0, s1 = st.steps[:2]
+    assert s1["k_mat"] == pytest.approx(4.0 * Stage3Config().k_mat_rel * s0["objective"])
+    assert st.chosen.startswith("k_mat step") and st.result.distance < st.start_distance
+    assert st.start_distance == pytest.approx(homog.distance, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
+    """Coarse palmy2d (pins, fixed foot): the binary layout of the last k_mat step alone is
+    not the best one; stage 3 keeps the best snapped layout of its path, which beats the
+    homogeneous stage-2 design."""
+    import runpy
+
+    from characterdesign.io import load_model
+    from characterdesign.pipeline import design_model
+
+    root = Path(__file__).resolve().parents[1]
+    runpy.run_path(str(root / "models" / "palmy2d" / "make_model.py"))["build"](
+        tmp_path / "palmy", coarse=True)
+    model = load_model(tmp_path / "palmy")
+    run = design_model(model, stages=["actuation", "locations", "materials"])
+    st3 = run.final.details
+    prev = run.stages[-2]
+    assert st3.start_distance <= prev.result.distance * (1 + 1e-6)
+    assert st3.result.distance <= st3.start_distance
+    assert st3.result.success and set(np.unique(st3.rho)) <= {0.0, 1.0}
+    assert max(e["max"] for e in run.final.errors) <= max(e["max"] for e in prev.errors)
+    assert run.final.resim["ok"]
 
 
 @pytest.mark.parametrize("interpolation", ["linear", "geometric"])
