@@ -524,7 +524,8 @@ def _stage_materials(model, fem, name, opts, base, dist, records, progress) -> S
     acts = actuator_terms_with_solution(prev.terms, prev.result.values, model.n_poses, fem.dim)
     st3 = material_optimization(fem, model.targets, model.tracked, acts,
                                 stage_config(model, "stage3", Stage3Config),
-                                x_init=prev.result.x, progress=progress)
+                                x_init=prev.result.x, start=prev.result,
+                                progress=progress)
     terms = (dist, *acts)
     return _record("materials", st3.problem, st3.result, pose_errors(model, st3.result.x),
                    resimulate(st3.problem.fem, model, st3.problem, st3.result, terms), terms,
@@ -595,6 +596,7 @@ def design_dict(run: DesignRun) -> dict:
                "solver": {"name": r.solver, "status": r.status, "success": r.success,
                           "iterations": r.iterations, "factorizations": r.factorizations,
                           "seconds": r.seconds, "objective": r.objective,
+                          "distance": r.distance,
                           "max_residual": r.max_residual, "build_seconds": st.build_seconds},
                "resimulation": st.resim,
                "wall_seconds": st.seconds}
@@ -607,6 +609,8 @@ def design_dict(run: DesignRun) -> dict:
             start = getattr(st.details, "start", None)
             if start is not None:  # strings at the stage-1 points: what the rounds start from
                 rec["stage2"]["start"] = {"distance": start.distance, "success": start.success,
+                                          "status": start.status,
+                                          "max_residual": start.max_residual,
                                           "errors": pose_errors(m, start.x)}
         elif st.name == "materials":
             rec["stage3"] = _stage3_dict(st.details)

@@ -385,8 +385,8 @@ class Stage3Config:
         the continuation, and the binary layout's final re-optimization uses the solver's
         default tolerance. None = the default for every solve.
     step_max_iter : iteration cap of the k_mat > 0 solves (None: the solver's limit; the
-        continuous solve always has the solver's own limit). A step that
-        reaches it near an equilibrium (max scaled residual below 0.1) still leads the path;
+        continuous solve always has the solver's own limit). A step that reaches a cap or the
+        solver's limit near an equilibrium (max scaled residual below 0.1) still leads the path;
         any other failed step ends the continuation (its point is not used). If even the
         continuous solve fails, the homogeneous start is kept (``stopped`` says why). Off
         by default: on coarse palmy2d (268 triangles) a cap of 100 left the k_mat 4e-3 step
@@ -490,7 +490,8 @@ class Stage3Result:
 # below this, i.e. rho within ~0.05 of 0 or 1 on average): snapping the all-gray continuous
 # layout of coarse palmy2d gave E_d 1.3e5 and its re-optimization took half the stage's time.
 _SNAP_MEAN = 0.05
-# A continuation step stopped by ``step_max_iter`` still leads the path if its equilibrium rows
+# A continuation step stopped by ``step_max_iter`` (or the solver's iteration limit) still
+# leads the path if its equilibrium rows
 # (scaled by the force scale) are below this; its layout is re-solved exactly when snapped.
 # The continuous solve on palmy2d (2,728 triangles, 3 poses) was at E_d 1.46 (homogeneous:
 # 30.7) after 150 iterations, residual 0.05, and still not converged after 300.
@@ -517,8 +518,12 @@ def material_islands(mesh, rho: np.ndarray, max_size: int) -> list[tuple[int, np
 
 def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators: list,
                           config: Stage3Config, *, x_init: np.ndarray | None = None,
-                          progress=None) -> Stage3Result:
+                          start=None, progress=None) -> Stage3Result:
     """Stage 3: optimize a two-material layout for fixed actuators (eq. 15-18).
+
+    ``start`` is the previous stage's SolveResult (same actuator terms, homogeneous soft
+    material), if known: the homogeneous candidate is warm-started from it. A cold re-solve
+    from its positions left the coarse questionmark3d at residual 170 after 500 iterations.
 
     ``actuators`` are the actuator terms of the previous stage (e.g. PinActuators with their
     forces as ``init``, ClampActuators with their motions); their actuation stays free. The
@@ -549,11 +554,15 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         counts["solves"] += 1
         return res
 
-    def snapped(rho_bin, x, values):
+    def snapped(rho_bin, x, values, warm=None):
         """The actuation re-optimized for a binary layout (default tolerance)."""
         prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=x,
                              fixed_rho=rho_bin, block_init=values)
-        return prob, run(prob)
+        if warm is not None and (warm.z.size != prob.n_variables
+                                 or warm.multipliers is None
+                                 or warm.multipliers.size != prob.n_constraints):
+            warm = None
+        return prob, run(prob, warm_start=warm)
 
     def step_options(k_mat):
         opts, kw = {}, {}
@@ -572,19 +581,19 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     candidates = []
     seen = set()
 
-    def consider(rho_bin, rho_c, x, values, label):
+    def consider(rho_bin, rho_c, x, values, label, warm=None):
         key = rho_bin.astype(bool).tobytes()
         if key in seen:
             return None
         seen.add(key)
-        prob, res = snapped(rho_bin, x, values)
+        prob, res = snapped(rho_bin, x, values, warm)
         candidates.append((res.distance, res.success, label, rho_bin, rho_c, prob, res))
         return res
 
-    start = None
     if config.track_best:
-        start = consider(np.zeros(m), np.zeros(m), x_init, None, "homogeneous start")
-        note(f"stage 3: homogeneous start E_d {start.distance:.4g}")
+        homog = consider(np.zeros(m), np.zeros(m), x_init, None, "homogeneous start",
+                         warm=start)
+        note(f"stage 3: homogeneous start E_d {homog.distance:.4g}")
     steps = []
     warm, warm_step = None, -1
     binary = False
@@ -596,7 +605,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         res = run(prob, warm_start=warm, **step_options(k_mat))
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))
-        capped = k_mat > 0 and res.iterations >= (config.step_max_iter or np.inf)
+        capped = ("Maximum_Iterations" in res.status
+                  or k_mat > 0 and res.iterations >= (config.step_max_iter or np.inf))
         usable = res.success or (capped and res.max_residual < _STEP_RESIDUAL)
         step = {"k_mat": k_mat, "max_rho_1_minus_rho": bin_err,
                 "mean_rho_1_minus_rho": float(np.mean(rho * (1 - rho))),
@@ -638,7 +648,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     best = min(ok, key=lambda c: c[0])
     _, _, chosen, rho_bin, rho_c, prob, final = best
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
-    start_d = start.distance if start is not None else float("nan")
+    start_d = homog.distance if config.track_best else float("nan")
     note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "
          f"E_d {final.distance:.4g} (homogeneous {start_d:.4g}), {len(islands)} small islands")
     return Stage3Result(rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob,
@@ -860,6 +870,9 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
     # free pin forces, is the layout the sliding rounds must not make worse.
     prob = build_problem(fem, [dist, strings(loc0, anchors, tens, True), *other_terms],
                          n_poses=n_poses, x_init=x_pins)
+    # Any equilibrium point is a valid start: on toureiffel2d this solve uses all 500
+    # iterations and ends at residual 1e-7 (each sliding round converges in ~50; capped at
+    # 150 it ended at residual 4e-4, not an equilibrium).
     start = solve(prob, config.string_solver)
     msg = (f"stage 2 (strings) at the stage-1 points: E_d {start.distance:.4g}"
            + (f" (free pin forces: {start_distance:.4g})" if start_distance is not None else ""))
@@ -893,7 +906,8 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         if moved < 0.25 * h or _small_gain(rounds[1:], config.min_decrease):
             break
     status = "converged" if res.success else f"solver: {res.status}"
-    accepted = res.distance <= start.distance * (1 + 1e-9) or not start.success
+    start_ok = start.success or start.max_residual < 1e-6  # an equilibrium: a real design
+    accepted = res.distance <= start.distance * (1 + 1e-9) or not start_ok
     if not accepted:
         status = (f"sliding ended at E_d {res.distance:.4g} above the strings at the stage-1 "
                   f"points ({start.distance:.4g}); those are kept")

@@ -215,6 +215,10 @@ def test_toureiffel_strings_end_to_end_and_servo_dry_run(tmp_path):
     for e in d["stages"][-1]["errors"]:
         assert e["mean"] <= 0.005 * d["size"] and e["max"] <= 0.03 * d["size"]
     assert d["stages"][-1]["resimulation"]["ok"]
+    # Stage 2's start is the strings solved at the stage-1 points; sliding never ends above it.
+    st2 = d["stages"][-1]["stage2"]
+    assert st2["start"]["max_residual"] < 1e-6  # an equilibrium: a real string design
+    assert d["stages"][-1]["solver"]["distance"] <= st2["start"]["distance"] * (1 + 1e-9)
     from characterdesign.hardware.design import load_string_design
 
     design = load_string_design(out)

@@ -45,8 +45,9 @@ unit = "mm"
 rest = "rest.obj"
 poses = ["pose1.obj", "pose2.obj", "pose3.obj"]
 thickness = 10.0
-# "materials" is left out for now: on this model stage 3's k_mat continuation diverges (every
-# solve from k_mat ~0.05 on stops at IPOPT's iteration limit with E_d up 1000x).
+# "materials" is left out for now: stage 3's continuous (gray) solve does not converge on the
+# full model (500 IPOPT iterations, 260 s, residual 0.05), which is over the time budget. The
+# coarse model's stage 3 works (E_d 33 -> 16, tests/test_stage3.py).
 stages = ["actuation", "locations"]
 
 [materials]
