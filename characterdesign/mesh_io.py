@@ -482,6 +482,17 @@ def _atomic_write(path, write: Callable[[str], None], suffix: str) -> Path:
     return dest
 
 
+
+def _atomic_stream(path, write: Callable, suffix: str = "") -> Path:
+    """Call ``write(fh)`` with a binary file handle of a temporary file beside ``path``, then
+    move it into place (:func:`_atomic_write` for writers that take a handle)."""
+    def to_path(tmp):
+        with open(tmp, "wb") as fh:
+            write(fh)
+
+    return _atomic_write(path, to_path, suffix)
+
+
 def _data_arrays(data: Mapping | None, n: int, what: str) -> dict[str, np.ndarray]:
     out = {}
     for name, arr in (data or {}).items():

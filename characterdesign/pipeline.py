@@ -11,8 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +22,7 @@ from .sliding import SlidingStrings
 from .fem import FemModel
 from .forward import ForwardSolveError, Loading, simulate
 from .io import Model
+from .mesh_io import _atomic_stream, _atomic_write
 from .problem import DesignProblem, build_problem
 from .solvers import SOLVERS, solve
 from .solvers.result import SolveResult
@@ -358,17 +357,7 @@ def save_checkpoint(directory, index: int, name: str, key: str, record: StageRec
     rec = dataclasses.replace(record, problem=None, details=_strip(record.details))
     data = pickle.dumps({"schema": CHECKPOINT_SCHEMA, "key": key, "name": name, "record": rec},
                         protocol=pickle.HIGHEST_PROTOCOL)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _atomic_stream(path, lambda fh: fh.write(data))
     return path
 
 
@@ -533,18 +522,7 @@ def _stage_materials(model, fem, name, opts, base, dist, records, progress) -> S
 
 
 def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _atomic_stream(path, lambda fh: fh.write(text.encode()))
 
 
 def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:
@@ -663,9 +641,8 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     if run.stage1 is not None:
         from .stages import plot_sparsity_path
 
-        tmp = out / ".sparsity_path.tmp.png"
-        plot_sparsity_path(m.mesh, run.stage1, tmp)
-        os.replace(tmp, out / "sparsity_path.png")
+        _atomic_write(out / "sparsity_path.png",
+                      lambda tmp: plot_sparsity_path(m.mesh, run.stage1, tmp), ".png")
     d = design_dict(run)
     if run.final.name == "materials":
         from .export import export_fabrication

@@ -43,7 +43,6 @@ import logging
 import math
 import os
 import socket
-import tempfile
 import time
 import tomllib
 import traceback
@@ -53,6 +52,8 @@ from itertools import product
 from pathlib import Path
 
 import numpy as np
+
+from .mesh_io import _atomic_stream
 
 log = logging.getLogger(__name__)
 
@@ -314,25 +315,9 @@ def _jsonable(v):
 # Atomic files
 
 
-def _atomic_write(path: Path, write) -> None:
-    """``write(fh)`` into a temporary file beside ``path`` (binary), then replace ``path``."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _write_json(path: Path, obj) -> None:
     text = json.dumps(obj, indent=1, allow_nan=True).encode()
-    _atomic_write(path, lambda fh: fh.write(text))
+    _atomic_stream(path, lambda fh: fh.write(text))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -443,7 +428,7 @@ def _run_one(spec: dict) -> dict:
         row, arrays = _summary_of(run)
         rec["metrics"].update(row)
         rec["status"] = "ok" if run.ok else "not_converged"
-        _atomic_write(runs / f"{spec['key']}.npz", lambda fh: np.savez_compressed(fh, **arrays))
+        _atomic_stream(runs / f"{spec['key']}.npz", lambda fh: np.savez_compressed(fh, **arrays))
     except Exception as exc:  # a failed run is a result: recorded, the sweep goes on
         rec["error"] = f"{type(exc).__name__}: {exc}"
         rec["traceback"] = traceback.format_exc()
@@ -524,7 +509,7 @@ def _table(recs: Iterable[dict]):
 
 def _write_table(out: Path, recs: Iterable[dict]):
     df = _table(recs)
-    _atomic_write(out / TABLE, lambda fh: df.to_parquet(fh, index=False))
+    _atomic_stream(out / TABLE, lambda fh: df.to_parquet(fh, index=False))
     return df
 
 
@@ -803,7 +788,7 @@ def plot_sweep(table, out_png, *, x: str | None = None, y: str = "max_error",
     fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(out_png, lambda fh: fig.savefig(fh, format="png", dpi=110))
+    _atomic_stream(out_png, lambda fh: fig.savefig(fh, format="png", dpi=110))
     return out_png
 
 

@@ -16,7 +16,6 @@ import csv
 import logging
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,10 +24,9 @@ COLUMNS = {"initial_actuation": 1, "user_layout": 1, "locations": 2, "materials"
 
 
 def _atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    from characterdesign.mesh_io import _atomic_stream
+
+    _atomic_stream(path, lambda fh: fh.write(text.encode()))
 
 
 def _weights(run) -> str:
