@@ -314,6 +314,57 @@ def test_bundled_poses_come_from_the_documented_rig(name):
 # A coarse run (build + all stages) took 13-20 s on a 2-core machine shared with other jobs,
 # 15-31 s when it was busier; those above ~20 s there are slow-marked.
 _SLOW_COARSE = ("palmy2d", "wormeye2d", "palmy3d")
+# fTetWild gives a different tet mesh on every run (212-362 tets for the coarse bar), so the
+# 3D coarse runs use meshes cached from one build(coarse=True) each (regenerate: build a coarse
+# model and copy its rest_tets.vtu here); test_coarse_3d_build_meshes_fresh checks that a
+# fresh fTetWild build still gives a valid model. On about 3 of 30 fresh coarse bars the
+# optimizer's pose was an unstable equilibrium, which the re-simulation rightly flags (see
+# test_resimulation_flags_an_unstable_equilibrium, on one of those meshes).
+COARSE_TETS = Path(__file__).resolve().parent / "data" / "coarse"
+
+
+def _build_coarse(name: str, out: Path) -> Path:
+    from characterdesign.mesh_io import read_mesh
+
+    cached = COARSE_TETS / f"{name}.vtu"
+    tets = read_mesh(cached) if cached.is_file() else None
+    return _make_model(name).build(out, coarse=True, **({"tets": tets} if tets else {}))
+
+
+def test_resimulation_flags_an_unstable_equilibrium(tmp_path):
+    """On this cached coarse bar (333 tets) the clamps' optimized pose is a saddle of the
+    elastic energy: the stiffness of the free vertices has a negative eigenvalue there. The
+    forward re-simulation lands on another, lower-energy equilibrium, and the stage's
+    ``resim`` says so instead of passing the design."""
+    import scipy.sparse.linalg as spla
+
+    from characterdesign.actuators import ClampActuators
+    from characterdesign.mesh_io import read_mesh
+
+    tets = read_mesh(COARSE_TETS / "questionmark3d_unstable.vtu")
+    model = load_model(_make_model("questionmark3d").build(tmp_path / "qm", coarse=True,
+                                                           tets=tets))
+    st = design_model(model, stages=["actuation"]).stages[0]
+    assert st.result.success, st.result.status
+    assert not st.resim["ok"] and st.resim["poses"][0]["converged"], st.resim
+    assert st.resim["relative"] > 0.01, st.resim
+    clamps = next(t for t in st.terms if isinstance(t, ClampActuators))
+    free = np.setdiff1d(np.arange(model.mesh.n_vertices), np.concatenate(clamps.groups))
+    dofs = (free[:, None] * 3 + np.arange(3)).ravel()
+    K = st.problem.fem.stiffness(st.result.x[0]).tocsc()[dofs][:, dofs]
+    lowest = spla.eigsh(K, k=2, sigma=-1e-3, which="LM", return_eigenvectors=False)
+    assert lowest.min() < 0, lowest
+
+
+@pytest.mark.parametrize("name", ["questionmark3d"])
+def test_coarse_3d_build_meshes_fresh(name, tmp_path):
+    """Without a cached mesh, build(coarse=True) runs fTetWild and writes a valid model (build
+    itself refuses a pose that inverts a tet)."""
+    d = _make_model(name).build(tmp_path / name, coarse=True)
+    rep = validate_model(d)
+    assert rep.ok, rep.problems
+    model = load_model(d)
+    assert 100 <= model.mesh.n_cells <= 600, model.mesh
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in _SLOW_COARSE
@@ -324,8 +375,7 @@ def test_coarse_character_through_all_its_stages(name, tmp_path):
     than 0.5 % of the model size."""
     import tomllib
 
-    mod = _make_model(name)
-    d = mod.build(tmp_path / name, coarse=True)
+    d = _build_coarse(name, tmp_path / name)
     rep = validate_model(d)
     assert rep.ok, rep.problems
     model = load_model(d)

@@ -193,9 +193,13 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def build(out_dir, coarse: bool = False) -> Path:
+def build(out_dir, coarse: bool = False, tets=None) -> Path:
     """Write the complete model folder to ``out_dir``, tet cache included (coarse: a few
-    hundred tets, same rig)."""
+    hundred tets, same rig).
+
+    ``tets``: a tet mesh of this shape to use instead of running fTetWild, which gives a
+    different mesh on every run (the tests pass a cached coarse mesh).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     h, faces, edge, eps, coarsen = RES[bool(coarse)]
@@ -204,7 +208,8 @@ def build(out_dir, coarse: bool = False) -> Path:
     if not rep.ok:
         raise ValueError("grampolo3d surface: " + "; ".join(rep.problems))
     fac = edge / float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
-    tets = tetrahedralize_surface(V, F, edge_length_fac=fac, epsilon=eps, coarsen=coarsen)
+    if tets is None:
+        tets = tetrahedralize_surface(V, F, edge_length_fac=fac, epsilon=eps, coarsen=coarsen)
     s = principal_stretches(tets.vertices, tets.cells, poses(tets.vertices)[0])
     lo, hi = (0.0, np.inf) if coarse else (0.45, 1.8)
     if s.min() <= lo or s.max() > hi:

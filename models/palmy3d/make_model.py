@@ -206,9 +206,13 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def build(out_dir, coarse: bool = False) -> Path:
+def build(out_dir, coarse: bool = False, tets=None) -> Path:
     """Write the complete model folder to ``out_dir``, tet cache included (coarse: a few
-    hundred tets, same rig)."""
+    hundred tets, same rig).
+
+    ``tets``: a tet mesh of this shape to use instead of running fTetWild, which gives a
+    different mesh on every run (the tests pass a cached coarse mesh).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     h, faces, edge, eps, coarsen = RES[bool(coarse)]
@@ -217,7 +221,8 @@ def build(out_dir, coarse: bool = False) -> Path:
     if not rep.ok:
         raise ValueError("palmy3d surface: " + "; ".join(rep.problems))
     fac = edge / float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
-    tets = tetrahedralize_surface(V, F, edge_length_fac=fac, epsilon=eps, coarsen=coarsen)
+    if tets is None:
+        tets = tetrahedralize_surface(V, F, edge_length_fac=fac, epsilon=eps, coarsen=coarsen)
     for i, P in enumerate(poses(tets.vertices), start=1):
         s = principal_stretches(tets.vertices, tets.cells, P)
         lo, hi = (0.0, np.inf) if coarse else (0.6, 1.6)

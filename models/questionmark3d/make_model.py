@@ -89,14 +89,19 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def build(out_dir, coarse: bool = False) -> Path:
+def build(out_dir, coarse: bool = False, tets=None) -> Path:
     """Write the complete model folder to ``out_dir``, tet cache included (coarse: ~300 tets,
-    same rig)."""
+    same rig).
+
+    ``tets``: a tet mesh of this shape to use instead of running fTetWild, which gives a
+    different mesh on every run (the tests pass a cached coarse mesh).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     V, F = surface(GRID[bool(coarse)])
     fac = EDGE[bool(coarse)] / float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
-    tets = tetrahedralize_surface(V, F, edge_length_fac=fac)
+    if tets is None:
+        tets = tetrahedralize_surface(V, F, edge_length_fac=fac)
     # The rig applied to the tets: none inverted, and (on the full mesh, which resolves the
     # bend) stretches a silicone bar can take.
     s = principal_stretches(tets.vertices, tets.cells, rig(tets.vertices))
