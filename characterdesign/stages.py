@@ -391,6 +391,17 @@ class Stage3Config:
         continuous solve fails, the homogeneous start is kept (``stopped`` says why). Off
         by default: on coarse palmy2d (268 triangles) a cap of 100 left the k_mat 4e-3 step
         at residual 1.2 (uncapped it converges in 129 iterations), which ended the path.
+    continuous_max_iter : iteration cap of the continuous (k_mat = 0) solve (None: the
+        solver's limit). The gray optimum only starts the continuation, and IPOPT approaches
+        it slowly (regularized, gradient-like steps: on questionmark3d E_d fell 200 -> 3.6 in
+        50 iterations, 2.5 in 100 and needed ~400 to converge); a capped solve leads the path
+        under the same rule as a capped k_mat step.
+    max_seconds : wall-time budget of the continuation [s] (None: none). A step still running
+        when it ends is cut (IPOPT's ``max_wall_time``, L-BFGS-B's ``time_limit``; ALM steps
+        are not cut) and leads the path under the same rule
+        as a capped step; no further step starts. The snapped layouts' re-optimizations run
+        after it (they are not cut: the result must be an equilibrium), so the stage can take
+        somewhat longer. ``stopped`` says when the budget ended the continuation.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
     rho_init : initial material weight of every element (0 = soft).
     island_size : material regions of at most this many elements are reported as islands.
@@ -416,6 +427,8 @@ class Stage3Config:
     max_outer: int = 20
     step_tol: float | None = 1e-5
     step_max_iter: int | None = None
+    continuous_max_iter: int | None = None
+    max_seconds: float | None = None
     binary_eps: float = 1e-3
     rho_init: float = 0.5
     island_size: int = 4
@@ -444,8 +457,13 @@ class Stage3Config:
             raise ValueError(f"rho_init must lie in [0, 1], got {self.rho_init}")
         if self.step_tol is not None and not (np.isfinite(self.step_tol) and self.step_tol > 0):
             raise ValueError(f"step_tol must be None or > 0, got {self.step_tol!r}")
-        if self.step_max_iter is not None and self.step_max_iter < 1:
-            raise ValueError(f"step_max_iter must be None or >= 1, got {self.step_max_iter!r}")
+        for name in ("step_max_iter", "continuous_max_iter"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"{name} must be None or an integer >= 1, got {v!r}")
+        if self.max_seconds is not None and not (np.isfinite(self.max_seconds)
+                                                 and self.max_seconds > 0):
+            raise ValueError(f"max_seconds must be None or > 0, got {self.max_seconds!r}")
         if self.max_outer < 1 or self.island_size < 0:
             raise ValueError("max_outer must be >= 1 and island_size >= 0")
 
@@ -566,15 +584,24 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
 
     def step_options(k_mat):
         opts, kw = {}, {}
-        cap = config.step_max_iter if k_mat > 0 else None
+        cap = config.step_max_iter if k_mat > 0 else config.continuous_max_iter
         if config.solver.startswith("ipopt"):
+            # MUMPS' automatic ordering factorized this KKT system (positions, rho and
+            # multipliers) ~20 % faster than METIS (5, the default for actuation problems) on
+            # questionmark3d, 25 iterations, 5.3-6.3 vs 6.9-8.0 s.
+            opts["mumps_pivot_order"] = 7
             if config.step_tol is not None:
                 opts.update(tol=config.step_tol, dual_inf_tol=config.step_tol)
             if cap is not None:
                 opts["max_iter"] = int(cap)
+            if config.max_seconds is not None:
+                opts["max_wall_time"] = max(config.max_seconds - (time.perf_counter() - t0), 1.0)
             kw["options"] = opts
-        elif cap is not None:
-            kw["max_iter"] = int(cap)
+        else:
+            if cap is not None:
+                kw["max_iter"] = int(cap)
+            if config.solver == "lbfgsb" and config.max_seconds is not None:
+                kw["time_limit"] = max(config.max_seconds - (time.perf_counter() - t0), 1.0)
         return kw
 
     # Candidates: (E_d, success, label, rho_bin, rho_continuous, problem, result).
@@ -600,13 +627,19 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     stopped = ""
     k_mat = 0.0
     for outer in range(config.max_outer + 1):
+        if config.max_seconds is not None and time.perf_counter() - t0 >= config.max_seconds:
+            stopped = (f"the time budget ({config.max_seconds:g} s) ended the continuation "
+                       f"after {outer} step(s)")
+            note(f"stage 3: {stopped}")
+            break
         terms = base + ([BinaryPenalty(k_mat)] if k_mat > 0 else [])
         prob = build_problem(fem, terms, n_poses=n_poses, x_init=x_init)
         res = run(prob, warm_start=warm, **step_options(k_mat))
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))
-        capped = ("Maximum_Iterations" in res.status
-                  or k_mat > 0 and res.iterations >= (config.step_max_iter or np.inf))
+        cap = config.step_max_iter if k_mat > 0 else config.continuous_max_iter
+        capped = ("Maximum_Iterations" in res.status or "WallTime" in res.status
+                  or res.iterations >= (cap or np.inf))
         usable = res.success or (capped and res.max_residual < _STEP_RESIDUAL)
         step = {"k_mat": k_mat, "max_rho_1_minus_rho": bin_err,
                 "mean_rho_1_minus_rho": float(np.mean(rho * (1 - rho))),

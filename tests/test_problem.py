@@ -207,3 +207,22 @@ def test_unconverged_solve_is_marked(soft, stiff):
     assert not r.success and "Maximum" in r.status
     r = solve_alm(P, max_iter=3)
     assert not r.success and "maximum" in r.status
+
+
+def test_long_ipopt_solve_logs_its_progress(soft, stiff, monkeypatch, caplog):
+    """A solve longer than PROGRESS_SECONDS logs iteration, objective and residual (here every
+    iteration: the interval is set to 0), and the last logged objective is IPOPT's history."""
+    import logging
+
+    from characterdesign.solvers import ipopt as ipopt_mod
+
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
+                            ClampActuators([left])], n_poses=2)
+    monkeypatch.setattr(ipopt_mod, "PROGRESS_SECONDS", 0.0)
+    with caplog.at_level(logging.INFO, logger="characterdesign.solvers.ipopt"):
+        r = solve_ipopt(P, hessian="gauss-newton")
+    lines = [rec.getMessage() for rec in caplog.records if "ipopt iteration" in rec.getMessage()]
+    assert len(lines) == len(r.history) and r.success
+    assert f"objective {r.history[-1]['objective']:.6g}" in lines[-1]

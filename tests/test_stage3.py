@@ -45,9 +45,9 @@ def test_questionmark_materials_halve_the_error(tmp_path):
     assert any(name.endswith(".dxf") for name in fab["files"].values())
 
 
-def test_planted_layout_is_approached():
-    """Targets from a known layout (stiff left half) and known pins: the material stage gets
-    to at most a quarter of the homogeneous error."""
+def _planted():
+    """A bar with a known layout (stiff left half), clamped at the left, pulled at the tip by
+    known pins: (fem, targets, tracked B, pins, clamp, homogeneous solution)."""
     soft = get_material("silicone")
     stiff = Material("stiff", mu=30 * soft.mu, kappa=30 * soft.kappa)
     mesh = grid2d(24, 3, 48.0, 6.0)
@@ -66,6 +66,13 @@ def test_planted_layout_is_approached():
     clamp = ClampActuators([left])
     homog = solve(build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp], n_poses=1),
                   "ipopt-gn")
+    return fem, X, B, pins, clamp, homog
+
+
+def test_planted_layout_is_approached():
+    """Targets from a known layout (stiff left half) and known pins: the material stage gets
+    to at most a quarter of the homogeneous error."""
+    fem, X, B, pins, clamp, homog = _planted()
     e0 = np.linalg.norm(homog.x[0, B] - X[0, B], axis=1).max()
     st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(), x_init=homog.x)
     e1 = np.linalg.norm(st.result.x[0, B] - X[0, B], axis=1).max()
@@ -130,7 +137,22 @@ def test_islands_are_reported():
     assert [(m, sorted(e.tolist())) for m, e in isl] == [(1, [0, 1])]
 
 
+def test_time_budget_keeps_the_best_layout_so_far():
+    """A budget spent before the continuation starts leaves the homogeneous start, and the
+    result says that the budget stopped it."""
+    fem, X, B, pins, clamp, homog = _planted()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_seconds=1e-6),
+                               x_init=homog.x, start=homog)
+    assert st.steps == [] and "time budget" in st.stopped
+    assert st.chosen == "homogeneous start" and not st.rho.any()
+    assert st.result.distance == pytest.approx(homog.distance, rel=1e-6)
+
+
 def test_bad_stage3_settings():
+    with pytest.raises(ValueError, match="max_seconds"):
+        Stage3Config(max_seconds=0.0)
+    with pytest.raises(ValueError, match="continuous_max_iter"):
+        Stage3Config(continuous_max_iter=0)
     with pytest.raises(ValueError, match="k_soft"):
         Stage3Config(k_soft=-1.0)
     with pytest.raises(ValueError, match="interpolation"):

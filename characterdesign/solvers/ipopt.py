@@ -16,14 +16,21 @@ log = logging.getLogger(__name__)
 __all__ = ["solve_ipopt", "IPOPT_DEFAULTS"]
 
 
+# A solve that runs longer than this logs its iteration, objective and residual every
+# PROGRESS_SECONDS (INFO), so the CLI's progress does not freeze during a long sub-solve.
+PROGRESS_SECONDS = 10.0
+
+
 class _IterationClock(ca.Callback):
-    """IPOPT iteration callback that only notes the wall time of every iteration (for the
-    per-iteration history; IPOPT's own statistics have no per-iteration times)."""
+    """IPOPT iteration callback: notes the wall time of every iteration (for the per-iteration
+    history; IPOPT's own statistics have no per-iteration times) and logs progress every
+    ``PROGRESS_SECONDS``."""
 
     def __init__(self, nx: int, ng: int, t0: float):
         ca.Callback.__init__(self)
         self.nx, self.ng, self.t0 = nx, ng, t0
         self.times: list[float] = []
+        self.last_note = 0.0
         self.construct("iteration_clock", {})
 
     def get_n_in(self):
@@ -49,7 +56,15 @@ class _IterationClock(ca.Callback):
         return ca.Sparsity(0, 0)
 
     def eval(self, arg):
-        self.times.append(time.perf_counter() - self.t0)
+        now = time.perf_counter() - self.t0
+        self.times.append(now)
+        if now - self.last_note >= PROGRESS_SECONDS:  # a long solve shows that it moves
+            self.last_note = now
+            names = ca.nlpsol_out()
+            f = float(arg[names.index("f")])
+            g = np.asarray(arg[names.index("g")]).ravel()
+            log.info("ipopt iteration %d: objective %.6g, max residual %.2e, %.0f s",
+                     len(self.times) - 1, f, float(np.max(np.abs(g))) if g.size else 0.0, now)
         return [0]
 
 IPOPT_DEFAULTS = {
