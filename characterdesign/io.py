@@ -23,6 +23,7 @@ A model folder holds::
     [solver]                          # optional
     name = "ipopt"                    # ipopt | ipopt-gn | alm
     tol = 1e-9
+    homotopy_steps = 4                # user pins: targets followed from rest (clamps: 1)
     [meshing]                         # optional, for a surface rest shape
     edge_length_fac = 0.05
     cache = "rest_tets.vtu"
@@ -416,6 +417,10 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         solver = {}
     elif solver.get("name", "ipopt") not in ("ipopt", "ipopt-gn", "alm"):
         problems.append(f"[solver].name must be ipopt, ipopt-gn or alm, got {solver.get('name')!r}")
+    if isinstance(solver, dict) and "homotopy_steps" in solver:
+        hs = solver["homotopy_steps"]
+        if isinstance(hs, bool) or not isinstance(hs, int) or hs < 1:
+            problems.append(f"[solver].homotopy_steps must be an integer >= 1, got {hs!r}")
     if problems or mesh is None:
         return None, found, problems
     model = Model(

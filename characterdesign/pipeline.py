@@ -458,8 +458,8 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
 
 
 def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> StageRecord:
-    x0 = _initial_positions(model, fem)
     if model.actuator_count is not None:
+        x0 = _initial_positions(model, fem)
         from .stages import Stage1Config, initial_actuation
 
         st1 = initial_actuation(fem, model.targets, model.tracked,
@@ -472,11 +472,64 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
                        resimulate(fem, model, st1.problem, st1.result, terms), terms, 0.0, st1)
     act = (ClampActuators(model.clamp_groups) if model.actuator_kind == "clamp"
            else PinActuators(model.actuator_vertices))
+    # Clamps default to the direct solve: linear blends of positions under large end-cap
+    # rotations are not poses of the bar (on a coarse question mark the t = 0.5 step did not
+    # converge in 500 iterations).
+    steps = int(model.solver.get("homotopy_steps", 1 if model.actuator_kind == "clamp" else 4))
+    problem, result = solve_with_target_homotopy(
+        fem, model, [act, *base], name, opts, steps,
+        x_init=lambda: _initial_positions(model, fem), progress=progress)
     terms = (dist, act, *base)
-    problem = build_problem(fem, list(terms), n_poses=model.n_poses, x_init=x0)
-    result = solve(problem, name, **opts)
     return _record("user_layout", problem, result, pose_errors(model, result.x),
                    resimulate(fem, model, problem, result, terms), terms, 0.0)
+
+
+def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, solver: str,
+                               options: dict, steps: int, *, x_init=None, progress=None):
+    """Solve the design problem of fixed actuators, following the targets from the rest shape.
+
+    With ``steps`` = n > 1 the targets are blended, T_t = (1 - t) X_rest + t T for
+    t = 1/n, 2/n, ..., 1; the first problem starts from the rest shape, each later one is
+    warm-started from the previous solution (positions, actuation, multipliers), and the last
+    one is the real problem. ``steps`` = 1 solves directly from ``x_init`` (positions, or a
+    function that computes them; None: the rest shape). The path keeps the
+    design on the equilibrium branch that is connected to the rest shape, the one a fabricated
+    character posed from rest (and the forward re-simulation) reaches. On palmy3d (7,782 tets,
+    4 pins, 2 poses) the direct solve stopped at 500 IPOPT iterations (max error 10 % of the
+    size); 4 steps converged in 59 iterations (13 + 20 + 12 + 14), 50 s.
+
+    If an intermediate step fails, the rest of the path is skipped and the real problem is
+    solved directly from ``x_init``. Returns (problem, result) of the real problem.
+    """
+    tracked_rest = model.tracked_matrix() @ model.mesh.vertices
+    prev = None
+    for k in range(1, steps):
+        t = k / steps
+        T = tracked_rest[None] + t * (model.targets - tracked_rest[None])
+        prob = build_problem(fem, [TargetDistance(T, model.tracked), *actuators],
+                             n_poses=model.n_poses,
+                             x_init=None if prev is None else prev.x,
+                             block_init=None if prev is None else prev.values)
+        res = solve(prob, solver, warm_start=prev, **options)
+        msg = (f"target homotopy t = {t:.2f}: E_d {res.distance:.4g}, {res.iterations} "
+               f"iterations ({'converged' if res.success else res.status})")
+        log.info(msg)
+        if progress is not None:
+            progress(msg)
+        if not res.success:
+            log.warning("target homotopy: the t = %.2f step failed (%s); solving the real "
+                        "problem directly from the start positions", t, res.status)
+            prev = None
+            break
+        prev = res
+    if prev is None and callable(x_init):
+        x_init = x_init()
+    problem = build_problem(fem, [TargetDistance(model.targets, model.tracked), *actuators],
+                            n_poses=model.n_poses,
+                            x_init=x_init if prev is None else prev.x,
+                            block_init=None if prev is None else prev.values)
+    result = solve(problem, solver, warm_start=prev, **options)
+    return problem, result
 
 
 def _stage_locations(model, fem, name, opts, base, dist, records, progress) -> StageRecord:

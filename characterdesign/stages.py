@@ -398,10 +398,12 @@ class Stage3Config:
         under the same rule as a capped k_mat step.
     max_seconds : wall-time budget of the continuation [s] (None: none). A step still running
         when it ends is cut (IPOPT's ``max_wall_time``, L-BFGS-B's ``time_limit``; ALM steps
-        are not cut) and leads the path under the same rule
-        as a capped step; no further step starts. The snapped layouts' re-optimizations run
-        after it (they are not cut: the result must be an equilibrium), so the stage can take
-        somewhat longer. ``stopped`` says when the budget ended the continuation.
+        are not cut); no further step starts, and the cut step's layout is snapped and
+        competes. Each snapped layout's re-optimization gets ``max_seconds`` of its own and
+        counts only if it converges (the homogeneous start always competes), so the stage
+        takes at most a few budgets. ``stopped`` says when the budget ended the
+        continuation. Measured: questionmark3d with 60 s took 64 s (E_d 200.6 -> 44.9;
+        unbounded: 300 s, -> 15.2); palmy2d's snapped gray layouts did not re-converge.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
     rho_init : initial material weight of every element (0 = soft).
     island_size : material regions of at most this many elements are reported as islands.
@@ -580,7 +582,13 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                                  or warm.multipliers is None
                                  or warm.multipliers.size != prob.n_constraints):
             warm = None
-        return prob, run(prob, warm_start=warm)
+        kw = {}
+        if config.max_seconds is not None:  # each snapped re-solve gets the budget once more
+            if config.solver.startswith("ipopt"):
+                kw["options"] = {"max_wall_time": float(config.max_seconds)}
+            elif config.solver == "lbfgsb":
+                kw["time_limit"] = float(config.max_seconds)
+        return prob, run(prob, warm_start=warm, **kw)
 
     def step_options(k_mat):
         opts, kw = {}, {}
@@ -648,8 +656,19 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 "stiff_fraction": float(np.mean(rho > 0.5))}
         steps.append(step)
         if not usable:
-            stopped = (f"the k_mat {k_mat:.3g} step failed ({res.status}, max residual "
-                       f"{res.max_residual:.2g}); the continuation stops at the step before")
+            if "WallTime" in res.status and np.all(np.isfinite(rho)):
+                # Cut by the time budget off equilibrium: its layout still competes (its
+                # snapped re-solve must converge to count), the path ends here.
+                stopped = (f"the time budget ({config.max_seconds:g} s) cut the k_mat "
+                           f"{k_mat:.3g} step at max residual {res.max_residual:.2g}; its "
+                           "layout was snapped, the continuation ends")
+                r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
+                             f"k_mat step {outer} (cut)")
+                step["snapped_distance"] = r.distance if r is not None else None
+            else:
+                stopped = (f"the k_mat {k_mat:.3g} step failed ({res.status}, max residual "
+                           f"{res.max_residual:.2g}); the continuation stops at the step "
+                           "before")
             note(f"stage 3: {stopped}")
             break
         warm, warm_step = res, outer

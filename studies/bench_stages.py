@@ -1,6 +1,7 @@
 """Stage benchmarks: stage-1 time and sub-solves on a ~3k-triangle 2D character (3 poses),
 stage-2 rounds, and stage-3 time, k_mat steps and IPOPT iterations on the 2D question mark and
-a 1.3k-tet 3D bar with clamped end caps. One run, side by side.
+a 1.3k-tet 3D bar with clamped end caps. One run, side by side. The issue's stage-3 sizes (the
+bundled 4.8k-tet question mark and 2.7k-triangle palmy2d) are in ``bench_stage3.py``.
 
     python studies/bench_stages.py           # full
     python studies/bench_stages.py --quick   # ~1k triangles, 2D only (used by the tests)

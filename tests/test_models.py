@@ -402,3 +402,19 @@ def test_coarse_character_through_all_its_stages(name, tmp_path):
     # Every stage's design, re-simulated forward from the rest shape, lands on its poses.
     bad = [(st.name, st.resim["max_distance"]) for st in run.stages if not st.resim["ok"]]
     assert not bad, bad
+
+
+def test_user_pins_follow_the_targets_from_rest():
+    """A user pin layout is solved along blended targets (t = 1/4, 1/2, 3/4, then the real
+    problem); on bar2d it ends at the direct solve's optimum."""
+    msgs = []
+    run = design_model(load_model(MODELS / "bar2d"), stages=["actuation"], progress=msgs.append)
+    steps = [m.split(":")[0] for m in msgs if m.startswith("target homotopy")]
+    assert steps == [f"target homotopy t = {t}" for t in ("0.25", "0.50", "0.75")], msgs
+    direct = design_model(load_model(MODELS / "bar2d", overrides={"solver.homotopy_steps": 1}),
+                          stages=["actuation"])
+    a, b = run.stages[0].result, direct.stages[0].result
+    assert a.success and b.success
+    assert a.distance == pytest.approx(b.distance, rel=1e-6)
+    with pytest.raises(ModelError, match="homotopy_steps"):
+        load_model(MODELS / "bar2d", overrides={"solver.homotopy_steps": 0})
