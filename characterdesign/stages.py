@@ -404,6 +404,11 @@ class Stage3Config:
         takes at most a few budgets. ``stopped`` says when the budget ended the
         continuation. Measured: questionmark3d with 60 s took 64 s (E_d 200.6 -> 44.9;
         unbounded: 300 s, -> 15.2); palmy2d's snapped gray layouts did not re-converge.
+    snap_max_iter : iteration cap of each snapped layout's re-optimization (None: the
+        solver's limit); a snap that does not converge within it does not compete (unless
+        nothing else converged). The snaps that won converged in a few dozen iterations; on
+        wormeye2d a snap of a layout with a few gray elements left ended at E_d 1.3e5 and
+        did not converge in 500 iterations (27 s), on palmy2d such snaps took minutes each.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
     rho_init : initial material weight of every element (0 = soft).
     island_size : material regions of at most this many elements are reported as islands.
@@ -431,6 +436,7 @@ class Stage3Config:
     step_max_iter: int | None = None
     continuous_max_iter: int | None = None
     max_seconds: float | None = None
+    snap_max_iter: int | None = 100
     binary_eps: float = 1e-3
     rho_init: float = 0.5
     island_size: int = 4
@@ -459,7 +465,7 @@ class Stage3Config:
             raise ValueError(f"rho_init must lie in [0, 1], got {self.rho_init}")
         if self.step_tol is not None and not (np.isfinite(self.step_tol) and self.step_tol > 0):
             raise ValueError(f"step_tol must be None or > 0, got {self.step_tol!r}")
-        for name in ("step_max_iter", "continuous_max_iter"):
+        for name in ("step_max_iter", "continuous_max_iter", "snap_max_iter"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"{name} must be None or an integer >= 1, got {v!r}")
@@ -574,7 +580,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         counts["solves"] += 1
         return res
 
-    def snapped(rho_bin, x, values, warm=None):
+    def snapped(rho_bin, x, values, warm=None, cap=True):
         """The actuation re-optimized for a binary layout (default tolerance)."""
         prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=x,
                              fixed_rho=rho_bin, block_init=values)
@@ -582,12 +588,19 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                                  or warm.multipliers is None
                                  or warm.multipliers.size != prob.n_constraints):
             warm = None
-        kw = {}
+        kw, opts = {}, {}
         if config.max_seconds is not None:  # each snapped re-solve gets the budget once more
             if config.solver.startswith("ipopt"):
-                kw["options"] = {"max_wall_time": float(config.max_seconds)}
+                opts["max_wall_time"] = float(config.max_seconds)
             elif config.solver == "lbfgsb":
                 kw["time_limit"] = float(config.max_seconds)
+        if cap and config.snap_max_iter is not None:
+            if config.solver.startswith("ipopt"):
+                opts["max_iter"] = int(config.snap_max_iter)
+            else:
+                kw["max_iter"] = int(config.snap_max_iter)
+        if opts:
+            kw["options"] = opts
         return prob, run(prob, warm_start=warm, **kw)
 
     def step_options(k_mat):
@@ -616,18 +629,18 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     candidates = []
     seen = set()
 
-    def consider(rho_bin, rho_c, x, values, label, warm=None):
+    def consider(rho_bin, rho_c, x, values, label, warm=None, cap=True):
         key = rho_bin.astype(bool).tobytes()
         if key in seen:
             return None
         seen.add(key)
-        prob, res = snapped(rho_bin, x, values, warm)
+        prob, res = snapped(rho_bin, x, values, warm, cap)
         candidates.append((res.distance, res.success, label, rho_bin, rho_c, prob, res))
         return res
 
     if config.track_best:
         homog = consider(np.zeros(m), np.zeros(m), x_init, None, "homogeneous start",
-                         warm=start)
+                         warm=start, cap=False)  # the safety net: never capped
         note(f"stage 3: homogeneous start E_d {homog.distance:.4g}")
     steps = []
     warm, warm_step = None, -1
