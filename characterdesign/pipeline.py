@@ -499,7 +499,9 @@ def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, sol
     size); 4 steps converged in 59 iterations (13 + 20 + 12 + 14), 50 s.
 
     If an intermediate step fails, the rest of the path is skipped and the real problem is
-    solved directly from ``x_init``. Returns (problem, result) of the real problem.
+    solved directly from ``x_init``; if the real problem fails from the path's end, it is also
+    solved directly, and the better result (converged first, then lower E_d) is kept.
+    Returns (problem, result) of the real problem.
     """
     tracked_rest = model.tracked_matrix() @ model.mesh.vertices
     prev = None
@@ -522,13 +524,20 @@ def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, sol
             prev = None
             break
         prev = res
-    if prev is None and callable(x_init):
-        x_init = x_init()
-    problem = build_problem(fem, [TargetDistance(model.targets, model.tracked), *actuators],
-                            n_poses=model.n_poses,
-                            x_init=x_init if prev is None else prev.x,
-                            block_init=None if prev is None else prev.values)
-    result = solve(problem, solver, warm_start=prev, **options)
+    def real_problem(start):
+        x = start.x if start is not None else (x_init() if callable(x_init) else x_init)
+        prob = build_problem(fem, [TargetDistance(model.targets, model.tracked), *actuators],
+                             n_poses=model.n_poses, x_init=x,
+                             block_init=None if start is None else start.values)
+        return prob, solve(prob, solver, warm_start=start, **options)
+
+    problem, result = real_problem(prev)
+    if prev is not None and not result.success:
+        log.warning("target homotopy: the real problem failed from the path (%s); solving it "
+                    "directly from the start positions", result.status)
+        direct = real_problem(None)
+        if (direct[1].success, -direct[1].distance) > (result.success, -result.distance):
+            problem, result = direct
     return problem, result
 
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import numbers
 import time
 from dataclasses import dataclass, field
 
@@ -396,16 +397,19 @@ class Stage3Config:
         it slowly (regularized, gradient-like steps: on questionmark3d E_d fell 200 -> 3.6 in
         50 iterations, 2.5 in 100 and needed ~400 to converge); a capped solve leads the path
         under the same rule as a capped k_mat step.
-    max_seconds : wall-time budget of the continuation [s] (None: none). A step still running
-        when it ends is cut (IPOPT's ``max_wall_time``, L-BFGS-B's ``time_limit``; ALM steps
-        are not cut); no further step starts, and the cut step's layout is snapped and
-        competes. Each snapped layout's re-optimization gets ``max_seconds`` of its own and
-        counts only if it converges (the homogeneous start always competes), so the stage
-        takes at most a few budgets. ``stopped`` says when the budget ended the
-        continuation. Measured: questionmark3d with 60 s took 64 s (E_d 200.6 -> 44.9;
-        unbounded: 300 s, -> 15.2); palmy2d's snapped gray layouts did not re-converge.
-    snap_max_iter : iteration cap of each snapped layout's re-optimization (None: the
-        solver's limit); a snap that does not converge within it does not compete (unless
+    max_seconds : wall-time budget of the continuation [s] (None: none), counted from the
+        end of the homogeneous start's solve (which is never cut). The continuous solve always
+        runs (with at least 1 s); a step still running when the budget ends is cut (IPOPT's
+        ``max_wall_time``, L-BFGS-B's ``time_limit``; ALM steps are not cut), no further step
+        starts, and the cut step's layout is snapped and competes. Each snapped layout's
+        re-optimization gets ``max_seconds`` (at least 1 s) of its own and counts only if it
+        converges (unless nothing converged), so the stage takes at most a few budgets;
+        without ``track_best`` the one snapped layout is re-solved without a cap. ``stopped``
+        says when the budget ended the continuation. Measured: questionmark3d with 60 s took
+        64 s (E_d 200.6 -> 44.9; unbounded: 300 s, -> 15.2).
+    snap_max_iter : iteration cap of each snapped layout's re-optimization (None or 0: the
+        solver's limit; the homogeneous start, and without ``track_best`` the one snapped
+        layout, are never capped); a snap that does not converge within it does not compete (unless
         nothing else converged). The snaps that won converged in a few dozen iterations; on
         wormeye2d a snap of a layout with a few gray elements left ended at E_d 1.3e5 and
         did not converge in 500 iterations (27 s), on palmy2d such snaps took minutes each.
@@ -465,12 +469,15 @@ class Stage3Config:
             raise ValueError(f"rho_init must lie in [0, 1], got {self.rho_init}")
         if self.step_tol is not None and not (np.isfinite(self.step_tol) and self.step_tol > 0):
             raise ValueError(f"step_tol must be None or > 0, got {self.step_tol!r}")
-        for name in ("step_max_iter", "continuous_max_iter", "snap_max_iter"):
+        for name, low in (("step_max_iter", 1), ("continuous_max_iter", 1),
+                          ("snap_max_iter", 0)):
             v = getattr(self, name)
-            if v is not None and not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"{name} must be None or an integer >= 1, got {v!r}")
-        if self.max_seconds is not None and not (np.isfinite(self.max_seconds)
-                                                 and self.max_seconds > 0):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Integral)
+                                  or v < low):
+                raise ValueError(f"{name} must be None or an integer >= {low}, got {v!r}")
+        if self.max_seconds is not None and (isinstance(self.max_seconds, bool)
+                                             or not np.isfinite(self.max_seconds)
+                                             or not self.max_seconds > 0):
             raise ValueError(f"max_seconds must be None or > 0, got {self.max_seconds!r}")
         if self.max_outer < 1 or self.island_size < 0:
             raise ValueError("max_outer must be >= 1 and island_size >= 0")
@@ -522,6 +529,12 @@ _SNAP_MEAN = 0.05
 # The continuous solve on palmy2d (2,728 triangles, 3 poses) was at E_d 1.46 (homogeneous:
 # 30.7) after 150 iterations, residual 0.05, and still not converged after 300.
 _STEP_RESIDUAL = 0.1
+
+
+def _cut_by_time(status: str) -> bool:
+    """Whether a solve ended at its wall-time budget (IPOPT's Maximum_WallTime_Exceeded,
+    L-BFGS-B's "time limit ... reached")."""
+    return "WallTime" in status or status.startswith("time limit")
 
 
 def material_islands(mesh, rho: np.ndarray, max_size: int) -> list[tuple[int, np.ndarray]]:
@@ -589,12 +602,12 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                                  or warm.multipliers.size != prob.n_constraints):
             warm = None
         kw, opts = {}, {}
-        if config.max_seconds is not None:  # each snapped re-solve gets the budget once more
+        if cap and config.max_seconds is not None:  # each snap gets the budget once more
             if config.solver.startswith("ipopt"):
-                opts["max_wall_time"] = float(config.max_seconds)
+                opts["max_wall_time"] = max(float(config.max_seconds), 1.0)
             elif config.solver == "lbfgsb":
-                kw["time_limit"] = float(config.max_seconds)
-        if cap and config.snap_max_iter is not None:
+                kw["time_limit"] = max(float(config.max_seconds), 1.0)
+        if cap and config.snap_max_iter:  # None or 0: no cap
             if config.solver.startswith("ipopt"):
                 opts["max_iter"] = int(config.snap_max_iter)
             else:
@@ -602,6 +615,12 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         if opts:
             kw["options"] = opts
         return prob, run(prob, warm_start=warm, **kw)
+
+    clock = {"start": time.perf_counter()}  # the continuation's budget clock
+
+    def remaining() -> float:
+        """Seconds of the budget left for a step (at least 1: a step always gets to start)."""
+        return max(config.max_seconds - (time.perf_counter() - clock["start"]), 1.0)
 
     def step_options(k_mat):
         opts, kw = {}, {}
@@ -616,13 +635,13 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             if cap is not None:
                 opts["max_iter"] = int(cap)
             if config.max_seconds is not None:
-                opts["max_wall_time"] = max(config.max_seconds - (time.perf_counter() - t0), 1.0)
+                opts["max_wall_time"] = remaining()
             kw["options"] = opts
         else:
             if cap is not None:
                 kw["max_iter"] = int(cap)
             if config.solver == "lbfgsb" and config.max_seconds is not None:
-                kw["time_limit"] = max(config.max_seconds - (time.perf_counter() - t0), 1.0)
+                kw["time_limit"] = remaining()
         return kw
 
     # Candidates: (E_d, success, label, rho_bin, rho_continuous, problem, result).
@@ -642,13 +661,15 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         homog = consider(np.zeros(m), np.zeros(m), x_init, None, "homogeneous start",
                          warm=start, cap=False)  # the safety net: never capped
         note(f"stage 3: homogeneous start E_d {homog.distance:.4g}")
+    clock["start"] = time.perf_counter()
     steps = []
     warm, warm_step = None, -1
     binary = False
     stopped = ""
     k_mat = 0.0
     for outer in range(config.max_outer + 1):
-        if config.max_seconds is not None and time.perf_counter() - t0 >= config.max_seconds:
+        if (outer > 0 and config.max_seconds is not None
+                and time.perf_counter() - clock["start"] >= config.max_seconds):
             stopped = (f"the time budget ({config.max_seconds:g} s) ended the continuation "
                        f"after {outer} step(s)")
             note(f"stage 3: {stopped}")
@@ -659,7 +680,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))
         cap = config.step_max_iter if k_mat > 0 else config.continuous_max_iter
-        capped = ("Maximum_Iterations" in res.status or "WallTime" in res.status
+        capped = ("Maximum_Iterations" in res.status or _cut_by_time(res.status)
                   or res.iterations >= (cap or np.inf))
         usable = res.success or (capped and res.max_residual < _STEP_RESIDUAL)
         step = {"k_mat": k_mat, "max_rho_1_minus_rho": bin_err,
@@ -669,15 +690,18 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 "stiff_fraction": float(np.mean(rho > 0.5))}
         steps.append(step)
         if not usable:
-            if "WallTime" in res.status and np.all(np.isfinite(rho)):
+            if _cut_by_time(res.status) and np.all(np.isfinite(rho)):
                 # Cut by the time budget off equilibrium: its layout still competes (its
                 # snapped re-solve must converge to count), the path ends here.
-                stopped = (f"the time budget ({config.max_seconds:g} s) cut the k_mat "
-                           f"{k_mat:.3g} step at max residual {res.max_residual:.2g}; its "
-                           "layout was snapped, the continuation ends")
                 r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
                              f"k_mat step {outer} (cut)")
                 step["snapped_distance"] = r.distance if r is not None else None
+                snap = ("its snapped layout was seen before" if r is None else
+                        f"its snapped layout re-solved to E_d {r.distance:.4g}"
+                        + ("" if r.success else f" ({r.status})"))
+                stopped = (f"the time budget ({config.max_seconds:g} s) cut the k_mat "
+                           f"{k_mat:.3g} step at max residual {res.max_residual:.2g}; {snap}; "
+                           "the continuation ends")
             else:
                 stopped = (f"the k_mat {k_mat:.3g} step failed ({res.status}, max residual "
                            f"{res.max_residual:.2g}); the continuation stops at the step "
@@ -707,8 +731,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     if warm is None and not candidates:
         raise RuntimeError(f"stage 3: the continuous layout solve failed ({steps[0]['status']})")
     if warm is not None:  # the paper's scheme: snap the last usable step (if not seen yet)
+        # Without track_best this is the only candidate: its re-solve is not capped.
         consider((warm.values["rho"] >= 0.5).astype(float), warm.values["rho"], warm.x,
-                 warm.values, f"k_mat step {warm_step}")
+                 warm.values, f"k_mat step {warm_step}", cap=config.track_best)
     ok = [c for c in candidates if c[1]] or candidates
     best = min(ok, key=lambda c: c[0])
     _, _, chosen, rho_bin, rho_c, prob, final = best

@@ -75,7 +75,7 @@ def bench_model(name: str, configs: list[dict], work: Path, progress=None) -> li
         rows.append({
             "model": name, "elements": model.mesh.n_cells, "poses": model.n_poses,
             "config": " ".join(f"{k}={v}" for k, v in over.items()) or "default",
-            "seconds": seconds, "k_mat_steps": len(st.steps) - 1, "solves": st.n_solves,
+            "seconds": seconds, "k_mat_steps": max(len(st.steps) - 1, 0), "solves": st.n_solves,
             "iterations": st.total_iterations, "binary": st.binary, "chosen": st.chosen,
             "stopped": st.stopped, "E_d_before": prev.result.distance,
             "E_d_homogeneous": st.start_distance, "E_d_after": st.result.distance,

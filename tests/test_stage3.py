@@ -137,20 +137,63 @@ def test_islands_are_reported():
     assert [(m, sorted(e.tolist())) for m, e in isl] == [(1, [0, 1])]
 
 
-def test_time_budget_keeps_the_best_layout_so_far():
-    """A budget spent before the continuation starts leaves the homogeneous start, and the
-    result says that the budget stopped it."""
+@pytest.mark.parametrize("track_best", [True, False])
+def test_time_budget_ends_the_continuation(track_best):
+    """A budget that is spent at once still runs the continuous solve (at least 1 s), then no
+    k_mat step starts; the continuous layout is snapped and its converged re-solve competes
+    with the homogeneous start, which the budget never cuts."""
     fem, X, B, pins, clamp, homog = _planted()
-    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_seconds=1e-6),
+    cfg = Stage3Config(max_seconds=1e-6, track_best=track_best)
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], cfg, x_init=homog.x,
+                               start=homog)
+    assert len(st.steps) == 1 and st.steps[0]["k_mat"] == 0
+    assert "time budget" in st.stopped, st.stopped
+    assert st.result.success and set(np.unique(st.rho)) <= {0.0, 1.0}
+    if track_best:
+        assert st.start_distance == pytest.approx(homog.distance, rel=1e-6)
+        assert st.result.distance <= st.start_distance
+
+
+def test_cut_step_is_snapped_and_competes(monkeypatch):
+    """A continuous solve that the budget cuts far from equilibrium ends the continuation, but
+    its layout is snapped and re-solved, and the stopped message says what happened. (The cut
+    is staged: the continuous solve gets 3 iterations and IPOPT's wall-time status.)"""
+    import dataclasses
+
+    import characterdesign.stages as stages_mod
+    from characterdesign.stages import _cut_by_time
+
+    real = stages_mod.solve
+
+    def cut_continuous(problem, solver, **kw):
+        if "rho" in problem.unpack(problem.z0):  # a layout step, not a snapped re-solve
+            kw.setdefault("options", {})["max_iter"] = 3
+            return dataclasses.replace(real(problem, solver, **kw),
+                                       status="Maximum_WallTime_Exceeded", success=False)
+        return real(problem, solver, **kw)
+
+    monkeypatch.setattr(stages_mod, "solve", cut_continuous)
+    fem, X, B, pins, clamp, homog = _planted()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_seconds=30.0),
                                x_init=homog.x, start=homog)
-    assert st.steps == [] and "time budget" in st.stopped
-    assert st.chosen == "homogeneous start" and not st.rho.any()
-    assert st.result.distance == pytest.approx(homog.distance, rel=1e-6)
+    assert len(st.steps) == 1 and st.steps[0]["snapped_distance"] is not None
+    assert "cut the k_mat 0 step" in st.stopped and "re-solved to E_d" in st.stopped
+    assert st.result.success and st.result.distance <= st.start_distance
+    assert _cut_by_time("time limit 5 s reached (stationarity 1.0e-03)")
+    assert not _cut_by_time("Maximum_Iterations_Exceeded")
 
 
 def test_bad_stage3_settings():
     with pytest.raises(ValueError, match="max_seconds"):
         Stage3Config(max_seconds=0.0)
+    with pytest.raises(ValueError, match="max_seconds"):
+        Stage3Config(max_seconds=True)
+    with pytest.raises(ValueError, match="snap_max_iter"):
+        Stage3Config(snap_max_iter=-1)
+    with pytest.raises(ValueError, match="step_max_iter"):
+        Stage3Config(step_max_iter=True)
+    assert Stage3Config(snap_max_iter=0).snap_max_iter == 0   # 0: no cap (TOML has no None)
+    assert Stage3Config(step_max_iter=np.int64(5)).step_max_iter == 5
     with pytest.raises(ValueError, match="continuous_max_iter"):
         Stage3Config(continuous_max_iter=0)
     with pytest.raises(ValueError, match="k_soft"):

@@ -45,9 +45,10 @@ unit = "mm"
 rest = "rest.obj"
 poses = ["pose1.obj", "pose2.obj", "pose3.obj"]
 thickness = 10.0
-# "materials" is left out for now: stage 3's continuous (gray) solve does not converge on the
-# full model (500 IPOPT iterations, 260 s, residual 0.05), which is over the time budget. The
-# coarse model's stage 3 works (E_d 33 -> 16, tests/test_stage3.py).
+# "materials" is left out for now: stage 3 finds no binary layout better than the homogeneous
+# one here. Its continuous (gray) solve needs ~500 IPOPT iterations (E_d 30.9 -> ~1.2), and
+# snapping the path's layouts (a few elements stay gray) gave E_d 6.9e3-1.9e5, each re-solve
+# taking minutes. The coarse model's stage 3 works (E_d 33 -> 16, tests/test_stage3.py).
 stages = ["actuation", "locations"]
 
 [materials]
