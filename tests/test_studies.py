@@ -29,3 +29,18 @@ def test_bench_stages_quick():
     rows = runpy.run_path(str(STUDIES / "bench_stages.py"))["main"](["--quick"])
     assert [r["stage"] for r in rows] == ["1 (initial actuation)", "2 (locations)"]
     assert rows[0]["sub_solves"] >= 2 and "actuators" in rows[0]["result"]
+
+
+def test_bench_stage3_on_the_2d_question_mark(tmp_path):
+    """bench_stage3.py runs stage 3 once per configuration from the same previous stage, and
+    writes the table atomically; a budget is reported in the row's config."""
+    out = tmp_path / "stage3.md"
+    rows = runpy.run_path(str(STUDIES / "bench_stage3.py"))["main"](
+        ["--models", "questionmark2d", "--config", "", "--config", "snap_max_iter=0",
+         "--work", str(tmp_path / "work"), "--out", str(out)])
+    assert [r["config"] for r in rows] == ["default", "snap_max_iter=0"]
+    for r in rows:
+        assert r["binary"] and r["E_d_after"] < 0.5 * r["E_d_before"]
+        assert r["iterations"] > 0 and r["k_mat_steps"] >= 1
+    text = out.read_text()
+    assert text.count("| questionmark2d |") == 2 and not list(tmp_path.glob("*.tmp"))
