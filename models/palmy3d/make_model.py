@@ -70,7 +70,10 @@ coarsen = {coarsen}
 cache = "rest_tets.vtu"
 
 [solver]
-name = "ipopt-gn"
+# The exact Hessian: targets this far from reachable make the Gauss-Newton steps slow (each
+# stage-2 round stopped at 500 iterations, ~220 s); exact: 6-14 iterations per solve,
+# stages 1-2 in 150 s.
+name = "ipopt"
 """
 
 
