@@ -524,6 +524,7 @@ def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, sol
             prev = None
             break
         prev = res
+
     def real_problem(start):
         x = start.x if start is not None else (x_init() if callable(x_init) else x_init)
         prob = build_problem(fem, [TargetDistance(model.targets, model.tracked), *actuators],

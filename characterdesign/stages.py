@@ -406,11 +406,11 @@ class Stage3Config:
         converges (unless nothing converged), so the stage takes at most a few budgets;
         without ``track_best`` the one snapped layout is re-solved without a cap. ``stopped``
         says when the budget ended the continuation. Measured: questionmark3d with 60 s took
-        64 s (E_d 200.6 -> 44.9; unbounded: 300 s, -> 15.2).
+        64-66 s (E_d 200.6 -> 39-45; unbounded: 300-378 s, -> 15.2).
     snap_max_iter : iteration cap of each snapped layout's re-optimization (None or 0: the
         solver's limit; the homogeneous start, and without ``track_best`` the one snapped
-        layout, are never capped); a snap that does not converge within it does not compete (unless
-        nothing else converged). The snaps that won converged in a few dozen iterations; on
+        layout, are never capped); a snap that does not converge within it does not
+        compete (unless nothing else converged). The snaps that won converged in a few dozen iterations; on
         wormeye2d a snap of a layout with a few gray elements left ended at E_d 1.3e5 and
         did not converge in 500 iterations (27 s), on palmy2d such snaps took minutes each.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
@@ -476,6 +476,7 @@ class Stage3Config:
                                   or v < low):
                 raise ValueError(f"{name} must be None or an integer >= {low}, got {v!r}")
         if self.max_seconds is not None and (isinstance(self.max_seconds, bool)
+                                             or not isinstance(self.max_seconds, numbers.Real)
                                              or not np.isfinite(self.max_seconds)
                                              or not self.max_seconds > 0):
             raise ValueError(f"max_seconds must be None or > 0, got {self.max_seconds!r}")
@@ -694,7 +695,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 # Cut by the time budget off equilibrium: its layout still competes (its
                 # snapped re-solve must converge to count), the path ends here.
                 r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
-                             f"k_mat step {outer} (cut)")
+                             f"k_mat step {outer} (cut)", cap=config.track_best)
                 step["snapped_distance"] = r.distance if r is not None else None
                 snap = ("its snapped layout was seen before" if r is None else
                         f"its snapped layout re-solved to E_d {r.distance:.4g}"
