@@ -417,6 +417,11 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         solver = {}
     elif solver.get("name", "ipopt") not in ("ipopt", "ipopt-gn", "alm"):
         problems.append(f"[solver].name must be ipopt, ipopt-gn or alm, got {solver.get('name')!r}")
+    for table in ("stage1", "stage2"):
+        st = cfg.get(table, {})
+        if isinstance(st, dict) and st.get("solver", "ipopt") not in ("ipopt", "ipopt-gn", "alm"):
+            problems.append(f"[{table}].solver must be ipopt, ipopt-gn or alm, got "
+                            f"{st.get('solver')!r}")
     if isinstance(solver, dict) and "homotopy_steps" in solver:
         hs = solver["homotopy_steps"]
         if isinstance(hs, bool) or not isinstance(hs, int) or hs < 1:

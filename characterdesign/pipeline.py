@@ -268,15 +268,18 @@ def _initial_positions(model: Model, fem: FemModel) -> np.ndarray:
 
 
 def stage_config(model: Model, table: str, cls, **fixed):
-    """A stage config dataclass from the model's ``[table]`` (all keys optional)."""
-    allowed = {f.name for f in dataclasses.fields(cls)} - set(fixed) - {"count", "candidates"}
+    """A stage config dataclass from the model's ``[table]`` (all keys optional); ``fixed``
+    values win (a table's ``solver`` key is read by the pipeline, see ``_stage_solver``)."""
+    allowed = ({f.name for f in dataclasses.fields(cls)} - (set(fixed) - {"solver"})
+               - {"count", "candidates"})
     cfg = dict(model.config.get(table, {}))
     unknown = set(cfg) - allowed
     if unknown:
         raise ValueError(f"[{table}]: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
     if "eps_schedule" in cfg:
         cfg["eps_schedule"] = tuple(cfg["eps_schedule"])
-    return cls(**cfg, **fixed)
+    cfg.update(fixed)
+    return cls(**cfg)
 
 
 def actuator_terms_with_solution(terms, values: dict, n_poses: int, dim: int) -> list:
@@ -436,7 +439,7 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
                "materials": _stage_materials}
     records: list[StageRecord] = []
     for i, stage in enumerate(wanted):
-        key = stage_key(model, name, opts, wanted[:i + 1])
+        key = stage_key(model, _stage_solver(model, stage, solver, name), opts, wanted[:i + 1])
         if checkpoint_dir is not None and not restart:
             rec = load_checkpoint(checkpoint_dir, i, stage, key)
             if rec is not None:
@@ -448,13 +451,22 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
                 records.append(rec)
                 continue
         ts = time.perf_counter()
-        rec = runners[stage](model, fem, name, opts, base, dist, records, progress)
+        rec = runners[stage](model, fem, _stage_solver(model, stage, solver, name), opts, base,
+                             dist, records, progress)
         rec = dataclasses.replace(rec, seconds=time.perf_counter() - ts)
         if checkpoint_dir is not None:
             save_checkpoint(checkpoint_dir, i, stage, key, rec)
         records.append(rec)
     return DesignRun(model=model, fem=fem, stages=tuple(records),
                      seconds=time.perf_counter() - t0)
+
+
+def _stage_solver(model: Model, stage: str, solver: str | None, name: str) -> str:
+    """The solver of one stage: the run's ``solver`` argument (the CLI's ``--solver``) if
+    given, else the stage's own ``solver`` key (``[stage2] solver``), else ``[solver].name``."""
+    if solver is not None:
+        return solver
+    return model.config.get(STAGE_TABLES[stage], {}).get("solver", name)
 
 
 def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> StageRecord:

@@ -1,7 +1,8 @@
 """Off-screen renders of a design (pyvista) and the results report (``report.html``).
 
 Paper style: the rest shape coloured by material (soft blue, stiff grey), simulated poses in
-blue over the target poses in red, pins as arrows, strings as lines to their anchors.
+blue over the target poses in red, pins as arrows, strings as lines to their anchors. 3D
+models are viewed with y up from the front (+z), slightly from the right and above.
 """
 
 from __future__ import annotations
@@ -40,8 +41,8 @@ def _pad3(a):
 def _save(plotter, path: Path, dim: int) -> None:
     if dim == 2:
         plotter.view_xy()
-    else:
-        plotter.view_isometric()
+    else:  # the bundled 3D characters stand along +y and face +z: a front view from the right
+        plotter.view_vector((0.5, 0.35, 1.0), viewup=(0.0, 1.0, 0.0))
     plotter.reset_camera()
     tmp = path.with_name(f".{path.name}.tmp.png")
     plotter.screenshot(str(tmp))

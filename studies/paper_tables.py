@@ -21,6 +21,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = {"initial_actuation": 1, "user_layout": 1, "locations": 2, "materials": 3}
+# The paper's Table 2 computation times [s] of the characters our bundled models stand in
+# for (their meshes, stages and machine differ: e.g. the paper's Palmy2D includes material
+# optimization, our palmy2d does not).
+PAPER_SECONDS = {"toureiffel2d": 20 * 60 + 2, "palmy2d": 5 * 3600 + 26 * 60,
+                 "palmy3d": 7 * 3600 + 17 * 60, "wormeye2d": 3 * 3600 + 10 * 60,
+                 "questionmark2d": 3600 + 9 * 60, "questionmark3d": 3600 + 9 * 60,
+                 "grampolo3d": 4 * 3600 + 44 * 60}
 
 
 def _atomic(path: Path, text: str) -> None:
@@ -101,9 +108,13 @@ def tables(runs):
             row["final max % size"] = f"{100 * fin['max'] / m.size:.2f}"
             row["final mean % size"] = f"{100 * fin['mean'] / m.size:.2f}"
             t1.append(row)
+        secs = sum(s.seconds for s in run.stages)
+        paper = PAPER_SECONDS.get(m.name)
         t2.append({"model": m.name, "elements": m.mesh.n_cells, "dim": m.mesh.dim,
                    "actuation points": _n_actuators(run),
-                   "time [s]": f"{sum(s.seconds for s in run.stages):.1f}",
+                   "time [s]": f"{secs:.1f}",
+                   "paper time [s]": "" if paper is None else str(paper),
+                   "x faster": "" if paper is None else f"{paper / secs:.0f}",
                    "stages": ",".join(s.name for s in run.stages),
                    "weights k_sparse/k_soft/k_smooth": _weights(run),
                    "converged": run.ok})
@@ -150,7 +161,9 @@ def main(argv=None):
           f"{os.cpu_count()} cores. Errors in each model's unit (max/mean distance between "
           "simulated and target positions of the tracked points after stage (1) initial "
           "actuation, (2) actuator locations, (3) materials). Times are the stages' wall "
-          "times (from their checkpoints where restored).\n\n"
+          "times (from their checkpoints where restored); 'paper time' is the paper's Table 2 "
+          "time of the character the model stands in for (other mesh, machine and, for some, "
+          "stages).\n\n"
           "## Table 1: errors\n\n" + _markdown(t1) + "\n## Table 2: statistics\n\n"
           + _markdown(t2))
     _atomic(out / "paper_tables.md", md)

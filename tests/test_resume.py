@@ -152,3 +152,16 @@ def test_cli_killed_with_sigkill_resumes(model_dir, reference, tmp_path):
         x, next(t for t in ref_final.terms if hasattr(t, "rest_positions")).rest_positions(
             reference.model.mesh.vertices), atol=1e-6)
     assert abs(d["stages"][-1]["errors"][0]["max"] - ref_final.errors[0]["max"]) < 1e-6
+
+
+def test_a_stage_solver_key_sets_that_stage_and_the_run_argument_wins(model_dir):
+    """``[stage2] solver`` picks stage 2's solver (stage 1 keeps ``[solver].name``); the run's
+    ``solver`` argument (the CLI's ``--solver``) overrides both; a bad name is a model error."""
+    model = load_model(model_dir, overrides={"stage2.solver": "ipopt"})
+    run = design_model(model)
+    assert run.stages[0].result.solver == "ipopt-gn"
+    assert run.stages[1].details.result.solver == "ipopt"
+    run = design_model(model, solver="ipopt-gn")
+    assert run.stages[1].details.result.solver == "ipopt-gn"
+    with pytest.raises(ValueError, match=r"\[stage2\]\.solver must be"):
+        load_model(model_dir, overrides={"stage2.solver": "newton"})

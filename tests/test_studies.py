@@ -44,3 +44,24 @@ def test_bench_stage3_on_the_2d_question_mark(tmp_path):
         assert r["iterations"] > 0 and r["k_mat_steps"] >= 1
     text = out.read_text()
     assert text.count("| questionmark2d |") == 2 and not list(tmp_path.glob("*.tmp"))
+
+
+def test_paper_tables_on_bar2d(tmp_path):
+    """paper_tables.py writes both tables (Markdown and CSV) with the final errors relative to
+    the size; every bundled stand-in for a paper character has the paper's time to compare."""
+    import csv
+
+    root = STUDIES.parent
+    mod = runpy.run_path(str(STUDIES / "paper_tables.py"))
+    named = {p.name for p in (root / "models").iterdir() if (p / "model.toml").is_file()}
+    assert set(mod["PAPER_SECONDS"]) == named - {"bar2d"}
+    t1, t2 = mod["main"]([str(root / "models" / "bar2d"), "--out", str(tmp_path / "tables"),
+                          "--results", str(tmp_path / "results")])
+    assert [r["pose"] for r in t1] == ["pose1", "pose2", "pose3"]
+    for r in t1:
+        assert 0 < float(r["final max % size"]) < 3 and float(r["(1) max"]) > 0
+    assert t2[0]["model"] == "bar2d" and t2[0]["paper time [s]"] == ""
+    assert t2[0]["converged"] is True
+    with open(tmp_path / "tables" / "table2.csv") as fh:
+        assert next(csv.DictReader(fh))["elements"] == str(t2[0]["elements"])
+    assert "## Table 2" in (tmp_path / "tables" / "paper_tables.md").read_text()

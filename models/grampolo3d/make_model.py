@@ -97,6 +97,14 @@ cache = "rest_tets.vtu"
 
 [solver]
 name = "ipopt-gn"
+# The direct solve reaches the 4-step target homotopy's optimum (E_d 877.5) in about half the
+# time (227 vs 503 s, one measurement each under load).
+homotopy_steps = 1
+
+[stage2]
+# Gauss-Newton rounds took over 50 minutes in all; the exact Hessian: 6 rounds of 15-18
+# iterations, 194 s, E_d 877 -> 274.
+solver = "ipopt"
 """
 
 
