@@ -43,7 +43,7 @@ __all__ = ["BENCH_SOLVERS", "StageProblem", "stage_problem", "bench_problem", "b
            "markdown_table",
            "add_bench_parser"]
 
-BENCH_SOLVERS = ("ipopt", "ipopt-gn", "alm", "lbfgsb")
+BENCH_SOLVERS = ("ipopt", "ipopt-gn", "ipopt-gn-exact", "alm", "lbfgsb")
 
 COLUMNS = ["model", "dim", "elements", "poses", "variables", "constraints", "layout", "solver",
            "success", "reached_tol", "iterations", "iterations_to_tol", "time_to_tol_s",
@@ -193,7 +193,7 @@ def _run_solver(problem, solver: str, tol: float, constr_tol: float, time_limit:
     """Run one solver; returns (z, success, status, iterations, seconds, history)."""
     from .solvers import solve
 
-    if solver in ("ipopt", "ipopt-gn"):
+    if solver in ("ipopt", "ipopt-gn", "ipopt-gn-exact"):  # (gn-exact: the limit per phase)
         opts = {"constr_viol_tol": constr_tol, "max_iter": 3000}
         if time_limit is not None:
             opts["max_wall_time"] = float(time_limit)

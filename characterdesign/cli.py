@@ -12,6 +12,8 @@ import logging
 import sys
 from pathlib import Path
 
+from .solvers import PIPELINE_SOLVERS
+
 __all__ = ["main"]
 
 
@@ -137,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("design", help="optimize a model's actuation and write results")
     d.add_argument("model_dir")
     d.add_argument("--out", help="results folder (default results/MODEL)")
-    d.add_argument("--solver", choices=["ipopt", "ipopt-gn", "alm"],
+    d.add_argument("--solver", choices=list(PIPELINE_SOLVERS),
                    help="solver of stages 1 and 2 (default: their [stage1]/[stage2] "
                         "solver keys, else the model's [solver].name, else ipopt-gn; stage 3 "
                         "uses [stage3].solver, default ipopt)")

@@ -53,6 +53,7 @@ import scipy.sparse as sp
 from .fem import UNIT_TO_METRE
 from .materials import Material, material_from_spec
 from .mesh import Mesh, MeshError
+from .solvers import PIPELINE_SOLVERS
 
 log = logging.getLogger(__name__)
 
@@ -415,13 +416,14 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
     if not isinstance(solver, dict):
         problems.append("model.toml: [solver] must be a table")
         solver = {}
-    elif solver.get("name", "ipopt") not in ("ipopt", "ipopt-gn", "alm"):
-        problems.append(f"[solver].name must be ipopt, ipopt-gn or alm, got {solver.get('name')!r}")
+    elif solver.get("name", "ipopt") not in PIPELINE_SOLVERS:
+        problems.append(f"[solver].name must be one of {', '.join(PIPELINE_SOLVERS)}, got "
+                        f"{solver.get('name')!r}")
     for table in ("stage1", "stage2"):
         st = cfg.get(table, {})
-        if isinstance(st, dict) and st.get("solver", "ipopt") not in ("ipopt", "ipopt-gn", "alm"):
-            problems.append(f"[{table}].solver must be ipopt, ipopt-gn or alm, got "
-                            f"{st.get('solver')!r}")
+        if isinstance(st, dict) and st.get("solver", "ipopt") not in PIPELINE_SOLVERS:
+            problems.append(f"[{table}].solver must be one of {', '.join(PIPELINE_SOLVERS)}, "
+                            f"got {st.get('solver')!r}")
     if isinstance(solver, dict) and "homotopy_steps" in solver:
         hs = solver["homotopy_steps"]
         if isinstance(hs, bool) or not isinstance(hs, int) or hs < 1:

@@ -170,11 +170,11 @@ def test_bench_models_table_and_files(tmp_path):
     msgs = []
     df = bench_models([d], tol=1e-8, time_limit=60, out=out, progress=msgs.append)
     assert list(df.columns) == COLUMNS
-    assert list(df["solver"]) == ["ipopt", "ipopt-gn", "alm", "lbfgsb"]
+    assert list(df["solver"]) == ["ipopt", "ipopt-gn", "ipopt-gn-exact", "alm", "lbfgsb"]
     assert df.notna()[["model", "elements", "variables", "constraints", "success",
                        "iterations", "total_s", "objective", "max_residual", "E_d"]].all().all()
     assert (df["elements"] == 40).all() and (df["variables"] > df["constraints"]).all()
-    for s in ("ipopt", "ipopt-gn", "lbfgsb"):
+    for s in ("ipopt", "ipopt-gn", "ipopt-gn-exact", "lbfgsb"):
         r = df[df["solver"] == s].iloc[0]
         assert r["success"] and r["reached_tol"], (s, r["status"])
         assert 0 < r["time_to_tol_s"] <= r["total_s"] + 1e-9

@@ -226,3 +226,45 @@ def test_long_ipopt_solve_logs_its_progress(soft, stiff, monkeypatch, caplog):
     lines = [rec.getMessage() for rec in caplog.records if "ipopt iteration" in rec.getMessage()]
     assert len(lines) == len(r.history) and r.success
     assert f"objective {r.history[-1]['objective']:.6g}" in lines[-1]
+
+
+def test_gauss_newton_then_exact_hessian(soft, stiff, monkeypatch, caplog):
+    """ipopt-gn-exact: Gauss-Newton until near equilibrium, then the exact Hessian; same
+    optimum as Gauss-Newton alone. If the exact solve fails, Gauss-Newton resumes from the
+    switch point; if Gauss-Newton converges before the switch, that is the result."""
+    import logging
+
+    from characterdesign.solvers import ipopt as ipopt_mod
+    from characterdesign.solvers import solve
+
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
+                            ClampActuators([left])], n_poses=2)
+    gn = solve_ipopt(P, hessian="gauss-newton")
+    assert gn.success and gn.iterations > 3
+    with caplog.at_level(logging.INFO, logger="characterdesign.solvers.ipopt"):
+        r = solve(P, "ipopt-gn-exact", switch_min_iterations=2, switch_residual=1e9)
+    assert "switching to the exact Hessian after 2 Gauss-Newton" in caplog.text
+    assert r.success and r.solver == "ipopt-gn-exact"
+    assert r.objective == pytest.approx(gn.objective, rel=1e-6)
+    its = [h["iteration"] for h in r.history]
+    assert its == sorted(its) and r.history[-1]["time"] <= r.seconds + 1e-9
+    # Never near enough to switch: Gauss-Newton's own result.
+    r0 = solve(P, "ipopt-gn-exact", switch_residual=0.0)
+    assert r0.success and r0.iterations == gn.iterations
+    assert r0.objective == pytest.approx(gn.objective, rel=1e-10)
+    # The exact solve fails (one iteration allowed): Gauss-Newton resumes and converges.
+    real = ipopt_mod.solve_ipopt
+
+    def exact_fails(problem, *, hessian="exact", **kw):
+        if hessian == "exact":
+            kw["max_iter"] = 1
+        return real(problem, hessian=hessian, **kw)
+
+    monkeypatch.setattr(ipopt_mod, "solve_ipopt", exact_fails)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="characterdesign.solvers.ipopt"):
+        r1 = solve(P, "ipopt-gn-exact", switch_min_iterations=2, switch_residual=1e9)
+    assert "Gauss-Newton resumes" in caplog.text
+    assert r1.success and r1.objective == pytest.approx(gn.objective, rel=1e-6)

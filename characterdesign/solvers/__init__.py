@@ -4,13 +4,17 @@ augmented Lagrangian method and a reduced-space L-BFGS-B baseline, all returning
 
 from .result import SolveResult
 
-__all__ = ["SOLVERS", "SolveResult", "solve"]
+__all__ = ["SOLVERS", "PIPELINE_SOLVERS", "SolveResult", "solve"]
 
-SOLVERS = ("ipopt", "ipopt-gn", "alm", "lbfgsb")
+SOLVERS = ("ipopt", "ipopt-gn", "ipopt-gn-exact", "alm", "lbfgsb")
+# The solvers a model's [solver].name / [stageN].solver and the CLI's --solver may name
+# (lbfgsb is a baseline for the solver comparison).
+PIPELINE_SOLVERS = ("ipopt", "ipopt-gn", "ipopt-gn-exact", "alm")
 
 
 def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
-    """Solve with ``"ipopt"`` (exact Hessian), ``"ipopt-gn"`` (Gauss-Newton), ``"alm"`` or
+    """Solve with ``"ipopt"`` (exact Hessian), ``"ipopt-gn"`` (Gauss-Newton),
+    ``"ipopt-gn-exact"`` (Gauss-Newton until near equilibrium, then exact), ``"alm"`` or
     ``"lbfgsb"`` (reduced space: forward solves, adjoint gradients, L-BFGS-B)."""
     if solver == "ipopt":
         from .ipopt import solve_ipopt
@@ -18,6 +22,9 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     if solver == "ipopt-gn":
         from .ipopt import solve_ipopt
         return solve_ipopt(problem, hessian="gauss-newton", **kwargs)
+    if solver == "ipopt-gn-exact":
+        from .ipopt import solve_ipopt_gn_exact
+        return solve_ipopt_gn_exact(problem, **kwargs)
     if solver == "alm":
         from .alm import solve_alm
         return solve_alm(problem, **kwargs)

@@ -3,6 +3,7 @@ Jacobian and either its exact Lagrangian Hessian or a Gauss-Newton Hessian."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
@@ -13,7 +14,8 @@ from .result import SolveResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["solve_ipopt", "IPOPT_DEFAULTS"]
+__all__ = ["solve_ipopt", "solve_ipopt_gn_exact", "IPOPT_DEFAULTS", "SWITCH_RESIDUAL",
+           "SWITCH_MIN_ITERATIONS"]
 
 
 # A solve that runs longer than this logs its iteration, objective and residual every
@@ -26,11 +28,14 @@ class _IterationClock(ca.Callback):
     history; IPOPT's own statistics have no per-iteration times) and logs progress every
     ``PROGRESS_SECONDS``."""
 
-    def __init__(self, nx: int, ng: int, t0: float):
+    def __init__(self, nx: int, ng: int, t0: float, stop_below=None):
         ca.Callback.__init__(self)
         self.nx, self.ng, self.t0 = nx, ng, t0
         self.times: list[float] = []
         self.last_note = 0.0
+        # (min_iterations, max_residual): stop IPOPT at the first iterate from
+        # ``min_iterations`` on whose max |g| is below ``max_residual``.
+        self.stop_below = stop_below
         self.construct("iteration_clock", {})
 
     def get_n_in(self):
@@ -58,13 +63,21 @@ class _IterationClock(ca.Callback):
     def eval(self, arg):
         now = time.perf_counter() - self.t0
         self.times.append(now)
+        names = ca.nlpsol_out()
+
+        def max_g():
+            g = np.asarray(arg[names.index("g")]).ravel()
+            return float(np.max(np.abs(g))) if g.size else 0.0
+
+        k = len(self.times) - 1
         if now - self.last_note >= PROGRESS_SECONDS:  # a long solve shows that it moves
             self.last_note = now
-            names = ca.nlpsol_out()
-            f = float(arg[names.index("f")])
-            g = np.asarray(arg[names.index("g")]).ravel()
             log.info("ipopt iteration %d: objective %.6g, max residual %.2e, %.0f s",
-                     len(self.times) - 1, f, float(np.max(np.abs(g))) if g.size else 0.0, now)
+                     k, float(arg[names.index("f")]), max_g(), now)
+        if self.stop_below is not None:
+            min_iterations, max_residual = self.stop_below
+            if k >= min_iterations and max_g() < max_residual:
+                return [1]  # IPOPT stops: User_Requested_Stop
         return [0]
 
 IPOPT_DEFAULTS = {
@@ -85,7 +98,7 @@ IPOPT_DEFAULTS = {
 
 def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None,
                 warm_start=None, tol: float | None = None, max_iter: int | None = None,
-                options: dict | None = None) -> SolveResult:
+                options: dict | None = None, _stop_below=None) -> SolveResult:
     """Solve ``problem`` with IPOPT.
 
     Parameters
@@ -133,7 +146,7 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         "show_eval_warnings": False,
     }
     t0 = time.perf_counter()
-    clock = _IterationClock(problem.n_variables, problem.n_constraints, t0)
+    clock = _IterationClock(problem.n_variables, problem.n_constraints, t0, _stop_below)
     opts["iteration_callback"] = clock
     solver = ca.nlpsol("design", "ipopt", {"x": zs, "f": f, "g": g}, opts)
     sol = solver(**args)
@@ -159,5 +172,63 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         factorizations=None, history=history,
         multipliers=np.asarray(sol["lam_g"]).ravel(),
         bound_multipliers=np.asarray(sol["lam_x"]).ravel())
-    (log.info if res.success else log.warning)(res.summary())
+    stopped = _stop_below is not None and res.status == "User_Requested_Stop"  # by design
+    (log.info if res.success or stopped else log.warning)(res.summary())
     return res
+
+
+# ipopt-gn-exact switches from Gauss-Newton to the exact Hessian at the first iterate, from
+# SWITCH_MIN_ITERATIONS on, whose max scaled residual is below SWITCH_RESIDUAL. On grampolo3d
+# (20.7k tets, 7 pins, direct solve) Gauss-Newton alone needed 244 iterations (227 s), its
+# objective wandering between 0.089 and 0.112 for the last 150; stopped at iteration 80
+# (residual 3e-5) and finished with the exact Hessian (14 iterations) it reached the same
+# optimum (E_d 877.533) in 80 s. The exact Hessian from the start positions diverged
+# (regularization 1e8 within 9 iterations).
+SWITCH_RESIDUAL = 1e-3
+SWITCH_MIN_ITERATIONS = 20
+
+
+def _joined(name: str, parts: list[SolveResult], last: SolveResult) -> SolveResult:
+    """One SolveResult for consecutive solves: ``last``'s point and status, summed counts,
+    the histories concatenated (iterations and times continued)."""
+    history, it0, t0 = [], 0, 0.0
+    for r in parts:
+        for h in r.history:
+            history.append({**h, "iteration": h["iteration"] + it0, "time": h["time"] + t0})
+        it0 += r.iterations
+        t0 += r.seconds
+    return dataclasses.replace(last, solver=name, iterations=sum(r.iterations for r in parts),
+                               seconds=sum(r.seconds for r in parts), history=history)
+
+
+def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=None,
+                         tol: float | None = None, max_iter: int | None = None,
+                         options: dict | None = None,
+                         switch_residual: float = SWITCH_RESIDUAL,
+                         switch_min_iterations: int = SWITCH_MIN_ITERATIONS) -> SolveResult:
+    """IPOPT with the Gauss-Newton Hessian until near equilibrium, then the exact Hessian.
+
+    Gauss-Newton is robust far from a solution (its Hessian is positive semidefinite) but
+    converges slowly near one when targets are not reachable; the exact Hessian converges in
+    a few iterations near a solution and can diverge far from it. The Gauss-Newton solve stops
+    at the first iterate, from ``switch_min_iterations`` on, whose max scaled residual is below
+    ``switch_residual`` (or converges before: then that is the result); the exact-Hessian
+    solve is warm-started there. If it does not converge, Gauss-Newton resumes from the switch
+    point. Each solve gets ``max_iter``; the result's iterations, seconds and history cover all
+    of them (solver name ``"ipopt-gn-exact"``; ``status`` says which phase finished).
+    """
+    name = "ipopt-gn-exact"
+    kw = {"tol": tol, "max_iter": max_iter, "options": options}
+    gn = solve_ipopt(problem, hessian="gauss-newton", z0=z0, warm_start=warm_start,
+                     _stop_below=(int(switch_min_iterations), float(switch_residual)), **kw)
+    if gn.status != "User_Requested_Stop":  # converged or failed before the switch
+        return _joined(name, [gn], gn)
+    log.info("ipopt-gn-exact: switching to the exact Hessian after %d Gauss-Newton iterations "
+             "(max residual %.2e)", gn.iterations, gn.max_residual)
+    ex = solve_ipopt(problem, hessian="exact", warm_start=gn, **kw)
+    if ex.success:
+        return _joined(name, [gn, ex], ex)
+    log.warning("ipopt-gn-exact: the exact-Hessian solve did not converge (%s); Gauss-Newton "
+                "resumes from the switch point", ex.status)
+    rest = solve_ipopt(problem, hessian="gauss-newton", warm_start=gn, **kw)
+    return _joined(name, [gn, ex, rest], rest)
