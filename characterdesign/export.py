@@ -205,6 +205,22 @@ def _points_outside(mesh: Mesh, points: np.ndarray) -> np.ndarray:
     return np.asarray(out, dtype=np.int64)
 
 
+def _distance_to_boundary(mesh: Mesh, points: np.ndarray) -> np.ndarray:
+    """Distance of each point to the nearest boundary facet (edges in 2D, triangles in 3D)."""
+    if mesh.dim == 3:
+        import igl
+
+        d2, _, _ = igl.point_mesh_squared_distance(
+            np.ascontiguousarray(points), np.ascontiguousarray(mesh.vertices),
+            np.ascontiguousarray(mesh.boundary_facets))
+        return np.sqrt(np.asarray(d2, dtype=float))
+    a, b = (mesh.vertices[mesh.boundary_facets[:, k]] for k in (0, 1))  # (k, 2) each
+    ab = b - a
+    t = np.einsum("pkd,kd->pk", points[:, None] - a[None], ab) / np.sum(ab * ab, axis=1)
+    foot = a[None] + np.clip(t, 0, 1)[..., None] * ab[None]
+    return np.linalg.norm(points[:, None] - foot, axis=2).min(axis=1)
+
+
 # ====================================================================== pinches
 def _sub_simplices(d: int, r: int) -> np.ndarray:
     """Local vertex index sets of the r-vertex faces of a d-simplex, (s, r)."""
@@ -864,7 +880,12 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
     if points is not None:
         outside = _points_outside(mesh, points)
         if outside.size:
-            warnings.append(f"actuator points {_fmt(outside)} lie outside the character")
+            gap = _distance_to_boundary(mesh, np.asarray(points, dtype=float)[outside])
+            warnings.append(
+                f"actuator points {_fmt(outside)} lie outside the character, by up to "
+                f"{gap.max():.3g} {unit} ({100 * gap.max() / mesh.boundary_edge_length:.2g} % "
+                "of the mean boundary edge length; stage 2 places pins on the smooth IMLS "
+                "surface, which bulges slightly past the facets)")
     if mesh.dim == 3 and pin_hole_diameter is not None:
         warnings.append("pin_hole_diameter is ignored in 3D")
 

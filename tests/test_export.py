@@ -187,7 +187,8 @@ def test_3d_empty_material_has_no_shell(tmp_path):
                              actuator_points=[[0.5, 0.5, 0.5], [9.0, 0.0, 0.0]])
     assert "stiff.stl" not in rep.files and "soft.stl" in rep.files
     assert any("'stiff' has no elements" in w for w in rep.warnings)
-    assert any("actuator points 1 lie outside" in w for w in rep.warnings)
+    assert any("actuator points 1 lie outside the character, by up to 5 mm" in w
+               for w in rep.warnings)  # the box ends at x = 4
     assert [o[0] for o in read_3mf_objects(rep.files["design.3mf"])] == ["soft"]
     assert read_3mf_materials(rep.files["design.3mf"]) == ["soft", "stiff"]
 
@@ -298,3 +299,16 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
         export_fabrication(mesh, 1 - rho, tmp_path)
     assert first.files["stiff_regions.dxf"].read_bytes() == before  # old file intact
     assert no_temp_files(tmp_path) == []
+
+
+def test_2d_points_outside_are_named_with_their_distance(tmp_path):
+    """A pin 0.25 above the top edge and one 0.5 right of the right edge: both named, with the
+    largest distance to the outline; a point inside is not."""
+    mesh = grid2d(4, 2, 8.0, 4.0)
+    rho = np.zeros(mesh.n_cells)
+    rho[:4] = 1
+    rep = export_fabrication(mesh, rho, tmp_path,
+                             actuator_points=[[4.0, 4.25], [8.5, 2.0], [1.0, 1.0]])
+    msg = [w for w in rep.warnings if "outside" in w]
+    assert len(msg) == 1 and msg[0].startswith(
+        "actuator points 0, 1 lie outside the character, by up to 0.5 mm"), msg
