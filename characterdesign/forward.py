@@ -243,6 +243,7 @@ def _newton(pot: _Potential, x: np.ndarray, free: np.ndarray, t: float, tol: flo
     g, K = pot.grad_hess(x, t)
     res = float(np.max(np.abs(g[free]))) if free.size else 0.0
     val = pot.value(x, t)
+    tau = 0.0  # the last shift that made the stiffness positive definite
     while it < max_iter:
         if res <= tol:
             return x, it, res, True
@@ -250,7 +251,7 @@ def _newton(pot: _Potential, x: np.ndarray, free: np.ndarray, t: float, tol: flo
         Kff = K[free][:, free].tocsc()
         gf = g[free]
         try:
-            solve, _, _ = factor_positive_definite(Kff)
+            solve, tau, _ = factor_positive_definite(Kff, start_shift=0.1 * tau)
         except np.linalg.LinAlgError:
             return x, it, res, False
         dx = -solve(gf)

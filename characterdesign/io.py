@@ -419,9 +419,11 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
     elif solver.get("name", "ipopt") not in PIPELINE_SOLVERS:
         problems.append(f"[solver].name must be one of {', '.join(PIPELINE_SOLVERS)}, got "
                         f"{solver.get('name')!r}")
-    for table in ("stage1", "stage2"):
+    for table in ("stage1", "stage2", "stage3"):
         st = cfg.get(table, {})
-        if isinstance(st, dict) and st.get("solver", "ipopt") not in PIPELINE_SOLVERS:
+        if not isinstance(st, dict):
+            problems.append(f"model.toml: [{table}] must be a table")
+        elif table != "stage3" and st.get("solver", "ipopt") not in PIPELINE_SOLVERS:
             problems.append(f"[{table}].solver must be one of {', '.join(PIPELINE_SOLVERS)}, "
                             f"got {st.get('solver')!r}")
     if isinstance(solver, dict) and "homotopy_steps" in solver:

@@ -25,13 +25,18 @@ def _splu(A: sp.csc_matrix):
 
 
 def factor_positive_definite(A: sp.spmatrix, *, max_tries: int = 30,
-                             initial_shift: float = 1e-8):
-    """Factor A + tau I with the smallest tau in {0, t0, 10 t0, ...} that is positive definite.
+                             initial_shift: float = 1e-8, start_shift: float = 0.0):
+    """Factor A + tau I with the smallest tau in {0, t0, 10 t0, ...} that is positive definite
+    (or in {s, 10 s, ...} with ``start_shift`` s > 0).
 
     Parameters
     ----------
     A : symmetric sparse matrix.
     initial_shift : first nonzero shift relative to the mean |diagonal|.
+    start_shift : absolute shift to try first (0: the unshifted matrix). A Newton loop passes
+        a tenth of its last shift: the stiffness of consecutive iterates tends to stay
+        indefinite, and every shift that fails costs a factorization (grampolo3d's 20.7k-tet
+        re-simulation: 133 factorizations in 30 Newton iterations from 0 each time).
 
     Returns
     -------
@@ -45,7 +50,9 @@ def factor_positive_definite(A: sp.spmatrix, *, max_tries: int = 30,
     n = A.shape[0]
     scale = float(np.mean(np.abs(A.diagonal()))) if n else 1.0
     scale = scale if np.isfinite(scale) and scale > 0 else 1.0
-    tau = 0.0
+    if not (np.isfinite(start_shift) and start_shift >= 0):
+        raise ValueError(f"start_shift must be finite and >= 0, got {start_shift!r}")
+    tau = float(start_shift)
     eye = sp.identity(n, format="csc")
     for k in range(max_tries):
         M = A if tau == 0.0 else (A + tau * eye).tocsc()

@@ -378,6 +378,9 @@ class Stage3Config:
         all-gray layout (rho = 0.5) equals ``k_mat_rel`` times the continuous objective. Scale
         free: on coarse palmy2d an absolute first weight of 1e-2 was already 7x the objective,
         and every snapped layout of that path was worse than the homogeneous one.
+        On questionmark3d the first four steps (k_mat 1.5e-3 to 4e-2) take 0 iterations
+        (about 2 s each): R_mat's gradient, k_mat / m per element, stays below ``step_tol``
+        until k_mat is about 0.1.
     k_mat_init : an absolute first eq. 16 weight instead (None: use ``k_mat_rel``).
     k_mat_factor : growth of k_mat per outer step.
     max_outer : budget of k_mat steps.

@@ -83,3 +83,25 @@ def test_bad_loading_inputs(soft):
     with pytest.raises(ValueError, match="prescribed"):
         simulate(fem, Loading(prescribed_vertices=np.array([10**6]),
                               prescribed_positions=np.zeros((1, 2))))
+
+
+def test_factor_positive_definite_shifts_and_starts_from_a_hint():
+    """An indefinite matrix is shifted by the smallest tau of {0, t0, 10 t0, ...} that makes it
+    positive definite; started from a hint, it takes fewer factorizations and the solve is
+    that of A + tau I."""
+    import scipy.sparse as sp
+
+    from characterdesign.linalg import factor_positive_definite
+
+    A = sp.diags([4.0, 2.0, -0.5, 1.0]).tocsc()  # mean |diag| 1.875, lowest eigenvalue -0.5
+    solve, tau, n = factor_positive_definite(A)
+    t0 = 1e-8 * 1.875
+    assert tau == pytest.approx(t0 * 10 ** 8) and tau > 0.5 and n == 10
+    b = np.ones(4)
+    np.testing.assert_allclose((A + tau * sp.identity(4)) @ solve(b), b, rtol=1e-12)
+    solve, tau2, n2 = factor_positive_definite(A, start_shift=0.1 * tau)
+    assert n2 == 2 and tau2 == pytest.approx(tau)
+    _, tau3, n3 = factor_positive_definite(sp.identity(3).tocsc(), start_shift=1e-3)
+    assert n3 == 1 and tau3 == 1e-3  # a positive definite matrix keeps the hint's small shift
+    with pytest.raises(ValueError, match="start_shift"):
+        factor_positive_definite(A, start_shift=-1.0)

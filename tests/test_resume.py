@@ -165,3 +165,5 @@ def test_a_stage_solver_key_sets_that_stage_and_the_run_argument_wins(model_dir)
     assert run.stages[1].details.result.solver == "ipopt-gn"
     with pytest.raises(ValueError, match=r"\[stage2\]\.solver must be"):
         load_model(model_dir, overrides={"stage2.solver": "newton"})
+    with pytest.raises(ValueError, match=r"\[stage1\] must be a table"):
+        load_model(model_dir, overrides={"stage1": "ipopt"})

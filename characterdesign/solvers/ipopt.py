@@ -180,10 +180,10 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
 # ipopt-gn-exact switches from Gauss-Newton to the exact Hessian at the first iterate, from
 # SWITCH_MIN_ITERATIONS on, whose max scaled residual is below SWITCH_RESIDUAL. On grampolo3d
 # (20.7k tets, 7 pins, direct solve) Gauss-Newton alone needed 244 iterations (227 s), its
-# objective wandering between 0.089 and 0.112 for the last 150; stopped at iteration 80
-# (residual 3e-5) and finished with the exact Hessian (14 iterations) it reached the same
-# optimum (E_d 877.533) in 80 s. The exact Hessian from the start positions diverged
-# (regularization 1e8 within 9 iterations).
+# objective wandering between 0.089 and 0.112 for the last 150; with this rule it switched at
+# iteration 74 (residual 9.6e-4) and the exact Hessian finished in 25 more: the same optimum
+# (E_d 877.533) in 92 s. The exact Hessian from the start positions diverged (regularization
+# 1e8 within 9 iterations).
 SWITCH_RESIDUAL = 1e-3
 SWITCH_MIN_ITERATIONS = 20
 
@@ -214,8 +214,9 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     at the first iterate, from ``switch_min_iterations`` on, whose max scaled residual is below
     ``switch_residual`` (or converges before: then that is the result); the exact-Hessian
     solve is warm-started there. If it does not converge, Gauss-Newton resumes from the switch
-    point. Each solve gets ``max_iter``; the result's iterations, seconds and history cover all
-    of them (solver name ``"ipopt-gn-exact"``; ``status`` says which phase finished).
+    point. Each solve gets ``max_iter`` and ``options`` (a ``max_wall_time`` holds per solve);
+    the result's iterations, seconds and history cover all of them (solver name
+    ``"ipopt-gn-exact"``; ``status`` is the last solve's).
     """
     name = "ipopt-gn-exact"
     kw = {"tol": tol, "max_iter": max_iter, "options": options}

@@ -97,7 +97,7 @@ cache = "rest_tets.vtu"
 
 [solver]
 # Gauss-Newton until near equilibrium, then the exact Hessian: the user layout's direct solve
-# reached Gauss-Newton's optimum (E_d 877.53) in 80 iterations + 14 (80 s) instead of 244
+# reached Gauss-Newton's optimum (E_d 877.53) in 74 + 25 iterations (92 s) instead of 244
 # (227 s); the exact Hessian alone diverged from the start positions.
 name = "ipopt-gn-exact"
 # The direct solve reaches the 4-step target homotopy's optimum (E_d 877.5) in about half the
