@@ -416,16 +416,17 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
     if not isinstance(solver, dict):
         problems.append("model.toml: [solver] must be a table")
         solver = {}
-    elif solver.get("name", "ipopt") not in PIPELINE_SOLVERS:
-        problems.append(f"[solver].name must be one of {', '.join(PIPELINE_SOLVERS)}, got "
-                        f"{solver.get('name')!r}")
-    for table in ("stage1", "stage2", "stage3"):
-        st = cfg.get(table, {})
+    stage_tables = {t: cfg.get(t, {}) for t in ("stage1", "stage2", "stage3")}
+    for t, st in stage_tables.items():
         if not isinstance(st, dict):
-            problems.append(f"model.toml: [{table}] must be a table")
-        elif table != "stage3" and st.get("solver", "ipopt") not in PIPELINE_SOLVERS:
-            problems.append(f"[{table}].solver must be one of {', '.join(PIPELINE_SOLVERS)}, "
-                            f"got {st.get('solver')!r}")
+            problems.append(f"model.toml: [{t}] must be a table")
+    for label, table, field in (("solver", solver, "name"),
+                                ("stage1", stage_tables["stage1"], "solver"),
+                                ("stage2", stage_tables["stage2"], "solver")):
+        value = table.get(field, "ipopt") if isinstance(table, dict) else "ipopt"
+        if value not in PIPELINE_SOLVERS:
+            problems.append(f"[{label}].{field} must be one of {', '.join(PIPELINE_SOLVERS)}, "
+                            f"got {value!r}")
     if isinstance(solver, dict) and "homotopy_steps" in solver:
         hs = solver["homotopy_steps"]
         if isinstance(hs, bool) or not isinstance(hs, int) or hs < 1:

@@ -439,7 +439,8 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
                "materials": _stage_materials}
     records: list[StageRecord] = []
     for i, stage in enumerate(wanted):
-        key = stage_key(model, _stage_solver(model, stage, solver, name), opts, wanted[:i + 1])
+        stage_solver = _stage_solver(model, stage, solver, name)
+        key = stage_key(model, stage_solver, opts, wanted[:i + 1])
         if checkpoint_dir is not None and not restart:
             rec = load_checkpoint(checkpoint_dir, i, stage, key)
             if rec is not None:
@@ -451,8 +452,7 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
                 records.append(rec)
                 continue
         ts = time.perf_counter()
-        rec = runners[stage](model, fem, _stage_solver(model, stage, solver, name), opts, base,
-                             dist, records, progress)
+        rec = runners[stage](model, fem, stage_solver, opts, base, dist, records, progress)
         rec = dataclasses.replace(rec, seconds=time.perf_counter() - ts)
         if checkpoint_dir is not None:
             save_checkpoint(checkpoint_dir, i, stage, key, rec)
