@@ -422,7 +422,9 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             problems.append(f"model.toml: [{t}] must be a table")
     for label, table, field in (("solver", solver, "name"),
                                 ("stage1", stage_tables["stage1"], "solver"),
-                                ("stage2", stage_tables["stage2"], "solver")):
+                                ("stage1", stage_tables["stage1"], "string_solver"),
+                                ("stage2", stage_tables["stage2"], "solver"),
+                                ("stage2", stage_tables["stage2"], "string_solver")):
         value = table.get(field, "ipopt") if isinstance(table, dict) else "ipopt"
         if value not in PIPELINE_SOLVERS:
             problems.append(f"[{label}].{field} must be one of {', '.join(PIPELINE_SOLVERS)}, "

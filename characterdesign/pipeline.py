@@ -477,7 +477,8 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
         st1 = initial_actuation(fem, model.targets, model.tracked,
                                 stage_config(model, "stage1", Stage1Config,
                                              count=model.actuator_count, solver=name),
-                                x_init=x0, progress=progress, other_terms=base)
+                                x_init=x0, progress=progress, other_terms=base,
+                                ring=model.ring if model.actuator_kind == "string" else None)
         terms = (dist, st1.pins, *base)
         return _record("initial_actuation", st1.problem, st1.result,
                        pose_errors(model, st1.result.x),
@@ -491,6 +492,22 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
     problem, result = solve_with_target_homotopy(
         fem, model, [act, *base], name, opts, steps,
         x_init=lambda: _initial_positions(model, fem), progress=progress)
+    if model.actuator_kind == "string":
+        # The user's places become strings (anchors and tensions from the pin solve), so the
+        # stage-1 layout is one strings can realize.
+        from .stages import Stage1Config, strings_at_points, strings_from_pins
+
+        q = act.forces(result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
+        anchors, tens = strings_from_pins(act.weight_matrix(model.mesh.n_vertices), q,
+                                          result.x, model.ring)
+        cfg1 = stage_config(model, "stage1", Stage1Config, count=(1, 1), solver=name)
+        problem, result, act = strings_at_points(
+            fem, model.targets, model.tracked, act.rest_positions(model.mesh.vertices),
+            anchors, tens, result.x, model.ring, solver=cfg1.string_solver, other_terms=base)
+        msg = f"strings at the user's places: E_d {result.distance:.4g}"
+        log.info(msg)
+        if progress is not None:
+            progress(msg)
     terms = (dist, act, *base)
     return _record("user_layout", problem, result, pose_errors(model, result.x),
                    resimulate(fem, model, problem, result, terms), terms, 0.0)
@@ -558,17 +575,18 @@ def _stage_locations(model, fem, name, opts, base, dist, records, progress) -> S
     from .stages import Stage2Config, actuator_locations
 
     prev = records[-1]
-    pins = next(t for t in prev.terms if isinstance(t, PinActuators))
-    q = pins.forces(prev.result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
     cfg2 = stage_config(model, "stage2", Stage2Config, solver=name)
     if model.actuator_kind == "string":
         from .stages import string_locations
 
-        st2 = string_locations(fem, model.targets, model.tracked,
-                               pins.rest_positions(model.mesh.vertices), q, prev.result.x,
-                               model.ring, cfg2, other_terms=base,
-                               start_distance=prev.result.distance, progress=progress)
+        strings = next(t for t in prev.terms if isinstance(t, SlidingStrings))
+        st2 = string_locations(fem, model.targets, model.tracked, strings.locations, None,
+                               None, model.ring, cfg2, other_terms=base,
+                               start_distance=prev.result.distance, start=prev.result,
+                               progress=progress)
     else:
+        pins = next(t for t in prev.terms if isinstance(t, PinActuators))
+        q = pins.forces(prev.result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
         st2 = actuator_locations(fem, model.targets, model.tracked,
                                  pins.rest_positions(model.mesh.vertices), q, cfg2,
                                  other_terms=base, x_init=prev.result.x,

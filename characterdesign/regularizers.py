@@ -29,7 +29,8 @@ class SparseForces(Term):
 
     Parameters
     ----------
-    pins : the PinActuators term holding the candidate forces.
+    pins : the term holding the candidate forces (PinActuators, or CandidateStrings, whose
+        ``components`` = 1 value per candidate and pose is its tension).
     weight : k_sparse (>= 0).
     alpha : exponent, > 2 (the paper's alpha; 1/alpha < 1/2 makes R concave in ||q||).
     eps : smoothing, relative to F0.
@@ -57,7 +58,8 @@ class SparseForces(Term):
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
         na = self.pins.n_pins(ctx.mesh.n_vertices)
-        d, npz = ctx.dim, ctx.n_poses
+        # Values per candidate and pose: a force vector (pins) or a tension (strings).
+        d, npz = getattr(self.pins, "components", ctx.dim), ctx.n_poses
         F0 = ctx.fem.force_scale if self.force_scale is None else self.force_scale
         L2 = ctx.mesh.bbox_size ** 2
         idx = np.concatenate([self.pins.force_index(ctx, i) for i in range(npz)])

@@ -28,7 +28,7 @@ from .problem import Block, BuildContext, Contribution, ProblemError, Term
 log = logging.getLogger(__name__)
 
 __all__ = ["H_FACTOR", "support_radius", "imls_field", "kernel_weights", "SlidingPins",
-           "SlidingStrings", "project_to_surface"]
+           "SlidingStrings", "CandidateStrings", "project_to_surface"]
 
 H_FACTOR = 2.5
 
@@ -222,7 +222,33 @@ def _facet_area_normals_sx(Xf, dim):
     return 0.5 * ca.cross(b - a, c - a)
 
 
-class SlidingStrings(Term):
+class _RingStrings:
+    """What string terms share: anchors, tensions, the support ring and eq. 13."""
+
+    def _init_ring(self, anchors, tensions, centre, radius, plane_normal, k_ring, k_dir):
+        self.anchors = np.asarray(anchors, dtype=float)
+        self.tensions = np.asarray(tensions, dtype=float)
+        self.centre = np.asarray(centre, dtype=float)
+        if not radius > 0:
+            raise ProblemError(f"ring radius must be > 0, got {radius!r}")
+        self.radius = float(radius)
+        self.plane_normal = None if plane_normal is None else \
+            np.asarray(plane_normal, float) / np.linalg.norm(plane_normal)
+        self.k_ring, self.k_dir = float(k_ring), float(k_dir)
+
+    def _ring_energy(self, A):
+        """eq. 13 summed over the anchors, the columns of A (d, n) [unit^2]."""
+        d = A.shape[0]
+        rel = A - ca.repmat(ca.DM(self.centre), 1, A.shape[1])
+        if d == 2:
+            return ca.sum2((ca.sqrt(ca.sum1(rel**2)) - self.radius) ** 2)
+        m = ca.DM(self.plane_normal)
+        off_plane = ca.mtimes(m.T, rel)  # (1, n)
+        inplane = rel - ca.mtimes(m, off_plane)
+        return ca.sum2((ca.sqrt(ca.sum1(inplane**2)) - self.radius) ** 2 + off_plane**2)
+
+
+class SlidingStrings(_RingStrings, Term):
     """String actuators (eq. 12-14) attached at sliding rest locations l_j.
 
     String j pulls its deformed attachment point x_w = sum_k w_k(l_j) x_k toward an anchor a_j
@@ -246,15 +272,7 @@ class SlidingStrings(Term):
         self.pins = SlidingPins(locations, np.zeros((1,) + np.shape(locations)), h=h, move=move,
                                 k_imls=k_imls, k_rep=k_rep, eps_rep=eps_rep)
         self.locations = self.pins.locations
-        self.anchors = np.asarray(anchors, dtype=float)
-        self.tensions = np.asarray(tensions, dtype=float)
-        self.centre = np.asarray(centre, dtype=float)
-        if not radius > 0:
-            raise ProblemError(f"ring radius must be > 0, got {radius!r}")
-        self.radius = float(radius)
-        self.plane_normal = None if plane_normal is None else \
-            np.asarray(plane_normal, float) / np.linalg.norm(plane_normal)
-        self.k_ring, self.k_dir = float(k_ring), float(k_dir)
+        self._init_ring(anchors, tensions, centre, radius, plane_normal, k_ring, k_dir)
         self.fixed_locations = bool(fixed_locations)
 
     @property
@@ -339,13 +357,7 @@ class SlidingStrings(Term):
                         function=ca.Function("E_dir", [vv], [e2]), label=f"E_dir[{j},{i}]"))
             # eq. 13: anchor on the ring
             av = ca.SX.sym("a", d)
-            rel = av - ca.DM(self.centre)
-            if d == 2:
-                ering = (ca.norm_2(rel) - self.radius) ** 2
-            else:
-                m = ca.DM(self.plane_normal)
-                inplane = rel - ca.dot(rel, m) * m
-                ering = (ca.norm_2(inplane) - self.radius) ** 2 + ca.dot(rel, m) ** 2
+            ering = self._ring_energy(av)
             out.append(Contribution(kind="objective", variables=aidx,
                                     function=ca.Function("ring", [av], [self.k_ring * ering]),
                                     label=f"E_string[{j}]"))
@@ -420,3 +432,128 @@ class SlidingStrings(Term):
     def describe(self) -> dict:
         return {"term": "SlidingStrings", "k_ring": self.k_ring, "k_dir": self.k_dir,
                 "centre": self.centre.tolist(), "radius": self.radius}
+
+
+class CandidateStrings(_RingStrings, Term):
+    """Stage 1's string candidates: one string per candidate vertex (eq. 12-14 at a vertex).
+
+    Candidate j pulls its deformed vertex x_j toward an anchor a_j with tension k_j^i >= 0
+    (bounds): q = k (a - x) / ||a - x||. Anchors are variables kept on the support ring by
+    eq. 13 and, by eq. 14, near the deformed outward vertex normal's ray (k_dir L^2 sum_i
+    (1 - u . n_i)^2); eq. 14 also fixes the anchors of candidates without tension, whose
+    string direction is otherwise free. Like :class:`~characterdesign.actuators.PinActuators`
+    for stage 1, one contribution per pose covers every candidate, and ``off`` candidates
+    have their tensions held at zero by bounds. :class:`~characterdesign.regularizers.
+    SparseForces` groups the tensions of a candidate over the poses (``components`` = 1).
+
+    Variables: ``candidate_anchors`` (n_c, d), ``candidate_tensions`` (n_poses, n_c) [N].
+    """
+
+    name = "candidate_strings"
+    components = 1
+    block = "candidate_tensions"
+
+    def __init__(self, vertices, anchors, tensions, *, centre, radius, plane_normal=None,
+                 k_ring: float = 1e4, k_dir: float = 1e-3, off=None):
+        self.vertices = np.asarray(vertices, np.int64).ravel()
+        self._init_ring(anchors, tensions, centre, radius, plane_normal, k_ring, k_dir)
+        self.off = np.zeros(0, np.int64) if off is None else np.asarray(off, np.int64).ravel()
+
+    def n_pins(self, n_vertices: int) -> int:
+        return self.vertices.size
+
+    def force_index(self, ctx: BuildContext, pose: int) -> np.ndarray:
+        nc = self.vertices.size
+        return ctx.block_index(self.block, pose * nc + np.arange(nc))
+
+    def blocks(self, ctx: BuildContext) -> list[Block]:
+        nc, d, npz = self.vertices.size, ctx.dim, ctx.n_poses
+        if nc == 0:
+            raise ProblemError("no string candidates given")
+        if self.vertices.min() < 0 or self.vertices.max() >= ctx.mesh.n_vertices:
+            raise ProblemError("string candidate vertices out of range")
+        if np.unique(self.vertices).size != nc:
+            raise ProblemError("string candidate vertices repeat")
+        if self.anchors.shape != (nc, d) or self.tensions.shape != (npz, nc):
+            raise ProblemError(f"anchors must be ({nc}, {d}) and tensions ({npz}, {nc})")
+        if d == 3 and self.plane_normal is None:
+            raise ProblemError("a 3D string ring needs its plane normal")
+        if np.any(self.tensions < 0) or not np.all(np.isfinite(self.tensions)):
+            raise ProblemError("initial string tensions must be finite and >= 0")
+        ub = np.full((npz, nc), np.inf)
+        if self.off.size:
+            if self.off.min() < 0 or self.off.max() >= nc:
+                raise ProblemError(f"'off' candidate indices must lie in [0, {nc - 1}]")
+            ub[:, self.off] = 0.0
+        init = self.tensions.copy()
+        init[:, self.off] = 0.0
+        return [Block("candidate_anchors", nc * d, init=self.anchors.ravel(),
+                      scale=ctx.mesh.bbox_size),
+                Block(self.block, npz * nc, init=init.ravel(), lb=np.zeros(npz * nc),
+                      ub=ub.ravel(), scale=ctx.fem.force_scale)]
+
+    def contributions(self, ctx: BuildContext) -> list[Contribution]:
+        mesh, d = ctx.mesh, ctx.dim
+        V = self.vertices
+        nc = V.size
+        L2 = mesh.bbox_size ** 2
+        aidx = ctx.block_index("candidate_anchors")
+        rows = (V[:, None] * d + np.arange(d)).ravel()
+        out = []
+        # Boundary facets at each candidate, for its deformed vertex normal (eq. 14).
+        F = mesh.boundary_facets
+        fv = np.unique(np.concatenate([V, F[np.isin(F, V).any(axis=1)].ravel()]))
+        pos = {v: k for k, v in enumerate(fv)}
+        cand_facets = [F[(F == v).any(axis=1)] for v in V]
+        for i in range(ctx.n_poses):
+            kidx = self.force_index(ctx, i)
+            xidx = ctx.vertex_x_index(i, V).ravel()
+            v = ca.SX.sym("v", 2 * nc * d + nc)
+            A = ca.reshape(v[:nc * d], d, nc)
+            k = v[nc * d:nc * d + nc].T  # (1, nc)
+            X = ca.reshape(v[nc * d + nc:], d, nc)
+            R = A - X
+            U = R / ca.repmat(ca.sqrt(ca.sum1(R**2)), d, 1)
+            Fq = U * ca.repmat(k, d, 1)
+            out.append(Contribution(kind="force", variables=np.concatenate([aidx, kidx, xidx]),
+                                    function=ca.Function("cand_strings", [v], [ca.vec(Fq)]),
+                                    pose=i, rows=rows, label=f"candidate strings[pose {i}]"))
+            if self.k_dir > 0:
+                xf = ctx.vertex_x_index(i, fv).ravel()
+                w = ca.SX.sym("w", nc * d + fv.size * d)
+                A = ca.reshape(w[:nc * d], d, nc)
+                Xf = ca.reshape(w[nc * d:], d, fv.size)
+                e = 0
+                for j, vj in enumerate(V):
+                    acc = 0
+                    for f in cand_facets[j]:
+                        acc = acc + _facet_area_normals_sx([Xf[:, pos[q]] for q in f], d)
+                    n_j = acc / ca.norm_2(acc)
+                    r = A[:, j] - Xf[:, pos[vj]]
+                    e = e + (1 - ca.dot(r / ca.norm_2(r), n_j)) ** 2
+                out.append(Contribution(
+                    kind="objective", variables=np.concatenate([aidx, xf]),
+                    function=ca.Function("E_dir_cand", [w], [self.k_dir * L2 * e]),
+                    label=f"E_dir[candidates, pose {i}]"))
+        av = ca.SX.sym("a", nc * d)
+        out.append(Contribution(
+            kind="objective", variables=aidx,
+            function=ca.Function("ring", [av],
+                                 [self.k_ring * self._ring_energy(ca.reshape(av, d, nc))]),
+            label="E_string[candidates]"))
+        return out
+
+    def group_norms(self, values: dict, n_poses: int) -> np.ndarray:
+        """(n_c,) sqrt(sum_i k_j^i^2) [N]."""
+        k = values[self.block].reshape(n_poses, self.vertices.size)
+        return np.sqrt(np.sum(k**2, axis=0))
+
+    def values_of(self, values: dict, n_poses: int, dim: int):
+        """(anchors (n_c, d), tensions (n_poses, n_c)) from a solution."""
+        nc = self.vertices.size
+        return (values["candidate_anchors"].reshape(nc, dim),
+                values[self.block].reshape(n_poses, nc))
+
+    def describe(self) -> dict:
+        return {"term": "CandidateStrings", "candidates": int(self.vertices.size),
+                "k_ring": self.k_ring, "k_dir": self.k_dir}

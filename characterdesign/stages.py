@@ -49,7 +49,8 @@ log = logging.getLogger(__name__)
 __all__ = ["Stage1Config", "Stage1Result", "PathPoint", "initial_actuation", "select_candidates",
            "sparsity_path", "plot_sparsity_path", "Stage3Config", "Stage3Result",
            "material_optimization", "material_islands", "Stage2Config", "Stage2Result",
-           "actuator_locations", "kernel_weight_matrix", "string_locations", "ring_anchor"]
+           "actuator_locations", "kernel_weight_matrix", "string_locations", "ring_anchor",
+           "candidate_string_start", "strings_at_points", "strings_from_pins"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,9 @@ class Stage1Config:
         is every candidate: then none is); 0 disables pruning.
     active_threshold : a candidate is active if its group norm is >= this x the largest.
     solver : ``"ipopt-gn"``, ``"ipopt"`` or ``"alm"``.
+    string_solver : solver of the debias solve of string layouts (the strings at the selected
+        points, anchors and tensions free); the exact Hessian by default, as for stage 2's
+        strings (Gauss-Newton drops the string direction's curvature).
     """
 
     count: tuple
@@ -85,6 +89,7 @@ class Stage1Config:
     prune_factor: float = 3.0
     active_threshold: float = 0.05
     solver: str = "ipopt-gn"
+    string_solver: str = "ipopt"
 
     def __post_init__(self):
         c = tuple(int(v) for v in self.count)
@@ -124,14 +129,15 @@ class Stage1Result:
     Attributes
     ----------
     vertices : selected actuator vertices (rest-mesh indices).
-    forces : (n_poses, n_a, d) debiased forces [N].
+    forces : (n_poses, n_a, d) debiased forces [N]; for strings the (n_poses, n_a) tensions.
     result : debiased SolveResult (positions and forces of the chosen layout).
     path : PathPoints sorted by k_sparse.
     candidates : the candidate vertices used.
     in_range : whether a k_sparse with an admissible count was found.
     status : text (says when the range was not met within the budget).
     seconds : wall time; n_solves : NLP solves (all eps steps and the debias solve).
-    problem, pins : the debias problem and its PinActuators term.
+    problem, pins : the debias problem and its actuator term (PinActuators, or for strings
+        a SlidingStrings term with fixed locations).
     """
 
     vertices: np.ndarray
@@ -170,15 +176,31 @@ class _SparsityPath:
     """Solves the regularized problem for given k_sparse values, warm-starting each from the
     solved k nearest in log k, with the eps schedule of the config."""
 
-    def __init__(self, fem, targets, tracked, cand, config, x_init, progress, other_terms=()):
+    def __init__(self, fem, targets, tracked, cand, config, x_init, progress, other_terms=(),
+                 ring=None):
         self.fem, self.cand, self.config = fem, cand, config
         self.other_terms = list(other_terms)
         self.x_init, self.progress = x_init, progress
         self.n_poses = targets.shape[0]
-        self.pins = PinActuators(cand)
+        self.ring = ring
+        self.pins = self.candidates()
         self.distance = TargetDistance(targets, tracked)
         self.path: list[PathPoint] = []
         self.n_solves = 0
+
+    def candidates(self, off=None):
+        """The candidate actuator term: pins, or strings to the ring (``off``: held at 0)."""
+        if self.ring is None:
+            return PinActuators(self.cand, off=off)
+        if not hasattr(self, "_string_start"):
+            self._string_start = candidate_string_start(self.fem, self.cand, self.x_init,
+                                                        self.ring, self.n_poses)
+        from .sliding import CandidateStrings
+
+        anchors, tens = self._string_start
+        return CandidateStrings(self.cand, anchors, tens, centre=self.ring["centre"],
+                                radius=self.ring["radius"], plane_normal=self.ring.get("normal"),
+                                off=off)
 
     def note(self, msg: str) -> None:
         log.info(msg)
@@ -186,7 +208,8 @@ class _SparsityPath:
             self.progress(msg)
 
     def _norms(self, res: SolveResult) -> np.ndarray:
-        q = res.values[self.pins.block].reshape(self.n_poses, self.cand.size, self.fem.dim)
+        comps = getattr(self.pins, "components", self.fem.dim)
+        q = res.values[self.pins.block].reshape(self.n_poses, self.cand.size, comps)
         return np.sqrt(np.sum(q**2, axis=(0, 2)))
 
     def solve(self, k: float) -> PathPoint:
@@ -206,7 +229,7 @@ class _SparsityPath:
         res = None
         F0 = fem.force_scale
         for step, eps in enumerate(cfg.eps_schedule):
-            pins = PinActuators(cand, off=np.flatnonzero(off) if off.any() else None)
+            pins = self.candidates(np.flatnonzero(off) if off.any() else None)
             reg = SparseForces(pins, k, alpha=cfg.alpha, eps=eps)
             prob = build_problem(fem, [self.distance, pins, reg, *self.other_terms],
                                  n_poses=self.n_poses, x_init=self.x_init)
@@ -250,8 +273,17 @@ def sparsity_path(fem: FemModel, targets: np.ndarray, tracked, k_values, config:
 
 def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage1Config, *,
                       x_init: np.ndarray | None = None, progress=None,
-                      other_terms=()) -> Stage1Result:
+                      other_terms=(), ring: dict | None = None) -> Stage1Result:
     """Stage 1: sparse actuator selection (eq. 7), then the debiased layout.
+
+    With ``ring`` (a support ring: ``centre``, ``radius``, in 3D ``normal``) the candidates
+    are strings, not pins: each candidate vertex pulls toward its own anchor on the ring with
+    tensions >= 0 (:class:`~characterdesign.sliding.CandidateStrings`), eq. 7 groups a
+    candidate's tensions over the poses, and the debiased layout is the selected strings
+    (:func:`strings_at_points`: anchors and tensions free, attachment points fixed). So the
+    stage-1 layout of a string model is one that strings can realize, and stage 2 starts from
+    it. (Free pin forces are a relaxation strings may not reach: on toureiffel2d the pins'
+    layout had a max error of 0.24 mm, the same places as strings 2.2 mm.)
 
     Parameters
     ----------
@@ -275,7 +307,8 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
         raise ValueError(f"the admissible range {nmin}-{nmax} needs more actuators than the "
                          f"{cand.size} candidates")
     n_poses = targets.shape[0]
-    sp_ = _SparsityPath(fem, targets, tracked, cand, config, x_init, progress, other_terms)
+    sp_ = _SparsityPath(fem, targets, tracked, cand, config, x_init, progress, other_terms,
+                        ring)
     path = sp_.path
 
     lo = hi = None  # lo: k with too many actuators; hi: k with too few
@@ -310,24 +343,106 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
         status = f"{found.n_active} actuators at k_sparse {found.k_sparse:.3g}"
     if found.n_active == 0:
         raise ValueError("stage 1 found no active actuator at any k_sparse; lower k_init")
-    # Debias: only the selected pins, no regularizer, forces warm-started from the sparse one.
+    # Debias: only the selected actuators, no regularizer, warm-started from the sparse one.
     sel = found.active
-    q_all = found.result.values[sp_.pins.block].reshape(n_poses, cand.size, fem.dim)
-    q_sel = q_all[:, np.searchsorted(cand, sel)]
-    pins_sel = PinActuators(sel, init=q_sel)
-    prob = build_problem(fem, [sp_.distance, pins_sel, *other_terms], n_poses=n_poses,
-                         x_init=found.result.x,
-                         block_init={k: v for k, v in found.result.values.items()
-                                     if k != sp_.pins.block})
-    deb = solve(prob, config.solver)
+    pick = np.searchsorted(cand, sel)
+    if ring is not None:
+        anchors, tens = sp_.pins.values_of(found.result.values, n_poses, fem.dim)
+        prob, deb, pins_sel = strings_at_points(
+            fem, targets, tracked, fem.mesh.vertices[sel], anchors[pick],
+            np.maximum(tens[:, pick], 0.0), found.result.x, ring, solver=config.string_solver,
+            other_terms=other_terms)
+        forces = pins_sel.values_of(deb.values, n_poses, fem.dim)[2]
+    else:
+        q_all = found.result.values[sp_.pins.block].reshape(n_poses, cand.size, fem.dim)
+        pins_sel = PinActuators(sel, init=q_all[:, pick])
+        prob = build_problem(fem, [sp_.distance, pins_sel, *other_terms], n_poses=n_poses,
+                             x_init=found.result.x,
+                             block_init={k: v for k, v in found.result.values.items()
+                                         if k != sp_.pins.block})
+        deb = solve(prob, config.solver)
+        forces = deb.values[pins_sel.block].reshape(n_poses, sel.size, fem.dim)
     n_solves = sp_.n_solves + 1
-    sp_.note(f"stage 1 debiased: {sel.size} actuators, E_d {deb.distance:.4g}")
+    sp_.note(f"stage 1 debiased: {sel.size} {'strings' if ring is not None else 'actuators'}, "
+             f"E_d {deb.distance:.4g} ({'converged' if deb.success else deb.status})")
     path.sort(key=lambda p: p.k_sparse)
     return Stage1Result(
-        vertices=sel, forces=deb.values[pins_sel.block].reshape(n_poses, sel.size, fem.dim),
+        vertices=sel, forces=forces,
         result=deb, path=path, candidates=cand, in_range=nmin <= found.n_active <= nmax,
         status=status, seconds=time.perf_counter() - t0, n_solves=n_solves, problem=prob,
         pins=pins_sel)
+
+
+def candidate_string_start(fem: FemModel, vertices: np.ndarray, x_init, ring: dict,
+                           n_poses: int):
+    """Start anchors and tensions of string candidates at ``vertices``: each anchor where the
+    vertex's outward rest normal meets the ring (eq. 14's preferred direction); each tension
+    the pull component, toward that anchor, of the force that balances the internal force at
+    the vertex in the start positions (clipped at 0). Returns ((n_c, d), (n_poses, n_c))."""
+    mesh, d = fem.mesh, fem.dim
+    X = mesh.vertices
+    x0 = np.broadcast_to(X, (n_poses,) + X.shape) if x_init is None else np.asarray(x_init)
+    N = mesh.vertex_normals
+    anchors = np.array([ring_anchor(X[v], N[v], ring["centre"], ring["radius"],
+                                    ring.get("normal")) for v in vertices]).reshape(-1, d)
+    tens = np.zeros((n_poses, len(vertices)))
+    for i in range(n_poses):
+        g = fem.grad(x0[i]).reshape(-1, d)[vertices]  # the force that balances them
+        u = anchors - x0[i][vertices]
+        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+        tens[i] = np.maximum(np.sum(g * u, axis=1), 0.0)
+    return anchors, tens
+
+
+def strings_from_pins(W, forces: np.ndarray, x: np.ndarray, ring: dict):
+    """Start anchors and tensions of strings at pin places (weights ``W`` (n_a, n), forces
+    (n_poses, n_a, d), positions x (n_poses, n, d)): each anchor where the pin's largest
+    force, from its deformed point, meets the ring; tensions the force components toward that
+    anchor (clipped at 0). Returns ((n_a, d), (n_poses, n_a))."""
+    W = W.toarray() if hasattr(W, "toarray") else np.asarray(W)
+    n_poses, na, d = forces.shape
+    anchors = np.zeros((na, d))
+    tens = np.zeros((n_poses, na))
+    for j in range(na):
+        i = int(np.argmax(np.linalg.norm(forces[:, j], axis=1)))
+        anchors[j] = ring_anchor(W[j] @ x[i], forces[i, j], ring["centre"], ring["radius"],
+                                 ring.get("normal"))
+        for i in range(n_poses):
+            u = anchors[j] - W[j] @ x[i]
+            tens[i, j] = max(0.0, float(forces[i, j] @ u / np.linalg.norm(u)))
+    return anchors, tens
+
+
+def strings_at_points(fem: FemModel, targets: np.ndarray, tracked, locations: np.ndarray,
+                      anchors: np.ndarray, tensions: np.ndarray, x_init, ring: dict, *,
+                      solver: str = "ipopt", other_terms=(), h: float | None = None,
+                      k_dir: float = 1e-3, k_imls: float = 1e2, k_rep: float = 1.0,
+                      eps_rep: float | None = None):
+    """Strings attached at fixed rest ``locations`` (eq. 10 kernel weights), anchors on the
+    ring and tensions >= 0 free: the design problem of a string layout, solved from the given
+    anchors, tensions and positions. Returns (problem, result, SlidingStrings term)."""
+    from .sliding import SlidingStrings
+
+    term = SlidingStrings(locations, anchors, tensions, centre=ring["centre"],
+                          radius=ring["radius"], plane_normal=ring.get("normal"), h=h,
+                          k_imls=k_imls, k_rep=k_rep, eps_rep=eps_rep, k_dir=k_dir,
+                          fixed_locations=True)
+    prob = build_problem(fem, [TargetDistance(targets, tracked), term, *other_terms],
+                         n_poses=targets.shape[0], x_init=x_init)
+    res = solve(prob, solver)
+    return prob, res, term.with_values(res.values, targets.shape[0], fem.dim)
+
+
+def _candidate_forces(res: SolveResult, candidates: np.ndarray, mesh) -> np.ndarray:
+    """(n_c, d) pose-1 force vectors of stage 1's candidates: pin forces, or for string
+    candidates tension x the unit direction from the deformed vertex to the anchor."""
+    v, nc, d = res.values, candidates.size, mesh.dim
+    if "pin_forces" in v:
+        return v["pin_forces"].reshape(-1, nc, d)[0]
+    a = v["candidate_anchors"].reshape(nc, d)
+    k = v["candidate_tensions"].reshape(-1, nc)[0]
+    u = a - res.x[0][candidates]
+    return k[:, None] * u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
 
 
 def plot_sparsity_path(mesh, stage1: Stage1Result, path_png, *, max_panels: int = 4) -> None:
@@ -348,7 +463,7 @@ def plot_sparsity_path(mesh, stage1: Stage1Result, path_png, *, max_panels: int 
     for ax, p in zip(axes[0], pts):
         for f in F:
             ax.plot(V[f[:2], 0], V[f[:2], 1], color="0.6", lw=0.6)
-        q = p.result.values["pin_forces"].reshape(-1, stage1.candidates.size, mesh.dim)[0]
+        q = _candidate_forces(p.result, stage1.candidates, mesh)
         qmax = np.linalg.norm(q, axis=1).max() or 1.0
         on = np.isin(stage1.candidates, p.active)
         c = V[stage1.candidates[on]]
@@ -920,37 +1035,31 @@ def ring_anchor(point: np.ndarray, direction: np.ndarray, centre, radius, normal
 
 
 def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.ndarray,
-                     forces: np.ndarray, x_pins: np.ndarray, ring: dict, config: Stage2Config,
-                     *, other_terms=(), start_distance: float | None = None, k_dir: float = 1e-3,
+                     forces: np.ndarray | None, x_pins: np.ndarray | None, ring: dict,
+                     config: Stage2Config, *, other_terms=(), start_distance: float | None = None,
+                     k_dir: float = 1e-3, start: SolveResult | None = None,
                      progress=None) -> Stage2Result:
-    """Stage 2 for strings (eq. 12-14): pins become strings to anchors on the support ring.
+    """Stage 2 for strings (eq. 12-14): the strings' attachment points slide on the surface.
 
-    Each pin's initial anchor is where its largest force, from its deformed point, meets the
-    ring; initial tensions are the force components toward that anchor (clipped at 0). First
-    the strings are solved at the stage-1 points (anchors and tensions free): that is the
-    start, ``Stage2Result.start``. Then the locations slide as for pins (re-centred rounds);
-    anchors and tensions are free (tension >= 0 by bounds, anchors on the ring by eq. 13). If
-    sliding ends above the start's E_d, the start is returned (``status`` says so), so stage 2
-    never makes the strings' layout worse. ``start_distance`` (the free pin forces' E_d) is
-    only compared in the status: strings may not reach it.
+    The rounds start from a string layout at ``locations``: ``start``, a solved string
+    design there (stage 1's strings: its ``string_anchors`` and ``string_tensions`` are the
+    start values; ``forces`` and ``x_pins`` are then unused), or else one made from pin
+    ``forces`` (n_poses, n_a, d) and positions ``x_pins``: each pin's initial anchor is where
+    its largest force, from its deformed point, meets the ring, initial tensions are the force
+    components toward that anchor (clipped at 0), and the strings are solved at the pin points
+    (anchors and tensions free; :func:`strings_at_points`); that solve is
+    ``Stage2Result.start``. Then the locations slide as for pins (re-centred rounds); anchors
+    and tensions are free (tension >= 0 by bounds, anchors on the ring by eq. 13). If sliding
+    ends above the start's E_d, the start is returned (``status`` says so), so stage 2 never
+    makes the strings' layout worse. ``start_distance`` (the free pin forces' E_d) is only
+    compared in the status: strings may not reach it.
     """
     from .sliding import SlidingStrings, support_radius
 
     t0 = time.perf_counter()
     n_poses, d = targets.shape[0], fem.dim
     h = support_radius(fem.mesh) if config.h is None else config.h
-    W = kernel_weight_matrix(fem.mesh, locations, h).toarray()
     na = locations.shape[0]
-    anchors = np.zeros((na, d))
-    tens = np.zeros((n_poses, na))
-    for j in range(na):
-        i = int(np.argmax(np.linalg.norm(forces[:, j], axis=1)))
-        pj = W[j] @ x_pins[i]
-        anchors[j] = ring_anchor(pj, forces[i, j], ring["centre"], ring["radius"],
-                                 ring.get("normal"))
-        for i in range(n_poses):
-            u = anchors[j] - W[j] @ x_pins[i]
-            tens[i, j] = max(0.0, float(forces[i, j] @ u / np.linalg.norm(u)))
     dist = TargetDistance(targets, tracked)
     loc0 = np.asarray(locations, float).copy()
 
@@ -960,22 +1069,30 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
                               k_rep=config.k_rep, eps_rep=config.eps_rep, k_dir=k_dir,
                               fixed_locations=fixed)
 
-    # The start: strings at the stage-1 points (anchors and tensions free). This, not the
-    # free pin forces, is the layout the sliding rounds must not make worse.
-    prob = build_problem(fem, [dist, strings(loc0, anchors, tens, True), *other_terms],
-                         n_poses=n_poses, x_init=x_pins)
-    # Any equilibrium point is a valid start: on toureiffel2d this solve uses all 500
-    # iterations and ends at residual 1e-7 (each sliding round converges in ~50; capped at
-    # 150 it ended at residual 4e-4, not an equilibrium).
-    start = solve(prob, config.string_solver)
-    msg = (f"stage 2 (strings) at the stage-1 points: E_d {start.distance:.4g}"
-           + (f" (free pin forces: {start_distance:.4g})" if start_distance is not None else ""))
+    given = start is not None
+    if given:
+        start_prob = None
+        msg = f"stage 2 (strings) starts from the stage-1 strings: E_d {start.distance:.4g}"
+    else:
+        anchors, tens = strings_from_pins(kernel_weight_matrix(fem.mesh, locations, h),
+                                          forces, x_pins, ring)
+        # The start: strings at the pin points (anchors and tensions free). This, not the
+        # free pin forces, is the layout the sliding rounds must not make worse. Any
+        # equilibrium point is a valid start: on toureiffel2d this solve used all 500
+        # iterations and ended at residual 1e-7 (each sliding round converges in ~50; capped
+        # at 150 it ended at residual 4e-4, not an equilibrium).
+        start_prob, start, _ = strings_at_points(
+            fem, targets, tracked, loc0, anchors, tens, x_pins, ring,
+            solver=config.string_solver, other_terms=other_terms, h=h, k_dir=k_dir,
+            k_imls=config.k_imls, k_rep=config.k_rep, eps_rep=config.eps_rep)
+        msg = (f"stage 2 (strings) at the stage-1 points: E_d {start.distance:.4g}"
+               + (f" (free pin forces: {start_distance:.4g})"
+                  if start_distance is not None else ""))
     log.info(msg)
     if progress is not None:
         progress(msg)
     rounds = [{"round": "start", "distance": start.distance, "objective": start.objective,
                "max_move": 0.0, "success": start.success, "iterations": start.iterations}]
-    start_prob = prob
     anchors = start.values["string_anchors"].reshape(na, d)
     tens = np.maximum(start.values["string_tensions"].reshape(n_poses, na), 0.0)
     loc, x, res = loc0.copy(), start.x, start
@@ -1008,6 +1125,9 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         log.warning(status)
         loc, res, prob = loc0, start, start_prob
         anchors, tens = start_state
+        if prob is None:  # the given start: its problem, rebuilt (it is not stored)
+            prob = build_problem(fem, [dist, strings(loc0, anchors, tens, True),
+                                       *other_terms], n_poses=n_poses, x_init=start.x)
     if start_distance is not None and res.distance > start_distance:
         # Strings are what the model asks for, so the result is kept even when it is worse
         # than the free pin forces of stage 1 (strings only pull, along one line each).
@@ -1016,4 +1136,4 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
     final = strings(loc, anchors, tens, True)
     return Stage2Result(locations=loc, forces=tens, result=res, problem=prob, rounds=rounds,
                         pins=final, accepted=True, status=status,
-                        seconds=time.perf_counter() - t0, start=start)
+                        seconds=time.perf_counter() - t0, start=None if given else start)

@@ -101,7 +101,7 @@ def tables(runs):
                 row[f"({c}) max"] = f"{st.errors[i]['max']:.3g}"
                 row[f"({c}) mean"] = f"{st.errors[i]['mean']:.3g}"
                 start = getattr(st.details, "start", None) if st.name == "locations" else None
-                if start is not None:  # strings at the stage-1 points (stage 2's start)
+                if start is not None:  # strings made at stage-1 pin points (stage 2's start)
                     e = pose_errors(m, start.x)[i]
                     row["(1s) max"], row["(1s) mean"] = f"{e['max']:.3g}", f"{e['mean']:.3g}"
             fin = run.final.errors[i]
@@ -118,6 +118,9 @@ def tables(runs):
                    "stages": ",".join(s.name for s in run.stages),
                    "weights k_sparse/k_soft/k_smooth": _weights(run),
                    "converged": run.ok})
+    if t1 and all(r["(1s) max"] == "" for r in t1):  # only for strings made from pins
+        for r in t1:
+            del r["(1s) max"], r["(1s) mean"]
     return t1, t2
 
 

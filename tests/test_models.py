@@ -197,7 +197,7 @@ TE = Path(__file__).resolve().parents[1] / "models" / "toureiffel2d"
 
 
 def test_toureiffel_strings_end_to_end_and_servo_dry_run(tmp_path):
-    """Stage 1 picks 5 string places, stage 2 makes them strings to the ring; the servo
+    """Stage 1 picks 5 strings to the ring, stage 2 slides their attachment points; the servo
     controller reads the design and plans the playback (dry run, no port)."""
     import json
 
@@ -215,10 +215,14 @@ def test_toureiffel_strings_end_to_end_and_servo_dry_run(tmp_path):
     for e in d["stages"][-1]["errors"]:
         assert e["mean"] <= 0.005 * d["size"] and e["max"] <= 0.03 * d["size"]
     assert d["stages"][-1]["resimulation"]["ok"]
-    # Stage 2's start is the strings solved at the stage-1 points; sliding never ends above it.
-    st2 = d["stages"][-1]["stage2"]
-    assert st2["start"]["max_residual"] < 1e-6  # an equilibrium: a real string design
-    assert d["stages"][-1]["solver"]["distance"] <= st2["start"]["distance"] * (1 + 1e-9)
+    # Stage 1 selected strings (not free pins), and stage 2 starts from them: it never ends
+    # above them, in E_d and in every pose's max and mean error.
+    s1, s2 = d["stages"]
+    assert s1["actuators"]["strings"]["poses"][0]["tension_N"]
+    assert s1["solver"]["max_residual"] < 1e-6  # an equilibrium: a real string design
+    assert s2["solver"]["distance"] <= s1["solver"]["distance"] * (1 + 1e-9)
+    for e1, e2 in zip(s1["errors"], s2["errors"]):
+        assert e2["max"] <= e1["max"] and e2["mean"] <= e1["mean"]
     from characterdesign.hardware.design import load_string_design
 
     design = load_string_design(out)

@@ -66,3 +66,87 @@ def test_unreachable_range_and_budget(planted):
     r = initial_actuation(fem, X[:, B], B, Stage1Config(count=(1, 1), max_solves=2), x_init=X)
     assert not r.in_range and "not met" in r.status
     assert r.vertices.size >= 1
+
+
+# ---------------------------------------------------------------- string candidates
+def _string_tower(dim):
+    """A tower (2D 8 x 40 mm, or 3D 6 x 6 x 24 mm), base fixed, and a support ring."""
+    from characterdesign.materials import get_material
+    from characterdesign.shapes import box3d
+
+    if dim == 2:
+        mesh = grid2d(4, 20, 8.0, 40.0)
+        fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+        ring = {"centre": np.array([4.0, 20.0]), "radius": 40.0}
+    else:
+        mesh = box3d(2, 2, 8, (6.0, 6.0, 24.0))
+        fem = FemModel(mesh, get_material("silicone"), unit="mm")
+        ring = {"centre": np.array([3.0, 3.0, 30.0]), "radius": 30.0,
+                "normal": np.array([0.0, 0.0, 1.0])}
+    up = dim - 1
+    base = np.flatnonzero(np.isclose(mesh.vertices[:, up], 0))
+    return mesh, fem, ring, base
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_candidate_strings_derivatives(dim, rng):
+    """Taylor test of the string candidates' forces, eq. 13 and eq. 14 together with the
+    tension sparsity (eq. 7): the Lagrangian Hessian is exact."""
+    from characterdesign.actuators import ClampActuators, TargetDistance
+    from characterdesign.problem import build_problem
+    from characterdesign.regularizers import SparseForces
+    from characterdesign.sliding import CandidateStrings
+    from characterdesign.stages import candidate_string_start
+    from tests.conftest import lagrangian_hessian_taylor_rates
+
+    mesh, fem, ring, base = _string_tower(dim)
+    B = mesh.boundary_vertices
+    cand = B[~np.isin(B, base)][::3]
+    a0, k0 = candidate_string_start(fem, cand, None, ring, 2)
+    k0 = k0 + 0.05 * fem.force_scale * rng.random(k0.shape)  # away from zero
+    cs = CandidateStrings(cand, a0 + 0.5 * rng.standard_normal(a0.shape), k0,
+                          centre=ring["centre"], radius=ring["radius"],
+                          plane_normal=ring.get("normal"), k_dir=1e-2)
+    T = mesh.vertices[B] + 0.3 * rng.standard_normal((2,) + mesh.vertices[B].shape)
+    P = build_problem(fem, [TargetDistance(T, B), cs, SparseForces(cs, 1e-3, eps=1e-2),
+                            ClampActuators([base], fixed=True)], n_poses=2)
+    rates = lagrangian_hessian_taylor_rates(P, rng, z_noise=1e-4, step=1e-3)
+    assert np.all(rates > 1.8), rates
+
+
+def test_string_candidates_find_the_planted_strings():
+    """Targets from two known strings (attached at vertices, anchors on the ring, tensions per
+    pose); stage 1 with string candidates selects those two places, and its debiased layout
+    is a string layout: tensions >= 0, anchors on the ring, poses close to the targets."""
+    from characterdesign.actuators import ClampActuators
+    from characterdesign.forward import StringLoad
+    from characterdesign.sliding import SlidingStrings
+
+    mesh, fem, ring, base = _string_tower(2)
+    V, B = mesh.vertices, mesh.boundary_vertices
+    true = np.array([int(B[np.argmin(np.linalg.norm(V[B] - p, axis=1))])
+                     for p in ([0.0, 34.0], [8.0, 28.0])])
+    ang = np.deg2rad([165.0, 5.0])
+    A = ring["centre"] + ring["radius"] * np.c_[np.cos(ang), np.sin(ang)]
+    K = np.array([[0.3, 0.05], [0.02, 0.25]]) * fem.force_scale
+    X = np.array([simulate(fem, Loading(
+        prescribed_vertices=base, prescribed_positions=V[base],
+        strings=[StringLoad(np.array([true[j]]), np.ones(1), A[j], K[i, j])
+                 for j in range(2)])).x for i in range(2)])
+    moved = np.linalg.norm(X[:, B] - V[B], axis=2).max()
+    assert moved > 2.0  # the strings do bend the tower
+    # (At k_sparse 1e-3 a third, weak string at the top corner is active too; a range of
+    # exactly 2 makes the driver go on to the k where only the planted two remain.)
+    r = initial_actuation(fem, X[:, B], B, Stage1Config(count=(2, 2)), x_init=X,
+                          other_terms=[ClampActuators([base], fixed=True)], ring=ring)
+    assert r.in_range and r.vertices.size == 2, r.status
+    assert set(r.vertices.tolist()) == set(true.tolist())
+    assert isinstance(r.pins, SlidingStrings)
+    loc, anc, ten = r.pins.values_of(r.result.values, 2, 2)
+    assert r.result.success and np.all(ten >= 0) and r.forces.shape == (2, 2)
+    np.testing.assert_allclose(np.linalg.norm(anc - ring["centre"], axis=1), ring["radius"],
+                               rtol=1e-6)
+    # The debiased strings spread their pull over the kernel support around the vertex
+    # (eq. 10), the planted ones pulled the vertex alone: close, not exact (0.45 of 29 mm).
+    err = np.linalg.norm(r.result.x[:, B] - X[:, B], axis=2).max()
+    assert err < 0.03 * moved, (err, moved)
