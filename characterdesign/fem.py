@@ -173,11 +173,18 @@ class TripletAssembler:
         ur, uc = ukey % shape[0], ukey // shape[0]
         self.shape = shape
         self.n_triplets = n_trip
-        self.sparsity = ca.Sparsity.triplet(shape[0], shape[1], ur.tolist(), uc.tolist())
-        scatter = sp.csc_matrix(
-            (w[keep], (inv.ravel(), keep)), shape=(ukey.size, n_trip)
-        )
-        self.scatter = sparse_dm(scatter)
+        # CSC arrays built directly, passed as lists (casadi converts lists several times
+        # faster than numpy arrays, and than Sparsity.triplet's sort): on grampolo3d this
+        # halved the assembly part of build_problem.
+        colind = np.zeros(shape[1] + 1, np.int64)
+        np.cumsum(np.bincount(uc, minlength=shape[1]), out=colind[1:])
+        self.sparsity = ca.Sparsity(shape[0], shape[1], colind.tolist(), ur.tolist())
+        # The scatter (n_unique, n_triplets): column t holds the weight of triplet t in the
+        # row of its (row, col) pair; triplets not kept have empty columns.
+        has = np.zeros(n_trip + 1, np.int64)
+        has[keep + 1] = 1
+        self.scatter = ca.DM(ca.Sparsity(ukey.size, n_trip, np.cumsum(has).tolist(),
+                                         inv.ravel().tolist()), w[keep].tolist())
         self.rows, self.cols = ur, uc
 
     @property

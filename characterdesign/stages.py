@@ -882,8 +882,9 @@ class Stage2Config:
     h : kernel support radius [unit] (default 2.5 x mean boundary edge length).
     max_rounds : re-centred solves (each lets actuators move by h / 2).
     min_decrease : stop when a round lowers the objective by less than this fraction of the
-        previous round's (0: only ``max_rounds`` and the move test stop). On palmy2d rounds
-        6-8 each gained 0.8-2 %.
+        previous round's, or when the gains shrink so that the next round's forecast (the last
+        gain times its ratio to the one before) is below it (0: only ``max_rounds`` and the
+        move test stop). On palmy2d rounds 6-8 each gained 0.8-2 %.
     solver : solver name for sliding pins.
     string_solver : solver name for strings; the exact Hessian by default, since the string
         direction's curvature (it depends on the deformed attachment point) is what
@@ -1004,12 +1005,20 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
 
 
 def _small_gain(rounds: list, min_decrease: float) -> bool:
-    """Whether the last round lowered the objective by less than ``min_decrease`` of the one
-    before (the objective, not E_d: for strings E_d alone need not fall every round)."""
+    """Whether to stop the rounds: the last one lowered the objective by less than
+    ``min_decrease`` of the one before, or the gains shrink geometrically and the next one's
+    forecast (last gain x last gain / previous gain) is below it. The objective, not E_d: for
+    strings E_d alone need not fall every round. On grampolo3d the gains were 30, 22, 11,
+    3.9 %, the forecast 1.4 %, and the round that the plain rule ran next gained 1.3 % in
+    25 s."""
     if len(rounds) < 2 or min_decrease <= 0:
         return False
-    prev, last = rounds[-2]["objective"], rounds[-1]["objective"]
-    return prev - last < min_decrease * abs(prev)
+    gains = [(a["objective"] - b["objective"]) / abs(a["objective"])
+             for a, b in zip(rounds[:-1], rounds[1:])]
+    if gains[-1] < min_decrease:
+        return True
+    return len(gains) >= 2 and 0 < gains[-1] < gains[-2] and \
+        gains[-1] ** 2 / gains[-2] < min_decrease
 
 
 def ring_anchor(point: np.ndarray, direction: np.ndarray, centre, radius, normal=None):

@@ -215,3 +215,22 @@ def test_string_terms_derivatives(rng):
                       n_poses=1)
     rates = lagrangian_hessian_taylor_rates(P, rng, z_noise=1e-4, step=1e-3)
     assert np.all(rates > 1.8), rates
+
+
+def test_rounds_stop_on_a_small_or_forecast_small_gain():
+    """Stage 2's stop rule on objective sequences: a gain below min_decrease stops, and so does
+    a geometric decay whose next gain is forecast below it; rising or steady gains go on."""
+    from characterdesign.stages import _small_gain
+
+    def rounds(objs):
+        return [{"objective": o} for o in objs]
+
+    assert not _small_gain(rounds([1.0]), 0.02)
+    assert _small_gain(rounds([1.0, 0.99]), 0.02)  # 1 % gain
+    assert not _small_gain(rounds([1.0, 0.9]), 0.02)
+    # grampolo3d's gains 30, 22, 11, 3.9 %: forecast 1.4 % after the fourth
+    objs = [0.06876, 0.04834, 0.03757, 0.03348, 0.03219]
+    assert [_small_gain(rounds(objs[:k]), 0.02) for k in range(2, 6)] == [False] * 3 + [True]
+    assert not _small_gain(rounds([1.0, 0.9, 0.81, 0.729]), 0.02)  # steady 10 % gains
+    assert not _small_gain(rounds([1.0, 0.97, 0.9]), 0.02)  # growing gains
+    assert not _small_gain(rounds([1.0, 0.9, 0.8]), 0.0)  # 0 disables the rule
