@@ -18,7 +18,9 @@ The stage problem (``stage="actuation"``, the only one so far) is the problem of
 pipeline stage with the actuators fixed (see :func:`~characterdesign.pipeline.design_model`):
 the user's pins or clamps, and for a model with an admissible actuator count the pins chosen by
 stage 1 (run once beforehand with the model's solver, not timed), re-posed cold (positions from
-the targets, least-squares forces) like a user layout. Fixed bases stay in.
+the targets, least-squares forces) like a user layout. Fixed bases stay in. For a string model
+the bench times this pin problem too (pins chosen by a pin stage 1): a relaxation of the string
+problem that the pipeline solves, not that problem itself.
 
 Time limits: IPOPT gets ``max_wall_time``, L-BFGS-B its ``time_limit``; the augmented
 Lagrangian solver has no time option, so its problem functions raise once the budget is spent

@@ -398,8 +398,8 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     """Design a model with the stages it asks for (``stages`` in model.toml, or the argument):
 
     - ``"actuation"``: stage 1 if [actuators].count gives a range, else the user's layout;
-    - ``"locations"``: stage 2, pins slide along the surface (kept only if E_d does not grow),
-      or the stage-1 places become strings to the support ring;
+    - ``"locations"``: stage 2, pins or strings (stage 1 makes a string model's layout
+      strings) slide along the surface, kept only if E_d does not grow;
     - ``"materials"``: stage 3, the two-material layout for the actuators found before.
 
     With ``checkpoint_dir`` every finished stage is stored there (``checkpoints/N-NAME.pkl``,
@@ -422,7 +422,8 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
             "their vertex groups")
     if model.actuator_kind == "string" and "locations" not in wanted:
         raise UnsupportedModelError(
-            f"model {model.name}: string actuators are made in stage 2: add 'locations'")
+            f"model {model.name}: string models run stage 2 ('locations', where the strings "
+            "slide): add it")
     if model.actuator_count is not None and model.actuator_kind == "clamp":
         raise UnsupportedModelError(
             f"model {model.name}: automatic selection is for pins and strings, not clamps")
@@ -582,8 +583,7 @@ def _stage_locations(model, fem, name, opts, base, dist, records, progress) -> S
         strings = next(t for t in prev.terms if isinstance(t, SlidingStrings))
         st2 = string_locations(fem, model.targets, model.tracked, strings.locations, None,
                                None, model.ring, cfg2, other_terms=base,
-                               start_distance=prev.result.distance, start=prev.result,
-                               progress=progress)
+                               start=prev.result, start_term=strings, progress=progress)
     else:
         pins = next(t for t in prev.terms if isinstance(t, PinActuators))
         q = pins.forces(prev.result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
@@ -678,7 +678,7 @@ def design_dict(run: DesignRun) -> dict:
                              "rounds": st.details.rounds, "seconds": st.details.seconds,
                              "locations": st.details.locations.tolist()}
             start = getattr(st.details, "start", None)
-            if start is not None:  # strings at the stage-1 points: what the rounds start from
+            if start is not None:  # strings solved at pin places: what the rounds start from
                 rec["stage2"]["start"] = {"distance": start.distance, "success": start.success,
                                           "status": start.status,
                                           "max_residual": start.max_residual,

@@ -11,8 +11,10 @@
 The support radius is h = ``H_FACTOR`` x the mean boundary edge length (2.5: a point of the
 surface is covered by about 5 kernels in 2D, enough for a smooth field, few enough to keep the
 force local). Each actuator owns a fixed neighbourhood of candidate vertices (those within
-h + its move radius of the location the problem was built at) and its location is bounded to
-that move radius, so the kernels it uses are always in its neighbourhood; the stage driver
+h + sqrt(d) x its move radius of the location the problem was built at) and its location is
+bounded to a box of that move radius, so the kernels it uses are always in its neighbourhood
+(with h + move alone, a grampolo3d pin that moved diagonally lost kernel vertices, and its
+re-simulation, with the full kernel, landed 1.1 um away); the stage driver
 re-centres the neighbourhoods between solves as actuators travel.
 """
 
@@ -132,13 +134,14 @@ class SlidingPins(Term):
         return h, move, eps
 
     def neighbourhoods(self, mesh) -> list[np.ndarray]:
-        """Boundary vertices each actuator may touch in this problem."""
+        """Boundary vertices each actuator may touch in this problem: those within h of any
+        point of its location's bounds, the box l0 +- move (corners move sqrt(d) away)."""
         h, move, _ = self._params(mesh)
         B = mesh.boundary_vertices
         out = []
         for j, l0 in enumerate(self.locations):
             dist = np.linalg.norm(mesh.vertices[B] - l0, axis=1)
-            nb = B[dist < h + move]
+            nb = B[dist < h + move * np.sqrt(mesh.dim)]
             if nb.size == 0 or dist.min() >= h:
                 raise ProblemError(f"sliding pin {j} at {l0} is not within h = {h:.3g} of the "
                                    "surface")
@@ -474,6 +477,10 @@ class CandidateStrings(_RingStrings, Term):
             raise ProblemError("string candidate vertices out of range")
         if np.unique(self.vertices).size != nc:
             raise ProblemError("string candidate vertices repeat")
+        inner = self.vertices[~np.isin(self.vertices, ctx.mesh.boundary_vertices)]
+        if inner.size:
+            raise ProblemError(f"string candidates must be boundary vertices; "
+                               f"{inner[:10].tolist()} are not")
         if self.anchors.shape != (nc, d) or self.tensions.shape != (npz, nc):
             raise ProblemError(f"anchors must be ({nc}, {d}) and tensions ({npz}, {nc})")
         if d == 3 and self.plane_normal is None:

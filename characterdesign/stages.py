@@ -917,8 +917,9 @@ class Stage2Result:
     """Stage 2 outcome: final rest locations (n_a, d), forces (n_poses, n_a, d) [N], the
     SolveResult and DesignProblem of the last round, the per-round history, the fixed-location
     pin term for later stages (kernel weights at the final locations), and whether the result
-    was accepted (it never increases E_d of the layout it started from). For strings,
-    ``start`` is the solve at the stage-1 points that the rounds start from (None for pins)."""
+    was accepted (it never increases E_d of the layout it started from). For strings made
+    from pin places, ``start`` is the strings' solve there that the rounds start from (None
+    for pins, and for strings that start from a given string design)."""
 
     locations: np.ndarray
     forces: np.ndarray
@@ -1013,7 +1014,7 @@ def _small_gain(rounds: list, min_decrease: float) -> bool:
     25 s."""
     if len(rounds) < 2 or min_decrease <= 0:
         return False
-    gains = [(a["objective"] - b["objective"]) / abs(a["objective"])
+    gains = [(a["objective"] - b["objective"]) / max(abs(a["objective"]), 1e-300)
              for a, b in zip(rounds[:-1], rounds[1:])]
     if gains[-1] < min_decrease:
         return True
@@ -1047,12 +1048,14 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
                      forces: np.ndarray | None, x_pins: np.ndarray | None, ring: dict,
                      config: Stage2Config, *, other_terms=(), start_distance: float | None = None,
                      k_dir: float = 1e-3, start: SolveResult | None = None,
-                     progress=None) -> Stage2Result:
+                     start_term=None, progress=None) -> Stage2Result:
     """Stage 2 for strings (eq. 12-14): the strings' attachment points slide on the surface.
 
     The rounds start from a string layout at ``locations``: ``start``, a solved string
-    design there (stage 1's strings: its ``string_anchors`` and ``string_tensions`` are the
-    start values; ``forces`` and ``x_pins`` are then unused), or else one made from pin
+    design there (stage 1's strings, with their SlidingStrings ``start_term``: its
+    ``string_anchors`` and ``string_tensions`` are the start values, and if sliding does not
+    improve on it, it is returned as it is; ``forces`` and ``x_pins`` are then unused), or
+    else one made from pin
     ``forces`` (n_poses, n_a, d) and positions ``x_pins``: each pin's initial anchor is where
     its largest force, from its deformed point, meets the ring, initial tensions are the force
     components toward that anchor (clipped at 0), and the strings are solved at the pin points
@@ -1079,6 +1082,8 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
                               fixed_locations=fixed)
 
     given = start is not None
+    if given != (start_term is not None):
+        raise ValueError("give start and start_term together")
     if given:
         start_prob = None
         msg = f"stage 2 (strings) starts from the stage-1 strings: E_d {start.distance:.4g}"
@@ -1134,9 +1139,13 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         log.warning(status)
         loc, res, prob = loc0, start, start_prob
         anchors, tens = start_state
-        if prob is None:  # the given start: its problem, rebuilt (it is not stored)
-            prob = build_problem(fem, [dist, strings(loc0, anchors, tens, True),
-                                       *other_terms], n_poses=n_poses, x_init=start.x)
+    if given and res is start:
+        # The given design as it is (its own kernel radius and weights); its problem rebuilt.
+        final = start_term.with_values(start.values, n_poses, d)
+        prob = build_problem(fem, [dist, final, *other_terms], n_poses=n_poses, x_init=start.x)
+        return Stage2Result(locations=loc0, forces=final.values_of(start.values, n_poses, d)[2],
+                            result=start, problem=prob, rounds=rounds, pins=final,
+                            accepted=True, status=status, seconds=time.perf_counter() - t0)
     if start_distance is not None and res.distance > start_distance:
         # Strings are what the model asks for, so the result is kept even when it is worse
         # than the free pin forces of stage 1 (strings only pull, along one line each).

@@ -218,9 +218,10 @@ def test_toureiffel_strings_end_to_end_and_servo_dry_run(tmp_path):
     # Stage 1 selected strings (not free pins), and stage 2 starts from them: it never ends
     # above them, in E_d and in every pose's max and mean error.
     s1, s2 = d["stages"]
-    assert s1["actuators"]["strings"]["poses"][0]["tension_N"]
+    assert all(max(p["tension_N"]) > 0 for p in s1["actuators"]["strings"]["poses"])
     assert s1["solver"]["max_residual"] < 1e-6  # an equilibrium: a real string design
     assert s2["solver"]["distance"] <= s1["solver"]["distance"] * (1 + 1e-9)
+    # Per pose this is observed, not guaranteed (stage 2 lowers E_d; margins >= 4 % here).
     for e1, e2 in zip(s1["errors"], s2["errors"]):
         assert e2["max"] <= e1["max"] and e2["mean"] <= e1["mean"]
     from characterdesign.hardware.design import load_string_design

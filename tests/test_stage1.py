@@ -150,3 +150,17 @@ def test_string_candidates_find_the_planted_strings():
     # (eq. 10), the planted ones pulled the vertex alone: close, not exact (0.45 of 29 mm).
     err = np.linalg.norm(r.result.x[:, B] - X[:, B], axis=2).max()
     assert err < 0.03 * moved, (err, moved)
+
+
+def test_string_candidates_must_lie_on_the_boundary():
+    from characterdesign.actuators import TargetDistance
+    from characterdesign.problem import ProblemError, build_problem
+    from characterdesign.sliding import CandidateStrings
+
+    mesh, fem, ring, base = _string_tower(2)
+    inner = np.setdiff1d(np.arange(mesh.n_vertices), mesh.boundary_vertices)[:2]
+    cs = CandidateStrings(inner, np.zeros((2, 2)), np.zeros((1, 2)), centre=ring["centre"],
+                          radius=ring["radius"])
+    B = mesh.boundary_vertices
+    with pytest.raises(ProblemError, match="boundary vertices"):
+        build_problem(fem, [TargetDistance(mesh.vertices[B][None], B), cs], n_poses=1)

@@ -234,3 +234,21 @@ def test_rounds_stop_on_a_small_or_forecast_small_gain():
     assert not _small_gain(rounds([1.0, 0.9, 0.81, 0.729]), 0.02)  # steady 10 % gains
     assert not _small_gain(rounds([1.0, 0.97, 0.9]), 0.02)  # growing gains
     assert not _small_gain(rounds([1.0, 0.9, 0.8]), 0.0)  # 0 disables the rule
+
+
+@pytest.mark.parametrize("mesh", [grid2d(20, 3, 40.0, 6.0), box3d(10, 7, 10, (20.0, 14.0, 20.0))],
+                         ids=["2d", "3d"])
+def test_neighbourhood_covers_the_kernel_at_every_reachable_location(mesh):
+    """A pin's location may reach any corner of its box l0 +- move; the neighbourhood holds
+    every vertex of the kernel there, so the problem's eq. 10 weights are the full kernel's."""
+    import itertools
+
+    B = mesh.boundary_vertices
+    l0 = mesh.vertices[B[len(B) // 3]]
+    pins = SlidingPins(l0[None], np.zeros((1, 1, mesh.dim)))
+    h, move, _ = pins._params(mesh)
+    nb = set(pins.neighbourhoods(mesh)[0].tolist())
+    for signs in itertools.product((-1.0, 1.0), repeat=mesh.dim):
+        corner = l0 + move * np.array(signs)
+        idx, w = kernel_weights(mesh, corner, h)
+        assert set(idx[w > 0].tolist()) <= nb
