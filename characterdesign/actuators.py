@@ -52,16 +52,7 @@ class TargetDistance(Term):
         if n_poses != ctx.n_poses or d != ctx.dim:
             raise ProblemError(
                 f"targets have shape {self.targets.shape}, expected ({ctx.n_poses}, k, {ctx.dim})")
-        if sp.issparse(self.points):
-            A = sp.csr_matrix(self.points)
-        else:
-            idx = np.asarray(self.points, dtype=np.int64).ravel()
-            if idx.size and (idx.min() < 0 or idx.max() >= ctx.mesh.n_vertices):
-                raise ProblemError("tracked point indices out of range")
-            A = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), idx)),
-                              shape=(idx.size, ctx.mesh.n_vertices))
-        if A.shape != (k, ctx.mesh.n_vertices):
-            raise ProblemError(f"points matrix must be ({k}, {ctx.mesh.n_vertices})")
+        A = self.matrix(ctx.mesh.n_vertices)
         used = np.unique(A.nonzero()[1])
         A_loc = A[:, used].tocsc()
         w = np.ones(n_poses) if self.pose_weights is None else np.asarray(self.pose_weights, float)
@@ -76,6 +67,28 @@ class TargetDistance(Term):
                 kind="objective", variables=ctx.vertex_x_index(i, used).ravel(),
                 function=ca.Function("E_d", [v], [e]), label=f"E_d[pose {i}]"))
         return out
+
+    def matrix(self, n_vertices: int) -> sp.csr_matrix:
+        """(k, n) sparse matrix of the tracked points (rows: barycentric weights or a 1)."""
+        k = self.targets.shape[1]
+        if sp.issparse(self.points):
+            A = sp.csr_matrix(self.points)
+        else:
+            idx = np.asarray(self.points, dtype=np.int64).ravel()
+            if idx.size and (idx.min() < 0 or idx.max() >= n_vertices):
+                raise ProblemError("tracked point indices out of range")
+            A = sp.csr_matrix((np.ones(idx.size), (np.arange(idx.size), idx)),
+                              shape=(idx.size, n_vertices))
+        if A.shape != (k, n_vertices):
+            raise ProblemError(f"points matrix must be ({k}, {n_vertices})")
+        return A
+
+    def pose_errors(self, x: np.ndarray) -> np.ndarray:
+        """(n_poses, 2) max and mean distance [unit] of the tracked points of x to the
+        targets (Table 1's metric)."""
+        A = self.matrix(x.shape[1])
+        d = [np.linalg.norm(A @ x[i] - self.targets[i], axis=1) for i in range(x.shape[0])]
+        return np.array([[e.max(), e.mean()] for e in d])
 
     def describe(self) -> dict:
         return {"term": "TargetDistance", "points": int(self.targets.shape[1])}

@@ -399,7 +399,7 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
 
     - ``"actuation"``: stage 1 if [actuators].count gives a range, else the user's layout;
     - ``"locations"``: stage 2, pins or strings (stage 1 makes a string model's layout
-      strings) slide along the surface, kept only if E_d does not grow;
+      strings) slide along the surface, a round kept only if E_d and no pose's error grows;
     - ``"materials"``: stage 3, the two-material layout for the actuators found before.
 
     With ``checkpoint_dir`` every finished stage is stored there (``checkpoints/N-NAME.pkl``,
@@ -590,7 +590,8 @@ def _stage_locations(model, fem, name, opts, base, dist, records, progress) -> S
         st2 = actuator_locations(fem, model.targets, model.tracked,
                                  pins.rest_positions(model.mesh.vertices), q, cfg2,
                                  other_terms=base, x_init=prev.result.x,
-                                 start_distance=prev.result.distance, progress=progress)
+                                 start_distance=prev.result.distance, start_x=prev.result.x,
+                                 progress=progress)
     if st2.accepted:
         terms = (dist, st2.pins, *base)
         return _record("locations", st2.problem, st2.result, pose_errors(model, st2.result.x),

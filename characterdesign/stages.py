@@ -951,7 +951,7 @@ def kernel_weight_matrix(mesh, locations: np.ndarray, h: float | None = None):
 def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.ndarray,
                        forces: np.ndarray, config: Stage2Config, *, other_terms=(),
                        x_init: np.ndarray | None = None, start_distance: float | None = None,
-                       progress=None) -> Stage2Result:
+                       start_x: np.ndarray | None = None, progress=None) -> Stage2Result:
     """Stage 2: let pin actuators slide on the surface (eq. 8-11).
 
     Parameters
@@ -959,8 +959,13 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
     locations : (n_a, d) initial rest locations (e.g. the stage-1 vertices' positions).
     forces : (n_poses, n_a, d) initial forces [N].
     other_terms : further actuator terms kept as they are (e.g. clamps).
-    start_distance : E_d of the layout this stage starts from; if stage 2 ends above it, its
-        result is not accepted (``accepted = False``) and the caller keeps the old layout.
+    start_distance : E_d of the layout this stage starts from; a round above it does not
+        count.
+    start_x : (n_poses, n, d) positions of that layout; a round where some pose's max or mean
+        error (Table 1) is above the start's does not count either.
+
+    The result is the counting round of lowest E_d (usually the last); if no round counts,
+    it is not accepted (``accepted = False``) and the caller keeps the old layout.
     """
     from .sliding import SlidingPins, support_radius
 
@@ -973,6 +978,7 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
     x = x_init
     rounds = []
     res = prob = None
+    gate = _RoundGate(dist, start_distance, start_x)
     for rnd in range(config.max_rounds):
         term = SlidingPins(loc, q, h=h, k_imls=config.k_imls, k_rep=config.k_rep,
                            eps_rep=config.eps_rep)
@@ -980,6 +986,7 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
                              block_init=res.values if res is not None else None)
         res = solve(prob, config.solver)
         new = res.values["pin_locations"].reshape(loc.shape)
+        gate.offer(rnd, res, (prob, new, res.values["pin_forces"].reshape(q.shape)))
         moved = float(np.max(np.linalg.norm(new - loc, axis=1)))
         rounds.append({"round": rnd, "distance": res.distance, "objective": res.objective,
                        "max_move": moved, "success": res.success,
@@ -993,16 +1000,54 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
             break
         if _small_gain(rounds, config.min_decrease):
             break
-    accepted = start_distance is None or res.distance <= start_distance * (1 + 1e-9)
+    last = len(rounds) - 1
+    accepted = gate.best is not None
+    if accepted:
+        rnd, res, (prob, loc, q) = gate.best
     status = "converged" if res.success else f"solver: {res.status}"
     if not accepted:
-        status = (f"stage 2 ended at E_d {res.distance:.4g} above the start {start_distance:.4g};"
-                  " the previous layout is kept")
+        status = (f"stage 2: no round stayed at or below the start (E_d {start_distance:.4g}"
+                  f"{' and every pose error' if start_x is not None else ''}); the last ended "
+                  f"at E_d {res.distance:.4g}; the previous layout is kept")
         log.warning(status)
+    elif rnd != last:
+        status += f"; {gate.why(rnd)}"
+        log.info("stage 2: %s", gate.why(rnd))
     pins = PinActuators(weights=kernel_weight_matrix(fem.mesh, loc, h), init=q, locations=loc)
     return Stage2Result(locations=loc, forces=q, result=res, problem=prob, rounds=rounds,
                         pins=pins, accepted=accepted, status=status,
                         seconds=time.perf_counter() - t0)
+
+
+class _RoundGate:
+    """Which stage-2 rounds count: E_d at most the start's, and (given the start positions)
+    no pose's max or mean error above the start's; keeps the counting round of lowest E_d."""
+
+    def __init__(self, dist: TargetDistance, start_distance, start_x):
+        self.dist, self.start_distance = dist, start_distance
+        self.start_errors = None if start_x is None else dist.pose_errors(np.asarray(start_x))
+        self.best = None
+        self.rejected: dict = {}
+
+    def offer(self, rnd, res: SolveResult, payload) -> bool:
+        slack = 1 + 1e-9
+        if self.start_distance is not None and not res.distance <= self.start_distance * slack:
+            self.rejected[rnd] = "E_d"
+            return False
+        if self.start_errors is not None:
+            worse = np.flatnonzero(np.any(
+                self.dist.pose_errors(res.x) > self.start_errors * slack, axis=1))
+            if worse.size:
+                self.rejected[rnd] = f"pose {int(worse[0]) + 1} error"
+                return False
+        if self.best is None or res.distance < self.best[1].distance:
+            self.best = (rnd, res, payload)
+        return True
+
+    def why(self, kept) -> str:
+        """Which round was kept, and why the others were not."""
+        reasons = ", ".join(f"round {r}: {w} above the start" for r, w in self.rejected.items())
+        return f"round {kept} kept" + (f" (not counted: {reasons})" if reasons else "")
 
 
 def _small_gain(rounds: list, min_decrease: float) -> bool:
@@ -1111,6 +1156,11 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
     tens = np.maximum(start.values["string_tensions"].reshape(n_poses, na), 0.0)
     loc, x, res = loc0.copy(), start.x, start
     start_state = (anchors, tens)
+    start_ok = start.success or start.max_residual < 1e-6  # an equilibrium: a real design
+    # Rounds count if they stay at or below the start in E_d and in every pose's error (if
+    # the start is a real design; otherwise every round counts).
+    gate = _RoundGate(dist, start.distance if start_ok else None,
+                      start.x if start_ok else None)
     for rnd in range(config.max_rounds):
         term = strings(loc, anchors, tens, False)
         prob = build_problem(fem, [dist, term, *other_terms], n_poses=n_poses, x_init=x,
@@ -1128,17 +1178,23 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         loc, x = new, res.x
         anchors = res.values["string_anchors"].reshape(na, d)
         tens = np.maximum(res.values["string_tensions"].reshape(n_poses, na), 0.0)
+        gate.offer(rnd, res, (prob, loc, anchors, tens))
         if moved < 0.25 * h or _small_gain(rounds[1:], config.min_decrease):
             break
-    status = "converged" if res.success else f"solver: {res.status}"
-    start_ok = start.success or start.max_residual < 1e-6  # an equilibrium: a real design
-    accepted = res.distance <= start.distance * (1 + 1e-9) or not start_ok
-    if not accepted:
-        status = (f"sliding ended at E_d {res.distance:.4g} above the strings at the stage-1 "
-                  f"points ({start.distance:.4g}); those are kept")
+    last = len(rounds) - 2
+    if gate.best is None:
+        status = (f"sliding stayed above the strings at the stage-1 points (E_d "
+                  f"{start.distance:.4g}) in E_d or a pose's error (last round: E_d "
+                  f"{res.distance:.4g}); those are kept")
         log.warning(status)
         loc, res, prob = loc0, start, start_prob
         anchors, tens = start_state
+    else:
+        rnd, res, (prob, loc, anchors, tens) = gate.best
+        status = "converged" if res.success else f"solver: {res.status}"
+        if rnd != last:
+            status += f"; {gate.why(rnd)}"
+            log.info("stage 2 (strings): %s", gate.why(rnd))
     if given and res is start:
         # The given design as it is (its own kernel radius and weights); its problem rebuilt.
         final = start_term.with_values(start.values, n_poses, d)

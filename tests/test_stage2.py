@@ -252,3 +252,32 @@ def test_neighbourhood_covers_the_kernel_at_every_reachable_location(mesh):
         corner = l0 + move * np.array(signs)
         idx, w = kernel_weights(mesh, corner, h)
         assert set(idx[w > 0].tolist()) <= nb
+
+
+def test_round_gate_keeps_the_best_round_that_worsens_no_pose():
+    """A round counts only if its E_d and every pose's max and mean error stay at or below
+    the start's; the counting round of lowest E_d is kept."""
+    from types import SimpleNamespace
+
+    from characterdesign.stages import _RoundGate
+
+    T = np.zeros((2, 3, 2))  # two poses, three tracked points at the origin
+
+    def at(offsets):  # positions of 3 vertices: pose i's points at distance offsets[i]
+        return np.array([[[o, 0.0]] * 3 for o in offsets])
+
+    def result(offsets):
+        x = at(offsets)
+        return SimpleNamespace(x=x, distance=0.5 * float(np.sum(x**2)))
+
+    gate = _RoundGate(TargetDistance(T, np.arange(3)), result([1.0, 1.0]).distance,
+                      at([1.0, 1.0]))
+    assert gate.offer(0, result([0.9, 1.0]), "r0")
+    assert not gate.offer(1, result([0.1, 1.2]), "r1")  # lower E_d, but pose 2 got worse
+    assert gate.offer(2, result([0.8, 0.95]), "r2")
+    assert not gate.offer(3, result([1.5, 0.1]), "r3")  # E_d above the start
+    assert gate.best[0] == 2 and gate.best[2] == "r2"
+    assert "round 1: pose 2 error" in gate.why(2)
+    # Without start positions only E_d counts.
+    gate = _RoundGate(TargetDistance(T, np.arange(3)), 3.0, None)
+    assert gate.offer(0, result([0.1, 1.2]), "r0") and not gate.offer(1, result([2.0, 0.0]), "r1")
