@@ -74,6 +74,9 @@ def _cmd_design(args) -> int:
         how = (" (restored from checkpoint)" if st.restored
                else f"; build {st.build_seconds:.2f} s")
         print(f"[{st.name}] {r.summary()}{how}, stage {st.seconds:.1f} s")
+        status = getattr(st.details, "status", "") if st.name == "locations" else ""
+        if status and status != "converged":  # e.g. which round was kept, and why
+            print(f"[{st.name}] {status}")
     names = [st.name for st in run.stages]
     print(f"\n{'pose':<14}" + "".join(f"{n:>24}" for n in names)
           + f"   max/mean error [{model.unit}], size {model.size:.4g}")
