@@ -261,11 +261,13 @@ class _SparsityPath:
 
 
 def sparsity_path(fem: FemModel, targets: np.ndarray, tracked, k_values, config: Stage1Config,
-                  *, x_init: np.ndarray | None = None) -> list[PathPoint]:
+                  *, x_init: np.ndarray | None = None, other_terms=(),
+                  ring: dict | None = None) -> list[PathPoint]:
     """The regularized solutions for the given k_sparse values (in the given order, each
-    warm-started from the nearest solved one); the Fig. 3 sweep."""
+    warm-started from the nearest solved one); the Fig. 3 sweep. With ``ring``, string
+    candidates as in :func:`initial_actuation`."""
     cand = select_candidates(fem.mesh, config.candidates, config.max_candidates)
-    sp_ = _SparsityPath(fem, targets, tracked, cand, config, x_init, None)
+    sp_ = _SparsityPath(fem, targets, tracked, cand, config, x_init, None, other_terms, ring)
     for k in k_values:
         sp_.solve(float(k))
     return sorted(sp_.path, key=lambda p: p.k_sparse)
