@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import time
+import weakref
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -298,6 +299,30 @@ class DesignProblem:
         return float(self.functions["E_d"](z))
 
 
+_ASSEMBLER_CACHE_SIZE = 4  # per FEM model
+_ASSEMBLERS = weakref.WeakKeyDictionary()  # FemModel -> {digest: TripletAssembler}
+
+
+def _cached_assembler(fem: FemModel, rows, cols, shape, upper: bool, weights):
+    """A TripletAssembler for these triplets, reused from the FEM model's cache when the same
+    pattern and weights were assembled before (keyed by a digest of them)."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for a in (np.asarray(shape, np.int64), np.asarray([upper], np.int64), rows, cols,
+              np.asarray(weights, float)):
+        h.update(np.ascontiguousarray(a).view(np.uint8).data)
+    key = h.hexdigest()
+    cache = _ASSEMBLERS.setdefault(fem, {})
+    asm = cache.pop(key, None)
+    if asm is None:
+        asm = TripletAssembler(rows, cols, shape, upper=upper, weights=weights)
+    cache[key] = asm  # most recent last
+    while len(cache) > _ASSEMBLER_CACHE_SIZE:
+        cache.pop(next(iter(cache)))
+    return asm
+
+
 def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
                   x_init: np.ndarray | None = None, fixed_rho: np.ndarray | None = None,
                   block_init: dict | None = None) -> DesignProblem:
@@ -422,6 +447,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         hc.append(cols[keep])
         hv.append(vals[np.flatnonzero(keep).tolist()] if not np.all(keep) else vals)
     g_eq = ca.vertcat(*g_parts) * ca.DM(eq_mask)
+    n_fem_j, n_fem_h = len(jr), len(hr)  # the elastic triplets come first
 
     # Row weights for the equilibrium triplets: replaced rows get weight 0.
     def row_w(rows):
@@ -484,16 +510,28 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     f_phys = ca.sum1(ca.vertcat(*f_terms)) if f_terms else ca.MX(0)
     f_all = objective_scale * f_phys
 
-    def assemble(rows, cols, vals, weights, shape, upper):
+    def assemble(rows, cols, vals, weights, shape, upper, cached=False):
         rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
         cols = np.concatenate(cols) if cols else np.zeros(0, np.int64)
         w = np.concatenate(weights) if weights else np.zeros(0)
-        asm = TripletAssembler(rows, cols, shape, upper=upper, weights=w)
+        asm = (_cached_assembler(fem, rows, cols, shape, upper, w) if cached
+               else TripletAssembler(rows, cols, shape, upper=upper, weights=w))
         v = ca.vertcat(*vals) if vals else ca.MX(0, 1)
         return asm(v), asm
 
-    J, jac_asm = assemble(jr, jc, jv, jw, (ncon, nz), upper=False)
-    H, _ = assemble(hr, hc, hv, hw, (nz, nz), upper=True)
+    # The elastic parts (most of the triplets) have the same pattern and weights in every
+    # problem of a stage's rounds or continuation steps: their assemblers are cached on the
+    # FEM model; the terms' parts are assembled anew and added.
+    J_el, _ = assemble(jr[:n_fem_j], jc[:n_fem_j], jv[:n_fem_j], jw[:n_fem_j], (ncon, nz),
+                       upper=False, cached=True)
+    J_t, _ = assemble(jr[n_fem_j:], jc[n_fem_j:], jv[n_fem_j:], jw[n_fem_j:], (ncon, nz),
+                      upper=False)
+    J = J_el + J_t
+    H_el, _ = assemble(hr[:n_fem_h], hc[:n_fem_h], hv[:n_fem_h], hw[:n_fem_h], (nz, nz),
+                       upper=True, cached=True)
+    H_t, _ = assemble(hr[n_fem_h:], hc[n_fem_h:], hv[n_fem_h:], hw[n_fem_h:], (nz, nz),
+                      upper=True)
+    H = H_el + H_t
     Hgn, _ = assemble(hr_gn, hc_gn, hv_gn, hw_gn, (nz, nz), upper=True)
     grad_f = ca.gradient(f_all, zs)  # objective terms are small SX pieces: cheap
 
@@ -519,7 +557,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     z0 = init / var_scale
     secs = time.perf_counter() - t0
     log.info("design problem built: %d variables, %d constraints, %d Jacobian nonzeros, "
-             "%.3f s", nz, ncon, jac_asm.nnz, secs)
+             "%.3f s", nz, ncon, J.nnz(), secs)
     return DesignProblem(
         fem=fem, n_poses=n_poses, terms=tuple(terms), n_variables=nz, n_constraints=ncon,
         var_scale=var_scale, row_scale=row_scale, obj_scale=objective_scale,
