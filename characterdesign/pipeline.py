@@ -40,13 +40,9 @@ class UnsupportedModelError(ValueError):
 def pose_errors(model: Model, x: np.ndarray) -> list[dict]:
     """Table 1's metric per pose: max and mean Euclidean distance [unit] between the tracked
     points of ``x`` (n_poses, n, d) and the targets."""
-    A = model.tracked_matrix()
-    out = []
-    for i in range(model.n_poses):
-        dist = np.linalg.norm(A @ x[i] - model.targets[i], axis=1)
-        out.append({"pose": model.pose_names[i], "max": float(dist.max()),
-                    "mean": float(dist.mean())})
-    return out
+    e = TargetDistance(model.targets, model.tracked).pose_errors(x)
+    return [{"pose": name, "max": float(mx), "mean": float(mn)}
+            for name, (mx, mn) in zip(model.pose_names, e)]
 
 
 def _clamp_path_branches(motions: list, dim: int):
@@ -501,10 +497,11 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
         q = act.forces(result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
         anchors, tens = strings_from_pins(act.weight_matrix(model.mesh.n_vertices), q,
                                           result.x, model.ring)
-        cfg1 = stage_config(model, "stage1", Stage1Config, count=(1, 1), solver=name)
+        string_solver = model.config.get("stage1", {}).get("string_solver",
+                                                           Stage1Config.string_solver)
         problem, result, act = strings_at_points(
             fem, model.targets, model.tracked, act.rest_positions(model.mesh.vertices),
-            anchors, tens, result.x, model.ring, solver=cfg1.string_solver, other_terms=base)
+            anchors, tens, result.x, model.ring, solver=string_solver, other_terms=base)
         msg = f"strings at the user's places: E_d {result.distance:.4g}"
         log.info(msg)
         if progress is not None:

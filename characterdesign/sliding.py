@@ -512,36 +512,36 @@ class CandidateStrings(_RingStrings, Term):
         fv = np.unique(np.concatenate([V, F[np.isin(F, V).any(axis=1)].ravel()]))
         pos = {v: k for k, v in enumerate(fv)}
         cand_facets = [F[(F == v).any(axis=1)] for v in V]
+        # The same functions serve every pose (only the position indices differ).
+        v = ca.SX.sym("v", 2 * nc * d + nc)
+        A = ca.reshape(v[:nc * d], d, nc)
+        k = v[nc * d:nc * d + nc].T  # (1, nc)
+        R = A - ca.reshape(v[nc * d + nc:], d, nc)
+        U = R / ca.repmat(ca.sqrt(ca.sum1(R**2)), d, 1)
+        f_pull = ca.Function("cand_strings", [v], [ca.vec(U * ca.repmat(k, d, 1))])
+        if self.k_dir > 0:
+            w = ca.SX.sym("w", nc * d + fv.size * d)
+            A = ca.reshape(w[:nc * d], d, nc)
+            Xf = ca.reshape(w[nc * d:], d, fv.size)
+            e = 0
+            for j, vj in enumerate(V):
+                acc = 0
+                for f in cand_facets[j]:
+                    acc = acc + _facet_area_normals_sx([Xf[:, pos[q]] for q in f], d)
+                n_j = acc / ca.norm_2(acc)
+                r = A[:, j] - Xf[:, pos[vj]]
+                e = e + (1 - ca.dot(r / ca.norm_2(r), n_j)) ** 2
+            f_dir = ca.Function("E_dir_cand", [w], [self.k_dir * L2 * e])
         for i in range(ctx.n_poses):
-            kidx = self.force_index(ctx, i)
             xidx = ctx.vertex_x_index(i, V).ravel()
-            v = ca.SX.sym("v", 2 * nc * d + nc)
-            A = ca.reshape(v[:nc * d], d, nc)
-            k = v[nc * d:nc * d + nc].T  # (1, nc)
-            X = ca.reshape(v[nc * d + nc:], d, nc)
-            R = A - X
-            U = R / ca.repmat(ca.sqrt(ca.sum1(R**2)), d, 1)
-            Fq = U * ca.repmat(k, d, 1)
-            out.append(Contribution(kind="force", variables=np.concatenate([aidx, kidx, xidx]),
-                                    function=ca.Function("cand_strings", [v], [ca.vec(Fq)]),
-                                    pose=i, rows=rows, label=f"candidate strings[pose {i}]"))
+            out.append(Contribution(
+                kind="force", variables=np.concatenate([aidx, self.force_index(ctx, i), xidx]),
+                function=f_pull, pose=i, rows=rows, label=f"candidate strings[pose {i}]"))
             if self.k_dir > 0:
-                xf = ctx.vertex_x_index(i, fv).ravel()
-                w = ca.SX.sym("w", nc * d + fv.size * d)
-                A = ca.reshape(w[:nc * d], d, nc)
-                Xf = ca.reshape(w[nc * d:], d, fv.size)
-                e = 0
-                for j, vj in enumerate(V):
-                    acc = 0
-                    for f in cand_facets[j]:
-                        acc = acc + _facet_area_normals_sx([Xf[:, pos[q]] for q in f], d)
-                    n_j = acc / ca.norm_2(acc)
-                    r = A[:, j] - Xf[:, pos[vj]]
-                    e = e + (1 - ca.dot(r / ca.norm_2(r), n_j)) ** 2
                 out.append(Contribution(
-                    kind="objective", variables=np.concatenate([aidx, xf]),
-                    function=ca.Function("E_dir_cand", [w], [self.k_dir * L2 * e]),
-                    label=f"E_dir[candidates, pose {i}]"))
+                    kind="objective",
+                    variables=np.concatenate([aidx, ctx.vertex_x_index(i, fv).ravel()]),
+                    function=f_dir, label=f"E_dir[candidates, pose {i}]"))
         av = ca.SX.sym("a", nc * d)
         out.append(Contribution(
             kind="objective", variables=aidx,

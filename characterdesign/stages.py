@@ -387,13 +387,16 @@ def candidate_string_start(fem: FemModel, vertices: np.ndarray, x_init, ring: di
     N = mesh.vertex_normals
     anchors = np.array([ring_anchor(X[v], N[v], ring["centre"], ring["radius"],
                                     ring.get("normal")) for v in vertices]).reshape(-1, d)
-    tens = np.zeros((n_poses, len(vertices)))
-    for i in range(n_poses):
-        g = fem.grad(x0[i]).reshape(-1, d)[vertices]  # the force that balances them
-        u = anchors - x0[i][vertices]
-        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
-        tens[i] = np.maximum(np.sum(g * u, axis=1), 0.0)
-    return anchors, tens
+    g = np.array([fem.grad(x0[i]).reshape(-1, d)[vertices] for i in range(n_poses)])
+    return anchors, _pull_tensions(anchors, x0[:, vertices], g)
+
+
+def _pull_tensions(anchors: np.ndarray, points: np.ndarray, forces: np.ndarray) -> np.ndarray:
+    """(n_poses, n) components of ``forces`` (n_poses, n, d) at ``points`` (n_poses, n, d)
+    toward ``anchors`` (n, d), clipped at 0: what strings there can pull of them."""
+    u = anchors[None] - points
+    u /= np.maximum(np.linalg.norm(u, axis=2, keepdims=True), 1e-300)
+    return np.maximum(np.sum(forces * u, axis=2), 0.0)
 
 
 def strings_from_pins(W, forces: np.ndarray, x: np.ndarray, ring: dict):
@@ -401,18 +404,14 @@ def strings_from_pins(W, forces: np.ndarray, x: np.ndarray, ring: dict):
     (n_poses, n_a, d), positions x (n_poses, n, d)): each anchor where the pin's largest
     force, from its deformed point, meets the ring; tensions the force components toward that
     anchor (clipped at 0). Returns ((n_a, d), (n_poses, n_a))."""
-    W = W.toarray() if hasattr(W, "toarray") else np.asarray(W)
-    n_poses, na, d = forces.shape
+    P = np.array([W @ xi for xi in x])  # (n_poses, n_a, d) deformed pin points
+    _, na, d = forces.shape
     anchors = np.zeros((na, d))
-    tens = np.zeros((n_poses, na))
     for j in range(na):
         i = int(np.argmax(np.linalg.norm(forces[:, j], axis=1)))
-        anchors[j] = ring_anchor(W[j] @ x[i], forces[i, j], ring["centre"], ring["radius"],
+        anchors[j] = ring_anchor(P[i, j], forces[i, j], ring["centre"], ring["radius"],
                                  ring.get("normal"))
-        for i in range(n_poses):
-            u = anchors[j] - W[j] @ x[i]
-            tens[i, j] = max(0.0, float(forces[i, j] @ u / np.linalg.norm(u)))
-    return anchors, tens
+    return anchors, _pull_tensions(anchors, P, forces)
 
 
 def strings_at_points(fem: FemModel, targets: np.ndarray, tracked, locations: np.ndarray,

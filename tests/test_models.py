@@ -423,3 +423,31 @@ def test_user_pins_follow_the_targets_from_rest():
     assert a.distance == pytest.approx(b.distance, rel=1e-6)
     with pytest.raises(ModelError, match="homotopy_steps"):
         load_model(MODELS / "bar2d", overrides={"solver.homotopy_steps": 0})
+
+
+def test_user_string_places_are_solved_as_strings(tmp_path):
+    """A string model with user-given places (no count): stage 1 solves strings there
+    (anchors on the ring, tensions >= 0, a real equilibrium), and stage 2 starts from them."""
+    import shutil
+
+    from characterdesign.pipeline import design_model
+    from characterdesign.sliding import SlidingStrings
+
+    d = tmp_path / "te_user"
+    shutil.copytree(TE, d)
+    toml = (d / "model.toml").read_text()
+    assert "count = [5, 5]" in toml
+    toml = toml.replace("count = [5, 5]", "vertices = [8, 17, 19, 21, 26]")
+    (d / "model.toml").write_text(toml + "\n[stage2]\nmax_rounds = 1\n")
+    model = load_model(d)
+    run = design_model(model)
+    s1, s2 = run.stages
+    assert s1.name == "user_layout"
+    strings = next(t for t in s1.terms if isinstance(t, SlidingStrings))
+    loc, anc, ten = strings.values_of(s1.result.values, model.n_poses, 2)
+    np.testing.assert_allclose(loc, model.mesh.vertices[[8, 17, 19, 21, 26]])
+    assert np.all(ten >= 0) and np.all(ten.max(axis=1) > 0)
+    np.testing.assert_allclose(np.linalg.norm(anc - model.ring["centre"], axis=1),
+                               model.ring["radius"], rtol=1e-6)
+    assert s1.result.success and s1.resim["ok"], s1.resim
+    assert s2.result.distance <= s1.result.distance * (1 + 1e-9)
