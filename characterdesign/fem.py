@@ -23,6 +23,8 @@ Conventions
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 from functools import cached_property
@@ -145,6 +147,38 @@ class ElementKernels:
             jdet=ca.Function("elem_jdet", [xe, geo], [J], opts),
         )
 
+    _NAMES = ("energy", "grad", "hess", "grad_rho", "hess_lag", "jdet")
+    # Compiled: the derivative kernels, which only enter the Jacobian and Hessian functions
+    # handed to the solvers. energy and grad (~340 instructions) stay symbolic: they build the
+    # NLP's f and g, which casadi differentiates (nlpsol's own gradient function), and a
+    # compiled kernel has no derivatives.
+    _COMPILED = ("hess", "grad_rho", "hess_lag")
+
+    @property
+    def is_compiled(self) -> bool:
+        return not self.hess.is_a("SXFunction")
+
+    def compiled(self) -> "ElementKernels":
+        """The same kernels compiled to C (:mod:`characterdesign.codegen`), or ``self`` if no
+        compiler is available (logged)."""
+        from .codegen import compiled_functions
+
+        if self.is_compiled:
+            return self
+        funcs = compiled_functions({n: getattr(self, n) for n in self._COMPILED})
+        if funcs is None:
+            return self
+        return dataclasses.replace(self, **funcs)
+
+
+@functools.lru_cache(maxsize=32)
+def _element_kernels(dim: int, soft: Material, stiff: Material, interpolation: str,
+                     compiled: bool) -> ElementKernels:
+    """Kernels per (element type, materials, interpolation), built (and compiled) once per
+    process."""
+    k = ElementKernels.build(dim, soft, stiff, interpolation)
+    return k.compiled() if compiled else k
+
 
 class TripletAssembler:
     """Sums (row, col, value) triplets into a casadi sparse matrix with a constant scatter.
@@ -219,11 +253,17 @@ class FemModel:
         Worker threads for the mapped element kernels (1 = serial).
     interpolation : ``"linear"`` (eq. 15 in rho) or ``"geometric"`` (eq. 15 in w(rho), moduli
         log-uniform in rho); see the module notes.
+    compiled : evaluate the element kernels as compiled C code (True), in casadi's virtual
+        machine (False), or by mesh size and ``CHARACTERDESIGN_COMPILE`` (None, the default:
+        compiled from :data:`characterdesign.codegen.MIN_CELLS` elements). Same expressions
+        either way; see :mod:`characterdesign.codegen`.
     """
 
     def __init__(self, mesh: Mesh, soft: Material, stiff: Material | None = None, *,
                  unit: str = "mm", thickness: float | None = None, parallel: int = 1,
-                 interpolation: str = "linear") -> None:
+                 interpolation: str = "linear", compiled: bool | None = None) -> None:
+        from .codegen import wants_compiled
+
         if unit not in UNIT_TO_METRE:
             raise ValueError(f"unknown length unit {unit!r}; use one of {sorted(UNIT_TO_METRE)}")
         if mesh.dim == 2:
@@ -244,7 +284,9 @@ class FemModel:
         self.dim = d
         self.n_dof = mesh.n_vertices * d
         self.interpolation = interpolation
-        self.kernels = ElementKernels.build(d, self.soft, self.stiff, interpolation)
+        self.compiled = compiled
+        self.kernels = _element_kernels(d, self.soft, self.stiff, interpolation,
+                                        wants_compiled(mesh.n_cells, compiled))
         nloc = self.kernels.nloc
         self.nloc = nloc
         # Element gather indices, (m, nloc), element-local vertex-major.
@@ -287,7 +329,7 @@ class FemModel:
             return self
         return FemModel(self.mesh, self.soft, self.stiff, unit=self.unit,
                         thickness=self.thickness, parallel=self.parallel,
-                        interpolation=interpolation)
+                        interpolation=interpolation, compiled=self.compiled)
 
     # ------------------------------------------------------------------ symbolic pieces
     def _map(self, f: ca.Function) -> ca.Function:
@@ -299,8 +341,7 @@ class FemModel:
     @cached_property
     def _maps(self) -> dict[str, ca.Function]:
         k = self.kernels
-        return {name: self._map(getattr(k, name)) for name in
-                ("energy", "grad", "hess", "grad_rho", "hess_lag", "jdet")}
+        return {name: self._map(getattr(k, name)) for name in k._NAMES}
 
     def gather(self, x: ca.MX) -> ca.MX:
         """(nloc, m) element nodal positions from a (n_dof,) position vector."""

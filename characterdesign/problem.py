@@ -18,6 +18,7 @@ so they cost nothing at evaluation time. :meth:`DesignProblem.unpack` returns ph
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import weakref
@@ -179,7 +180,34 @@ def _nonzeros(M: ca.SX) -> ca.SX:
     return ca.vertcat(*M.nonzeros()) if M.nnz() else ca.SX(0, 1)
 
 
+# Contributions over at least this many variables are differentiated once per process and
+# reused (keyed by a digest of their serialized function): R_smooth over questionmark3d's 4,836
+# elements took 1.19 s of a 2.1 s build (casadi's SX Hessian of ||M rho||^2), serializing it
+# 0.11 s, and stage 3 builds the same R_smooth at every k_mat step.
+_COMPILE_CACHE_MIN_VARIABLES = 1000
+_COMPILE_CACHE_SIZE = 16
+_COMPILE_CACHE: dict[str, "_Compiled"] = {}
+
+
 def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
+    """The contribution's value, Jacobian and Hessian functions (cached for large ones)."""
+    if np.size(c.variables) < _COMPILE_CACHE_MIN_VARIABLES:
+        return _differentiate(c, grows)
+    import hashlib
+
+    key = hashlib.blake2b(f"{c.kind}\0{c.label}\0{np.size(c.rows)}\0".encode()
+                          + c.function.serialize().encode(), digest_size=16).hexdigest()
+    hit = _COMPILE_CACHE.pop(key, None)
+    if hit is None:
+        hit = _differentiate(c, grows)
+    _COMPILE_CACHE[key] = hit  # most recent last
+    while len(_COMPILE_CACHE) > _COMPILE_CACHE_SIZE:
+        _COMPILE_CACHE.pop(next(iter(_COMPILE_CACHE)))
+    return dataclasses.replace(hit, vidx=np.asarray(c.variables, dtype=np.int64).ravel(),
+                               grows=grows)
+
+
+def _differentiate(c: Contribution, grows: np.ndarray | None) -> _Compiled:
     k = int(np.size(c.variables))
     f = c.function
     if f.n_in() != 1 or f.size1_in(0) * f.size2_in(0) != k:

@@ -544,6 +544,9 @@ class Stage3Config:
         below 0.05), re-optimize its actuation and keep the best binary layout seen, the homogeneous (all-soft) start included, so stage 3
         never ends above the layout it started from. Off: only the last step is snapped (the
         paper's scheme).
+    equilibrium_start : start each snapped layout's re-optimization from its equilibrium with
+        the actuator points held where the step's solution has them
+        (:func:`equilibrium_start`), instead of from the gray layout's positions.
     solver : solver name (the exact Hessian: the rho-x coupling lives in the constraint
         curvature, which Gauss-Newton drops; on questionmark3d ipopt-gn kept the equilibrium
         residual near 1 for 150 iterations).
@@ -565,6 +568,7 @@ class Stage3Config:
     island_size: int = 4
     interpolation: str = "geometric"
     track_best: bool = True
+    equilibrium_start: bool = True
     solver: str = "ipopt"
 
     def __post_init__(self):
@@ -675,6 +679,56 @@ def material_islands(mesh, rho: np.ndarray, max_size: int) -> list[tuple[int, np
     return out
 
 
+def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarray,
+                      rho: np.ndarray) -> tuple[np.ndarray, int]:
+    """Positions per pose at equilibrium for the layout ``rho``, with every actuator point held
+    where ``x`` has it: pins at vertices and clamps prescribed, pins between vertices as held
+    points (stage 2), strings as their loads (anchors and tensions from ``values``).
+
+    A layout snapped from a gray one is far from the gray positions' equilibrium (palmy2d:
+    E_d 6.9e3-1.9e5 at the start of the snapped re-solves, which took minutes); starting its
+    re-optimization from this equilibrium starts it feasible up to the actuation's own rows.
+    Poses whose forward solve fails keep ``x`` (logged). Returns the positions and how many
+    poses were solved.
+    """
+    from .actuators import ClampActuators
+    from .forward import ForwardSolveError, Loading, simulate
+    from .sliding import SlidingStrings
+
+    mesh = fem.mesh
+    n = mesh.n_vertices
+    n_poses = x.shape[0]
+    out = np.array(x, dtype=float, copy=True)
+    for t in actuators:
+        if not isinstance(t, (PinActuators, ClampActuators, SlidingStrings)):
+            log.info("equilibrium start: %s is not supported; the positions stay",
+                     type(t).__name__)
+            return out, 0
+    solved = 0
+    for i in range(n_poses):
+        xi = out[i]
+        verts, held, strings = [], None, []
+        for t in actuators:
+            if isinstance(t, SlidingStrings):
+                strings += t.string_loads(values, i, n_poses, mesh)
+            elif isinstance(t, ClampActuators):
+                verts.append(np.concatenate(t.groups))
+            elif t.vertices is not None:
+                verts.append(t.vertices)
+            else:
+                W = t.weight_matrix(n)
+                held = (W, W @ xi)
+        pv = np.concatenate(verts) if verts else np.zeros(0, np.int64)
+        loading = Loading(prescribed_vertices=pv, prescribed_positions=xi[pv] if pv.size
+                          else None, strings=strings, held_points=held)
+        try:
+            out[i] = simulate(fem, loading, rho, x0=xi).x
+            solved += 1
+        except (ForwardSolveError, ValueError) as exc:
+            log.info("equilibrium start, pose %d: %s; its positions stay", i, exc)
+    return out, solved
+
+
 def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators: list,
                           config: Stage3Config, *, x_init: np.ndarray | None = None,
                           start=None, progress=None) -> Stage3Result:
@@ -714,7 +768,10 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         return res
 
     def snapped(rho_bin, x, values, warm=None, cap=True):
-        """The actuation re-optimized for a binary layout (default tolerance)."""
+        """The actuation re-optimized for a binary layout (default tolerance), from the
+        layout's equilibrium near ``x`` (:func:`equilibrium_start`)."""
+        if config.equilibrium_start and warm is None and x is not None and values:
+            x, _ = equilibrium_start(fem, actuators, values, x, rho_bin)
         prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=x,
                              fixed_rho=rho_bin, block_init=values)
         if warm is not None and (warm.z.size != prob.n_variables

@@ -161,3 +161,67 @@ def test_bad_fem_inputs(soft):
         FemModel(mesh, soft, unit="furlong", thickness=1.0)
     with pytest.raises(ValueError, match="mu"):
         Material("bad", mu=-1.0, kappa=1.0)
+
+
+@pytest.fixture
+def kernel_cache(tmp_path, monkeypatch):
+    """A fresh kernel cache folder and no in-process memo of built kernels."""
+    from characterdesign import codegen, fem as fem_module
+
+    monkeypatch.setenv("CHARACTERDESIGN_CACHE", str(tmp_path / "cache"))
+    fem_module._element_kernels.cache_clear()
+    monkeypatch.setattr(codegen, "_loaded", {})
+    monkeypatch.setattr(codegen, "_warned", set())
+    yield tmp_path / "cache" / "kernels"
+    fem_module._element_kernels.cache_clear()
+
+
+@pytest.mark.parametrize("dim,interpolation", [(2, "linear"), (3, "geometric")])
+def test_compiled_kernels_agree_with_the_virtual_machine(dim, interpolation, soft, stiff, rng,
+                                                         kernel_cache):
+    import shutil
+
+    if shutil.which("cc") is None and shutil.which("gcc") is None:
+        pytest.skip("no C compiler")
+    mesh = grid2d(5, 3) if dim == 2 else box3d(3, 2, 2, (1.0, 1.0, 1.0))
+    kw = dict(unit="mm", thickness=5.0 if dim == 2 else None, interpolation=interpolation)
+    vm = FemModel(mesh, soft, stiff, compiled=False, **kw)
+    cc = FemModel(mesh, soft, stiff, compiled=True, **kw)
+    assert not vm.kernels.is_compiled and cc.kernels.is_compiled
+    assert len(list(kernel_cache.glob("kernels_*.so"))) == 1
+    x = mesh.vertices + 0.05 * rng.standard_normal(mesh.vertices.shape)
+    rho = rng.random(mesh.n_cells)
+    assert cc.energy(x, rho) == pytest.approx(vm.energy(x, rho), rel=1e-13)
+    np.testing.assert_allclose(cc.grad(x, rho), vm.grad(x, rho), rtol=0,
+                               atol=1e-13 * np.abs(vm.grad(x, rho)).max())
+    Kv, Kc = vm.stiffness(x, rho), cc.stiffness(x, rho)
+    assert abs(Kv - Kc).max() <= 1e-13 * abs(Kv).max()
+    # The multiplier-weighted third derivatives (exact Lagrangian Hessian) as well.
+    xe = x[mesh.cells[0]].ravel()
+    geo = np.asarray(vm.geo[:, 0]).ravel()
+    lam = rng.standard_normal(xe.size)
+    hv = np.asarray(vm.kernels.hess_lag(xe, geo, rho[0], lam))
+    hc = np.asarray(cc.kernels.hess_lag(xe, geo, rho[0], lam))
+    np.testing.assert_allclose(hc, hv, rtol=0, atol=1e-13 * np.abs(hv).max())
+    assert np.isnan(cc.grad(np.where(np.arange(mesh.n_vertices)[:, None] == mesh.cells[0][0],
+                                     x[mesh.cells[0][1:]].mean(0) * 2 - x, x))).any()
+    # A second model with the same materials reuses the library (nothing compiled again).
+    from characterdesign import fem as fem_module
+
+    fem_module._element_kernels.cache_clear()
+    again = FemModel(mesh, soft, stiff, compiled=True, **kw)
+    assert again.kernels.is_compiled
+    assert len(list(kernel_cache.glob("kernels_*.so"))) == 1
+
+
+def test_compiled_kernels_fall_back_without_a_compiler(soft, stiff, monkeypatch, caplog,
+                                                       kernel_cache):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    with caplog.at_level("WARNING", logger="characterdesign.codegen"):
+        fem = FemModel(grid2d(3, 2), soft, stiff, unit="mm", thickness=5.0, compiled=True)
+    assert not fem.kernels.is_compiled
+    assert "no C compiler" in caplog.text
+    assert fem.energy(fem.mesh.vertices * 1.1) > 0
+    monkeypatch.setenv("CHARACTERDESIGN_COMPILE", "sometimes")
+    with pytest.raises(ValueError, match="CHARACTERDESIGN_COMPILE"):
+        FemModel(grid2d(3, 2), soft, stiff, unit="mm", thickness=5.0)

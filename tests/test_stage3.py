@@ -200,3 +200,23 @@ def test_bad_stage3_settings():
         Stage3Config(k_soft=-1.0)
     with pytest.raises(ValueError, match="interpolation"):
         Stage3Config(interpolation="cubic")
+
+
+def test_equilibrium_start_is_the_layouts_equilibrium_with_the_pins_held():
+    """A binary layout's re-optimization starts from its own equilibrium: the free vertices
+    balanced for that layout, the pin and clamp vertices where the given positions have
+    them."""
+    from characterdesign.stages import equilibrium_start
+
+    fem, X, B, pins, clamp, homog = _planted()
+    rho = np.zeros(fem.mesh.n_cells)
+    rho[: fem.mesh.n_cells // 3] = 1.0
+    x, solved = equilibrium_start(fem, [pins, clamp], homog.values, homog.x, rho)
+    assert solved == 1
+    held = np.concatenate([pins.vertices, clamp.groups[0]])
+    np.testing.assert_array_equal(x[0, held], homog.x[0, held])
+    free = np.setdiff1d(np.arange(fem.mesh.n_vertices), held)
+    g = fem.grad(x[0], rho).reshape(-1, 2)
+    g_old = fem.grad(homog.x[0], rho).reshape(-1, 2)
+    assert np.abs(g[free]).max() < 1e-8 * fem.force_scale * 30
+    assert np.abs(g_old[free]).max() > 1e-3 * fem.force_scale  # the old positions were not
