@@ -685,11 +685,13 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
     where ``x`` has it: pins at vertices and clamps prescribed, pins between vertices as held
     points (stage 2), strings as their loads (anchors and tensions from ``values``).
 
-    A layout snapped from a gray one is far from the gray positions' equilibrium (palmy2d:
-    E_d 6.9e3-1.9e5 at the start of the snapped re-solves, which took minutes); starting its
-    re-optimization from this equilibrium starts it feasible up to the actuation's own rows.
-    Poses whose forward solve fails keep ``x`` (logged). Returns the positions and how many
-    poses were solved.
+    The gray positions are not an equilibrium of a snapped layout (an element at rho = 0.3
+    that snaps to 0 is ~10x softer with the geometric interpolation); from this start the
+    re-optimization begins feasible up to the actuation's own rows. Measured: wormeye2d's
+    stage 3 reached the same layout and E_d in 420 instead of 427 iterations; questionmark3d's
+    snaps (clamps) are unchanged; on palmy2d the snapped gray continuous layout still did not
+    converge within 100 iterations. Poses whose forward solve fails keep ``x`` (logged).
+    Returns the positions and how many poses were solved.
     """
     from .actuators import ClampActuators
     from .forward import ForwardSolveError, Loading, simulate
