@@ -44,9 +44,10 @@ log = logging.getLogger(__name__)
 
 __all__ = ["MIN_CELLS", "compile_mode", "compiled_functions", "cache_dir", "wants_compiled"]
 
-# Below this many elements the virtual machine is fast enough (a 3D set compiles in ~3-5 s once
-# per machine; loading a cached one takes milliseconds).
-MIN_CELLS = 1500
+# From this many elements on, kernels are compiled (a set compiles in ~1-3 s once per machine;
+# loading a cached one takes milliseconds). wormeye2d (840 triangles) ran 81 s compiled
+# against 128 s uncompiled, the same design; the unit tests' small meshes stay uncompiled.
+MIN_CELLS = 500
 # -O2 without -ffast-math: IEEE semantics, the same operations as the virtual machine.
 CFLAGS = ("-O2", "-fPIC", "-shared")
 
