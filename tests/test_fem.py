@@ -179,10 +179,10 @@ def kernel_cache(tmp_path, monkeypatch):
 @pytest.mark.parametrize("dim,interpolation", [(2, "linear"), (3, "geometric")])
 def test_compiled_kernels_agree_with_the_virtual_machine(dim, interpolation, soft, stiff, rng,
                                                          kernel_cache):
-    import shutil
+    from characterdesign.codegen import _compiler
 
-    if shutil.which("cc") is None and shutil.which("gcc") is None:
-        pytest.skip("no C compiler")
+    if _compiler() is None:  # the same lookup as the library's (CC, cc, gcc)
+        pytest.skip("no C compiler on this machine (CI has one, so this runs there)")
     mesh = grid2d(5, 3) if dim == 2 else box3d(3, 2, 2, (1.0, 1.0, 1.0))
     kw = dict(unit="mm", thickness=5.0 if dim == 2 else None, interpolation=interpolation)
     vm = FemModel(mesh, soft, stiff, compiled=False, **kw)
