@@ -144,8 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", help="results folder (default results/MODEL)")
     d.add_argument("--solver", choices=list(PIPELINE_SOLVERS),
                    help="solver of stages 1 and 2 (default: their [stage1]/[stage2] "
-                        "solver keys, else the model's [solver].name, else ipopt-gn; stage 3 "
-                        "uses [stage3].solver, default ipopt)")
+                        "solver keys, else the model's [solver].name, else ipopt-gn; strings "
+                        "use their string_solver keys, stage 3 [stage3].solver; both default "
+                        "ipopt)")
     d.add_argument("--stages", help="comma-separated stages, e.g. actuation,materials "
                                     "(default: the model's 'stages', else actuation)")
     d.add_argument("--restart", action="store_true",

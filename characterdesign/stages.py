@@ -73,9 +73,12 @@ class Stage1Config:
         is every candidate: then none is); 0 disables pruning.
     active_threshold : a candidate is active if its group norm is >= this x the largest.
     solver : ``"ipopt-gn"``, ``"ipopt"`` or ``"alm"``.
-    string_solver : solver of the debias solve of string layouts (the strings at the selected
-        points, anchors and tensions free); the exact Hessian by default, as for stage 2's
-        strings (Gauss-Newton drops the string direction's curvature).
+    string_solver : solver of string candidates: the sparse path's solves and the debias solve
+        (the strings at the selected points, anchors and tensions free); the exact Hessian by
+        default, as for stage 2's strings (Gauss-Newton drops the string direction's
+        curvature). On toureiffel2d's path the exact Hessian reached the same optima as
+        ipopt-gn, whose first two solves stopped at 500 iterations (115 and 38 iterations
+        instead; stage 1 120.5 -> 75.0 s, the same design).
     """
 
     count: tuple
@@ -233,7 +236,8 @@ class _SparsityPath:
             reg = SparseForces(pins, k, alpha=cfg.alpha, eps=eps)
             prob = build_problem(fem, [self.distance, pins, reg, *self.other_terms],
                                  n_poses=self.n_poses, x_init=self.x_init)
-            res = solve(prob, cfg.solver, warm_start=warm)
+            res = solve(prob, cfg.string_solver if self.ring is not None else cfg.solver,
+                        warm_start=warm)
             self.n_solves += 1
             warm = res
             norms = self._norms(res)
@@ -499,7 +503,10 @@ class Stage3Config:
         until k_mat is about 0.1.
     k_mat_init : an absolute first eq. 16 weight instead (None: use ``k_mat_rel``).
     k_mat_factor : growth of k_mat per outer step.
-    max_outer : budget of k_mat steps.
+    max_outer : budget of k_mat steps (retries included).
+    max_retries : a failed k_mat step (not cut by the time budget) is solved again from the
+        last usable step with half the log increment (k_mat = k_prev sqrt(k / k_prev)), at most
+        this many times in a row, before the continuation ends.
     step_tol : stationarity tolerance of the continuous and k_mat solves (IPOPT's ``tol`` and
         ``dual_inf_tol``; equilibrium stays at the solver's tight default): they only lead
         the continuation, and the binary layout's final re-optimization uses the solver's
@@ -558,6 +565,7 @@ class Stage3Config:
     k_mat_init: float | None = None
     k_mat_factor: float = 3.0
     max_outer: int = 20
+    max_retries: int = 2
     step_tol: float | None = 1e-5
     step_max_iter: int | None = None
     continuous_max_iter: int | None = None
@@ -605,6 +613,9 @@ class Stage3Config:
             raise ValueError(f"max_seconds must be None or > 0, got {self.max_seconds!r}")
         if self.max_outer < 1 or self.island_size < 0:
             raise ValueError("max_outer must be >= 1 and island_size >= 0")
+        if (isinstance(self.max_retries, bool) or not isinstance(self.max_retries, numbers.Integral)
+                or self.max_retries < 0):
+            raise ValueError(f"max_retries must be an integer >= 0, got {self.max_retries!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -680,32 +691,34 @@ def material_islands(mesh, rho: np.ndarray, max_size: int) -> list[tuple[int, np
 
 
 def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarray,
-                      rho: np.ndarray) -> tuple[np.ndarray, int]:
+                      rho: np.ndarray) -> tuple[np.ndarray, dict, int]:
     """Positions per pose at equilibrium for the layout ``rho``, with every actuator point held
     where ``x`` has it: pins at vertices and clamps prescribed, pins between vertices as held
     points (stage 2), strings as their loads (anchors and tensions from ``values``).
 
     The gray positions are not an equilibrium of a snapped layout (an element at rho = 0.3
-    that snaps to 0 is ~10x softer with the geometric interpolation); from this start the
-    re-optimization begins feasible up to the actuation's own rows. Measured: wormeye2d's
-    stage 3 reached the same layout and E_d in 420 instead of 427 iterations; questionmark3d's
-    snaps (clamps) are unchanged; on palmy2d the snapped gray continuous layout still did not
-    converge within 100 iterations. Poses whose forward solve fails keep ``x`` (logged).
-    Returns the positions and how many poses were solved.
+    that snaps to 0 is ~10x softer with the geometric interpolation). Pin forces are replaced
+    by the forces that hold the pins there (the reactions: for pins at vertices the internal
+    force at those vertices, for pins between vertices the least-squares forces through their
+    weights), so the re-optimization starts feasible. Poses whose forward solve fails keep
+    ``x`` and their forces (logged). Returns the positions, the values with the pin forces
+    replaced (a copy), and how many poses were solved.
     """
     from .actuators import ClampActuators
     from .forward import ForwardSolveError, Loading, simulate
     from .sliding import SlidingStrings
 
     mesh = fem.mesh
-    n = mesh.n_vertices
+    n, d = mesh.n_vertices, mesh.dim
     n_poses = x.shape[0]
     out = np.array(x, dtype=float, copy=True)
+    vals = {k: np.array(v, dtype=float, copy=True) for k, v in values.items()}
     for t in actuators:
         if not isinstance(t, (PinActuators, ClampActuators, SlidingStrings)):
             log.info("equilibrium start: %s is not supported; the positions stay",
                      type(t).__name__)
-            return out, 0
+            return out, vals, 0
+    pin_terms = [t for t in actuators if isinstance(t, PinActuators) and t.block in vals]
     solved = 0
     for i in range(n_poses):
         xi = out[i]
@@ -725,10 +738,32 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
                           else None, strings=strings, held_points=held)
         try:
             out[i] = simulate(fem, loading, rho, x0=xi).x
-            solved += 1
         except (ForwardSolveError, ValueError) as exc:
             log.info("equilibrium start, pose %d: %s; its positions stay", i, exc)
-    return out, solved
+            continue
+        solved += 1
+        if pin_terms:
+            # The body's internal force at the held points is what the pins must apply.
+            g = fem.grad(out[i], rho).reshape(n, d)
+            for t in pin_terms:
+                W = t.weight_matrix(n)
+                na = W.shape[0]
+                q = vals[t.block].reshape(n_poses, na, d)
+                if t.vertices is not None:
+                    q[i] = g[t.vertices]
+                else:
+                    q[i] = _pin_forces_lsq(W, g)
+                if t.off.size:
+                    q[i, t.off] = 0.0
+    return out, vals, solved
+
+
+def _pin_forces_lsq(W, g: np.ndarray) -> np.ndarray:
+    """(k, d) forces q minimizing ||W^T q - g|| (W (k, n) sparse, g (n, d))."""
+    import scipy.sparse.linalg as spla
+
+    WWt = (W @ W.T).tocsc()
+    return np.atleast_2d(spla.spsolve(WWt, W @ g)).reshape(W.shape[0], -1)
 
 
 def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators: list,
@@ -773,7 +808,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         """The actuation re-optimized for a binary layout (default tolerance), from the
         layout's equilibrium near ``x`` (:func:`equilibrium_start`)."""
         if config.equilibrium_start and warm is None and x is not None and values:
-            x, _ = equilibrium_start(fem, actuators, values, x, rho_bin)
+            x, values, _ = equilibrium_start(fem, actuators, values, x, rho_bin)
         prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=x,
                              fixed_rho=rho_bin, block_init=values)
         if warm is not None and (warm.z.size != prob.n_variables
@@ -823,17 +858,25 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 kw["time_limit"] = remaining()
         return kw
 
-    # Candidates: (E_d, success, label, rho_bin, rho_continuous, problem, result).
+    # Candidates: (E_d, success, label, rho_bin, rho_continuous, problem, result, layout key).
     candidates = []
     seen = set()
 
-    def consider(rho_bin, rho_c, x, values, label, warm=None, cap=True):
+    def consider(rho_bin, rho_c, x, values, label, warm=None, cap=True, start_distance=None):
+        """Snap, re-solve and enter a layout. A layout seen before is skipped, unless
+        ``start_distance`` (the E_d of a binary step's own solution, a near-solution of this
+        layout) is clearly below (< 90 %) every earlier re-solve of it that converged: the
+        re-solve is local, and from a binary step it can reach a better optimum of the same
+        layout than from a gray step's snap (coarse grampolo3d: E_d 43.2 against 4,495 for
+        the same 113 stiff elements)."""
         key = rho_bin.astype(bool).tobytes()
         if key in seen:
-            return None
+            best_seen = min((c[0] for c in candidates if c[7] == key and c[1]), default=np.inf)
+            if start_distance is None or not start_distance < 0.9 * best_seen - 1e-12:
+                return None
         seen.add(key)
         prob, res = snapped(rho_bin, x, values, warm, cap)
-        candidates.append((res.distance, res.success, label, rho_bin, rho_c, prob, res))
+        candidates.append((res.distance, res.success, label, rho_bin, rho_c, prob, res, key))
         return res
 
     if config.track_best:
@@ -842,7 +885,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         note(f"stage 3: homogeneous start E_d {homog.distance:.4g}")
     clock["start"] = time.perf_counter()
     steps = []
-    warm, warm_step = None, -1
+    warm, warm_step, warm_k = None, -1, 0.0
+    retries, ratio = 0, config.k_mat_factor  # failed-step retries; k_mat's growth this step
     binary = False
     stopped = ""
     k_mat = 0.0
@@ -881,17 +925,29 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 stopped = (f"the time budget ({config.max_seconds:g} s) cut the k_mat "
                            f"{k_mat:.3g} step at max residual {res.max_residual:.2g}; {snap}; "
                            "the continuation ends")
+            elif k_mat > 0 and retries < config.max_retries:
+                # A smaller increment from the last usable step: half the log step.
+                retries += 1
+                base_k = warm_k if warm_k > 0 else k_mat / ratio
+                ratio = math.sqrt(ratio)
+                failed, k_mat = k_mat, base_k * ratio
+                note(f"stage 3: the k_mat {failed:.3g} step failed ({res.status}, max residual "
+                     f"{res.max_residual:.2g}); retrying from the step before with k_mat "
+                     f"{k_mat:.3g} (retry {retries} of {config.max_retries})")
+                continue
             else:
                 stopped = (f"the k_mat {k_mat:.3g} step failed ({res.status}, max residual "
-                           f"{res.max_residual:.2g}); the continuation stops at the step "
-                           "before")
+                           f"{res.max_residual:.2g})"
+                           + (f" after {retries} smaller retries" if retries else "")
+                           + "; the continuation stops at the step before")
             note(f"stage 3: {stopped}")
             break
-        warm, warm_step = res, outer
+        warm, warm_step, warm_k = res, outer, k_mat
         done = k_mat > 0 and bin_err < config.binary_eps
         if config.track_best and k_mat > 0 and step["mean_rho_1_minus_rho"] < _SNAP_MEAN:
             r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
-                         f"k_mat step {outer}")
+                         f"k_mat step {outer}",
+                         start_distance=res.distance if bin_err < config.binary_eps else None)
             step["snapped_distance"] = (r.distance if r is not None else None)
         note(f"stage 3: k_mat {k_mat:.3g}: max rho(1-rho) {bin_err:.2e}, E_d {res.distance:.4g}"
              + (f", snapped E_d {step['snapped_distance']:.4g}"
@@ -900,6 +956,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         if done:
             binary = True
             break
+        retries, ratio = 0, config.k_mat_factor
         if k_mat == 0:
             if config.k_mat_init is not None:
                 k_mat = config.k_mat_init
@@ -915,7 +972,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                  warm.values, f"k_mat step {warm_step}", cap=config.track_best)
     ok = [c for c in candidates if c[1]] or candidates
     best = min(ok, key=lambda c: c[0])
-    _, _, chosen, rho_bin, rho_c, prob, final = best
+    _, _, chosen, rho_bin, rho_c, prob, final, _ = best
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
     start_d = homog.distance if config.track_best else float("nan")
     note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "

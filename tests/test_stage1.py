@@ -114,10 +114,12 @@ def test_candidate_strings_derivatives(dim, rng):
     assert np.all(rates > 1.8), rates
 
 
-def test_string_candidates_find_the_planted_strings():
+def test_string_candidates_find_the_planted_strings(monkeypatch):
     """Targets from two known strings (attached at vertices, anchors on the ring, tensions per
     pose); stage 1 with string candidates selects those two places, and its debiased layout
-    is a string layout: tensions >= 0, anchors on the ring, poses close to the targets."""
+    is a string layout: tensions >= 0, anchors on the ring, poses close to the targets. Every
+    solve of string candidates uses ``string_solver`` (the exact Hessian), not ``solver``."""
+    import characterdesign.stages as stages_mod
     from characterdesign.actuators import ClampActuators
     from characterdesign.forward import StringLoad
     from characterdesign.sliding import SlidingStrings
@@ -137,8 +139,12 @@ def test_string_candidates_find_the_planted_strings():
     assert moved > 2.0  # the strings do bend the tower
     # (At k_sparse 1e-3 a third, weak string at the top corner is active too; a range of
     # exactly 2 makes the driver go on to the k where only the planted two remain.)
-    r = initial_actuation(fem, X[:, B], B, Stage1Config(count=(2, 2)), x_init=X,
-                          other_terms=[ClampActuators([base], fixed=True)], ring=ring)
+    used, real = [], stages_mod.solve
+    monkeypatch.setattr(stages_mod, "solve",
+                        lambda prob, solver, **kw: used.append(solver) or real(prob, solver, **kw))
+    r = initial_actuation(fem, X[:, B], B, Stage1Config(count=(2, 2), solver="ipopt-gn"),
+                          x_init=X, other_terms=[ClampActuators([base], fixed=True)], ring=ring)
+    assert used and set(used) == {"ipopt"}, used
     assert r.in_range and r.vertices.size == 2, r.status
     assert set(r.vertices.tolist()) == set(true.tolist())
     assert isinstance(r.pins, SlidingStrings)

@@ -154,6 +154,74 @@ def test_time_budget_ends_the_continuation(track_best):
         assert st.result.distance <= st.start_distance
 
 
+def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch):
+    """A k_mat step that fails (staged: the first one's result is marked failed, far off
+    equilibrium) is solved again from the last usable step with half the log increment; the
+    continuation goes on from there."""
+    import dataclasses
+
+    import characterdesign.stages as stages_mod
+
+    real = stages_mod.solve
+    calls = {"k_mat": 0}
+
+    def fail_first_k_mat(problem, solver, **kw):
+        res = real(problem, solver, **kw)
+        if any(type(t).__name__ == "BinaryPenalty" for t in problem.terms):
+            calls["k_mat"] += 1
+            if calls["k_mat"] == 1:
+                return dataclasses.replace(res, success=False, status="Staged_Failure",
+                                           max_residual=10.0)
+        return res
+
+    monkeypatch.setattr(stages_mod, "solve", fail_first_k_mat)
+    fem, X, B, pins, clamp, homog = _planted()
+    cfg = Stage3Config()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], cfg, x_init=homog.x,
+                               start=homog)
+    i = next(j for j, s in enumerate(st.steps) if s["status"] == "Staged_Failure")
+    # The retry: half the log step from the last usable k_mat (k_i / factor).
+    assert st.steps[i + 1]["k_mat"] == pytest.approx(st.steps[i]["k_mat"]
+                                                     / cfg.k_mat_factor ** 0.5)
+    assert st.binary and st.result.success and st.stopped == ""
+    assert st.result.distance < st.start_distance
+    with pytest.raises(ValueError, match="max_retries"):
+        Stage3Config(max_retries=-1)
+
+
+def test_binary_step_re_solves_a_layout_seen_from_a_gray_step(monkeypatch):
+    """A layout first snapped from a gray step is solved again from a binary step whose own
+    solution is clearly better (the re-solve is local). Staged: the first re-solve of every
+    non-homogeneous layout reports a poor E_d; the binary step's re-solve of the same layout
+    then wins with its real E_d."""
+    import dataclasses
+
+    import characterdesign.stages as stages_mod
+
+    real = stages_mod.solve
+    solved_layouts = []
+
+    def poor_first_snap(problem, solver, **kw):
+        res = real(problem, solver, **kw)
+        rho = problem.rho(problem.z0)
+        if "rho" not in problem.blocks and rho is not None and rho.any():
+            key = rho.astype(bool).tobytes()
+            first = key not in solved_layouts
+            solved_layouts.append(key)
+            if first:
+                return dataclasses.replace(res, distance=1e6 * res.distance + 1.0)
+        return res
+
+    monkeypatch.setattr(stages_mod, "solve", poor_first_snap)
+    fem, X, B, pins, clamp, homog = _planted()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(), x_init=homog.x,
+                               start=homog)
+    assert st.binary
+    assert len(solved_layouts) > len(set(solved_layouts))  # one layout was solved twice
+    assert st.chosen == f"k_mat step {len(st.steps) - 1}"  # the binary step's re-solve won
+    assert st.result.distance < 1.0 and st.result.distance < st.start_distance
+
+
 def test_cut_step_is_snapped_and_competes(monkeypatch):
     """A continuous solve that the budget cuts far from equilibrium ends the continuation, but
     its layout is snapped and re-solved, and the stopped message says what happened. (The cut
@@ -211,7 +279,7 @@ def test_equilibrium_start_is_the_layouts_equilibrium_with_the_pins_held():
     fem, X, B, pins, clamp, homog = _planted()
     rho = np.zeros(fem.mesh.n_cells)
     rho[: fem.mesh.n_cells // 3] = 1.0
-    x, solved = equilibrium_start(fem, [pins, clamp], homog.values, homog.x, rho)
+    x, values, solved = equilibrium_start(fem, [pins, clamp], homog.values, homog.x, rho)
     assert solved == 1
     held = np.concatenate([pins.vertices, clamp.groups[0]])
     np.testing.assert_array_equal(x[0, held], homog.x[0, held])
@@ -220,3 +288,12 @@ def test_equilibrium_start_is_the_layouts_equilibrium_with_the_pins_held():
     g_old = fem.grad(homog.x[0], rho).reshape(-1, 2)
     assert np.abs(g[free]).max() < 1e-8 * fem.force_scale * 30
     assert np.abs(g_old[free]).max() > 1e-3 * fem.force_scale  # the old positions were not
+    # The pin forces are the ones that hold the pins there: the start is feasible.
+    q = values[pins.block].reshape(len(pins.vertices), 2)
+    np.testing.assert_allclose(q, g[pins.vertices], atol=1e-12 * fem.force_scale)
+    prob = build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp], n_poses=1, x_init=x,
+                         fixed_rho=rho, block_init=values)
+    assert prob.max_residual(prob.z0) < 1e-8 * 30
+    old = build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp], n_poses=1, x_init=x,
+                        fixed_rho=rho, block_init=homog.values)
+    assert old.max_residual(old.z0) > 1e-3  # with the gray layout's forces it was not

@@ -76,8 +76,9 @@ description = "100 mm figure with arms and legs, feet fixed, one waving pose (LB
 unit = "mm"
 rest = "rest.obj"             # closed surface; tetrahedralized once, cached in rest_tets.vtu
 poses = ["pose1.obj"]         # positions of the rest-surface vertices
-# "materials" is left out for now: on this model stage 3 diverges (E_d up 1000x from the first
-# k_mat step on, and the binary re-solve ends far off), so the pins slide in stage 2 instead.
+# "materials" is left out: on the coarse version (378 tets) stage 3 now reaches a binary layout
+# (failed k_mat steps retried; E_d 57.1 -> 43.2 in 183 s), but not soft joints and stiff limbs,
+# and on these 20.7k tets it would take hours. So the pins slide in stage 2 instead.
 stages = ["actuation", "locations"]
 
 [materials]
