@@ -103,7 +103,8 @@ class PinActuators(Term):
     weights : (n_a, n) sparse matrix distributing pin j's force to vertices (rows sum to 1),
         e.g. the kernel weights of eq. 10 at fixed locations.
     init : (n_poses, n_a, d) initial forces [N], or ``"lsq"`` (default): least-squares forces
-        balancing the internal forces at the initial positions.
+        balancing the internal forces at the initial positions (with the problem's
+        ``fixed_rho`` layout; soft when the layout is a variable).
     block : name of the variable block.
     off : indices (into the pins) whose forces are fixed to zero by bounds.
     locations : (n_a, d) rest locations of weighted pins (reported, not used).
@@ -153,7 +154,7 @@ class PinActuators(Term):
             WWt = (W @ W.T).toarray() if na <= 2000 else None
             q = np.zeros((npz, na, d))
             for i in range(npz):
-                gi = ctx.fem.grad(ctx.x_init[i]).reshape(-1, d)
+                gi = ctx.fem.grad(ctx.x_init[i], ctx.fixed_rho).reshape(-1, d)
                 rhs = W @ gi
                 q[i] = np.linalg.lstsq(WWt, rhs, rcond=None)[0] if WWt is not None else rhs
         else:

@@ -117,8 +117,11 @@ class Term:
 class BuildContext:
     """What terms may read while the problem is built: mesh, FEM, poses, variable layout."""
 
-    def __init__(self, fem: FemModel, n_poses: int, x_init: np.ndarray):
+    def __init__(self, fem: FemModel, n_poses: int, x_init: np.ndarray,
+                 fixed_rho: np.ndarray | None = None):
         self.fem = fem
+        # The fixed material layout (None: soft, or the problem's own rho block).
+        self.fixed_rho = fixed_rho
         self.mesh = fem.mesh
         self.n_poses = n_poses
         self.dim = fem.dim
@@ -377,7 +380,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     x_init = np.asarray(x_init, dtype=float)
     if x_init.shape != (n_poses, n, d):
         raise ProblemError(f"x_init must have shape {(n_poses, n, d)}, got {x_init.shape}")
-    ctx = BuildContext(fem, n_poses, x_init)
+    ctx = BuildContext(fem, n_poses, x_init, fixed_rho)
     for term in terms:
         for blk in term.blocks(ctx):
             ctx._add_block(blk)

@@ -297,3 +297,8 @@ def test_equilibrium_start_is_the_layouts_equilibrium_with_the_pins_held():
     old = build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp], n_poses=1, x_init=x,
                         fixed_rho=rho, block_init=homog.values)
     assert old.max_residual(old.z0) > 1e-3  # with the gray layout's forces it was not
+    # Pins' "lsq" start evaluates the internal force with the problem's fixed layout too.
+    lsq = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins.vertices), clamp],
+                        n_poses=1, x_init=x, fixed_rho=rho,
+                        block_init={k: v for k, v in values.items() if k != pins.block})
+    assert lsq.max_residual(lsq.z0) < 1e-8 * 30
