@@ -514,7 +514,8 @@ class Stage3Config:
     step_max_iter : iteration cap of the k_mat > 0 solves (None: the solver's limit; the
         continuous solve always has the solver's own limit). A step that reaches a cap or the
         solver's limit near an equilibrium (max scaled residual below 0.1) still leads the path;
-        any other failed step ends the continuation (its point is not used). If even the
+        any other failed step is retried with a smaller increment (``max_retries``), and
+        then ends the continuation (its point is not used). If even the
         continuous solve fails, the homogeneous start is kept (``stopped`` says why). Off
         by default: on coarse palmy2d (268 triangles) a cap of 100 left the k_mat 4e-3 step
         at residual 1.2 (uncapped it converges in 129 iterations), which ended the path.
@@ -779,7 +780,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     forces as ``init``, ClampActuators with their motions); their actuation stays free. The
     continuous layout is solved first (k_mat = 0), then k_mat grows by ``k_mat_factor``
     (warm-started) until rho (1 - rho) < binary_eps everywhere, the budget ends, or a step
-    fails. Layouts are snapped to {0, 1} and the actuation re-optimized for them, so the
+    fails (after its retries with smaller increments). Layouts are snapped to {0, 1} and the actuation re-optimized for them, so the
     reported result is a truly two-material character; with ``track_best`` every step's
     snapped layout and the homogeneous start compete, and the lowest E_d wins.
     """
