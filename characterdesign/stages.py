@@ -780,9 +780,10 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     forces as ``init``, ClampActuators with their motions); their actuation stays free. The
     continuous layout is solved first (k_mat = 0), then k_mat grows by ``k_mat_factor``
     (warm-started) until rho (1 - rho) < binary_eps everywhere, the budget ends, or a step
-    fails (after its retries with smaller increments). Layouts are snapped to {0, 1} and the actuation re-optimized for them, so the
-    reported result is a truly two-material character; with ``track_best`` every step's
-    snapped layout and the homogeneous start compete, and the lowest E_d wins.
+    fails (after its retries with smaller increments). Layouts are snapped to {0, 1} and the
+    actuation re-optimized for them, so the reported result is a truly two-material
+    character; with ``track_best`` every step's snapped layout and the homogeneous start
+    compete, and the lowest E_d wins.
     """
     from .regularizers import BinaryPenalty, MaterialWeights, SmoothMaterial, SoftMaterial
 
