@@ -141,6 +141,16 @@ class PinActuators(Term):
         return sp.csr_matrix((np.ones(v.size), (np.arange(v.size), v)),
                              shape=(v.size, n_vertices))
 
+    def balancing_forces(self, fem, x: np.ndarray, rho=None) -> np.ndarray:
+        """(n_a, d) forces q minimizing ||W^T q - grad W(x)|| per coordinate: the forces that
+        hold the body at ``x`` (layout ``rho``, default soft) through the pins (for pins at
+        vertices, the internal force there). Over 2,000 pins: W grad W(x) (no solve)."""
+        W = self.weight_matrix(fem.mesh.n_vertices)
+        rhs = W @ fem.grad(x, rho).reshape(-1, fem.dim)
+        if W.shape[0] > 2000:
+            return rhs
+        return np.linalg.lstsq((W @ W.T).toarray(), rhs, rcond=None)[0]
+
     def n_pins(self, n_vertices: int) -> int:
         return self.weight_matrix(n_vertices).shape[0]
 
@@ -150,13 +160,8 @@ class PinActuators(Term):
         if isinstance(self.init, str):
             if self.init != "lsq":
                 raise ProblemError(f"unknown pin force initialization {self.init!r}")
-            # min ||W^T q - grad W(x_init)|| per pose and coordinate.
-            WWt = (W @ W.T).toarray() if na <= 2000 else None
-            q = np.zeros((npz, na, d))
-            for i in range(npz):
-                gi = ctx.fem.grad(ctx.x_init[i], ctx.fixed_rho).reshape(-1, d)
-                rhs = W @ gi
-                q[i] = np.linalg.lstsq(WWt, rhs, rcond=None)[0] if WWt is not None else rhs
+            q = np.stack([self.balancing_forces(ctx.fem, ctx.x_init[i], ctx.fixed_rho)
+                          for i in range(npz)])
         else:
             q = np.asarray(self.init, dtype=float)
             if q.shape != (npz, na, d):

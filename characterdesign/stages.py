@@ -743,28 +743,12 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
             log.info("equilibrium start, pose %d: %s; its positions stay", i, exc)
             continue
         solved += 1
-        if pin_terms:
-            # The body's internal force at the held points is what the pins must apply.
-            g = fem.grad(out[i], rho).reshape(n, d)
-            for t in pin_terms:
-                W = t.weight_matrix(n)
-                na = W.shape[0]
-                q = vals[t.block].reshape(n_poses, na, d)
-                if t.vertices is not None:
-                    q[i] = g[t.vertices]
-                else:
-                    q[i] = _pin_forces_lsq(W, g)
-                if t.off.size:
-                    q[i, t.off] = 0.0
+        for t in pin_terms:  # the forces that hold the pins there, for this layout
+            q = vals[t.block].reshape(n_poses, t.n_pins(n), d)
+            q[i] = t.balancing_forces(fem, out[i], rho)
+            if t.off.size:
+                q[i, t.off] = 0.0
     return out, vals, solved
-
-
-def _pin_forces_lsq(W, g: np.ndarray) -> np.ndarray:
-    """(k, d) forces q minimizing ||W^T q - g|| (W (k, n) sparse, g (n, d))."""
-    import scipy.sparse.linalg as spla
-
-    WWt = (W @ W.T).tocsc()
-    return np.atleast_2d(spla.spsolve(WWt, W @ g)).reshape(W.shape[0], -1)
 
 
 def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators: list,
