@@ -649,6 +649,8 @@ def _stage3_dict(st) -> dict:
             "homogeneous_distance": getattr(st, "start_distance", float("nan")),
             "stopped": getattr(st, "stopped", ""),
             "stiff_elements": int(st.rho.sum()), "layout": "poses.vtu:material_rho",
+            "relabelled_elements": np.asarray(getattr(st, "relabelled", ()),
+                                              dtype=np.int64).tolist(),
             "islands": [{"material": "stiff" if mat else "soft", "elements": e.tolist()}
                         for mat, e in st.islands]}
 

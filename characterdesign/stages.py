@@ -558,6 +558,15 @@ class Stage3Config:
     solver : solver name (the exact Hessian: the rho-x coupling lives in the constraint
         curvature, which Gauss-Newton drops; on questionmark3d ipopt-gn kept the equilibrium
         residual near 1 for 150 iterations).
+    manifold : make every snapped layout fabricable before its actuation is re-optimized:
+        relabel elements of one material that touch the rest of it only along an edge or at a
+        vertex (:func:`characterdesign.export.manifold_layout`), so that the layout stage 3
+        reports, and the errors it reports, are those of the part the exports describe. The
+        FEM joins elements that share only an edge or a vertex there; a printed part (or a
+        moulded inset) does not, and the continuation exploits such joints. On questionmark3d
+        the winner without this step had E_d 23.26, and the export had to relabel 352 of its
+        4,836 elements; re-solved with those labels it had E_d 200.2, the homogeneous
+        layout's 200.6. False: optimize and report the snapped layout as it is.
     """
 
     k_soft: float = 1e-5
@@ -579,6 +588,7 @@ class Stage3Config:
     track_best: bool = True
     equilibrium_start: bool = True
     solver: str = "ipopt"
+    manifold: bool = True
 
     def __post_init__(self):
         from .fem import INTERPOLATIONS
@@ -617,6 +627,8 @@ class Stage3Config:
         if (isinstance(self.max_retries, bool) or not isinstance(self.max_retries, numbers.Integral)
                 or self.max_retries < 0):
             raise ValueError(f"max_retries must be an integer >= 0, got {self.max_retries!r}")
+        if not isinstance(self.manifold, (bool, np.bool_)):
+            raise ValueError(f"manifold must be true or false, got {self.manifold!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -637,6 +649,8 @@ class Stage3Result:
     chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
     start_distance : E_d of the homogeneous (all-soft) layout, actuation re-optimized.
     stopped : why the continuation ended early (a failed step), else "".
+    relabelled : (r,) indices of the elements whose snapped label was changed to make the
+        material shells manifold (``Stage3Config.manifold``); ``rho`` is the layout after it.
     total_iterations, n_solves, seconds.
     """
 
@@ -653,6 +667,7 @@ class Stage3Result:
     chosen: str = ""
     start_distance: float = float("nan")
     stopped: str = ""
+    relabelled: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 # track_best snaps a step's layout only once most elements have chosen (mean rho (1 - rho)
@@ -764,9 +779,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     forces as ``init``, ClampActuators with their motions); their actuation stays free. The
     continuous layout is solved first (k_mat = 0), then k_mat grows by ``k_mat_factor``
     (warm-started) until rho (1 - rho) < binary_eps everywhere, the budget ends, or a step
-    fails (after its retries with smaller increments). Layouts are snapped to {0, 1} and the
-    actuation re-optimized for them, so the reported result is a truly two-material
-    character; with ``track_best`` every step's snapped layout and the homogeneous start
+    fails (after its retries with smaller increments). Layouts are snapped to {0, 1}, made
+    manifold (``config.manifold``) and the actuation re-optimized for them, so the reported
+    result is a truly two-material character that can be fabricated as it is; with ``track_best`` every step's snapped layout and the homogeneous start
     compete, and the lowest E_d wins.
     """
     from .regularizers import BinaryPenalty, MaterialWeights, SmoothMaterial, SoftMaterial
@@ -783,6 +798,15 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         log.info(msg)
         if progress is not None:
             progress(msg)
+
+    def fabricable(rho_bin):
+        """The snapped layout made manifold (``config.manifold``), and the elements changed."""
+        if not config.manifold:
+            return rho_bin, np.zeros(0, dtype=np.int64)
+        from .export import manifold_layout
+
+        lab, flips = manifold_layout(fem.mesh, rho_bin)
+        return lab.astype(float), flips
 
     def run(prob, **kw):
         res = solve(prob, config.solver, **kw)
@@ -844,7 +868,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 kw["time_limit"] = remaining()
         return kw
 
-    # Candidates: (E_d, success, label, rho_bin, rho_continuous, problem, result, layout key).
+    # Candidates: (E_d, success, label, rho_bin, rho_continuous, problem, result, layout key,
+    # elements relabelled to manifold shells).
     candidates = []
     seen = set()
 
@@ -853,8 +878,10 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         ``start_distance`` (the E_d of a binary step's own solution, a near-solution of this
         layout) is clearly below (< 90 %) every earlier re-solve of it that converged: the
         re-solve is local, and from a binary step it can reach a better optimum of the same
-        layout than from a gray step's snap (coarse grampolo3d: E_d 43.2 against 4,495 for
-        the same 113 stiff elements)."""
+        layout than from a gray step's snap (coarse grampolo3d, layouts not made manifold:
+        E_d 43.2 against 4,495 for the same 113 stiff elements). The layout is made manifold
+        (``config.manifold``) before it is keyed and re-solved."""
+        rho_bin, flips = fabricable(rho_bin)
         key = rho_bin.astype(bool).tobytes()
         if key in seen:
             best_seen = min((c[0] for c in candidates if c[7] == key and c[1]), default=np.inf)
@@ -862,7 +889,11 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 return None
         seen.add(key)
         prob, res = snapped(rho_bin, x, values, warm, cap)
-        candidates.append((res.distance, res.success, label, rho_bin, rho_c, prob, res, key))
+        if flips.size:
+            label += (f", {flips.size} element{'s' if flips.size != 1 else ''} relabelled to "
+                      "manifold shells")
+        candidates.append((res.distance, res.success, label, rho_bin, rho_c, prob, res, key,
+                           flips))
         return res
 
     if config.track_best:
@@ -958,7 +989,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                  warm.values, f"k_mat step {warm_step}", cap=config.track_best)
     ok = [c for c in candidates if c[1]] or candidates
     best = min(ok, key=lambda c: c[0])
-    _, _, chosen, rho_bin, rho_c, prob, final, _ = best
+    _, _, chosen, rho_bin, rho_c, prob, final, _, flips = best
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
     start_d = homog.distance if config.track_best else float("nan")
     note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "
@@ -967,7 +998,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                         steps=steps, binary=binary, islands=islands,
                         total_iterations=counts["iterations"], n_solves=counts["solves"],
                         seconds=time.perf_counter() - t0, chosen=chosen,
-                        start_distance=start_d, stopped=stopped)
+                        start_distance=start_d, stopped=stopped, relabelled=flips)
 
 
 # ---------------------------------------------------------------------------------------------

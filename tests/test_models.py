@@ -407,6 +407,13 @@ def test_coarse_character_through_all_its_stages(name, tmp_path):
     # Every stage's design, re-simulated forward from the rest shape, lands on its poses.
     bad = [(st.name, st.resim["max_distance"]) for st in run.stages if not st.resim["ok"]]
     assert not bad, bad
+    if run.final.name == "materials":
+        # Stage 3 optimized a fabricable layout: the export has nothing left to relabel.
+        from characterdesign.export import manifold_layout
+
+        st3 = run.final.details
+        assert np.array_equal(manifold_layout(model.mesh, st3.rho)[0], st3.rho)
+        assert np.array_equal(run.final.problem.fixed_rho, st3.rho)
 
 
 def test_user_pins_follow_the_targets_from_rest():

@@ -76,9 +76,10 @@ description = "100 mm figure with arms and legs, feet fixed, one waving pose (LB
 unit = "mm"
 rest = "rest.obj"             # closed surface; tetrahedralized once, cached in rest_tets.vtu
 poses = ["pose1.obj"]         # positions of the rest-surface vertices
-# "materials" is left out: on the coarse version (378 tets) stage 3 now reaches a binary layout
-# (failed k_mat steps retried; E_d 57.1 -> 43.2 in 183 s), but not soft joints and stiff limbs,
-# and on these 20.7k tets it would take hours. So the pins slide in stage 2 instead.
+# "materials" is left out: on the coarse version (378 tets) stage 3 keeps the homogeneous
+# layout (its binary step reaches E_d 43.2 from 57.05, but only through elements joined at
+# edges or vertices; made manifold, that layout re-solves to E_d 1090), and on these 20.7k
+# tets it would take hours. So the pins slide in stage 2 instead.
 stages = ["actuation", "locations"]
 
 [materials]

@@ -45,10 +45,11 @@ unit = "mm"
 rest = "rest.obj"
 poses = ["pose1.obj", "pose2.obj", "pose3.obj"]
 thickness = 10.0
-# "materials" is left out for now: stage 3 finds no binary layout better than the homogeneous
-# one here. Its continuous (gray) solve needs ~500 IPOPT iterations (E_d 30.9 -> ~1.2), and
-# snapping the path's layouts (a few elements stay gray) gave E_d 6.9e3-1.9e5, each re-solve
-# taking minutes. The coarse model's stage 3 works (E_d 33 -> 16, tests/test_stage3.py).
+# "materials" is left out so that the model's pipeline stays under a minute: with the [stage3]
+# settings below stage 3 takes about 2 minutes more (run it with --stages
+# actuation,locations,materials). With the default k_smooth 0.01 it found nothing better than
+# the homogeneous layout: the continuous solve needs ~500 IPOPT iterations, and snapped gray
+# layouts re-solved to E_d 6.9e3-1.9e5.
 stages = ["actuation", "locations"]
 
 [materials]
@@ -62,6 +63,13 @@ fixed_boxes = [[-30.0, -0.5, 30.0, 0.5]]   # the foot's sole (y = 0) is glued do
 
 [solver]
 name = "ipopt-gn"
+
+[stage3]
+# Measured from the stage-2 design (E_d 34.44, max/mean 0.834/0.241 mm): k_smooth 0.3 with
+# 120 s gave E_d 13.31, 0.624/0.149 mm, in 125 s; k_smooth 1.0, 19.63; k_smooth 0.3 with 60 s
+# cut the continuous solve and kept the homogeneous layout.
+k_smooth = 0.3
+max_seconds = 120
 """
 
 

@@ -54,6 +54,15 @@ boxes = [[-1.0, -1.0, -1.0, 3.0, 7.0, 7.0], [77.0, -1.0, -1.0, 81.0, 7.0, 7.0]]
 
 [solver]
 name = "ipopt-gn"
+
+[stage3]
+# Eq. 17's weight. Stage 3 relabels elements joined to their material only along an edge or
+# at a vertex before it re-solves a layout (they are not joined in a printed part); with the
+# default 0.01 the continuation builds its stiff paths from such joints, and the relabelled
+# winner (352 elements) had E_d 200.2, the homogeneous bar's 200.6. Measured on this mesh:
+# k_smooth 0.03 / 0.1 / 0.3 / 1.0 gave E_d 127.8 / 33.76 / 36.07 / 39.8 with 198 / 49 / 23 / 7
+# elements relabelled and 657 / 528 / 458 / 357 IPOPT iterations; 0.3 had the lowest max error.
+k_smooth = 0.3
 """
 
 

@@ -53,6 +53,15 @@ count = [6, 9]
 
 [solver]
 name = "ipopt-gn"
+
+[stage3]
+# Eq. 17's weight. Stage 3 relabels stiff triangles joined to the rest only at a vertex before
+# it re-solves a layout (a moulded inset is not joined there); with the default 0.01 the
+# winner's 8 such joints carried its gain (E_d 10.53 -> 3.77), and relabelled it re-solved to
+# 13.62, so the homogeneous layout was kept. From the stage-2 design's 10.53, k_smooth 0.1 /
+# 0.3 / 3.0 gave E_d 10.42 / 8.394 / 10.53 (homogeneous kept); at 1.0 the first snaps
+# re-solved to 14.4 (that run was stopped there).
+k_smooth = 0.3
 """
 
 
