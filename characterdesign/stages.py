@@ -801,8 +801,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
 
     def fabricable(rho_bin):
         """The snapped layout made manifold (``config.manifold``), and the elements changed."""
-        if not config.manifold:
-            return rho_bin, np.zeros(0, dtype=np.int64)
+        if not config.manifold or np.all(rho_bin == rho_bin[0]):  # one material: nothing
+            return rho_bin, np.zeros(0, dtype=np.int64)              # to relabel
         from .export import manifold_layout
 
         lab, flips = manifold_layout(fem.mesh, rho_bin)
