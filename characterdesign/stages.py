@@ -537,8 +537,8 @@ class Stage3Config:
     snap_max_iter : iteration cap of each snapped layout's re-optimization (None or 0: the
         solver's limit; the homogeneous start, and without ``track_best`` the one snapped
         layout, are never capped); a snap that does not converge within it does not
-        compete (unless nothing else converged). The snaps that won converged in a few dozen iterations; on
-        wormeye2d a snap of a layout with a few gray elements left ended at E_d 1.3e5 and
+        compete (unless nothing else converged). The snaps that won converged in a few dozen
+        iterations; on wormeye2d a snap of a layout with a few gray elements left ended at E_d 1.3e5 and
         did not converge in 500 iterations (27 s), on palmy2d such snaps took minutes each.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
     rho_init : initial material weight of every element (0 = soft).
@@ -549,8 +549,9 @@ class Stage3Config:
         rigid plastic) the linear weight makes every rho above ~0.01 nearly rigid, and the
         binarization then snaps the gray optimum to all-soft (see the stage-3 tests).
     track_best : snap the layout of every k_mat step to {0, 1} (once the mean rho (1 - rho) is
-        below 0.05), re-optimize its actuation and keep the best binary layout seen, the homogeneous (all-soft) start included, so stage 3
-        never ends above the layout it started from. Off: only the last step is snapped (the
+        below 0.05), re-optimize its actuation and keep the best binary layout seen, the
+        homogeneous (all-soft) start included, so stage 3 never ends above the layout it
+        started from (in E_d; a pose's max error can rise, as wormeye2d's pose 3 did). Off: only the last step is snapped (the
         paper's scheme).
     equilibrium_start : start each snapped layout's re-optimization from its equilibrium with
         the actuator points held where the step's solution has them
@@ -781,8 +782,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     (warm-started) until rho (1 - rho) < binary_eps everywhere, the budget ends, or a step
     fails (after its retries with smaller increments). Layouts are snapped to {0, 1}, made
     manifold (``config.manifold``) and the actuation re-optimized for them, so the reported
-    result is a truly two-material character that can be fabricated as it is; with ``track_best`` every step's snapped layout and the homogeneous start
-    compete, and the lowest E_d wins.
+    result is a truly two-material character that can be fabricated as it is; with
+    ``track_best`` every step's snapped layout and the homogeneous start compete, and the
+    lowest E_d wins.
     """
     from .regularizers import BinaryPenalty, MaterialWeights, SmoothMaterial, SoftMaterial
 
