@@ -538,8 +538,9 @@ class Stage3Config:
         solver's limit; the homogeneous start, and without ``track_best`` the one snapped
         layout, are never capped); a snap that does not converge within it does not
         compete (unless nothing else converged). The snaps that won converged in a few dozen
-        iterations; on wormeye2d a snap of a layout with a few gray elements left ended at E_d 1.3e5 and
-        did not converge in 500 iterations (27 s), on palmy2d such snaps took minutes each.
+        iterations; on wormeye2d a snap of a layout with a few gray elements left ended at
+        E_d 1.3e5 and did not converge in 500 iterations (27 s), on palmy2d such snaps took
+        minutes each.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
     rho_init : initial material weight of every element (0 = soft).
     island_size : material regions of at most this many elements are reported as islands.
