@@ -552,8 +552,8 @@ class Stage3Config:
     track_best : snap the layout of every k_mat step to {0, 1} (once the mean rho (1 - rho) is
         below 0.05), re-optimize its actuation and keep the best binary layout seen, the
         homogeneous (all-soft) start included, so stage 3 never ends above the layout it
-        started from (in E_d; a pose's max error can rise, as wormeye2d's pose 3 did). Off: only the last step is snapped (the
-        paper's scheme).
+        started from (in E_d; a pose's max error can rise, as wormeye2d's pose 3 did). Off:
+        only the last step is snapped (the paper's scheme).
     equilibrium_start : start each snapped layout's re-optimization from its equilibrium with
         the actuator points held where the step's solution has them
         (:func:`equilibrium_start`), instead of from the gray layout's positions.
