@@ -34,6 +34,7 @@ import math
 import numbers
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -768,6 +769,19 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
     return out, vals, solved
 
 
+class _Candidate(NamedTuple):
+    """A snapped layout that stage 3 re-solved: where it comes from, the binary layout (after
+    the manifold relabelling), the continuous weights it was snapped from, its problem and
+    result, and the elements the relabelling changed."""
+
+    label: str
+    rho: np.ndarray
+    rho_continuous: np.ndarray
+    problem: object
+    result: SolveResult
+    relabelled: np.ndarray
+
+
 def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators: list,
                           config: Stage3Config, *, x_init: np.ndarray | None = None,
                           start=None, progress=None) -> Stage3Result:
@@ -871,9 +885,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 kw["time_limit"] = remaining()
         return kw
 
-    # Candidates: (E_d, success, label, rho_bin, rho_continuous, problem, result, layout key,
-    # elements relabelled to manifold shells).
-    candidates = []
+    candidates: list[_Candidate] = []
     seen = set()
 
     def consider(rho_bin, rho_c, x, values, label, warm=None, cap=True, start_distance=None):
@@ -887,7 +899,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         rho_bin, flips = fabricable(rho_bin)
         key = rho_bin.astype(bool).tobytes()
         if key in seen:
-            best_seen = min((c[0] for c in candidates if c[7] == key and c[1]), default=np.inf)
+            best_seen = min((c.result.distance for c in candidates
+                             if c.result.success and c.rho.astype(bool).tobytes() == key),
+                            default=np.inf)
             if start_distance is None or not start_distance < 0.9 * best_seen - 1e-12:
                 return None
         seen.add(key)
@@ -895,8 +909,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         if flips.size:
             label += (f", {flips.size} element{'s' if flips.size != 1 else ''} relabelled to "
                       "manifold shells")
-        candidates.append((res.distance, res.success, label, rho_bin, rho_c, prob, res, key,
-                           flips))
+        candidates.append(_Candidate(label, rho_bin, rho_c, prob, res, flips))
         return res
 
     if config.track_best:
@@ -990,9 +1003,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         # Without track_best this is the only candidate: its re-solve is not capped.
         consider((warm.values["rho"] >= 0.5).astype(float), warm.values["rho"], warm.x,
                  warm.values, f"k_mat step {warm_step}", cap=config.track_best)
-    ok = [c for c in candidates if c[1]] or candidates
-    best = min(ok, key=lambda c: c[0])
-    _, _, chosen, rho_bin, rho_c, prob, final, _, flips = best
+    ok = [c for c in candidates if c.result.success] or candidates
+    chosen, rho_bin, rho_c, prob, final, flips = min(ok, key=lambda c: c.result.distance)
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
     start_d = homog.distance if config.track_best else float("nan")
     note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "
