@@ -181,16 +181,13 @@ class PinActuators(Term):
         used = np.unique(W.nonzero()[1])
         Wl = W[:, used]  # (na, nu)
         rows = (used[:, None] * d + np.arange(d)).ravel()
-        out = []
-        for i in range(ctx.n_poses):
-            v = ca.SX.sym("q", na * d)
-            Q = ca.reshape(v, d, na)
-            F = ca.mtimes(Q, sparse_dm(Wl))  # (d, nu) forces on used vertices
-            idx = self.force_index(ctx, i)
-            out.append(Contribution(kind="force", variables=idx,
-                                    function=ca.Function("pin", [v], [ca.vec(F)]),
-                                    pose=i, rows=rows, label=f"pins[pose {i}]"))
-        return out
+        v = ca.SX.sym("q", na * d)
+        Q = ca.reshape(v, d, na)
+        F = ca.mtimes(Q, sparse_dm(Wl))  # (d, nu) forces on used vertices
+        fn = ca.Function("pin", [v], [ca.vec(F)])  # the same in every pose
+        return [Contribution(kind="force", variables=self.force_index(ctx, i), function=fn,
+                             pose=i, rows=rows, label=f"pins[pose {i}]")
+                for i in range(ctx.n_poses)]
 
     def force_index(self, ctx: BuildContext, pose: int) -> np.ndarray:
         na, d = self.n_pins(ctx.mesh.n_vertices), ctx.dim
@@ -363,23 +360,24 @@ class ClampActuators(Term):
         d, nr = ctx.dim, self._nr(ctx.dim)
         X = ctx.mesh.vertices
         out = []
+        fns = []  # one per group, the same in every pose
+        for g in self.groups:
+            c = X[g].mean(axis=0)
+            v = ca.SX.sym("v", g.size * d + nr + d)
+            xg = ca.reshape(v[: g.size * d], d, g.size)
+            r = v[g.size * d: g.size * d + nr]
+            t = v[g.size * d + nr:]
+            R = rotation_matrix(r, d)
+            target = ca.mtimes(R, ca.DM((X[g] - c).T)) + ca.repmat(ca.DM(c) + t, 1, g.size)
+            fns.append(ca.Function("clamp", [v], [ca.vec(xg - target)]))
         for i in range(ctx.n_poses):
             for k, g in enumerate(self.groups):
-                c = X[g].mean(axis=0)
-                v = ca.SX.sym("v", g.size * d + nr + d)
-                xg = ca.reshape(v[: g.size * d], d, g.size)
-                r = v[g.size * d: g.size * d + nr]
-                t = v[g.size * d + nr:]
-                R = rotation_matrix(r, d)
-                target = ca.mtimes(R, ca.DM((X[g] - c).T)) + ca.repmat(ca.DM(c) + t, 1, g.size)
                 off = (i * len(self.groups) + k) * (nr + d)
                 idx = np.concatenate([ctx.vertex_x_index(i, g).ravel(),
                                       ctx.block_index(self.block, off + np.arange(nr + d))])
                 out.append(Contribution(
-                    kind="rows", variables=idx,
-                    function=ca.Function("clamp", [v], [ca.vec(xg - target)]),
-                    pose=i, rows=(g[:, None] * d + np.arange(d)).ravel(),
-                    label=f"clamp {k}[pose {i}]"))
+                    kind="rows", variables=idx, function=fns[k], pose=i,
+                    rows=(g[:, None] * d + np.arange(d)).ravel(), label=f"clamp {k}[pose {i}]"))
         return out
 
     def path(self, motions: np.ndarray, X: np.ndarray, dim: int):

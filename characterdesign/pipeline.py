@@ -651,6 +651,7 @@ def _stage3_dict(st) -> dict:
             "stiff_elements": int(st.rho.sum()), "layout": "poses.vtu:material_rho",
             "relabelled_elements": np.asarray(getattr(st, "relabelled", ()),
                                               dtype=np.int64).tolist(),
+            "gated": [{"layout": lab, "reason": why} for lab, why in getattr(st, "gated", ())],
             "islands": [{"material": "stiff" if mat else "soft", "elements": e.tolist()}
                         for mat, e in st.islands]}
 

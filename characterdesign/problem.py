@@ -190,6 +190,9 @@ def _nonzeros(M: ca.SX) -> ca.SX:
 _COMPILE_CACHE_MIN_VARIABLES = 1000
 _COMPILE_CACHE_SIZE = 16
 _COMPILE_CACHE: dict[str, "_Compiled"] = {}
+# Contributions of one build that share a casadi Function are differentiated once (False: each
+# on its own; the tests compare the two).
+_SHARE_FUNCTIONS = True
 
 
 def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
@@ -431,6 +434,10 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         elif c.kind not in ("objective", "force"):
             raise ProblemError(f"unknown contribution kind {c.kind!r}")
     compiled = []
+    # Terms hand the same casadi Function to every contribution that differs only in its
+    # variable indices (one per pose, per string pair, ...); it is differentiated once per
+    # build. toureiffel2d's stage-2 problem has 80 contributions over 17 distinct functions.
+    by_function: dict[tuple, _Compiled] = {}
     for c in contribs:
         grows = None
         if c.kind != "objective":
@@ -440,7 +447,15 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
                 keep = ~replaced[grows]
                 if not np.any(keep):
                     continue
-        compiled.append(_compile(c, grows))
+        key = (id(c.function), c.kind, int(np.size(c.variables)), int(np.size(c.rows)))
+        hit = by_function.get(key) if _SHARE_FUNCTIONS else None
+        if hit is None:
+            hit = by_function[key] = _compile(c, grows)
+        else:
+            hit = dataclasses.replace(
+                hit, vidx=np.asarray(c.variables, dtype=np.int64).ravel(), grows=grows,
+                label=c.label)
+        compiled.append(hit)
     objective_scale = 1.0 / L**2
     has_rho = ctx.has_block("rho")
     rho_fixed = fem.rho_or_soft(fixed_rho)

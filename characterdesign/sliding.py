@@ -177,17 +177,17 @@ class SlidingPins(Term):
             Xk = mesh.vertices[nb]
             lidx = ctx.block_index("pin_locations", j * d + np.arange(d))
             rows = (nb[:, None] * d + np.arange(d)).ravel()
+            v = ca.SX.sym("v", 2 * d)
+            lj, q = v[:d], v[d:]
+            phi = _phi(lj, ca.DM(Xk.T), h)
+            w = phi / ca.sum2(phi)  # (1, s)
+            F = ca.mtimes(q, w)  # (d, s) eq. 10
+            f_slide = ca.Function("slide", [v], [ca.vec(F)])  # the same in every pose
             for i in range(ctx.n_poses):
-                v = ca.SX.sym("v", 2 * d)
-                lj, q = v[:d], v[d:]
-                phi = _phi(lj, ca.DM(Xk.T), h)
-                w = phi / ca.sum2(phi)  # (1, s)
-                F = ca.mtimes(q, w)  # (d, s) eq. 10
                 qidx = ctx.block_index("pin_forces", (i * na + j) * d + np.arange(d))
                 out.append(Contribution(
-                    kind="force", variables=np.concatenate([lidx, qidx]),
-                    function=ca.Function("slide", [v], [ca.vec(F)]), pose=i, rows=rows,
-                    label=f"sliding pin {j}[pose {i}]"))
+                    kind="force", variables=np.concatenate([lidx, qidx]), function=f_slide,
+                    pose=i, rows=rows, label=f"sliding pin {j}[pose {i}]"))
             # Eq. 9 over all boundary vertices near the neighbourhood (the field needs them).
             near = B[np.linalg.norm(mesh.vertices[B] - self.locations[j], axis=1) < 2 * h + h]
             lv = ca.SX.sym("l", d)
@@ -196,20 +196,23 @@ class SlidingPins(Term):
                                     function=ca.Function("imls", [lv], [self.k_imls * phi_val**2]),
                                     label=f"E_IMLS[{j}]"))
         if self.k_rep > 0 and na > 1:
-            L2 = mesh.bbox_size ** 2
+            f_rep = self._repulsion(mesh.bbox_size ** 2, eps, d)
             for j in range(na):
                 for k in range(j + 1, na):
                     if np.linalg.norm(self.locations[j] - self.locations[k]) > eps + 4 * h:
                         continue  # cannot come within eps in this problem
-                    v = ca.SX.sym("v", 2 * d)
-                    dist = ca.sqrt(ca.sumsqr(v[:d] - v[d:]) + (1e-9 * eps) ** 2)
-                    e = self.k_rep * L2 * ca.fmax(0, eps - dist) ** 3 / eps**3
                     idx = np.concatenate([ctx.block_index("pin_locations", j * d + np.arange(d)),
                                           ctx.block_index("pin_locations", k * d + np.arange(d))])
-                    out.append(Contribution(kind="objective", variables=idx,
-                                            function=ca.Function("rep", [v], [e]),
+                    out.append(Contribution(kind="objective", variables=idx, function=f_rep,
                                             label=f"E_rep[{j},{k}]"))
         return out
+
+    def _repulsion(self, L2: float, eps: float, d: int) -> ca.Function:
+        """Eq. 11's repulsion of one pair, a function of their (2 d) locations."""
+        v = ca.SX.sym("v", 2 * d)
+        dist = ca.sqrt(ca.sumsqr(v[:d] - v[d:]) + (1e-9 * eps) ** 2)
+        e = self.k_rep * L2 * ca.fmax(0, eps - dist) ** 3 / eps**3
+        return ca.Function("rep", [v], [e])
 
     def describe(self) -> dict:
         return {"term": "SlidingPins", "k_imls": self.k_imls, "k_rep": self.k_rep}
@@ -314,6 +317,8 @@ class SlidingStrings(_RingStrings, Term):
         nbs = self.pins.neighbourhoods(mesh)
         out = []
         B = mesh.boundary_vertices
+        av = ca.SX.sym("a", d)
+        f_ring = ca.Function("ring", [av], [self.k_ring * self._ring_energy(av)])
         for j, nb in enumerate(nbs):
             Xk = ca.DM(mesh.vertices[nb].T)
             lidx = ctx.block_index("string_locations", j * d + np.arange(d))
@@ -323,46 +328,47 @@ class SlidingStrings(_RingStrings, Term):
             pos = {v: k for k, v in enumerate(fv)}
             nb_local = [pos[v] for v in nb]
             rows = (nb[:, None] * d + np.arange(d)).ravel()
+            # The string's force and eq. 14's direction term: the same functions in every pose.
+            v = ca.SX.sym("v", 2 * d + 1 + fv.size * d)
+            lj, aj, kj = v[:d], v[d:2 * d], v[2 * d]
+            Xd = ca.reshape(v[2 * d + 1:], d, fv.size)  # deformed positions of fv
+            phi = _phi(lj, Xk, h)
+            w = phi / ca.sum2(phi)  # (1, s)
+            xnb = Xd[:, nb_local]
+            p = ca.mtimes(xnb, w.T)  # deformed attachment point
+            r = aj - p
+            u = r / ca.norm_2(r)
+            F = ca.mtimes(kj * u, w)  # (d, s)
+            f_string = ca.Function("string", [v], [ca.vec(F)])
+            if self.k_dir > 0:
+                # Deformed vertex normals of nb from the facets around them (eq. 14).
+                acc = [ca.DM.zeros(d, 1) for _ in nb]
+                for f in facets:
+                    an = _facet_area_normals_sx([Xd[:, pos[q]] for q in f], d)
+                    for q in f:
+                        if q in pos and pos[q] in nb_local:
+                            acc[nb_local.index(pos[q])] = acc[nb_local.index(pos[q])] + an
+                nk = ca.horzcat(*[a / ca.norm_2(a) for a in acc])  # (d, s)
+                n_l = ca.mtimes(nk, w.T)
+                n_l = n_l / ca.norm_2(n_l)
+                e = self.k_dir * L2 * (1 - ca.dot(u, n_l)) ** 2
+                # The same expression as a function of (l, a, x) only (it has no k).
+                vv = ca.SX.sym("vv", v.numel() - 1)
+                e2 = ca.substitute(e, v, ca.vertcat(vv[:2 * d], ca.SX(0), vv[2 * d:]))
+                f_dir = ca.Function("E_dir", [vv], [e2])
             for i in range(ctx.n_poses):
                 kidx = ctx.block_index("string_tensions", np.array([i * na + j]))
                 xidx = ctx.vertex_x_index(i, fv).ravel()
-                v = ca.SX.sym("v", 2 * d + 1 + fv.size * d)
-                lj, aj, kj = v[:d], v[d:2 * d], v[2 * d]
-                Xd = ca.reshape(v[2 * d + 1:], d, fv.size)  # deformed positions of fv
-                phi = _phi(lj, Xk, h)
-                w = phi / ca.sum2(phi)  # (1, s)
-                xnb = Xd[:, nb_local]
-                p = ca.mtimes(xnb, w.T)  # deformed attachment point
-                r = aj - p
-                u = r / ca.norm_2(r)
-                F = ca.mtimes(kj * u, w)  # (d, s)
-                varidx = np.concatenate([lidx, aidx, kidx, xidx])
-                out.append(Contribution(kind="force", variables=varidx,
-                                        function=ca.Function("string", [v], [ca.vec(F)]),
-                                        pose=i, rows=rows, label=f"string {j}[pose {i}]"))
+                out.append(Contribution(kind="force",
+                                        variables=np.concatenate([lidx, aidx, kidx, xidx]),
+                                        function=f_string, pose=i, rows=rows,
+                                        label=f"string {j}[pose {i}]"))
                 if self.k_dir > 0:
-                    # Deformed vertex normals of nb from the facets around them (eq. 14).
-                    acc = [ca.DM.zeros(d, 1) for _ in nb]
-                    for f in facets:
-                        an = _facet_area_normals_sx([Xd[:, pos[q]] for q in f], d)
-                        for q in f:
-                            if q in pos and pos[q] in nb_local:
-                                acc[nb_local.index(pos[q])] = acc[nb_local.index(pos[q])] + an
-                    nk = ca.horzcat(*[a / ca.norm_2(a) for a in acc])  # (d, s)
-                    n_l = ca.mtimes(nk, w.T)
-                    n_l = n_l / ca.norm_2(n_l)
-                    e = self.k_dir * L2 * (1 - ca.dot(u, n_l)) ** 2
-                    # The same expression as a function of (l, a, x) only (it has no k).
-                    vv = ca.SX.sym("vv", v.numel() - 1)
-                    e2 = ca.substitute(e, v, ca.vertcat(vv[:2 * d], ca.SX(0), vv[2 * d:]))
                     out.append(Contribution(
                         kind="objective", variables=np.concatenate([lidx, aidx, xidx]),
-                        function=ca.Function("E_dir", [vv], [e2]), label=f"E_dir[{j},{i}]"))
+                        function=f_dir, label=f"E_dir[{j},{i}]"))
             # eq. 13: anchor on the ring
-            av = ca.SX.sym("a", d)
-            ering = self._ring_energy(av)
-            out.append(Contribution(kind="objective", variables=aidx,
-                                    function=ca.Function("ring", [av], [self.k_ring * ering]),
+            out.append(Contribution(kind="objective", variables=aidx, function=f_ring,
                                     label=f"E_string[{j}]"))
             # eq. 9
             near = B[np.linalg.norm(mesh.vertices[B] - self.locations[j], axis=1) < 3 * h]
@@ -373,16 +379,13 @@ class SlidingStrings(_RingStrings, Term):
                                                          [self.pins.k_imls * phi_val**2]),
                                     label=f"E_IMLS[s{j}]"))
         if self.pins.k_rep > 0 and na > 1:
+            f_rep = self.pins._repulsion(L2, eps, d)
             for j in range(na):
                 for k in range(j + 1, na):
-                    v = ca.SX.sym("v", 2 * d)
-                    dist = ca.sqrt(ca.sumsqr(v[:d] - v[d:]) + (1e-9 * eps) ** 2)
-                    e = self.pins.k_rep * L2 * ca.fmax(0, eps - dist) ** 3 / eps**3
                     idx = np.concatenate([
                         ctx.block_index("string_locations", j * d + np.arange(d)),
                         ctx.block_index("string_locations", k * d + np.arange(d))])
-                    out.append(Contribution(kind="objective", variables=idx,
-                                            function=ca.Function("rep", [v], [e]),
+                    out.append(Contribution(kind="objective", variables=idx, function=f_rep,
                                             label=f"E_rep[s{j},{k}]"))
         return out
 

@@ -570,6 +570,11 @@ class Stage3Config:
         the winner without this step had E_d 23.26, and the export had to relabel 352 of its
         4,836 elements; re-solved with those labels it had E_d 200.2, the homogeneous
         layout's 200.6. False: optimize and report the snapped layout as it is.
+    error_gate : with ``track_best``, a snapped layout competes only if no pose's max or mean
+        error is above the homogeneous start's (as stage 2's rounds are gated), so stage 3
+        never worsens a pose. Lowest E_d alone let wormeye2d's pose 3 max error rise 0.518 ->
+        0.593 mm while E_d fell 10.53 -> 8.39. The layouts it turns away are in
+        ``Stage3Result.gated``. False: lowest E_d wins.
     """
 
     k_soft: float = 1e-5
@@ -592,6 +597,7 @@ class Stage3Config:
     equilibrium_start: bool = True
     solver: str = "ipopt"
     manifold: bool = True
+    error_gate: bool = True
 
     def __post_init__(self):
         from .fem import INTERPOLATIONS
@@ -630,8 +636,9 @@ class Stage3Config:
         if (isinstance(self.max_retries, bool) or not isinstance(self.max_retries, numbers.Integral)
                 or self.max_retries < 0):
             raise ValueError(f"max_retries must be an integer >= 0, got {self.max_retries!r}")
-        if not isinstance(self.manifold, (bool, np.bool_)):
-            raise ValueError(f"manifold must be true or false, got {self.manifold!r}")
+        for name in ("manifold", "error_gate"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -654,6 +661,8 @@ class Stage3Result:
     stopped : why the continuation ended early (a failed step), else "".
     relabelled : (r,) indices of the elements whose snapped label was changed to make the
         material shells manifold (``Stage3Config.manifold``); ``rho`` is the layout after it.
+    gated : ((label, reason), ...) converged layouts that ``error_gate`` kept from competing,
+        e.g. ``("k_mat step 6", "pose 3 max error 0.593 above the start's 0.518")``.
     total_iterations, n_solves, seconds.
     """
 
@@ -671,6 +680,7 @@ class Stage3Result:
     start_distance: float = float("nan")
     stopped: str = ""
     relabelled: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    gated: tuple = ()
 
 
 # track_best snaps a step's layout only once most elements have chosen (mean rho (1 - rho)
@@ -1004,6 +1014,18 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         consider((warm.values["rho"] >= 0.5).astype(float), warm.values["rho"], warm.x,
                  warm.values, f"k_mat step {warm_step}", cap=config.track_best)
     ok = [c for c in candidates if c.result.success] or candidates
+    gated = []
+    if config.track_best and config.error_gate and homog.success:
+        start_err = dist.pose_errors(homog.x)  # (n_poses, 2): max, mean
+        kept = []
+        for c in ok:
+            why = _worse_pose(dist.pose_errors(c.result.x), start_err)
+            if why and c.label != "homogeneous start":
+                gated.append((c.label, why))
+                note(f"stage 3: {c.label} (E_d {c.result.distance:.4g}) does not compete: {why}")
+            else:
+                kept.append(c)
+        ok = kept
     chosen, rho_bin, rho_c, prob, final, flips = min(ok, key=lambda c: c.result.distance)
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
     start_d = homog.distance if config.track_best else float("nan")
@@ -1013,7 +1035,19 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                         steps=steps, binary=binary, islands=islands,
                         total_iterations=counts["iterations"], n_solves=counts["solves"],
                         seconds=time.perf_counter() - t0, chosen=chosen,
-                        start_distance=start_d, stopped=stopped, relabelled=flips)
+                        start_distance=start_d, stopped=stopped, relabelled=flips,
+                        gated=tuple(gated))
+
+
+def _worse_pose(errors: np.ndarray, start: np.ndarray) -> str:
+    """Which pose's max or mean error (rows of ``errors``, ``start``: (n_poses, 2)) is above
+    the start's ("" if none; relative slack 1e-9, as stage 2's gate)."""
+    worse = np.argwhere(errors > start * (1 + 1e-9))
+    if not worse.size:
+        return ""
+    i, k = (int(v) for v in worse[0])
+    what = ("max", "mean")[k]
+    return f"pose {i + 1} {what} error {errors[i, k]:.4g} above the start's {start[i, k]:.4g}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1029,7 +1063,9 @@ class Stage2Config:
     k_imls : weight of eq. 9 (keeps locations on the surface).
     k_rep : weight of eq. 11; eps_rep : repulsion distance [unit] (default 2 h).
     h : kernel support radius [unit] (default 2.5 x mean boundary edge length).
-    max_rounds : re-centred solves (each lets actuators move by h / 2).
+    max_rounds : re-centred solves (each lets actuators move by ``move_factor`` x h).
+    move_factor : how far an actuator may move per round, relative to h (its location is
+        bounded to the box of that half-width; the kernel neighbourhood grows with it).
     min_decrease : stop when a round lowers the objective by less than this fraction of the
         previous round's, or when the gains shrink so that the next round's forecast (the last
         gain times its ratio to the one before) is below it (0: only ``max_rounds`` and the
@@ -1046,6 +1082,7 @@ class Stage2Config:
     eps_rep: float | None = None
     h: float | None = None
     max_rounds: int = 8
+    move_factor: float = 0.5
     min_decrease: float = 0.02
     solver: str = "ipopt-gn"
     string_solver: str = "ipopt"
@@ -1053,6 +1090,8 @@ class Stage2Config:
     def __post_init__(self):
         if self.k_imls < 0 or self.k_rep < 0:
             raise ValueError("k_imls and k_rep must be >= 0")
+        if not (np.isfinite(self.move_factor) and self.move_factor > 0):
+            raise ValueError(f"move_factor must be > 0, got {self.move_factor!r}")
         if self.max_rounds < 1:
             raise ValueError("max_rounds must be >= 1")
         if not 0 <= self.min_decrease < 1:
@@ -1129,8 +1168,8 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
     res = prob = None
     gate = _RoundGate(dist, start_distance, start_x)
     for rnd in range(config.max_rounds):
-        term = SlidingPins(loc, q, h=h, k_imls=config.k_imls, k_rep=config.k_rep,
-                           eps_rep=config.eps_rep)
+        term = SlidingPins(loc, q, h=h, move=config.move_factor * h, k_imls=config.k_imls,
+                           k_rep=config.k_rep, eps_rep=config.eps_rep)
         prob = build_problem(fem, [dist, term, *other_terms], n_poses=n_poses, x_init=x,
                              block_init=res.values if res is not None else None)
         res = solve(prob, config.solver)
@@ -1145,8 +1184,8 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
         if progress is not None:
             progress(f"stage 2 round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}")
         loc, q, x = new, res.values["pin_forces"].reshape(q.shape), res.x
-        if moved < 0.25 * h:  # well inside the move radius: not limited by the neighbourhood
-            break
+        if moved < 0.5 * config.move_factor * h:  # well inside the move radius: not limited
+            break                                   # by the neighbourhood
         if _small_gain(rounds, config.min_decrease):
             break
     last = len(rounds) - 1
@@ -1271,7 +1310,8 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
 
     def strings(loc, anchors, tens, fixed):
         return SlidingStrings(loc, anchors, tens, centre=ring["centre"], radius=ring["radius"],
-                              plane_normal=ring.get("normal"), h=h, k_imls=config.k_imls,
+                              plane_normal=ring.get("normal"), h=h,
+                              move=config.move_factor * h, k_imls=config.k_imls,
                               k_rep=config.k_rep, eps_rep=config.eps_rep, k_dir=k_dir,
                               fixed_locations=fixed)
 
@@ -1328,7 +1368,7 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         anchors = res.values["string_anchors"].reshape(na, d)
         tens = np.maximum(res.values["string_tensions"].reshape(n_poses, na), 0.0)
         gate.offer(rnd, res, (prob, loc, anchors, tens))
-        if moved < 0.25 * h or _small_gain(rounds[1:], config.min_decrease):
+        if moved < 0.5 * config.move_factor * h or _small_gain(rounds[1:], config.min_decrease):
             break
     last = len(rounds) - 2
     if gate.best is None:

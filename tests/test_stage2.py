@@ -60,9 +60,9 @@ def _planted(point):
     return fem, X, left
 
 
-def test_stage2_moves_a_pin_between_vertices():
-    """Targets from a force at a point inside a boundary edge (x = 21, between vertices at 20
-    and 22); the pin starts at the nearest vertex and slides to the point."""
+def _pin_between_vertices():
+    """Targets from a force at p, a point inside a boundary edge (x = 21, between vertices at
+    20 and 22), and the solve with the pin at the vertex nearest to it."""
     p = np.array([21.0, 6.0])
     fem, X, left = _planted(p)
     mesh = fem.mesh
@@ -70,6 +70,12 @@ def test_stage2_moves_a_pin_between_vertices():
     start = int(B[np.argmin(np.linalg.norm(mesh.vertices[B] - [20.0, 6.0], axis=1))])
     terms = [TargetDistance(X[:, B], B), PinActuators([start]), ClampActuators([left])]
     r1 = solve(build_problem(fem, terms, n_poses=1), "ipopt-gn")
+    return p, fem, X, left, mesh, B, start, r1
+
+
+def test_stage2_moves_a_pin_between_vertices():
+    """The pin starts at the vertex nearest to the planted point and slides to it."""
+    p, fem, X, left, mesh, B, start, r1 = _pin_between_vertices()
     e1 = np.linalg.norm(r1.x[0, B] - X[0, B], axis=1).max()
     st = actuator_locations(fem, X[:, B], B, mesh.vertices[[start]],
                             r1.values["pin_forces"].reshape(1, 1, 2), Stage2Config(),
@@ -82,15 +88,36 @@ def test_stage2_moves_a_pin_between_vertices():
     assert e2 <= 0.1 * e1, (e1, e2)
 
 
+def test_move_factor_bounds_each_rounds_move():
+    """move_factor sets how far a pin may move per round (a box of half-width move_factor x
+    h): with 0.1 no round moves it further, and it still reaches the planted point in more
+    rounds."""
+    from characterdesign.sliding import support_radius
+
+    with pytest.raises(ValueError, match="move_factor"):
+        Stage2Config(move_factor=0.0)
+    p, fem, X, left, mesh, B, start, r1 = _pin_between_vertices()
+    h = support_radius(mesh)
+    cfg = Stage2Config(move_factor=0.1, min_decrease=0.0)
+    st = actuator_locations(fem, X[:, B], B, mesh.vertices[[start]],
+                            r1.values["pin_forces"].reshape(1, 1, 2), cfg,
+                            other_terms=[ClampActuators([left])], x_init=r1.x,
+                            start_distance=r1.distance)
+    assert len(st.rounds) >= 2
+    assert max(r["max_move"] for r in st.rounds) <= 0.1 * h * np.sqrt(2) * (1 + 1e-9)
+    assert np.linalg.norm(st.locations[0] - p) < 0.1 * mesh.boundary_edge_length
+
+
 def test_sliding_pin_terms_derivatives(rng):
     fem, X, left = _planted(np.array([21.0, 6.0]))
     mesh = fem.mesh
     B = mesh.boundary_vertices
     locs = np.array([[19.3, 6.0], [24.0, 6.0]])
-    sp_ = SlidingPins(locs, 0.05 * fem.force_scale * rng.standard_normal((1, 2, 2)), k_rep=5.0,
+    sp_ = SlidingPins(locs, 0.05 * fem.force_scale * rng.standard_normal((2, 2, 2)), k_rep=5.0,
                       eps_rep=6.0)
-    P = build_problem(fem, [TargetDistance(X[:, B] + 0.2, B), sp_, ClampActuators([left])],
-                      n_poses=1, x_init=X)
+    X2 = np.concatenate([X, X + 0.1])  # two poses: their pin terms share one Function
+    P = build_problem(fem, [TargetDistance(X2[:, B] + 0.2, B), sp_, ClampActuators([left])],
+                      n_poses=2, x_init=X2)
     rates = lagrangian_hessian_taylor_rates(P, rng, z_noise=1e-4, step=1e-3)
     assert np.all(rates > 1.8), rates
 
@@ -208,13 +235,49 @@ def test_string_terms_derivatives(rng):
     base = np.flatnonzero(np.isclose(V[:, 1], 0))
     ss = SlidingStrings(np.array([[0.0, 17.0], [8.0, 13.0]]),
                         np.array([[-20.0, 25.0], [28.0, 18.0]]),
-                        np.full((1, 2), 0.1 * fem.force_scale), centre=[4.0, 10.0],
+                        np.full((2, 2), 0.1 * fem.force_scale), centre=[4.0, 10.0],
                         radius=26.0, k_dir=1e-2, k_rep=1.0, eps_rep=6.0)
-    T = (V[B] + 0.3 * rng.standard_normal(V[B].shape))[None]
+    # Two poses: both poses' string terms share one casadi Function, differentiated once.
+    T = V[B] + 0.3 * rng.standard_normal((2, B.size, 2))
     P = build_problem(fem, [TargetDistance(T, B), ss, ClampActuators([base], fixed=True)],
-                      n_poses=1)
+                      n_poses=2)
     rates = lagrangian_hessian_taylor_rates(P, rng, z_noise=1e-4, step=1e-3)
     assert np.all(rates > 1.8), rates
+
+
+def test_shared_functions_build_the_same_problem(rng, monkeypatch):
+    """Contributions that share a casadi Function (one per pose, per string pair) are
+    differentiated once per build; the NLP functions are the same as with each contribution
+    differentiated on its own."""
+    import characterdesign.problem as problem
+    from characterdesign.sliding import SlidingStrings
+
+    mesh = grid2d(4, 10, 8.0, 20.0)
+    fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+    V, B = mesh.vertices, mesh.boundary_vertices
+    base = np.flatnonzero(np.isclose(V[:, 1], 0))
+    top = np.flatnonzero(np.isclose(V[:, 1], 20.0))
+
+    def build():
+        ss = SlidingStrings(np.array([[0.0, 17.0], [8.0, 13.0]]),
+                            np.array([[-20.0, 25.0], [28.0, 18.0]]),
+                            np.full((3, 2), 0.1 * fem.force_scale), centre=[4.0, 10.0],
+                            radius=26.0, k_dir=1e-2, k_rep=1.0, eps_rep=6.0)
+        T = V[B] + 0.3 * np.random.default_rng(3).standard_normal((3, B.size, 2))
+        return build_problem(fem, [TargetDistance(T, B), ss, PinActuators(top[[0, -1]]),
+                                   ClampActuators([base])], n_poses=3)
+
+    shared = build()
+    monkeypatch.setattr(problem, "_SHARE_FUNCTIONS", False)
+    alone = build()
+    assert shared.n_variables == alone.n_variables
+    z = shared.z0 + 1e-3 * rng.standard_normal(shared.n_variables)
+    lam = rng.standard_normal(shared.n_constraints)
+    for name, args in (("f", (z,)), ("g", (z,)), ("jac_g", (z,)), ("hess_lag", (z, 1.0, lam))):
+        for a, b in zip(shared.functions[name].call(list(args)),
+                        alone.functions[name].call(list(args))):
+            assert a.sparsity() == b.sparsity(), name
+            np.testing.assert_array_equal(np.asarray(a.nonzeros()), np.asarray(b.nonzeros()))
 
 
 def test_rounds_stop_on_a_small_or_forecast_small_gain():

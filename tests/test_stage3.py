@@ -85,6 +85,43 @@ def test_planted_layout_is_approached():
     assert s1["k_mat"] == pytest.approx(4.0 * Stage3Config().k_mat_rel * s0["objective"])
     assert st.chosen.startswith("k_mat step") and st.result.distance < st.start_distance
     assert st.start_distance == pytest.approx(homog.distance, rel=1e-6)
+    # The error gate let the winner through: no pose is worse than the homogeneous start.
+    dist = TargetDistance(X[:, B], B)
+    assert np.all(dist.pose_errors(st.result.x) <= dist.pose_errors(homog.x))
+    assert st.gated == ()
+
+
+def test_worse_pose_names_the_first_worse_error():
+    from characterdesign.stages import _worse_pose
+
+    start = np.array([[0.5, 0.1], [0.6, 0.2]])
+    assert _worse_pose(start.copy(), start) == ""
+    assert _worse_pose(start * 0.9, start) == ""
+    e = start.copy()
+    e[1, 0] = 0.7
+    assert _worse_pose(e, start) == "pose 2 max error 0.7 above the start's 0.6"
+    e = start * 0.5
+    e[0, 1] = 0.11
+    assert _worse_pose(e, start) == "pose 1 mean error 0.11 above the start's 0.1"
+
+
+def test_error_gate_turns_layouts_away(monkeypatch):
+    """A layout that makes some pose worse than the homogeneous start does not compete,
+    however low its E_d: with every snapped layout judged worse, the start is kept, and the
+    turned-away layouts are listed; error_gate=false lets the lowest E_d win again."""
+    import characterdesign.stages as stages
+
+    fem, X, B, pins, clamp, homog = _planted()
+    monkeypatch.setattr(stages, "_worse_pose", lambda e, s: "pose 1 max error (test)")
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(), x_init=homog.x)
+    assert st.chosen == "homogeneous start" and not st.rho.any()
+    assert st.gated and all(why == "pose 1 max error (test)" for _, why in st.gated)
+    assert all(lab.startswith("k_mat step") for lab, _ in st.gated)
+    assert st.result.distance == pytest.approx(st.start_distance)
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(error_gate=False),
+                               x_init=homog.x)
+    assert st.chosen.startswith("k_mat step") and st.gated == ()
+    assert st.result.distance < st.start_distance
 
 
 @pytest.mark.slow
@@ -272,6 +309,8 @@ def test_bad_stage3_settings():
         Stage3Config(interpolation="cubic")
     with pytest.raises(ValueError, match="manifold"):
         Stage3Config(manifold="yes")
+    with pytest.raises(ValueError, match="error_gate"):
+        Stage3Config(error_gate=1)
     assert Stage3Config().manifold  # fabricable layouts by default
 
 

@@ -110,6 +110,10 @@ homotopy_steps = 1
 # Gauss-Newton rounds took over 50 minutes in all; the exact Hessian: 6 rounds of 15-18
 # iterations, 194 s, E_d 877 -> 274.
 solver = "ipopt"
+# Each round moved the pins by nearly the whole move radius (h / 2): with a radius of h,
+# 3 rounds instead of 5, stage 2 in 119.9 s instead of 144.0 s (run one after the other),
+# E_d 277.6 -> 273.6, max/mean error 1.519/0.301 -> 1.495/0.298 mm.
+move_factor = 1.0
 """
 
 
