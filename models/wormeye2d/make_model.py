@@ -60,7 +60,8 @@ name = "ipopt-gn"
 # winner's 8 such joints carried its gain (E_d 10.53 -> 3.77), and relabelled it re-solved to
 # 13.62, so the homogeneous layout was kept. From the stage-2 design's 10.53, k_smooth 0.1 /
 # 0.3 / 3.0 gave E_d 10.42 / 8.394 / 10.53 (homogeneous kept); at 1.0 the first snaps
-# re-solved to 14.4 (that run was stopped there).
+# re-solved to 14.4 (that run was stopped there). Since version 0.3.6 the error gate turns
+# the 8.394 layout away (pose 3's max error 0.518 -> 0.593 mm), and the homogeneous is kept.
 k_smooth = 0.3
 """
 
