@@ -64,8 +64,14 @@ def _planted():
     B = mesh.boundary_vertices
     pins = PinActuators(tip)
     clamp = ClampActuators([left])
-    homog = solve(build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp], n_poses=1),
-                  "ipopt-gn")
+    # The homogeneous fit has several local optima (E_d 51.01, 52.15, 68.16 from different
+    # solvers and starts). ipopt-gn from the rest shape found 51.01 in 80 iterations, but
+    # when a trial forward solver moved the targets by 4e-7 mm (within the solver's
+    # tolerance), it stopped unconverged after 500. The exact Hessian from the targets, as
+    # the pipeline starts, reaches 51.01 from both sets of targets.
+    homog = solve(build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp], n_poses=1,
+                                x_init=X), "ipopt")
+    assert homog.success, homog.status
     return fem, X, B, pins, clamp, homog
 
 
