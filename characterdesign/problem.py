@@ -209,8 +209,13 @@ def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
     _COMPILE_CACHE[key] = hit  # most recent last
     while len(_COMPILE_CACHE) > _COMPILE_CACHE_SIZE:
         _COMPILE_CACHE.pop(next(iter(_COMPILE_CACHE)))
-    return dataclasses.replace(hit, vidx=np.asarray(c.variables, dtype=np.int64).ravel(),
-                               grows=grows)
+    return _bound(hit, c, grows)
+
+
+def _bound(compiled: "_Compiled", c: Contribution, grows: np.ndarray | None) -> "_Compiled":
+    """The compiled functions of an equal contribution, at ``c``'s variables and rows."""
+    return dataclasses.replace(compiled, vidx=np.asarray(c.variables, dtype=np.int64).ravel(),
+                               grows=grows, label=c.label)
 
 
 def _differentiate(c: Contribution, grows: np.ndarray | None) -> _Compiled:
@@ -452,9 +457,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         if hit is None:
             hit = by_function[key] = _compile(c, grows)
         else:
-            hit = dataclasses.replace(
-                hit, vidx=np.asarray(c.variables, dtype=np.int64).ravel(), grows=grows,
-                label=c.label)
+            hit = _bound(hit, c, grows)
         compiled.append(hit)
     objective_scale = 1.0 / L**2
     has_rho = ctx.has_block("rho")

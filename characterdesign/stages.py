@@ -1019,8 +1019,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         start_err = dist.pose_errors(homog.x)  # (n_poses, 2): max, mean
         kept = []
         for c in ok:
-            why = _worse_pose(dist.pose_errors(c.result.x), start_err)
-            if why and c.label != "homogeneous start":
+            why = "" if c.result is homog else _worse_pose(dist.pose_errors(c.result.x),
+                                                            start_err)
+            if why:
                 gated.append((c.label, why))
                 note(f"stage 3: {c.label} (E_d {c.result.distance:.4g}) does not compete: {why}")
             else:
@@ -1041,7 +1042,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
 
 def _worse_pose(errors: np.ndarray, start: np.ndarray) -> str:
     """Which pose's max or mean error (rows of ``errors``, ``start``: (n_poses, 2)) is above
-    the start's ("" if none; relative slack 1e-9, as stage 2's gate)."""
+    the start's ("" if none; relative slack 1e-9). Stage 2's and stage 3's gates."""
     worse = np.argwhere(errors > start * (1 + 1e-9))
     if not worse.size:
         return ""
@@ -1218,15 +1219,15 @@ class _RoundGate:
         self.rejected: dict = {}
 
     def offer(self, rnd, res: SolveResult, payload) -> bool:
-        slack = 1 + 1e-9
-        if self.start_distance is not None and not res.distance <= self.start_distance * slack:
-            self.rejected[rnd] = "E_d"
+        if self.start_distance is not None and \
+                not res.distance <= self.start_distance * (1 + 1e-9):
+            self.rejected[rnd] = (f"E_d {res.distance:.4g} above the start's "
+                                  f"{self.start_distance:.4g}")
             return False
         if self.start_errors is not None:
-            worse = np.flatnonzero(np.any(
-                self.dist.pose_errors(res.x) > self.start_errors * slack, axis=1))
-            if worse.size:
-                self.rejected[rnd] = f"pose {int(worse[0]) + 1} error"
+            worse = _worse_pose(self.dist.pose_errors(res.x), self.start_errors)
+            if worse:
+                self.rejected[rnd] = worse
                 return False
         if self.best is None or res.distance < self.best[1].distance:
             self.best = (rnd, res, payload)
@@ -1234,7 +1235,7 @@ class _RoundGate:
 
     def why(self, kept) -> str:
         """Which round was kept, and why the others were not."""
-        reasons = ", ".join(f"round {r}: {w} above the start" for r, w in self.rejected.items())
+        reasons = ", ".join(f"round {r}: {w}" for r, w in self.rejected.items())
         return f"round {kept} kept" + (f" (not counted: {reasons})" if reasons else "")
 
 

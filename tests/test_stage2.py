@@ -340,7 +340,8 @@ def test_round_gate_keeps_the_best_round_that_worsens_no_pose():
     assert gate.offer(2, result([0.8, 0.95]), "r2")
     assert not gate.offer(3, result([1.5, 0.1]), "r3")  # E_d above the start
     assert gate.best[0] == 2 and gate.best[2] == "r2"
-    assert "round 1: pose 2 error" in gate.why(2)
+    assert "round 1: pose 2 max error 1.2 above the start's 1" in gate.why(2)
+    assert "round 3: E_d" in gate.why(2)
     # Without start positions only E_d counts.
     gate = _RoundGate(TargetDistance(T, np.arange(3)), 3.0, None)
     assert gate.offer(0, result([0.1, 1.2]), "r0") and not gate.offer(1, result([2.0, 0.0]), "r1")
