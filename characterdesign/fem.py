@@ -411,9 +411,19 @@ class FemModel:
         ``stiffness(x, rho)`` sparse [N/unit], ``jdet(x)`` per element det F."""
         x = ca.MX.sym("x", self.n_dof)
         rho = ca.MX.sym("rho", self.mesh.n_cells)
-        K = self.stiffness_assembler(self.stiffness_values(x, rho))
+        asm = self.stiffness_assembler
+        kv = self.stiffness_values(x, rho)
+        K = asm(kv)
+        # The forward solver's stiffness: the CSC nonzeros as one dense vector, put into a
+        # scipy matrix with the assembler's (constant) indices. Converting the sparse casadi
+        # matrix instead (DM.sparse()) took 67 ms of a 0.59 s Newton iteration on grampolo3d.
+        colind = np.zeros(self.n_dof + 1, np.int64)
+        np.cumsum(np.bincount(asm.cols, minlength=self.n_dof), out=colind[1:])
+        self._stiffness_csc = (asm.rows.astype(np.int32), colind.astype(np.int32))
         jd = ca.vec(self._maps["jdet"](self.gather(x), self.geo))
         return {
+            "stiffness_nonzeros": ca.Function("stiffness_nonzeros", [x, rho],
+                                              [ca.mtimes(asm.scatter, kv)]),
             "energy": ca.Function("energy", [x, rho], [self.energy_to_joule
                                                        * self.energy_expr(x, rho)]),
             "grad": ca.Function("grad", [x, rho], [self.grad_expr(x, rho)]),
@@ -445,7 +455,10 @@ class FemModel:
 
     def stiffness(self, x: np.ndarray, rho=None) -> sp.csc_matrix:
         """Sparse tangent stiffness d grad / dx [N/unit], (n_dof, n_dof), symmetric."""
-        return self.functions["stiffness"](np.ravel(x), self.rho_or_soft(rho)).sparse()
+        f = self.functions["stiffness_nonzeros"]
+        rows, colind = self._stiffness_csc
+        data = np.asarray(f(np.ravel(x), self.rho_or_soft(rho))).ravel()
+        return sp.csc_matrix((data, rows, colind), shape=(self.n_dof, self.n_dof))
 
     def jdet(self, x: np.ndarray) -> np.ndarray:
         """(m,) det F of each element at ``x``; <= 0 means inverted."""

@@ -23,7 +23,10 @@ A model folder holds::
     [solver]                          # optional
     name = "ipopt"                    # ipopt | ipopt-gn | alm
     tol = 1e-9
-    homotopy_steps = 4                # user pins: targets followed from rest (clamps: 1)
+    start = "equilibrium"             # user pins: start at their equilibrium from rest
+                                      # (reactions as forces); "targets": at the targets
+    homotopy_steps = 1                # > 1: blended targets followed from rest
+                                      # (default 1; with start = "targets": 4)
     [meshing]                         # optional, for a surface rest shape
     edge_length_fac = 0.05
     cache = "rest_tets.vtu"
@@ -433,6 +436,13 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         hs = solver["homotopy_steps"]
         if isinstance(hs, bool) or not isinstance(hs, int) or hs < 1:
             problems.append(f"[solver].homotopy_steps must be an integer >= 1, got {hs!r}")
+    if isinstance(solver, dict) and "start" in solver:
+        st = solver["start"]
+        if st not in ("targets", "equilibrium"):
+            problems.append(f"[solver].start must be 'targets' or 'equilibrium', got {st!r}")
+        elif st == "equilibrium" and kind == "clamp":
+            problems.append("[solver].start = 'equilibrium' is for user pin layouts; clamps "
+                            "start at the targets")
     if problems or mesh is None:
         return None, found, problems
     model = Model(

@@ -45,13 +45,34 @@ def pose_errors(model: Model, x: np.ndarray) -> list[dict]:
             for name, (mx, mn) in zip(model.pose_names, e)]
 
 
-def _clamp_path_branches(motions: list, dim: int):
-    """Rigid clamp motions to try for the forward path: as optimized, then (3D) with a clamp's
-    rotation vector r of angle theta replaced by the same end rotation turned the other way
-    round, r (1 - 2 pi / theta), one clamp at a time (largest rotation first), then all. A
-    rotation vector from a fit has |r| <= pi, so a clamp that turns by more than half a turn
-    needs the other way round: the path t r would twist the character the wrong way and land
-    on another equilibrium branch."""
+def _clamp_path_branches(motions: list, dim: int, flips: list | None = None):
+    """Rigid clamp motions to try for the forward path: first the one with the clamps the
+    twist of the pose says (``flips``, per clamp of the concatenated terms, from
+    :func:`clamp_flip_parity`; None: as optimized), then the others in this order: as
+    optimized, then (3D) with a clamp's rotation vector r of angle theta replaced by the same
+    end rotation turned the other way round, r (1 - 2 pi / theta), one clamp at a time
+    (largest rotation first), then all. A rotation vector from a fit has |r| <= pi, so a clamp
+    that turns by more than half a turn needs the other way round: the path t r would twist
+    the character the wrong way and land on another equilibrium branch."""
+    if dim != 3 or not motions or flips is None or not any(flips):
+        yield from _clamp_path_branches_ordered(motions, dim)
+        return
+    first, k = [], 0
+    for m in motions:
+        f = m.copy()
+        for j in range(m.shape[0]):
+            th = float(np.linalg.norm(m[j, :3]))
+            if flips[k] and th > 1e-9:
+                f[j, :3] = m[j, :3] * (1.0 - 2.0 * np.pi / th)
+            k += 1
+        first.append(f)
+    yield first
+    for mos in _clamp_path_branches_ordered(motions, dim):
+        if not all(np.array_equal(a, b) for a, b in zip(mos, first)):
+            yield mos
+
+
+def _clamp_path_branches_ordered(motions: list, dim: int):
     yield motions
     if dim != 3 or not motions:
         return
@@ -71,6 +92,64 @@ def _clamp_path_branches(motions: list, dim: int):
         yield mos
     if len(items) > 1:
         yield flipped
+
+
+def _quaternion(r: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) quaternion at the end of the rotation path R(t r), t = 0..1 (for |r| > pi
+    its w is negative: the path's own sign, not scipy's canonical one)."""
+    th = float(np.linalg.norm(r))
+    if th < 1e-12:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    return np.concatenate([np.sin(th / 2) * r / th, [np.cos(th / 2)]])
+
+
+def clamp_flip_parity(fem: FemModel, x: np.ndarray, groups: list, rotations: list
+                      ) -> list[bool] | None:
+    """Which 3D clamps' paths must turn the other way round to reach the pose ``x``: the
+    rotation of every element (polar decomposition of its deformation gradient), as a
+    quaternion made sign-continuous over the element adjacency (breadth first from a
+    reference clamp), ends at a clamp with the sign of its path R(t r) (flip False) or with
+    the opposite one (True: the body is twisted by the other way round, r (1 - 2 pi / |r|)).
+
+    ``groups`` are the clamps' vertex groups and ``rotations`` their rotation vectors. The
+    reference is a clamp that does not rotate (a fixed base), else the first one, taken as it
+    is. A rotation's quaternion only tells the twist modulo two turns, so with a rotating
+    reference only the flips relative to it are known. None if not every clamp could be
+    reached (a disconnected mesh) or a clamp touches no element.
+    """
+    from scipy.sparse.csgraph import breadth_first_order
+    from scipy.spatial.transform import Rotation
+
+    mesh = fem.mesh
+    T, X = mesh.cells, mesh.vertices
+    Dm = np.transpose(X[T[:, 1:]] - X[T[:, [0]]], (0, 2, 1))
+    Ds = np.transpose(x[T[:, 1:]] - x[T[:, [0]]], (0, 2, 1))
+    U, _, Vt = np.linalg.svd(Ds @ np.linalg.inv(Dm))
+    U[np.linalg.det(U @ Vt) < 0, :, -1] *= -1  # a proper rotation (inverted: not expected)
+    q = Rotation.from_matrix(U @ Vt).as_quat()  # (m, 4), x y z w
+    owner = []
+    in_group = np.zeros((len(groups), mesh.n_vertices), bool)
+    for k, g in enumerate(groups):
+        in_group[k, np.asarray(g)] = True
+        count = in_group[k][T].sum(axis=1)
+        if count.max() == 0:
+            return None
+        owner.append(int(np.argmax(count)))  # the element most inside the clamp
+    th = [float(np.linalg.norm(r)) for r in rotations]
+    ref = next((k for k in range(len(groups)) if th[k] < 1e-9), 0)
+    order, pred = breadth_first_order(mesh.adjacency, owner[ref], directed=False,
+                                      return_predecessors=True)
+    seen = np.zeros(mesh.n_cells, bool)
+    seen[order] = True
+    if not all(seen[e] for e in owner):
+        return None
+    if q[owner[ref]] @ _quaternion(rotations[ref]) < 0:
+        q[owner[ref]] *= -1
+    for e in order[1:]:
+        if q[e] @ q[pred[e]] < 0:
+            q[e] *= -1
+    return [k != ref and th[k] > 1e-9 and bool(q[owner[k]] @ _quaternion(rotations[k]) < 0)
+            for k in range(len(groups))]
 
 
 def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: SolveResult,
@@ -123,20 +202,27 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
                 if paths else None,
                 held_points=held_pts)
 
+        flips = None
+        if d == 3 and clamps:
+            groups = [g for t in clamps for g in t.groups]
+            rots = [row[:3] for mo in motions for row in mo]
+            flips = clamp_flip_parity(fem, xi, groups, rots)
         rec = None
-        for branch, mos in enumerate(_clamp_path_branches(motions, d)):
+        for branch, mos in enumerate(_clamp_path_branches(motions, d, flips)):
             try:
                 fr = simulate(fem, loading_with(mos), rho)
                 dist = float(np.max(np.linalg.norm(fr.x - xi, axis=1)))
                 if rec is None or not rec["converged"] or dist < rec["distance"]:
                     rec = {"pose": model.pose_names[i], "distance": dist,
                            "iterations": fr.iterations, "load_steps": fr.load_steps,
-                           "residual": fr.residual, "converged": True, "path_branch": branch}
+                           "residual": fr.residual, "converged": True, "path_branch": branch,
+                           "twist_flips": flips}
             except ForwardSolveError as exc:
                 if rec is None or not rec["converged"]:
                     rec = {"pose": model.pose_names[i], "distance": float("nan"),
                            "iterations": exc.iterations, "residual": exc.residual,
-                           "converged": False, "error": str(exc), "path_branch": branch}
+                           "converged": False, "error": str(exc), "path_branch": branch,
+                           "twist_flips": flips}
                 continue
             if dist <= match_tol * model.size:
                 break
@@ -485,10 +571,19 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
     # Clamps default to the direct solve: linear blends of positions under large end-cap
     # rotations are not poses of the bar (on a coarse question mark the t = 0.5 step did not
     # converge in 500 iterations).
-    steps = int(model.solver.get("homotopy_steps", 1 if model.actuator_kind == "clamp" else 4))
+    start = model.solver.get("start", "targets" if model.actuator_kind == "clamp"
+                             else "equilibrium")
+    steps = int(model.solver.get("homotopy_steps",
+                                 1 if model.actuator_kind == "clamp" or start == "equilibrium"
+                                 else 4))
+    if start == "equilibrium":
+        def x_init():
+            return _pin_equilibrium_start(model, fem, [act, *base], progress)
+    else:
+        def x_init():
+            return _initial_positions(model, fem)
     problem, result = solve_with_target_homotopy(
-        fem, model, [act, *base], name, opts, steps,
-        x_init=lambda: _initial_positions(model, fem), progress=progress)
+        fem, model, [act, *base], name, opts, steps, x_init=x_init, progress=progress)
     if model.actuator_kind == "string":
         # The user's places become strings (anchors and tensions from the pin solve), so the
         # stage-1 layout is one strings can realize.
@@ -511,6 +606,32 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
                    resimulate(fem, model, problem, result, terms), terms, 0.0)
 
 
+def _pin_equilibrium_start(model: Model, fem: FemModel, actuators: list, progress=None):
+    """The user pin layout's start: per pose the equilibrium of the homogeneous (soft) body
+    nearest to the targets' elastic extension (:func:`_initial_positions`) with the pins held
+    where the extension has them, and as pin forces the reactions that hold them there
+    (:func:`characterdesign.stages.equilibrium_start`), so the solve starts feasible. The
+    re-simulation from rest checks that the design is on the branch connected to the rest
+    shape. On grampolo3d the same equilibrium reached from rest (pins moved in straight lines,
+    30 Newton iterations, 17.7 s instead of 18 and 8.5 s) started IPOPT farther from the
+    optimum: 59 iterations, 54.4 s, instead of 39, 29.4 s, to the same E_d. Returns
+    (positions, block values)."""
+    from .stages import equilibrium_start
+
+    n, d = model.mesh.n_vertices, fem.dim
+    x0 = _initial_positions(model, fem)
+    vals = {t.block: np.zeros(model.n_poses * t.n_pins(n) * d)
+            for t in actuators if isinstance(t, PinActuators)}
+    x, vals, solved = equilibrium_start(fem, actuators, vals, x0, fem.rho_or_soft(None))
+    msg = (f"equilibrium start: {solved} of {model.n_poses} poses at equilibrium with the pins "
+           "held at the targets")
+    (log.info if solved == model.n_poses else log.warning)(
+        msg + ("" if solved == model.n_poses else "; the others start at the targets"))
+    if progress is not None:
+        progress(msg)
+    return x, vals
+
+
 def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, solver: str,
                                options: dict, steps: int, *, x_init=None, progress=None):
     """Solve the design problem of fixed actuators, following the targets from the rest shape.
@@ -519,11 +640,14 @@ def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, sol
     t = 1/n, 2/n, ..., 1; the first problem starts from the rest shape, each later one is
     warm-started from the previous solution (positions, actuation, multipliers), and the last
     one is the real problem. ``steps`` = 1 solves directly from ``x_init`` (positions, or a
-    function that computes them; None: the rest shape). The path keeps the
+    function that computes them or (positions, block values); None: the rest shape). The
+    path keeps the
     design on the equilibrium branch that is connected to the rest shape, the one a fabricated
     character posed from rest (and the forward re-simulation) reaches. On palmy3d (7,782 tets,
     4 pins, 2 poses) the direct solve stopped at 500 IPOPT iterations (max error 10 % of the
-    size); 4 steps converged in 59 iterations (13 + 20 + 12 + 14), 50 s.
+    size); 4 steps converged in 59 iterations (13 + 20 + 12 + 14), 50 s. User pins now
+    default to one direct solve from their equilibrium start (:func:`_pin_equilibrium_start`,
+    ``[solver].start``), which is on that branch too.
 
     If an intermediate step fails, the rest of the path is skipped and the real problem is
     solved directly from ``x_init``; if the real problem fails from the path's end, it is also
@@ -553,10 +677,14 @@ def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, sol
         prev = res
 
     def real_problem(start):
-        x = start.x if start is not None else (x_init() if callable(x_init) else x_init)
+        if start is not None:
+            x, values = start.x, start.values
+        else:
+            x, values = x_init() if callable(x_init) else x_init, None
+            if isinstance(x, tuple):
+                x, values = x
         prob = build_problem(fem, [TargetDistance(model.targets, model.tracked), *actuators],
-                             n_poses=model.n_poses, x_init=x,
-                             block_init=None if start is None else start.values)
+                             n_poses=model.n_poses, x_init=x, block_init=values)
         return prob, solve(prob, solver, warm_start=start, **options)
 
     problem, result = real_problem(prev)

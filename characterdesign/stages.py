@@ -723,7 +723,8 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
                       rho: np.ndarray) -> tuple[np.ndarray, dict, int]:
     """Positions per pose at equilibrium for the layout ``rho``, with every actuator point held
     where ``x`` has it: pins at vertices and clamps prescribed, pins between vertices as held
-    points (stage 2), strings as their loads (anchors and tensions from ``values``).
+    points (stage 2), strings as their loads (anchors and tensions from ``values``). The
+    forward solve starts from ``x``: it finds the equilibrium nearest to it.
 
     The gray positions are not an equilibrium of a snapped layout (an element at rho = 0.3
     that snaps to 0 is ~10x softer with the geometric interpolation). Pin forces are replaced

@@ -417,19 +417,69 @@ def test_coarse_character_through_all_its_stages(name, tmp_path):
 
 
 def test_user_pins_follow_the_targets_from_rest():
-    """A user pin layout is solved along blended targets (t = 1/4, 1/2, 3/4, then the real
-    problem); on bar2d it ends at the direct solve's optimum."""
+    """With ``homotopy_steps = 4`` a user pin layout is solved along blended targets (t = 1/4,
+    1/2, 3/4, then the real problem); on bar2d it ends at the optimum of the direct solves
+    from the targets and from the pins' equilibrium (the default)."""
     msgs = []
-    run = design_model(load_model(MODELS / "bar2d"), stages=["actuation"], progress=msgs.append)
+    run = design_model(load_model(MODELS / "bar2d", overrides={"solver.homotopy_steps": 4}),
+                       stages=["actuation"], progress=msgs.append)
     steps = [m.split(":")[0] for m in msgs if m.startswith("target homotopy")]
     assert steps == [f"target homotopy t = {t}" for t in ("0.25", "0.50", "0.75")], msgs
-    direct = design_model(load_model(MODELS / "bar2d", overrides={"solver.homotopy_steps": 1}),
-                          stages=["actuation"])
-    a, b = run.stages[0].result, direct.stages[0].result
-    assert a.success and b.success
+    assert not any(m.startswith("equilibrium start") for m in msgs), msgs
+    msgs_t, msgs_e = [], []
+    targets = design_model(load_model(MODELS / "bar2d", overrides={"solver.start": "targets",
+                                                                   "solver.homotopy_steps": 1}),
+                           stages=["actuation"], progress=msgs_t.append)
+    default = design_model(load_model(MODELS / "bar2d"), stages=["actuation"],
+                           progress=msgs_e.append)
+    assert not any(m.startswith(("target homotopy", "equilibrium start")) for m in msgs_t)
+    assert "equilibrium start: 3 of 3 poses at equilibrium with the pins held at the " \
+        "targets" in msgs_e, msgs_e
+    a, b, c = run.stages[0].result, targets.stages[0].result, default.stages[0].result
+    assert a.success and b.success and c.success
     assert a.distance == pytest.approx(b.distance, rel=1e-6)
+    assert c.distance == pytest.approx(b.distance, rel=1e-6)
     with pytest.raises(ModelError, match="homotopy_steps"):
         load_model(MODELS / "bar2d", overrides={"solver.homotopy_steps": 0})
+    with pytest.raises(ModelError, match=r"\[solver\].start must be"):
+        load_model(MODELS / "bar2d", overrides={"solver.start": "rest"})
+    with pytest.raises(ModelError, match="for user pin layouts"):
+        load_model(MODELS / "questionmark2d", overrides={"solver.start": "equilibrium"})
+
+
+def test_pin_equilibrium_start_is_feasible():
+    """The default start of a user pin layout: per pose the soft body's equilibrium with the
+    pins held where the targets' extension has them, and the reactions as pin forces, so the
+    design problem starts feasible; on bar2d it is the equilibrium posed from rest too."""
+    from characterdesign.actuators import ClampActuators, PinActuators, TargetDistance
+    from characterdesign.fem import FemModel
+    from characterdesign.forward import Loading, simulate
+    from characterdesign.pipeline import _initial_positions, _pin_equilibrium_start
+    from characterdesign.problem import build_problem
+
+    model = load_model(MODELS / "bar2d")
+    fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
+                   thickness=model.thickness)
+    pins = PinActuators(model.actuator_vertices)
+    terms = [pins] + ([ClampActuators(model.fixed_groups, fixed=True)]
+                      if model.fixed_groups else [])
+    x, vals = _pin_equilibrium_start(model, fem, terms)
+    x_ext = _initial_positions(model, fem)
+    v = model.actuator_vertices
+    assert np.allclose(x[:, v], x_ext[:, v])
+    prob = build_problem(fem, [TargetDistance(model.targets, model.tracked), *terms],
+                         n_poses=model.n_poses, x_init=x, block_init=vals)
+    assert prob.max_residual(prob.z0) < 1e-8
+    # Without the reactions (zero pin forces) the same positions are far from feasible.
+    zero = build_problem(fem, [TargetDistance(model.targets, model.tracked), *terms],
+                         n_poses=model.n_poses, x_init=x,
+                         block_init={k: np.zeros_like(a) for k, a in vals.items()})
+    assert zero.max_residual(zero.z0) > 1e-3
+    # From rest, as the re-simulation poses the character: the same equilibrium.
+    held = np.concatenate([v] + [np.concatenate(t.groups) for t in terms[1:]])
+    for i in range(model.n_poses):
+        fr = simulate(fem, Loading(prescribed_vertices=held, prescribed_positions=x[i][held]))
+        assert np.max(np.linalg.norm(fr.x - x[i], axis=1)) < 1e-6 * model.size
 
 
 def test_user_string_places_are_solved_as_strings(tmp_path):
@@ -458,3 +508,39 @@ def test_user_string_places_are_solved_as_strings(tmp_path):
                                model.ring["radius"], rtol=1e-6)
     assert s1.result.success and s1.resim["ok"], s1.resim
     assert s2.result.distance <= s1.result.distance * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("turn", [0.5, 1.5, -1.5])
+def test_clamp_flip_parity_reads_the_twist_of_the_pose(turn):
+    """A box twisted about its axis by ``turn`` half turns from a fixed end to a clamped end:
+    the fitted rotation vector of the end (|r| <= pi) ends the path R(t r) with the pose's
+    twist for half a turn, and for one and a half turns only if turned the other way round."""
+    from characterdesign.fem import FemModel
+    from characterdesign.materials import get_material
+    from characterdesign.pipeline import clamp_flip_parity
+    from characterdesign.shapes import box3d
+    from scipy.spatial.transform import Rotation
+
+    mesh = box3d(12, 2, 2, size=(12.0, 1.0, 1.0))
+    X = mesh.vertices
+    fem = FemModel(mesh, get_material("silicone"), get_material("veroclear"))
+    angle = turn * np.pi * X[:, 0] / 12.0  # twist grows along x
+    c = np.array([0.5, 0.5])
+    yz = X[:, 1:] - c
+    x = X.copy()
+    x[:, 1] = c[0] + np.cos(angle) * yz[:, 0] - np.sin(angle) * yz[:, 1]
+    x[:, 2] = c[1] + np.sin(angle) * yz[:, 0] + np.cos(angle) * yz[:, 1]
+    fixed = np.flatnonzero(X[:, 0] < 1e-9)
+    end = np.flatnonzero(X[:, 0] > 12.0 - 1e-9)
+    r_end = Rotation.from_rotvec([turn * np.pi, 0.0, 0.0]).as_rotvec()  # a fit: |r| <= pi
+    assert np.linalg.norm(r_end) <= np.pi + 1e-12
+    flips = clamp_flip_parity(fem, x, [fixed, end], [np.zeros(3), r_end])
+    assert flips == [False, abs(turn) > 1]
+    # The non-rotating clamp is the reference in any order.
+    assert clamp_flip_parity(fem, x, [end, fixed], [r_end, np.zeros(3)]) == [abs(turn) > 1,
+                                                                              False]
+    # Without a fixed one the first clamp is the reference, taken as it is: the other end of
+    # a box turned rigidly as a whole by the same rotation needs no flip relative to it.
+    R = Rotation.from_rotvec(r_end).as_matrix()
+    xr = (X - X.mean(axis=0)) @ R.T + X.mean(axis=0)
+    assert clamp_flip_parity(fem, xr, [end, fixed], [r_end, r_end]) == [False, False]
