@@ -612,15 +612,17 @@ def _pin_equilibrium_start(model: Model, fem: FemModel, actuators: list, progres
     where the extension has them, and as pin forces the reactions that hold them there
     (:func:`characterdesign.stages.equilibrium_start`), so the solve starts feasible. The
     re-simulation from rest checks that the design is on the branch connected to the rest
-    shape. On grampolo3d the same equilibrium reached from rest (pins moved in straight lines,
-    30 Newton iterations, 17.7 s instead of 18 and 8.5 s) started IPOPT farther from the
-    optimum: 59 iterations, 54.4 s, instead of 39, 29.4 s, to the same E_d. Returns
+    shape. On grampolo3d the equilibrium reached from rest instead (pins moved in straight
+    lines: 30 Newton iterations, 17.7 s, against 18 and 8.3 s) started IPOPT farther from the
+    optimum: 59 iterations, 54.4 s, against 39 and 29.3 s, to the same E_d. Returns
     (positions, block values)."""
     from .stages import equilibrium_start
 
-    n, d = model.mesh.n_vertices, fem.dim
     x0 = _initial_positions(model, fem)
-    vals = {t.block: np.zeros(model.n_poses * t.n_pins(n) * d)
+    # A pose whose forward solve fails keeps x0 and these forces: the least-squares forces
+    # at x0, the pins' default initialization.
+    vals = {t.block: np.stack([t.balancing_forces(fem, x0[i])
+                               for i in range(model.n_poses)]).ravel()
             for t in actuators if isinstance(t, PinActuators)}
     x, vals, solved = equilibrium_start(fem, actuators, vals, x0, fem.rho_or_soft(None))
     msg = (f"equilibrium start: {solved} of {model.n_poses} poses at equilibrium with the pins "
