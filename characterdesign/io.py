@@ -23,8 +23,9 @@ A model folder holds::
     [solver]                          # optional
     name = "ipopt"                    # ipopt | ipopt-gn | alm
     tol = 1e-9
-    start = "equilibrium"             # user pins: start at their equilibrium from rest
-                                      # (reactions as forces); "targets": at the targets
+    start = "equilibrium"             # user pins: start at the equilibrium with the pins
+                                      # held at the targets (reactions as forces);
+                                      # "targets": at the targets' elastic extension
     homotopy_steps = 1                # > 1: blended targets followed from rest
                                       # (default 1; with start = "targets": 4)
     [meshing]                         # optional, for a surface rest shape
