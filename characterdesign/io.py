@@ -27,7 +27,8 @@ A model folder holds::
                                       # held at the targets (reactions as forces);
                                       # "targets": at the targets' elastic extension
     homotopy_steps = 1                # > 1: blended targets followed from rest
-                                      # (default 1; with start = "targets": 4)
+                                      # (default 1; pins with start = "targets": 4)
+                                      # (start and homotopy_steps: user layouts only)
     [meshing]                         # optional, for a surface rest shape
     edge_length_fac = 0.05
     cache = "rest_tets.vtu"

@@ -48,27 +48,38 @@ def pose_errors(model: Model, x: np.ndarray) -> list[dict]:
 def _clamp_path_branches(motions: list, dim: int, flips: list | None = None):
     """Rigid clamp motions to try for the forward path: first the one with the clamps the
     twist of the pose says (``flips``, per clamp of the concatenated terms, from
-    :func:`clamp_flip_parity`; None: as optimized), then the others in this order: as
+    :func:`clamp_flip_parity`; None: as optimized) and, if no clamp stands still, the
+    complementary set (the same parity relative to the first clamp), then the others: as
     optimized, then (3D) with a clamp's rotation vector r of angle theta replaced by the same
     end rotation turned the other way round, r (1 - 2 pi / theta), one clamp at a time
     (largest rotation first), then all. A rotation vector from a fit has |r| <= pi, so a clamp
     that turns by more than half a turn needs the other way round: the path t r would twist
     the character the wrong way and land on another equilibrium branch."""
-    if dim != 3 or not motions or flips is None or not any(flips):
+    if dim != 3 or not motions or flips is None:
         yield from _clamp_path_branches_ordered(motions, dim)
         return
-    first, k = [], 0
-    for m in motions:
-        f = m.copy()
-        for j in range(m.shape[0]):
-            th = float(np.linalg.norm(m[j, :3]))
-            if flips[k] and th > 1e-9:
-                f[j, :3] = m[j, :3] * (1.0 - 2.0 * np.pi / th)
-            k += 1
-        first.append(f)
-    yield first
+
+    def flipped(which):
+        out, k = [], 0
+        for m in motions:
+            f = m.copy()
+            for j in range(m.shape[0]):
+                th = float(np.linalg.norm(m[j, :3]))
+                if which[k] and th > 1e-9:
+                    f[j, :3] = m[j, :3] * (1.0 - 2.0 * np.pi / th)
+                k += 1
+            out.append(f)
+        return out
+
+    tried = [flipped(flips)]
+    if all(float(np.linalg.norm(row[:3])) > 1e-9 for m in motions for row in m):
+        # No clamp stands still: the parity is relative to the first clamp, taken as it is.
+        # The complementary set (that clamp flipped, and every other one that was not) has
+        # the same relative twist modulo two turns.
+        tried.append(flipped([not f for f in flips]))
+    yield from tried
     for mos in _clamp_path_branches_ordered(motions, dim):
-        if not all(np.array_equal(a, b) for a, b in zip(mos, first)):
+        if not any(all(np.array_equal(a, b) for a, b in zip(mos, t)) for t in tried):
             yield mos
 
 
@@ -112,10 +123,13 @@ def clamp_flip_parity(fem: FemModel, x: np.ndarray, groups: list, rotations: lis
     the opposite one (True: the body is twisted by the other way round, r (1 - 2 pi / |r|)).
 
     ``groups`` are the clamps' vertex groups and ``rotations`` their rotation vectors. The
-    reference is a clamp that does not rotate (a fixed base), else the first one, taken as it
-    is. A rotation's quaternion only tells the twist modulo two turns, so with a rotating
-    reference only the flips relative to it are known. None if not every clamp could be
-    reached (a disconnected mesh) or a clamp touches no element.
+    reference is a clamp that does not rotate, else the first one, taken as it is (the
+    bundled clamp models, questionmark2d/3d, turn both end caps). A rotation's quaternion
+    only tells the twist modulo two turns, so with a rotating reference only the flips
+    relative to it are known (:func:`_clamp_path_branches` tries the complementary set
+    next). A clamp that does not rotate is never flipped (the other way round of no rotation
+    has no axis). None if not every clamp could be reached (a disconnected mesh) or a clamp
+    touches no element.
     """
     from scipy.sparse.csgraph import breadth_first_order
     from scipy.spatial.transform import Rotation
@@ -203,7 +217,7 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
                 held_points=held_pts)
 
         flips = None
-        if d == 3 and clamps:
+        if d == 3 and any(not t.fixed for t in clamps):
             groups = [g for t in clamps for g in t.groups]
             rots = [row[:3] for mo in motions for row in mo]
             flips = clamp_flip_parity(fem, xi, groups, rots)
@@ -612,13 +626,20 @@ def _pin_equilibrium_start(model: Model, fem: FemModel, actuators: list, progres
     where the extension has them, and as pin forces the reactions that hold them there
     (:func:`characterdesign.stages.equilibrium_start`), so the solve starts feasible. The
     re-simulation from rest checks that the design is on the branch connected to the rest
-    shape. On grampolo3d the equilibrium reached from rest instead (pins moved in straight
-    lines: 30 Newton iterations, 17.7 s, against 18 and 8.3 s) started IPOPT farther from the
-    optimum: 59 iterations, 54.4 s, against 39 and 29.3 s, to the same E_d. Returns
-    (positions, block values)."""
+    shape. A fixed base stays at rest, as the design problem holds it (the extension of
+    surface targets moves it). On grampolo3d: 52 IPOPT iterations (42.1 s) from here,
+    against 99 (81.0 s) from the extension, to the same E_d. Returns (positions, block
+    values)."""
     from .stages import equilibrium_start
 
     x0 = _initial_positions(model, fem)
+    # The design problem holds a fixed base at rest; the extension of surface targets moves
+    # it like its nearest targets (palmy3d: up to 0.52 mm, a start residual of 5.7e-3).
+    X = model.mesh.vertices
+    for t in actuators:
+        if isinstance(t, ClampActuators) and t.fixed:
+            for g in t.groups:
+                x0[:, g] = X[g]
     # A pose whose forward solve fails keeps x0 and these forces: the least-squares forces
     # at x0, the pins' default initialization.
     vals = {t.block: np.stack([t.balancing_forces(fem, x0[i])
@@ -649,7 +670,10 @@ def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, sol
     4 pins, 2 poses) the direct solve stopped at 500 IPOPT iterations (max error 10 % of the
     size); 4 steps converged in 59 iterations (13 + 20 + 12 + 14), 50 s. User pins now
     default to one direct solve from their equilibrium start (:func:`_pin_equilibrium_start`,
-    ``[solver].start``), which is on that branch too.
+    ``[solver].start``): the equilibrium nearest the targets' extension, on every bundled
+    model the branch connected to rest too (the re-simulation checks it; if it flags another
+    branch, ``start = "targets"`` with ``homotopy_steps = 4`` follows the targets from rest).
+    With ``homotopy_steps`` > 1, ``x_init`` only starts the direct fallback solve.
 
     If an intermediate step fails, the rest of the path is skipped and the real problem is
     solved directly from ``x_init``; if the real problem fails from the path's end, it is also

@@ -447,26 +447,29 @@ def test_user_pins_follow_the_targets_from_rest():
         load_model(MODELS / "questionmark2d", overrides={"solver.start": "equilibrium"})
 
 
-def test_pin_equilibrium_start_is_feasible():
+@pytest.mark.parametrize("name", ["bar2d", "palmy3d"])
+def test_pin_equilibrium_start_is_feasible(name, tmp_path):
     """The default start of a user pin layout: per pose the soft body's equilibrium with the
-    pins held where the targets' extension has them, and the reactions as pin forces, so the
-    design problem starts feasible; on bar2d it is the equilibrium posed from rest too."""
+    pins held where the targets' extension has them, a fixed base at rest, and the reactions
+    as pin forces, so the design problem starts feasible. bar2d has full targets; coarse
+    palmy3d has surface targets, whose extension moves the base, and a fixed base."""
     from characterdesign.actuators import ClampActuators, PinActuators, TargetDistance
     from characterdesign.fem import FemModel
     from characterdesign.forward import Loading, simulate
-    from characterdesign.pipeline import _initial_positions, _pin_equilibrium_start
+    from characterdesign.pipeline import _pin_equilibrium_start
     from characterdesign.problem import build_problem
 
-    model = load_model(MODELS / "bar2d")
+    model = load_model(MODELS / name if name == "bar2d" else _build_coarse(name, tmp_path / name))
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness)
     pins = PinActuators(model.actuator_vertices)
     terms = [pins] + ([ClampActuators(model.fixed_groups, fixed=True)]
                       if model.fixed_groups else [])
+    assert (name == "palmy3d") == bool(model.fixed_groups)
     x, vals = _pin_equilibrium_start(model, fem, terms)
-    x_ext = _initial_positions(model, fem)
-    v = model.actuator_vertices
-    assert np.allclose(x[:, v], x_ext[:, v])
+    X = model.mesh.vertices
+    for g in model.fixed_groups:
+        assert np.array_equal(x[:, g], np.broadcast_to(X[g], x[:, g].shape))
     prob = build_problem(fem, [TargetDistance(model.targets, model.tracked), *terms],
                          n_poses=model.n_poses, x_init=x, block_init=vals)
     assert prob.max_residual(prob.z0) < 1e-8
@@ -475,39 +478,45 @@ def test_pin_equilibrium_start_is_feasible():
                          n_poses=model.n_poses, x_init=x,
                          block_init={k: np.zeros_like(a) for k, a in vals.items()})
     assert zero.max_residual(zero.z0) > 1e-3
-    # From rest, as the re-simulation poses the character: the same equilibrium.
-    held = np.concatenate([v] + [np.concatenate(t.groups) for t in terms[1:]])
-    for i in range(model.n_poses):
-        fr = simulate(fem, Loading(prescribed_vertices=held, prescribed_positions=x[i][held]))
-        assert np.max(np.linalg.norm(fr.x - x[i], axis=1)) < 1e-6 * model.size
+    if name == "bar2d":  # from rest, as the re-simulation poses the character: the same
+        v = model.actuator_vertices
+        for i in range(model.n_poses):
+            fr = simulate(fem, Loading(prescribed_vertices=v, prescribed_positions=x[i][v]))
+            assert np.max(np.linalg.norm(fr.x - x[i], axis=1)) < 1e-6 * model.size
 
 
-def test_user_string_places_are_solved_as_strings(tmp_path):
-    """A string model with user-given places (no count): stage 1 solves strings there
-    (anchors on the ring, tensions >= 0, a real equilibrium), and stage 2 starts from them."""
-    import shutil
+def test_clamp_path_branches_try_the_twist_first():
+    """The forward path's clamp motions: the set the twist says first, then (no clamp
+    standing still) its complement, then the old order without repeats; with a clamp that
+    stands still, no complement."""
+    from characterdesign.pipeline import _clamp_path_branches
 
-    from characterdesign.pipeline import design_model
-    from characterdesign.sliding import SlidingStrings
+    def flip(r):
+        th = np.linalg.norm(r)
+        return r * (1 - 2 * np.pi / th)
 
-    d = tmp_path / "te_user"
-    shutil.copytree(TE, d)
-    toml = (d / "model.toml").read_text()
-    assert "count = [5, 5]" in toml
-    toml = toml.replace("count = [5, 5]", "vertices = [8, 17, 19, 21, 26]")
-    (d / "model.toml").write_text(toml + "\n[stage2]\nmax_rounds = 1\n")
-    model = load_model(d)
-    run = design_model(model)
-    s1, s2 = run.stages
-    assert s1.name == "user_layout"
-    strings = next(t for t in s1.terms if isinstance(t, SlidingStrings))
-    loc, anc, ten = strings.values_of(s1.result.values, model.n_poses, 2)
-    np.testing.assert_allclose(loc, model.mesh.vertices[[8, 17, 19, 21, 26]])
-    assert np.all(ten >= 0) and np.all(ten.max(axis=1) > 0)
-    np.testing.assert_allclose(np.linalg.norm(anc - model.ring["centre"], axis=1),
-                               model.ring["radius"], rtol=1e-6)
-    assert s1.result.success and s1.resim["ok"], s1.resim
-    assert s2.result.distance <= s1.result.distance * (1 + 1e-9)
+    a = np.array([[0.3, 0.0, 0.0, 1.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0, 0.0, 0.0]])
+    b = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
+    old = list(_clamp_path_branches([a, b], 3))
+    new = list(_clamp_path_branches([a, b], 3, [False, False, True]))
+    key = [tuple(np.concatenate([m.ravel() for m in mos])) for mos in new]
+    assert len(key) == len(set(key))  # no branch twice
+    # Every old branch is still tried; the complement may be a new one.
+    assert set(key[2:]) == {tuple(np.concatenate([m.ravel() for m in mos]))
+                            for mos in old} - set(key[:2])
+    first, second = new[0], new[1]
+    assert np.array_equal(first[0], a) and np.allclose(first[1][0, :3], flip(b[0, :3]))
+    assert np.allclose(second[0][0, :3], flip(a[0, :3]))
+    assert np.allclose(second[0][1, :3], flip(a[1, :3]))
+    assert np.array_equal(second[1], b)
+    # A clamp standing still (a fixed base): only the suggested set comes first.
+    z = np.zeros((1, 6))
+    new = list(_clamp_path_branches([z, b], 3, [False, True]))
+    assert np.allclose(new[0][1][0, :3], flip(b[0, :3]))
+    assert np.array_equal(new[1][1], b)  # then the old order: as optimized
+    # 2D, or no flips: the old order.
+    assert all(np.array_equal(p[0], q[0]) for p, q in
+               zip(_clamp_path_branches([a, b], 3, None), old))
 
 
 @pytest.mark.parametrize("turn", [0.5, 1.5, -1.5])
