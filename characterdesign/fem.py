@@ -414,15 +414,9 @@ class FemModel:
         asm = self.stiffness_assembler
         kv = self.stiffness_values(x, rho)
         K = asm(kv)
-        # The forward solver's stiffness: the CSC nonzeros as one dense vector, put into a
-        # scipy matrix with the assembler's (constant) indices; :meth:`stiffness` reads them
-        # after this property has run. On grampolo3d 0.07 s per matrix, against 0.11 s for
-        # converting the sparse casadi matrix (DM.sparse()).
-        colind = np.zeros(self.n_dof + 1, np.int64)
-        np.cumsum(np.bincount(asm.cols, minlength=self.n_dof), out=colind[1:])
-        self._stiffness_csc = (asm.rows.astype(np.int32), colind.astype(np.int32))
         jd = ca.vec(self._maps["jdet"](self.gather(x), self.geo))
         return {
+            # The stiffness' CSC nonzeros as one dense vector (see :meth:`stiffness`).
             "stiffness_nonzeros": ca.Function("stiffness_nonzeros", [x, rho],
                                               [ca.mtimes(asm.scatter, kv)]),
             "energy": ca.Function("energy", [x, rho], [self.energy_to_joule
@@ -454,8 +448,19 @@ class FemModel:
         """f_int of eq. 2 [N], shape (n, d)."""
         return -self.grad(x, rho).reshape(-1, self.dim)
 
+    @cached_property
+    def _stiffness_csc(self) -> tuple[np.ndarray, np.ndarray]:
+        """(row indices, column pointers) of the stiffness in CSC order: the assembler's."""
+        asm = self.stiffness_assembler
+        colind = np.zeros(self.n_dof + 1, np.int64)
+        np.cumsum(np.bincount(asm.cols, minlength=self.n_dof), out=colind[1:])
+        return asm.rows.astype(np.int32), colind.astype(np.int32)
+
     def stiffness(self, x: np.ndarray, rho=None) -> sp.csc_matrix:
-        """Sparse tangent stiffness d grad / dx [N/unit], (n_dof, n_dof), symmetric."""
+        """Sparse tangent stiffness d grad / dx [N/unit], (n_dof, n_dof), symmetric.
+
+        Built from the nonzeros and the assembler's constant indices: on grampolo3d 0.07 s
+        per matrix, against 0.11 s for converting the sparse casadi matrix (DM.sparse())."""
         f = self.functions["stiffness_nonzeros"]
         rows, colind = self._stiffness_csc
         data = np.asarray(f(np.ravel(x), self.rho_or_soft(rho))).ravel()

@@ -62,13 +62,9 @@ def _clamp_path_branches(motions: list, dim: int, flips: list | None = None):
     def flipped(which):
         out, k = [], 0
         for m in motions:
-            f = m.copy()
-            for j in range(m.shape[0]):
-                th = float(np.linalg.norm(m[j, :3]))
-                if which[k] and th > 1e-9:
-                    f[j, :3] = m[j, :3] * (1.0 - 2.0 * np.pi / th)
-                k += 1
-            out.append(f)
+            n = m.shape[0]
+            out.append(_turned_other_way(m, np.asarray(which[k:k + n], bool)))
+            k += n
         return out
 
     tried = [flipped(flips)]
@@ -83,17 +79,22 @@ def _clamp_path_branches(motions: list, dim: int, flips: list | None = None):
             yield mos
 
 
+def _turned_other_way(m: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:
+    """Clamp motions (k, 6) with the rotation vectors r of the rows ``which`` (default all)
+    replaced by the same end rotation turned the other way round, r (1 - 2 pi / |r|); rows
+    that do not rotate stay."""
+    f = m.copy()
+    th = np.linalg.norm(m[:, :3], axis=1)
+    big = th > 1e-9 if which is None else (th > 1e-9) & which
+    f[big, :3] = m[big, :3] * (1.0 - 2.0 * np.pi / th[big])[:, None]
+    return f
+
+
 def _clamp_path_branches_ordered(motions: list, dim: int):
     yield motions
     if dim != 3 or not motions:
         return
-    flipped = []
-    for m in motions:
-        f = m.copy()
-        th = np.linalg.norm(m[:, :3], axis=1)
-        big = th > 1e-9
-        f[big, :3] = m[big, :3] * (1.0 - 2.0 * np.pi / th[big])[:, None]
-        flipped.append(f)
+    flipped = [_turned_other_way(m) for m in motions]
     items = [(c, k, float(np.linalg.norm(m[k, :3])))
              for c, m in enumerate(motions) for k in range(m.shape[0])]
     items = [it for it in items if it[2] > 1e-9]
