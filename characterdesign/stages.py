@@ -570,6 +570,19 @@ class Stage3Config:
         the winner without this step had E_d 23.26, and the export had to relabel 352 of its
         4,836 elements; re-solved with those labels it had E_d 200.2, the homogeneous
         layout's 200.6. False: optimize and report the snapped layout as it is.
+    shift_always : IPOPT solves of this stage factorize only shifted KKT matrices
+        (:func:`characterdesign.solvers.ipopt.solve_ipopt`'s ``shift_always``): the exact
+        Hessian of the layout problem is indefinite at nearly every iterate, and IPOPT would
+        first factorize the unshifted matrix every time, to find its inertia wrong.
+        questionmark3d's continuous solve: 65 instead of 94 MUMPS factorizations in its first
+        40 iterations (6.7 s against 10.0 s in the linear solver). The path changes with it:
+        questionmark3d took 99.0 s instead of 137.8 s (452 against 458 iterations, E_d 31.98
+        against 44.78), questionmark2d 3.8 s instead of 4.5 s (the same layout); wormeye2d's
+        path grew from 434 to 1,000 iterations (a k_mat step failed after 500), so that
+        model turns it off.
+    shift_decrease : with ``shift_always``, each iteration first tries the last iteration's
+        shift times this factor (IPOPT's ``perturb_dec_fact``; IPOPT's default 1/3), and a
+        shift that is too small is raised eightfold and factorized again.
     error_gate : with ``track_best``, a snapped layout competes only if no pose's max or mean
         error is above the homogeneous start's (as stage 2's rounds are gated), so stage 3
         never worsens a pose. Lowest E_d alone let wormeye2d's pose 3 max error rise 0.518 ->
@@ -597,6 +610,8 @@ class Stage3Config:
     equilibrium_start: bool = True
     solver: str = "ipopt"
     manifold: bool = True
+    shift_always: bool = True
+    shift_decrease: float = 1.0 / 3.0
     error_gate: bool = True
 
     def __post_init__(self):
@@ -636,7 +651,10 @@ class Stage3Config:
         if (isinstance(self.max_retries, bool) or not isinstance(self.max_retries, numbers.Integral)
                 or self.max_retries < 0):
             raise ValueError(f"max_retries must be an integer >= 0, got {self.max_retries!r}")
-        for name in ("manifold", "error_gate"):
+        if not (isinstance(self.shift_decrease, numbers.Real)
+                and 0 < self.shift_decrease < 1):
+            raise ValueError(f"shift_decrease must lie in (0, 1), got {self.shift_decrease!r}")
+        for name in ("manifold", "error_gate", "shift_always"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
@@ -837,6 +855,11 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         return lab.astype(float), flips
 
     def run(prob, **kw):
+        if config.solver.startswith("ipopt"):
+            kw["shift_always"] = config.shift_always
+            if config.shift_always:
+                kw["options"] = {**kw.get("options", {}),
+                                 "perturb_dec_fact": float(config.shift_decrease)}
         res = solve(prob, config.solver, **kw)
         counts["iterations"] += res.iterations
         counts["solves"] += 1

@@ -85,7 +85,8 @@ def test_bad_loading_inputs(soft):
                               prescribed_positions=np.zeros((1, 2))))
 
 
-def test_factor_positive_definite_shifts_and_starts_from_a_hint():
+@pytest.mark.parametrize("backend", ["cholmod", "superlu"])
+def test_factor_positive_definite_shifts_and_starts_from_a_hint(backend):
     """An indefinite matrix is shifted by the smallest tau of {0, t0, 10 t0, ...} that makes it
     positive definite; started from a hint, it takes fewer factorizations and the solve is
     that of A + tau I."""
@@ -94,14 +95,51 @@ def test_factor_positive_definite_shifts_and_starts_from_a_hint():
     from characterdesign.linalg import factor_positive_definite
 
     A = sp.diags([4.0, 2.0, -0.5, 1.0]).tocsc()  # mean |diag| 1.875, lowest eigenvalue -0.5
-    solve, tau, n = factor_positive_definite(A)
+    solve, tau, n = factor_positive_definite(A, backend=backend)
     t0 = 1e-8 * 1.875
     assert tau == pytest.approx(t0 * 10 ** 8) and tau > 0.5 and n == 10
     b = np.ones(4)
     np.testing.assert_allclose((A + tau * sp.identity(4)) @ solve(b), b, rtol=1e-12)
-    solve, tau2, n2 = factor_positive_definite(A, start_shift=0.1 * tau)
+    solve, tau2, n2 = factor_positive_definite(A, start_shift=0.1 * tau, backend=backend)
     assert n2 == 2 and tau2 == pytest.approx(tau)
-    _, tau3, n3 = factor_positive_definite(sp.identity(3).tocsc(), start_shift=1e-3)
+    _, tau3, n3 = factor_positive_definite(sp.identity(3).tocsc(), start_shift=1e-3,
+                                           backend=backend)
     assert n3 == 1 and tau3 == 1e-3  # a positive definite matrix keeps the hint's small shift
     with pytest.raises(ValueError, match="start_shift"):
-        factor_positive_definite(A, start_shift=-1.0)
+        factor_positive_definite(A, start_shift=-1.0, backend=backend)
+    with pytest.raises(np.linalg.LinAlgError, match="non-finite"):
+        factor_positive_definite(sp.diags([1.0, np.nan]).tocsc(), backend=backend)
+
+
+def test_cholmod_and_superlu_agree_on_a_stiffness(soft):
+    """On a mesh's stiffness (positive definite with its boundary held; indefinite once
+    shifted down) the two backends take the same shifts and give the same solution; a CHOLMOD
+    solve refuses to run once a later matrix of its pattern has replaced its factor."""
+    import scipy.sparse as sp
+
+    from characterdesign.linalg import factor_positive_definite
+
+    from characterdesign.shapes import box3d
+
+    fem = FemModel(box3d(6, 2, 2, size=(6.0, 2.0, 2.0)), soft, unit="mm")
+    x = fem.mesh.vertices.ravel().astype(float)
+    K = fem.stiffness(x).tocsc()
+    held = np.isclose(fem.mesh.vertices[:, 0], 0.0)  # the x = 0 face
+    free = np.flatnonzero(~np.repeat(held, 3))
+    Kff = K[free][:, free].tocsc()
+    b = np.random.default_rng(3).standard_normal(free.size)
+    lowest = float(np.min(np.linalg.eigvalsh(Kff.toarray())))
+    for shift in (0.0, 2.0 * lowest):  # positive definite, then indefinite
+        M = (Kff - shift * sp.identity(free.size)).tocsc()
+        out = {}
+        for backend in ("cholmod", "superlu"):
+            solve, tau, n = factor_positive_definite(M, backend=backend)
+            out[backend] = (solve(b), tau, n)
+        assert out["cholmod"][1:] == out["superlu"][1:]
+        assert (out["cholmod"][2] == 1) == (shift == 0.0)
+        np.testing.assert_allclose(out["cholmod"][0], out["superlu"][0], rtol=1e-8,
+                                   atol=1e-12 * np.abs(out["superlu"][0]).max())
+    first, _, _ = factor_positive_definite(Kff, backend="cholmod")
+    factor_positive_definite(2.0 * Kff, backend="cholmod")  # same pattern: replaces it
+    with pytest.raises(RuntimeError, match="replaced"):
+        first(b)

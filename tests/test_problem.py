@@ -243,9 +243,15 @@ def test_gauss_newton_then_exact_hessian(soft, stiff, monkeypatch, caplog):
                             ClampActuators([left])], n_poses=2)
     gn = solve_ipopt(P, hessian="gauss-newton")
     assert gn.success and gn.iterations > 3
+    # Switched at the first iterate from 2 on with max residual below 0.1 (switching at
+    # iteration 2, residual 2.2, led to another local optimum once the targets moved by a
+    # rounding error, with another sparse factorization in the forward solver).
+    first = next(h["iteration"] for h in gn.history
+                 if h["iteration"] >= 2 and h["residual"] < 0.1)
     with caplog.at_level(logging.INFO, logger="characterdesign.solvers.ipopt"):
-        r = solve(P, "ipopt-gn-exact", switch_min_iterations=2, switch_residual=1e9)
-    assert "switching to the exact Hessian after 2 Gauss-Newton" in caplog.text
+        r = solve(P, "ipopt-gn-exact", switch_min_iterations=2, switch_residual=0.1)
+    assert f"switching to the exact Hessian after {first} Gauss-Newton" in caplog.text
+    assert first < gn.iterations
     assert r.success and r.solver == "ipopt-gn-exact"
     assert r.objective == pytest.approx(gn.objective, rel=1e-6)
     its = [h["iteration"] for h in r.history]
@@ -265,6 +271,7 @@ def test_gauss_newton_then_exact_hessian(soft, stiff, monkeypatch, caplog):
     monkeypatch.setattr(ipopt_mod, "solve_ipopt", exact_fails)
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="characterdesign.solvers.ipopt"):
-        r1 = solve(P, "ipopt-gn-exact", switch_min_iterations=2, switch_residual=1e9)
+        r1 = solve(P, "ipopt-gn-exact", switch_min_iterations=2, switch_residual=0.1)
     assert "Gauss-Newton resumes" in caplog.text
     assert r1.success and r1.objective == pytest.approx(gn.objective, rel=1e-6)
+

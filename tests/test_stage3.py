@@ -352,3 +352,33 @@ def test_equilibrium_start_is_the_layouts_equilibrium_with_the_pins_held():
                         n_poses=1, x_init=x, fixed_rho=rho,
                         block_init={k: v for k, v in values.items() if k != pins.block})
     assert lsq.max_residual(lsq.z0) < 1e-8 * 30
+
+
+def test_shift_always_factorizes_only_shifted_kkt_matrices(caplog):
+    """IPOPT's ``shift_always`` (one free variable that appears nowhere, so IPOPT classifies
+    the Hessian as degenerate), on the planted bar's continuous layout problem: from the
+    fourth iteration on every KKT matrix is shifted, the optimum is the same, and the result
+    has the problem's own sizes; without it, IPOPT factorized unshifted matrices too."""
+    import logging
+
+    from characterdesign.regularizers import MaterialWeights, SmoothMaterial, SoftMaterial
+    from characterdesign.solvers.ipopt import solve_ipopt
+
+    fem, X, B, pins, clamp, homog = _planted()
+    fem = fem.with_interpolation("geometric")
+    P = build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp, MaterialWeights(0.5),
+                            SoftMaterial(1e-5), SmoothMaterial(1e-2)], n_poses=1, x_init=homog.x)
+    a = solve_ipopt(P)
+    with caplog.at_level(logging.WARNING, logger="characterdesign.solvers.ipopt"):
+        b = solve_ipopt(P, shift_always=True)
+    # The free variable stays at 0 (its gradient entry once was left unset: it drifted).
+    assert "free variable" not in caplog.text
+    assert a.success and b.success, (a.status, b.status)
+    assert b.objective == pytest.approx(a.objective, rel=1e-5)
+    assert b.z.shape == b.bound_multipliers.shape == (P.n_variables,)
+    assert b.multipliers.shape == (P.n_constraints,)
+    assert any(h["regularization"] == 0 for h in a.history[4:])
+    assert len(b.history) > 5 and all(h["regularization"] > 0 for h in b.history[4:])
+    c = solve_ipopt(P, shift_always=True, warm_start=b)
+    assert c.success and c.iterations <= 3
+    assert c.objective == pytest.approx(b.objective, rel=1e-8)

@@ -98,7 +98,8 @@ IPOPT_DEFAULTS = {
 
 def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None,
                 warm_start=None, tol: float | None = None, max_iter: int | None = None,
-                options: dict | None = None, _stop_below=None) -> SolveResult:
+                options: dict | None = None, shift_always: bool = False,
+                _stop_below=None) -> SolveResult:
     """Solve ``problem`` with IPOPT.
 
     Parameters
@@ -112,6 +113,14 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     tol : overall tolerance on the scaled NLP (stationarity and constraint violation).
     max_iter : iteration limit.
     options : further IPOPT options (override the defaults).
+    shift_always : factorize only shifted KKT matrices (W + delta I, delta > 0, the last
+        iteration's shift / 3 first). IPOPT factorizes the unshifted matrix first in every
+        iteration unless it has classified the Hessian as degenerate, which it does when that
+        matrix is singular in its first three iterations; an indefinite Hessian (wrong inertia)
+        then costs one wasted factorization per iteration. This option appends one free
+        variable that appears in no function (zero row and column: the unshifted matrix is
+        singular), so IPOPT makes that classification. Meant for problems whose exact Hessian
+        is indefinite at most iterates (stage 3's rho-x coupling).
     """
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
@@ -136,33 +145,47 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     if options:
         ipopt.update(options)
     hess = fns["ipopt_hess_lag"] if hessian == "exact" else fns["ipopt_hess_lag_gn"]
+    grad_f, jac_g = fns["ipopt_grad_f"], fns["ipopt_jac_g"]
+    n = problem.n_variables
+    if shift_always:
+        zs, f, g, grad_f, jac_g, hess = _with_free_variable(n, problem.n_constraints, fns,
+                                                            grad_f, jac_g, hess)
+        for key, pad in (("x0", 0.0), ("lam_x0", 0.0), ("lbx", -np.inf), ("ubx", np.inf)):
+            if key in args:
+                args[key] = np.append(np.asarray(args[key], dtype=float).ravel(), pad)
     opts = {
         "ipopt": ipopt,
         "print_time": False,
-        "grad_f": fns["ipopt_grad_f"],
-        "jac_g": fns["ipopt_jac_g"],
+        "grad_f": grad_f,
+        "jac_g": jac_g,
         "hess_lag": hess,
         "error_on_fail": False,
         "show_eval_warnings": False,
     }
     t0 = time.perf_counter()
-    clock = _IterationClock(problem.n_variables, problem.n_constraints, t0, _stop_below)
+    clock = _IterationClock(n + int(shift_always), problem.n_constraints, t0, _stop_below)
     opts["iteration_callback"] = clock
     solver = ca.nlpsol("design", "ipopt", {"x": zs, "f": f, "g": g}, opts)
     sol = solver(**args)
     secs = time.perf_counter() - t0
     stats = solver.stats()
-    z = np.asarray(sol["x"]).ravel()
+    z_all = np.asarray(sol["x"]).ravel()
+    z = z_all[:n]
+    if shift_always and z_all[n] != 0.0:  # it appears nowhere: its steps must be 0
+        log.warning("ipopt: the free variable of shift_always moved to %.3g", z_all[n])
     it = stats.get("iterations", {})
     history = []
     for k in range(len(it.get("obj", []))):
         # time: wall seconds since the start (nlpsol creation included) at the end of the
-        # iteration; stationarity: IPOPT's dual infeasibility of the scaled NLP.
+        # iteration; stationarity: IPOPT's dual infeasibility of the scaled NLP;
+        # regularization: the Hessian shift delta of the iteration's KKT matrix (lg(rg)).
         history.append({"iteration": k,
                         "time": clock.times[k] if k < len(clock.times) else secs,
                         "objective": float(it["obj"][k]),
                         "residual": float(it["inf_pr"][k]),
-                        "stationarity": float(it["inf_du"][k])})
+                        "stationarity": float(it["inf_du"][k]),
+                        "regularization": float(it["regularization_size"][k])
+                        if k < len(it.get("regularization_size", [])) else float("nan")})
     name = "ipopt" if hessian == "exact" else "ipopt-gn"
     res = SolveResult(
         solver=name, z=z, values=problem.unpack(z), objective=float(sol["f"]),
@@ -171,10 +194,27 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         iterations=int(stats.get("iter_count", len(history))), seconds=secs,
         factorizations=None, history=history,
         multipliers=np.asarray(sol["lam_g"]).ravel(),
-        bound_multipliers=np.asarray(sol["lam_x"]).ravel())
+        bound_multipliers=np.asarray(sol["lam_x"]).ravel()[:n])
     stopped = _stop_below is not None and res.status == "User_Requested_Stop"  # by design
     (log.info if res.success or stopped else log.warning)(res.summary())
     return res
+
+
+def _with_free_variable(n: int, ng: int, fns: dict, grad_f, jac_g, hess):
+    """The NLP with one more variable, appended, that appears in no function (see
+    ``shift_always``): the symbols and the three derivative Functions, padded."""
+    xe = ca.MX.sym("z_free", n + 1)
+    p, sigma, lam = ca.MX.sym("p", 0), ca.MX.sym("sigma"), ca.MX.sym("lam", ng)
+    x = xe[:n]
+    f0, gr = grad_f(x, p)
+    g0, J = jac_g(x, p)
+    H = hess(x, p, sigma, lam)
+    return (xe, fns["f"](x), fns["g"](x),
+            # dense: IPOPT's gradient array is written nonzero by nonzero, so a structural zero
+            # would leave the free variable's entry unset (it drifted to 1e22)
+            ca.Function("nlp_grad_f", [xe, p], [f0, ca.densify(ca.vertcat(gr, ca.MX(1, 1)))]),
+            ca.Function("nlp_jac_g", [xe, p], [g0, ca.horzcat(J, ca.MX(ng, 1))]),
+            ca.Function("nlp_hess_l", [xe, p, sigma, lam], [ca.diagcat(H, ca.MX(1, 1))]))
 
 
 # ipopt-gn-exact switches from Gauss-Newton to the exact Hessian at the first iterate, from
@@ -203,7 +243,7 @@ def _joined(name: str, parts: list[SolveResult], last: SolveResult) -> SolveResu
 
 def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=None,
                          tol: float | None = None, max_iter: int | None = None,
-                         options: dict | None = None,
+                         options: dict | None = None, shift_always: bool = False,
                          switch_residual: float = SWITCH_RESIDUAL,
                          switch_min_iterations: int = SWITCH_MIN_ITERATIONS) -> SolveResult:
     """IPOPT with the Gauss-Newton Hessian until near equilibrium, then the exact Hessian.
@@ -214,12 +254,13 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     at the first iterate, from ``switch_min_iterations`` on, whose max scaled residual is below
     ``switch_residual`` (or converges before: then that is the result); the exact-Hessian
     solve is warm-started there. If it does not converge, Gauss-Newton resumes from the switch
-    point. Each solve gets ``max_iter`` and ``options`` (a ``max_wall_time`` holds per solve);
+    point. Each solve gets ``max_iter``, ``options`` (a ``max_wall_time`` holds per solve) and
+    ``shift_always`` (see :func:`solve_ipopt`);
     the result's iterations, seconds and history cover all of them (solver name
     ``"ipopt-gn-exact"``; ``status`` is the last solve's).
     """
     name = "ipopt-gn-exact"
-    kw = {"tol": tol, "max_iter": max_iter, "options": options}
+    kw = {"tol": tol, "max_iter": max_iter, "options": options, "shift_always": shift_always}
     gn = solve_ipopt(problem, hessian="gauss-newton", z0=z0, warm_start=warm_start,
                      _stop_below=(int(switch_min_iterations), float(switch_residual)), **kw)
     if gn.status != "User_Requested_Stop":  # converged or failed before the switch

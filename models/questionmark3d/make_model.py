@@ -62,6 +62,11 @@ name = "ipopt-gn"
 # winner (352 elements) had E_d 200.2, the homogeneous bar's 200.6. Measured on this mesh:
 # k_smooth 0.03 / 0.1 / 0.3 / 1.0 gave E_d 127.8 / 33.76 / 36.07 / 39.8 with 198 / 49 / 23 / 7
 # elements relabelled and 657 / 528 / 458 / 357 IPOPT iterations; 0.3 had the lowest max error.
+# The continuation is sensitive to rounding: in session 11 (a fresh venv, numpy 2.4.6, scipy
+# 1.17.1) session 10's own code reached E_d 44.78 with 0.3 (max/mean 1.075/0.289 mm, 30
+# elements relabelled), where session 10 had measured 36.07 (1.02/0.264). Version 0.3.8's
+# shift_always (IPOPT factorizes only shifted KKT matrices) took another path: E_d 31.98
+# (0.945/0.245 mm, 27 elements relabelled), 452 iterations, 99 s against 137.8 s.
 k_smooth = 0.3
 """
 

@@ -62,7 +62,15 @@ name = "ipopt-gn"
 # 0.3 / 3.0 gave E_d 10.42 / 8.394 / 10.53 (homogeneous kept); at 1.0 the first snaps
 # re-solved to 14.4 (that run was stopped there). Since version 0.3.6 the error gate turns
 # the 8.394 layout away (pose 3's max error 0.518 -> 0.593 mm), and the homogeneous is kept.
+# In session 11 (a fresh venv) stage 1 ended its path at k_sparse 0.01 instead of 0.00316
+# (6 pins either way); stage 3's best snapped layout (E_d 8.98) raised pose 1's max error
+# 0.589 -> 0.607 mm and was turned away too.
 k_smooth = 0.3
+# IPOPT's shift_always (stage 3's default) made this model's path longer: 1,000 IPOPT
+# iterations, 136.5 s, against 434, 48.2 s without it (its k_mat 0.662 step failed after 500
+# iterations and was retried), for the same result (the homogeneous layout kept); measured
+# one after the other with studies/bench_stage3.py in version 0.3.8.
+shift_always = false
 """
 
 
