@@ -27,7 +27,7 @@ import scipy.sparse.linalg as spla
 
 log = logging.getLogger(__name__)
 
-__all__ = ["factor_positive_definite", "BACKENDS", "default_backend"]
+__all__ = ["factor_positive_definite", "BACKENDS", "default_backend", "clear_factor_cache"]
 
 BACKENDS = ("cholmod", "superlu")
 
@@ -65,8 +65,13 @@ class _CholmodFactors:
                             cvxopt.matrix(rows), cvxopt.matrix(cols), (n, n))
         key = (n, hash(L.indptr.tobytes()), hash(L.indices.tobytes()))
         entry = self._factors.get(key)
+        # CHOLMOD does not check that a matrix has its symbolic factor's pattern (a wrong one
+        # gives a wrong solve, silently), so a hit is checked exactly, not only by its hash.
+        if entry is not None and not (np.array_equal(entry[2], L.indptr)
+                                      and np.array_equal(entry[3], L.indices)):
+            entry = None
         if entry is None:
-            entry = [_cholmod.symbolic(M, uplo="L"), 0]
+            entry = [_cholmod.symbolic(M, uplo="L"), 0, L.indptr.copy(), L.indices.copy()]
             self._factors[key] = entry
             while len(self._factors) > self.max_patterns:
                 self._factors.popitem(last=False)
@@ -85,14 +90,25 @@ class _CholmodFactors:
                 raise RuntimeError("this factorization was replaced by a later one of the "
                                    "same sparsity pattern")
             b = np.asarray(b, dtype=float)
+            if b.shape[0] != n or b.ndim > 2:
+                raise ValueError(f"right-hand side of shape {b.shape} for a {n} x {n} matrix")
             B = cvxopt.matrix(np.array(b.reshape(n, -1), dtype=float, order="F"))
             _cholmod.solve(F, B)
             return np.array(B).reshape(b.shape)
 
         return solve
 
+    def clear(self) -> None:
+        """Drop every kept factor (their memory; a later matrix is analysed anew)."""
+        self._factors.clear()
+
 
 _CHOLMOD = _CholmodFactors()
+
+
+def clear_factor_cache() -> None:
+    """Free the CHOLMOD factors kept for reuse (up to 4 sparsity patterns)."""
+    _CHOLMOD.clear()
 
 
 def _splu(A: sp.csc_matrix):
@@ -124,7 +140,10 @@ def factor_positive_definite(A: sp.spmatrix, *, max_tries: int = 30,
 
     Raises
     ------
-    np.linalg.LinAlgError if no shift up to ``max_tries`` made the matrix positive definite.
+    np.linalg.LinAlgError if no shift up to ``max_tries`` made the matrix positive definite,
+        or A has non-finite entries.
+    ValueError for a negative ``start_shift``, an unknown ``backend``, or ``"cholmod"``
+        without cvxopt.
     """
     backend = default_backend() if backend is None else backend
     if backend not in BACKENDS:
@@ -143,12 +162,14 @@ def factor_positive_definite(A: sp.spmatrix, *, max_tries: int = 30,
     if n == 0:
         return (lambda b: np.zeros_like(np.asarray(b, dtype=float))), tau, 0
     eye = sp.identity(n, format="csc")
+    tried = tau
     for k in range(max_tries):
         M = A if tau == 0.0 else (A + tau * eye).tocsc()
         if backend == "cholmod":
             solve = _CHOLMOD.factor(M)
             if solve is not None:
                 return solve, tau, k + 1
+            tried = tau
             tau = initial_shift * scale if tau == 0.0 else 10.0 * tau
             continue
         try:
@@ -160,6 +181,8 @@ def factor_positive_definite(A: sp.spmatrix, *, max_tries: int = 30,
             same_perm = np.array_equal(lu.perm_r, lu.perm_c)
             if same_perm and np.all(diag > 0) and np.all(np.isfinite(diag)):
                 return lu.solve, tau, k + 1
+        tried = tau
         tau = initial_shift * scale if tau == 0.0 else 10.0 * tau
     raise np.linalg.LinAlgError(
-        f"matrix could not be made positive definite (last shift {tau:.3g})")
+        f"matrix could not be made positive definite (last shift tried {tried:.3g}, "
+        f"{max_tries} tries)")

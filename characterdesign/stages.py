@@ -570,10 +570,11 @@ class Stage3Config:
         the winner without this step had E_d 23.26, and the export had to relabel 352 of its
         4,836 elements; re-solved with those labels it had E_d 200.2, the homogeneous
         layout's 200.6. False: optimize and report the snapped layout as it is.
-    shift_always : IPOPT solves of this stage factorize only shifted KKT matrices
-        (:func:`characterdesign.solvers.ipopt.solve_ipopt`'s ``shift_always``): the exact
-        Hessian of the layout problem is indefinite at nearly every iterate, and IPOPT would
-        first factorize the unshifted matrix every time, to find its inertia wrong.
+    shift_always : every IPOPT solve of this stage (the continuation steps, and the
+        re-solves of the homogeneous and the snapped layouts) factorizes only shifted KKT
+        matrices (:func:`characterdesign.solvers.ipopt.solve_ipopt`'s ``shift_always``): the
+        exact Hessian of the layout problem is indefinite at nearly every iterate, and IPOPT
+        would first factorize the unshifted matrix every time, to find its inertia wrong.
         questionmark3d's continuous solve: 65 instead of 94 MUMPS factorizations in its first
         40 iterations (6.7 s against 10.0 s in the linear solver). The path changes with it:
         questionmark3d took 99.0 s instead of 137.8 s (452 against 458 iterations, E_d 31.98
@@ -858,7 +859,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         if config.solver.startswith("ipopt"):
             kw["shift_always"] = config.shift_always
             if config.shift_always:
-                kw["options"] = {**kw.get("options", {}),
+                kw["options"] = {**(kw.get("options") or {}),
                                  "perturb_dec_fact": float(config.shift_decrease)}
         res = solve(prob, config.solver, **kw)
         counts["iterations"] += res.iterations

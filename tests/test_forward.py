@@ -143,3 +143,45 @@ def test_cholmod_and_superlu_agree_on_a_stiffness(soft):
     factor_positive_definite(2.0 * Kff, backend="cholmod")  # same pattern: replaces it
     with pytest.raises(RuntimeError, match="replaced"):
         first(b)
+
+
+def test_cholmod_keeps_one_factor_per_sparsity_pattern():
+    """Two matrices of one size whose patterns are not nested, factorized in turn (each reuses
+    its own analysis), a CSC with duplicate and unsorted entries, a solve that stays valid
+    after another pattern's factorization and after its cache entry is dropped, and a
+    right-hand side of the wrong size."""
+    import scipy.sparse as sp
+
+    from characterdesign import linalg
+
+    n = 6
+    base = sp.diags(np.full(n, 4.0))
+
+    def sym(i, j, v):
+        return (base + sp.csc_matrix(([v, v], ([i, j], [j, i])), shape=(n, n))).tocsc()
+
+    A1, A2 = sym(1, 0, 1.0), sym(2, 0, 1.5)  # off-diagonal (1, 0) against (2, 0)
+    b = np.arange(1.0, n + 1)
+    linalg.clear_factor_cache()
+    for _ in range(2):
+        for A in (A1, A2):
+            solve, tau, _ = linalg.factor_positive_definite(A, backend="cholmod")
+            assert tau == 0.0
+            np.testing.assert_allclose(A @ solve(b), b, rtol=1e-12)
+            np.testing.assert_allclose(A @ solve(np.c_[b, 2 * b]), np.c_[b, 2 * b], rtol=1e-12)
+    # Duplicates (summed) and unsorted row indices within a column.
+    data, rows = np.array([1.0, 2.0, 4.0, 3.0, 1.0, 1.0]), np.array([1, 0, 0, 1, 0, 1])
+    indptr = np.array([0, 3, 6])
+    D = sp.csc_matrix((data, rows, indptr), shape=(2, 2))  # [[6, 1], [1, 4]]
+    assert D.nnz == 6 and not D.has_canonical_format
+    solve, _, _ = linalg.factor_positive_definite(D, backend="cholmod")
+    np.testing.assert_allclose(np.array([[6.0, 1.0], [1.0, 4.0]]) @ solve([1.0, 2.0]),
+                               [1.0, 2.0], rtol=1e-12)
+    s1, _, _ = linalg.factor_positive_definite(A1, backend="cholmod")
+    linalg.factor_positive_definite(A2, backend="cholmod")  # another pattern: s1 stays valid
+    np.testing.assert_allclose(A1 @ s1(b), b, rtol=1e-12)
+    linalg.clear_factor_cache()  # s1 keeps its own factor
+    linalg.factor_positive_definite(2.0 * A1, backend="cholmod")
+    np.testing.assert_allclose(A1 @ s1(b), b, rtol=1e-12)
+    with pytest.raises(ValueError, match="right-hand side"):
+        s1(np.ones(n + 1))

@@ -318,6 +318,11 @@ def test_bad_stage3_settings():
     with pytest.raises(ValueError, match="error_gate"):
         Stage3Config(error_gate=1)
     assert Stage3Config().manifold  # fabricable layouts by default
+    for bad in (0.0, 1.0, True, "0.5"):
+        with pytest.raises(ValueError, match="shift_decrease"):
+            Stage3Config(shift_decrease=bad)
+    with pytest.raises(ValueError, match="shift_always"):
+        Stage3Config(shift_always="yes")
 
 
 def test_equilibrium_start_is_the_layouts_equilibrium_with_the_pins_held():
@@ -382,3 +387,52 @@ def test_shift_always_factorizes_only_shifted_kkt_matrices(caplog):
     c = solve_ipopt(P, shift_always=True, warm_start=b)
     assert c.success and c.iterations <= 3
     assert c.objective == pytest.approx(b.objective, rel=1e-8)
+
+
+@pytest.mark.parametrize("shift", [True, False])
+def test_stage3_solves_get_shift_always(monkeypatch, shift):
+    """Every IPOPT solve of stage 3 gets ``shift_always`` from its config, and with it
+    ``perturb_dec_fact`` = ``shift_decrease``, on top of the step's own options (its
+    ``mumps_pivot_order`` and caps stay)."""
+    import characterdesign.stages as stages_mod
+
+    fem, X, B, pins, clamp, homog = _planted()
+    calls = []
+    real = stages_mod.solve
+
+    def spy(prob, solver, **kw):
+        calls.append(kw)
+        return real(prob, solver, **kw)
+
+    monkeypatch.setattr(stages_mod, "solve", spy)
+    cfg = Stage3Config(shift_always=shift, shift_decrease=0.5, step_max_iter=300)
+    material_optimization(fem, X[:, B], B, [pins, clamp], cfg, x_init=homog.x, start=homog)
+    assert len(calls) >= 3
+    assert all(kw["shift_always"] is shift for kw in calls)
+    for kw in calls:
+        opts = kw.get("options") or {}
+        assert ("perturb_dec_fact" in opts) is shift
+        if shift:
+            assert opts["perturb_dec_fact"] == 0.5
+    steps = [kw["options"] for kw in calls if "mumps_pivot_order" in (kw.get("options") or {})]
+    assert steps and any(o.get("max_iter") == 300 for o in steps)
+
+
+def test_gauss_newton_then_exact_forwards_shift_always(monkeypatch):
+    """ipopt-gn-exact hands ``shift_always`` to each of its sub-solves."""
+    from characterdesign.solvers import ipopt as ipopt_mod
+
+    fem, X, B, pins, clamp, homog = _planted()
+    P = build_problem(fem, [TargetDistance(X[:, B], B), pins, clamp], n_poses=1, x_init=X)
+    seen = []
+    real = ipopt_mod.solve_ipopt
+
+    def spy(problem, **kw):
+        seen.append((kw.get("hessian"), kw.get("shift_always")))
+        return real(problem, **kw)
+
+    monkeypatch.setattr(ipopt_mod, "solve_ipopt", spy)
+    ipopt_mod.solve_ipopt_gn_exact(P, shift_always=True, switch_min_iterations=2,
+                                   switch_residual=1e9)
+    assert [h for h, _ in seen][:2] == ["gauss-newton", "exact"]
+    assert all(flag is True for _, flag in seen)

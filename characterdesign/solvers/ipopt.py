@@ -113,8 +113,10 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     tol : overall tolerance on the scaled NLP (stationarity and constraint violation).
     max_iter : iteration limit.
     options : further IPOPT options (override the defaults).
-    shift_always : factorize only shifted KKT matrices (W + delta I, delta > 0, the last
-        iteration's shift / 3 first). IPOPT factorizes the unshifted matrix first in every
+    shift_always : factorize only shifted KKT matrices (W + delta I, delta > 0: IPOPT's
+        ``first_hessian_perturbation``, 1e-4, in the first shifted iteration of a solve, then
+        the last iteration's shift times ``perturb_dec_fact``, 1/3 by default, raised when the
+        inertia is wrong). IPOPT factorizes the unshifted matrix first in every
         iteration unless it has classified the Hessian as degenerate, which it does when that
         matrix is singular in its first three iterations; an indefinite Hessian (wrong inertia)
         then costs one wasted factorization per iteration. This option appends one free
