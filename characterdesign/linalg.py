@@ -51,7 +51,8 @@ class _CholmodFactors:
 
     def __init__(self, max_patterns: int = 4):
         self.max_patterns = max_patterns
-        self._factors: OrderedDict = OrderedDict()  # key -> [factor, generation]
+        # key -> [factor, generation, indptr, indices] (the lower triangle's pattern)
+        self._factors: OrderedDict = OrderedDict()
 
     def factor(self, A: sp.csc_matrix):
         """``solve`` for A (symmetric, both triangles stored), or None if A is not positive
@@ -90,7 +91,7 @@ class _CholmodFactors:
                 raise RuntimeError("this factorization was replaced by a later one of the "
                                    "same sparsity pattern")
             b = np.asarray(b, dtype=float)
-            if b.shape[0] != n or b.ndim > 2:
+            if b.ndim not in (1, 2) or b.shape[0] != n:
                 raise ValueError(f"right-hand side of shape {b.shape} for a {n} x {n} matrix")
             B = cvxopt.matrix(np.array(b.reshape(n, -1), dtype=float, order="F"))
             _cholmod.solve(F, B)
