@@ -19,6 +19,7 @@ Hessian modification of Nocedal & Wright (alg. 3.3).
 from __future__ import annotations
 
 import logging
+import threading
 from collections import OrderedDict
 
 import numpy as np
@@ -104,12 +105,21 @@ class _CholmodFactors:
         self._factors.clear()
 
 
-_CHOLMOD = _CholmodFactors()
+# One cache per thread: a factor is overwritten in place by the next matrix of its pattern,
+# which another thread's solve must not see (a sweep's workers may run threads).
+_LOCAL = threading.local()
+
+
+def _cholmod_factors() -> _CholmodFactors:
+    cache = getattr(_LOCAL, "factors", None)
+    if cache is None:
+        cache = _LOCAL.factors = _CholmodFactors()
+    return cache
 
 
 def clear_factor_cache() -> None:
-    """Free the CHOLMOD factors kept for reuse (up to 4 sparsity patterns)."""
-    _CHOLMOD.clear()
+    """Free the CHOLMOD factors this thread keeps for reuse (up to 4 sparsity patterns)."""
+    _cholmod_factors().clear()
 
 
 def _splu(A: sp.csc_matrix):
@@ -167,7 +177,7 @@ def factor_positive_definite(A: sp.spmatrix, *, max_tries: int = 30,
     for k in range(max_tries):
         M = A if tau == 0.0 else (A + tau * eye).tocsc()
         if backend == "cholmod":
-            solve = _CHOLMOD.factor(M)
+            solve = _cholmod_factors().factor(M)
             if solve is not None:
                 return solve, tau, k + 1
             tried = tau

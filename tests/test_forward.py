@@ -185,3 +185,22 @@ def test_cholmod_keeps_one_factor_per_sparsity_pattern():
     np.testing.assert_allclose(A1 @ s1(b), b, rtol=1e-12)
     with pytest.raises(ValueError, match="right-hand side"):
         s1(np.ones(n + 1))
+
+
+def test_cholmod_factors_are_kept_per_thread():
+    """A factorization in another thread, of the same pattern, does not replace this thread's
+    factor (each thread has its own cache)."""
+    import threading
+
+    import scipy.sparse as sp
+
+    from characterdesign.linalg import factor_positive_definite
+
+    A = (sp.diags(np.full(5, 3.0)) + sp.diags(np.ones(4), 1) + sp.diags(np.ones(4), -1)).tocsc()
+    b = np.ones(5)
+    solve, _, _ = factor_positive_definite(A, backend="cholmod")
+    t = threading.Thread(target=factor_positive_definite, args=(2.0 * A,),
+                         kwargs={"backend": "cholmod"})
+    t.start()
+    t.join()
+    np.testing.assert_allclose(A @ solve(b), b, rtol=1e-12)
