@@ -118,7 +118,6 @@ def test_cholmod_and_superlu_agree_on_a_stiffness(soft):
     import scipy.sparse as sp
 
     from characterdesign.linalg import factor_positive_definite
-
     from characterdesign.shapes import box3d
 
     fem = FemModel(box3d(6, 2, 2, size=(6.0, 2.0, 2.0)), soft, unit="mm")
