@@ -4,7 +4,11 @@ factorization and a forward solve, on structured 2D strips and 3D bars of growin
     python studies/bench_fem.py            # full table (2D 1k/10k/100k, 3D 1k/10k/50k)
     python studies/bench_fem.py --quick    # small sizes only (used by the tests)
 
-Forward solve: a cantilever (left end clamped) under a tip load of 0.2 x the force scale.
+Factorization of the free stiffness with both backends of
+:func:`characterdesign.linalg.factor_positive_definite`, side by side: SuperLU, and CHOLMOD
+for the first matrix of a pattern (with its symbolic analysis) and for a later one (numeric
+only, as in a Newton loop). Forward solve: a cantilever (left end clamped) under a tip load
+of 0.2 x the force scale, with each backend; the two equilibria are compared.
 All numbers come from one run on this machine; compare ratios, not absolute times.
 """
 
@@ -17,6 +21,7 @@ import numpy as np
 
 from characterdesign.fem import FemModel  # noqa: E402
 from characterdesign.forward import Loading, simulate  # noqa: E402
+from characterdesign import linalg  # noqa: E402
 from characterdesign.linalg import factor_positive_definite  # noqa: E402
 from characterdesign.materials import get_material  # noqa: E402
 from characterdesign.shapes import box3d, grid2d  # noqa: E402
@@ -54,19 +59,39 @@ def bench(mesh, solve: bool = True) -> dict:
     V = mesh.vertices
     left = np.flatnonzero(np.isclose(V[:, 0], V[:, 0].min()))
     free = np.setdiff1d(np.arange(fem.n_dof), (left[:, None] * mesh.dim + np.arange(mesh.dim)).ravel())
+    Kff = K[free][:, free].tocsc()
     t0 = time.perf_counter()
-    factor_positive_definite(K[free][:, free])
-    t_fact = time.perf_counter() - t0
+    factor_positive_definite(Kff, backend="superlu")
+    t_superlu = time.perf_counter() - t0
+    linalg.clear_factor_cache()
+    t0 = time.perf_counter()
+    factor_positive_definite(Kff, backend="cholmod")
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    factor_positive_definite(Kff, backend="cholmod")
+    t_cholmod = time.perf_counter() - t0
     row = {"dim": mesh.dim, "elements": mesh.n_cells, "dofs": fem.n_dof, "build_s": build,
-           "force_s": t_force, "stiffness_s": t_stiff, "factor_s": t_fact}
+           "force_s": t_force, "stiffness_s": t_stiff, "factor_superlu_s": t_superlu,
+           "factor_cholmod_first_s": t_first, "factor_cholmod_s": t_cholmod}
     if solve:
         right = np.flatnonzero(np.isclose(V[:, 0], V[:, 0].max()))
         f = np.zeros_like(V)
         f[right, 1] = 0.2 * fem.force_scale / right.size
-        t0 = time.perf_counter()
-        r = simulate(fem, Loading(forces=f, prescribed_vertices=left, prescribed_positions=V[left]))
-        row.update(forward_s=time.perf_counter() - t0, newton_iterations=r.iterations,
-                   load_steps=r.load_steps)
+        loading = Loading(forces=f, prescribed_vertices=left, prescribed_positions=V[left])
+        real = linalg.default_backend
+        out = {}
+        try:
+            for backend in ("superlu", "cholmod"):
+                linalg.default_backend = lambda b=backend: b
+                t0 = time.perf_counter()
+                r = simulate(fem, loading)
+                out[backend] = (time.perf_counter() - t0, r)
+        finally:
+            linalg.default_backend = real
+        (t_s, r_s), (t_c, r_c) = out["superlu"], out["cholmod"]
+        row.update(forward_superlu_s=t_s, forward_s=t_c, newton_iterations=r_c.iterations,
+                   newton_iterations_superlu=r_s.iterations, load_steps=r_c.load_steps,
+                   backends_differ=float(np.max(np.abs(r_c.x - r_s.x))) / mesh.bbox_size)
     return row
 
 
@@ -86,13 +111,17 @@ def main(argv=None) -> list[dict]:
         m = case_3d(n)
         rows.append(bench(m, solve=m.n_cells <= args.no_solve_above))
     print("| dim | elements | dofs | build [s] | force eval [s] | stiffness eval [s] | "
-          "factorization [s] | forward solve [s] | Newton its | load steps |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "factorization SuperLU [s] | CHOLMOD first / later [s] | forward solve SuperLU / "
+          "CHOLMOD [s] | Newton its SuperLU / CHOLMOD | load steps | max difference / size |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        fs = (f"{r['forward_s']:.2f} | {r['newton_iterations']} | {r['load_steps']}"
-              if "forward_s" in r else "- | - | -")
+        fs = (f"{r['forward_superlu_s']:.2f} / {r['forward_s']:.2f} | "
+              f"{r['newton_iterations_superlu']} / {r['newton_iterations']} | "
+              f"{r['load_steps']} | {r['backends_differ']:.1e}"
+              if "forward_s" in r else "- | - | - | -")
         print(f"| {r['dim']}D | {r['elements']} | {r['dofs']} | {r['build_s']:.3f} | "
-              f"{r['force_s']:.4f} | {r['stiffness_s']:.4f} | {r['factor_s']:.4f} | {fs} |")
+              f"{r['force_s']:.4f} | {r['stiffness_s']:.4f} | {r['factor_superlu_s']:.4f} | "
+              f"{r['factor_cholmod_first_s']:.4f} / {r['factor_cholmod_s']:.4f} | {fs} |")
     return rows
 
 

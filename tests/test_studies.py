@@ -14,6 +14,9 @@ def test_bench_fem_quick():
     assert {r["dim"] for r in rows} == {2, 3}
     for r in rows:
         assert r["newton_iterations"] >= 1 and np.isfinite(r["forward_s"])
+        # The two factorization backends reach the same cantilever equilibrium.
+        assert r["backends_differ"] < 1e-8
+        assert r["factor_cholmod_s"] > 0 and r["factor_superlu_s"] > 0
 
 
 def test_bench_solvers_quick():
