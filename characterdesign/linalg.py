@@ -127,6 +127,19 @@ def _splu(A: sp.csc_matrix):
                      diag_pivot_thresh=0.0)
 
 
+def _superlu_factor(A: sp.csc_matrix):
+    """``solve`` for A, or None if A is not positive definite (the signs of U's diagonal)."""
+    try:
+        lu = _splu(A)
+    except RuntimeError:  # exactly singular
+        return None
+    diag = lu.U.diagonal()
+    if (np.array_equal(lu.perm_r, lu.perm_c) and np.all(diag > 0)
+            and np.all(np.isfinite(diag))):
+        return lu.solve
+    return None
+
+
 def factor_positive_definite(A: sp.spmatrix, *, max_tries: int = 30,
                              initial_shift: float = 1e-8, start_shift: float = 0.0,
                              backend: str | None = None):
@@ -173,25 +186,13 @@ def factor_positive_definite(A: sp.spmatrix, *, max_tries: int = 30,
     if n == 0:
         return (lambda b: np.zeros_like(np.asarray(b, dtype=float))), tau, 0
     eye = sp.identity(n, format="csc")
+    factor = _cholmod_factors().factor if backend == "cholmod" else _superlu_factor
     tried = tau
     for k in range(max_tries):
         M = A if tau == 0.0 else (A + tau * eye).tocsc()
-        if backend == "cholmod":
-            solve = _cholmod_factors().factor(M)
-            if solve is not None:
-                return solve, tau, k + 1
-            tried = tau
-            tau = initial_shift * scale if tau == 0.0 else 10.0 * tau
-            continue
-        try:
-            lu = _splu(M)
-        except RuntimeError:  # exactly singular
-            lu = None
-        if lu is not None:
-            diag = lu.U.diagonal()
-            same_perm = np.array_equal(lu.perm_r, lu.perm_c)
-            if same_perm and np.all(diag > 0) and np.all(np.isfinite(diag)):
-                return lu.solve, tau, k + 1
+        solve = factor(M)
+        if solve is not None:
+            return solve, tau, k + 1
         tried = tau
         tau = initial_shift * scale if tau == 0.0 else 10.0 * tau
     raise np.linalg.LinAlgError(
