@@ -85,6 +85,9 @@ class Contribution:
         model units).
     pose, rows : for ``"force"`` and ``"rows"``: the pose and its local dof indices.
     label : for logs and term evaluation reports.
+    parameter : for ``"objective"``: the name of a scalar problem parameter (declared by the
+        term's :meth:`Term.parameters`) that multiplies the value, so that
+        :meth:`DesignProblem.with_parameters` changes the weight without a new build.
     """
 
     kind: str
@@ -93,6 +96,7 @@ class Contribution:
     pose: int | None = None
     rows: np.ndarray | None = None
     label: str = ""
+    parameter: str | None = None
 
 
 class Term:
@@ -112,6 +116,16 @@ class Term:
     def describe(self) -> dict:
         """JSON-friendly description (type and settings) for results files."""
         return {"term": type(self).__name__}
+
+    def parameters(self) -> dict[str, float]:
+        """Scalar problem parameters this term's contributions are multiplied by (name ->
+        value at build time); see :attr:`Contribution.parameter`."""
+        return {}
+
+    def with_parameters(self, values: dict[str, float]) -> "Term":
+        """This term with its parameters set from ``values`` (names it does not declare are
+        ignored): what :meth:`DesignProblem.with_parameters` reports as the problem's terms."""
+        return self
 
 
 class BuildContext:
@@ -176,6 +190,7 @@ class _Compiled:
     hess_cols: np.ndarray
     hess_fn: ca.Function  # (v, w) -> nonzeros of the Hessian of w . value (full symmetric)
     label: str
+    parameter: str | None = None  # Contribution.parameter
 
 
 def _nonzeros(M: ca.SX) -> ca.SX:
@@ -215,7 +230,7 @@ def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
 def _bound(compiled: "_Compiled", c: Contribution, grows: np.ndarray | None) -> "_Compiled":
     """The compiled functions of an equal contribution, at ``c``'s variables and rows."""
     return dataclasses.replace(compiled, vidx=np.asarray(c.variables, dtype=np.int64).ravel(),
-                               grows=grows, label=c.label)
+                               grows=grows, label=c.label, parameter=c.parameter)
 
 
 def _differentiate(c: Contribution, grows: np.ndarray | None) -> _Compiled:
@@ -245,7 +260,7 @@ def _differentiate(c: Contribution, grows: np.ndarray | None) -> _Compiled:
         jac_fn=ca.Function(f"{fname}_jac", [v], [_nonzeros(J)]),
         hess_rows=np.asarray(hr, dtype=np.int64), hess_cols=np.asarray(hc, dtype=np.int64),
         hess_fn=ca.Function(f"{fname}_hes", [v, w], [_nonzeros(H)]),
-        label=c.label,
+        label=c.label, parameter=c.parameter,
     )
 
 
@@ -270,6 +285,9 @@ class DesignProblem:
         the ``ipopt_*`` variants.
     fixed_rho : (m,) material weights used when no term owns ``rho``.
     build_seconds : wall time of :func:`build_problem`.
+    parameters : name -> value of the scalar parameters the terms declare
+        (:meth:`Term.parameters`), at which ``functions`` are evaluated;
+        :meth:`with_parameters` gives the problem at other values without a new build.
     """
 
     fem: FemModel
@@ -289,6 +307,32 @@ class DesignProblem:
     replaced_rows: np.ndarray
     build_seconds: float
     labels: tuple = field(default_factory=tuple)
+    parameters: dict = field(default_factory=dict)
+    # the functions with the parameter vector as their last input (None: no parameters)
+    parametric_functions: dict | None = field(default=None, repr=False)
+
+    def with_parameters(self, **values: float) -> "DesignProblem":
+        """The same problem with some parameters set to other values (the others keep theirs):
+        the functions are the built ones with the new values bound, so no term is rebuilt or
+        differentiated again. The terms are reported with the new values
+        (:meth:`Term.with_parameters`).
+
+        Raises ProblemError for a name the problem does not have or a non-finite value.
+        """
+        unknown = sorted(set(values) - set(self.parameters))
+        if unknown:
+            known = ", ".join(sorted(self.parameters)) or "none"
+            raise ProblemError(f"unknown problem parameter(s) {', '.join(unknown)} "
+                               f"(this problem has: {known})")
+        new = dict(self.parameters)
+        for name, v in values.items():
+            if isinstance(v, bool) or not np.isfinite(v):
+                raise ProblemError(f"parameter {name!r} must be a finite number, got {v!r}")
+            new[name] = float(v)
+        return dataclasses.replace(
+            self, parameters=new, functions=_bind(self.parametric_functions, new,
+                                                  self.n_variables),
+            terms=tuple(t.with_parameters(new) for t in self.terms))
 
     # ------------------------------------------------------------------ packing
     def unpack(self, z: np.ndarray) -> dict[str, np.ndarray]:
@@ -336,6 +380,21 @@ class DesignProblem:
     def distance_objective(self, z) -> float:
         """Eq. 3's E_d alone [model unit^2] (without regularizers)."""
         return float(self.functions["E_d"](z))
+
+
+def _bind(parametric: dict, values: dict, n_variables: int) -> dict:
+    """The problem's functions with the parameter vector (their last input, in the order of
+    ``values``) bound to ``values``: each a call of the parametric function, so binding costs
+    no differentiation."""
+    P = ca.DM([values[k] for k in values])
+    out = {}
+    for key, F in parametric.items():
+        args = F.mx_in()[:-1]
+        out[key] = ca.Function(F.name(), args, F.call(args + [P]), F.name_in()[:-1],
+                               F.name_out())
+    zs = ca.MX.sym("z", n_variables)
+    out["symbols"] = (zs, out["f"](zs), out["g"](zs))
+    return out
 
 
 _ASSEMBLER_CACHE_SIZE = 4  # per FEM model
@@ -425,8 +484,26 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     init = np.clip(init, lb, ub)
 
     contribs: list[Contribution] = []
+    params: dict[str, float] = {}
     for term in terms:
         contribs.extend(term.contributions(ctx))
+        for name, value in term.parameters().items():
+            value = float(value)
+            if not np.isfinite(value):
+                raise ProblemError(f"{type(term).__name__}: parameter {name!r} is {value!r}")
+            if name in params and params[name] != value:
+                raise ProblemError(f"parameter {name!r} declared twice, as {params[name]!r} "
+                                   f"and {value!r}")
+            params[name] = value
+    for c in contribs:
+        if c.parameter is not None and (c.kind != "objective" or c.parameter not in params):
+            raise ProblemError(f"{c.label}: parameter {c.parameter!r} "
+                               + ("is for objective contributions only" if c.kind != "objective"
+                                  else "is declared by no term"))
+    # Scalar parameters multiply their objective contributions; the functions are built with
+    # them as one last input, and bound (see DesignProblem.with_parameters).
+    P = ca.MX.sym("params", len(params))
+    p_index = {name: i for i, name in enumerate(params)}
     replaced = np.zeros(n_poses * n_dof, dtype=bool)
     row_scale = np.full(n_poses * n_dof, 1.0 / F0)
     for c in contribs:
@@ -514,8 +591,13 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         val = cc.fn(v)
         jnz = cc.jac_fn(v)
         if cc.kind == "objective":
-            f_terms.append(val)
-            hnz = cc.hess_fn(v, sigma * objective_scale)
+            if cc.parameter is None:
+                f_terms.append(val)
+                hnz = cc.hess_fn(v, sigma * objective_scale)
+            else:
+                weight = P[p_index[cc.parameter]]
+                f_terms.append(val * weight)
+                hnz = cc.hess_fn(v, sigma * objective_scale * weight)
             rr, cl = cc.vidx[cc.hess_rows], cc.vidx[cc.hess_cols]
             for lst, item in ((hr, rr), (hc, cl), (hv, hnz), (hw, var_scale[rr] * var_scale[cl])):
                 lst.append(item)
@@ -589,20 +671,26 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
                 if cc.kind == "objective" and cc.label.startswith("E_d")]
     E_d = ca.sum1(ca.vertcat(*ed_terms)) if ed_terms else ca.MX(0)
     p = ca.MX.sym("p", 0)
+    extra = [P] if params else []  # the parameters: a last input, bound below
     functions = {
-        "f": ca.Function("f", [zs], [f_all]),
-        "E_d": ca.Function("E_d", [zs], [E_d]),
-        "grad_f": ca.Function("grad_f", [zs], [f_all, grad_f]),
-        "g": ca.Function("g", [zs], [g_all]),
-        "jac_g": ca.Function("jac_g", [zs], [g_all, J]),
-        "hess_lag": ca.Function("hess_lag", [zs, sigma, lam], [H]),
-        "hess_lag_gn": ca.Function("hess_lag_gn", [zs, sigma, lam], [Hgn]),
-        "ipopt_grad_f": ca.Function("nlp_grad_f", [zs, p], [f_all, grad_f]),
-        "ipopt_jac_g": ca.Function("nlp_jac_g", [zs, p], [g_all, J]),
-        "ipopt_hess_lag": ca.Function("nlp_hess_l", [zs, p, sigma, lam], [H]),
-        "ipopt_hess_lag_gn": ca.Function("nlp_hess_l", [zs, p, sigma, lam], [Hgn]),
-        "symbols": (zs, f_all, g_all),
+        "f": ca.Function("f", [zs, *extra], [f_all]),
+        "E_d": ca.Function("E_d", [zs, *extra], [E_d]),
+        "grad_f": ca.Function("grad_f", [zs, *extra], [f_all, grad_f]),
+        "g": ca.Function("g", [zs, *extra], [g_all]),
+        "jac_g": ca.Function("jac_g", [zs, *extra], [g_all, J]),
+        "hess_lag": ca.Function("hess_lag", [zs, sigma, lam, *extra], [H]),
+        "hess_lag_gn": ca.Function("hess_lag_gn", [zs, sigma, lam, *extra], [Hgn]),
+        "ipopt_grad_f": ca.Function("nlp_grad_f", [zs, p, *extra], [f_all, grad_f]),
+        "ipopt_jac_g": ca.Function("nlp_jac_g", [zs, p, *extra], [g_all, J]),
+        "ipopt_hess_lag": ca.Function("nlp_hess_l", [zs, p, sigma, lam, *extra], [H]),
+        "ipopt_hess_lag_gn": ca.Function("nlp_hess_l", [zs, p, sigma, lam, *extra], [Hgn]),
     }
+    parametric = None
+    if params:
+        parametric = functions
+        functions = _bind(parametric, params, nz)
+    else:
+        functions["symbols"] = (zs, f_all, g_all)
     z0 = init / var_scale
     secs = time.perf_counter() - t0
     log.info("design problem built: %d variables, %d constraints, %d Jacobian nonzeros, "
@@ -613,4 +701,5 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         lbz=lb / var_scale, ubz=ub / var_scale, z0=z0, blocks=ctx.blocks,
         functions=functions, fixed_rho=rho_fixed, replaced_rows=replaced,
         build_seconds=secs, labels=tuple(c.label for c in contribs),
+        parameters=dict(params), parametric_functions=parametric,
     )

@@ -7,6 +7,8 @@ acts on the dimensionless scale of E_d / L^2, whatever the model's unit.
 
 from __future__ import annotations
 
+import copy
+
 import casadi as ca
 import numpy as np
 
@@ -111,10 +113,30 @@ class _RhoRegularizer(Term):
 
     label = "R"
 
-    def __init__(self, weight: float):
+    def __init__(self, weight: float, *, parameter: str | None = None):
+        """``parameter``: make the weight a problem parameter of this name (its value at build
+        time is ``weight``), so :meth:`~characterdesign.problem.DesignProblem.with_parameters`
+        changes it without a new build (stage 3's k_mat continuation)."""
         if not np.isfinite(weight) or weight < 0:
             raise ProblemError(f"{self.label} weight must be finite and >= 0, got {weight!r}")
+        if parameter is not None and (not isinstance(parameter, str) or not parameter):
+            raise ProblemError(f"{self.label}: parameter must be a non-empty name, "
+                               f"got {parameter!r}")
         self.weight = float(weight)
+        self.parameter = parameter
+
+    def parameters(self) -> dict[str, float]:
+        return {self.parameter: self.weight} if self.parameter is not None else {}
+
+    def with_parameters(self, values: dict[str, float]) -> "_RhoRegularizer":
+        if self.parameter is None or self.parameter not in values:
+            return self
+        out = copy.copy(self)
+        value = float(values[self.parameter])
+        if not value >= 0:
+            raise ProblemError(f"{self.label} weight must be >= 0, got {value!r}")
+        out.weight = value
+        return out
 
     def expression(self, rho: ca.SX, ctx: BuildContext) -> ca.SX:  # pragma: no cover
         """The regularizer's sum over elements (subclasses define it)."""
@@ -126,12 +148,18 @@ class _RhoRegularizer(Term):
         m = ctx.mesh.n_cells
         v = ca.SX.sym("rho", m)
         L2 = ctx.mesh.bbox_size ** 2
-        e = L2 * self.weight / m * self.expression(v, ctx)
+        # with a parameter, the weight multiplies the contribution in the build
+        weight = 1.0 if self.parameter is not None else self.weight
+        e = L2 * weight / m * self.expression(v, ctx)
         return [Contribution(kind="objective", variables=ctx.block_index("rho"),
-                             function=ca.Function(self.label, [v], [e]), label=self.label)]
+                             function=ca.Function(self.label, [v], [e]), label=self.label,
+                             parameter=self.parameter)]
 
     def describe(self) -> dict:
-        return {"term": type(self).__name__, "weight": self.weight}
+        out = {"term": type(self).__name__, "weight": self.weight}
+        if self.parameter is not None:
+            out["parameter"] = self.parameter
+        return out
 
 
 class BinaryPenalty(_RhoRegularizer):

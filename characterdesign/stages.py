@@ -499,9 +499,9 @@ class Stage3Config:
         all-gray layout (rho = 0.5) equals ``k_mat_rel`` times the continuous objective. Scale
         free: on coarse palmy2d an absolute first weight of 1e-2 was already 7x the objective,
         and every snapped layout of that path was worse than the homogeneous one.
-        On questionmark3d the first four steps (k_mat 1.5e-3 to 4e-2) take 0 iterations
-        (about 2 s each): R_mat's gradient, k_mat / m per element, stays below ``step_tol``
-        until k_mat is about 0.1.
+        On questionmark3d the first three steps (k_mat 3.6e-3 to 3.2e-2) take 0 iterations
+        (0.15-0.8 s each, the first of them with the k_mat problem's one build): R_mat's
+        gradient, k_mat / m per element, stays below ``step_tol`` until k_mat is about 0.1.
     k_mat_init : an absolute first eq. 16 weight instead (None: use ``k_mat_rel``).
     k_mat_factor : growth of k_mat per outer step.
     max_outer : budget of k_mat steps (retries included).
@@ -958,6 +958,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     binary = False
     stopped = ""
     k_mat = 0.0
+    # The problems of the k_mat steps differ only in k_mat: built once (~0.5 s on
+    # questionmark3d), bound to each step's k_mat (~0.04 s).
+    kmat_problem = None
     for outer in range(config.max_outer + 1):
         if (outer > 0 and config.max_seconds is not None
                 and time.perf_counter() - clock["start"] >= config.max_seconds):
@@ -965,8 +968,14 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                        f"after {outer} step(s)")
             note(f"stage 3: {stopped}")
             break
-        terms = base + ([BinaryPenalty(k_mat)] if k_mat > 0 else [])
-        prob = build_problem(fem, terms, n_poses=n_poses, x_init=x_init)
+        if k_mat > 0:  # the k_mat steps: one build, k_mat a problem parameter
+            if kmat_problem is None:
+                kmat_problem = build_problem(
+                    fem, base + [BinaryPenalty(k_mat, parameter="k_mat")], n_poses=n_poses,
+                    x_init=x_init)
+            prob = kmat_problem.with_parameters(k_mat=k_mat)
+        else:
+            prob = build_problem(fem, base, n_poses=n_poses, x_init=x_init)
         res = run(prob, warm_start=warm, **step_options(k_mat))
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))

@@ -156,8 +156,9 @@ def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
     assert run.final.resim["ok"]
 
 
-@pytest.mark.parametrize("interpolation", ["linear", "geometric"])
-def test_material_terms_derivatives(interpolation, rng):
+def _material_terms(rng, interpolation="geometric"):
+    """A small clamped strip with pins, free material weights, R_smooth and R_soft:
+    (fem, terms without R_mat)."""
     soft = get_material("silicone")
     stiff = Material("stiff", mu=50 * soft.mu, kappa=50 * soft.kappa)
     mesh = grid2d(8, 2, 16.0, 4.0)
@@ -166,12 +167,99 @@ def test_material_terms_derivatives(interpolation, rng):
     left = np.flatnonzero(np.isclose(V[:, 0], 0))
     B = mesh.boundary_vertices
     T = (V[B] + 0.5 * rng.standard_normal(V[B].shape))[None]
-    terms = [TargetDistance(T, B), PinActuators(B[-2:]), ClampActuators([left]),
-             MaterialWeights(rng.uniform(0.2, 0.8, mesh.n_cells)), BinaryPenalty(0.3),
-             SmoothMaterial(0.2), SoftMaterial(0.1)]
-    P = build_problem(fem, terms, n_poses=1)
+    return fem, [TargetDistance(T, B), PinActuators(B[-2:]), ClampActuators([left]),
+                 MaterialWeights(rng.uniform(0.2, 0.8, mesh.n_cells)), SmoothMaterial(0.2),
+                 SoftMaterial(0.1)]
+
+
+@pytest.mark.parametrize("interpolation", ["linear", "geometric"])
+def test_material_terms_derivatives(interpolation, rng):
+    fem, terms = _material_terms(rng, interpolation)
+    P = build_problem(fem, terms + [BinaryPenalty(0.3)], n_poses=1)
     rates = lagrangian_hessian_taylor_rates(P, rng, z_noise=1e-3, step=1e-2)
     assert np.all(rates > 1.8), rates
+
+
+def _function_values(P, z, lam):
+    out = {}
+    for key, args in (("f", [z]), ("E_d", [z]), ("grad_f", [z]), ("g", [z]), ("jac_g", [z]),
+                      ("hess_lag", [z, 0.7, lam]), ("hess_lag_gn", [z, 0.7, lam])):
+        out[key] = [np.asarray(v.full() if hasattr(v, "full") else v, dtype=float)
+                    for v in P.functions[key].call(args)]
+    return out
+
+
+def test_a_parameter_changes_a_weight_without_a_new_build(rng):
+    """A regularizer weight made a problem parameter (stage 3's k_mat): the problem bound to
+    other values evaluates as a problem built with those weights (to rounding), keeps its
+    variables and sparsity, and reports the new weight; bad names and values are refused."""
+    from characterdesign.problem import ProblemError
+
+    fem, base = _material_terms(rng)
+    P = build_problem(fem, base + [BinaryPenalty(0.3, parameter="k_mat")], n_poses=1)
+    assert P.parameters == {"k_mat": 0.3}
+    z = P.z0 + 1e-4 * rng.standard_normal(P.n_variables)
+    lam = rng.standard_normal(P.n_constraints)
+    for k in (0.3, 0.0, 2.5):
+        bound = P.with_parameters(k_mat=k)
+        ref = build_problem(fem, base + [BinaryPenalty(k)], n_poses=1)
+        assert bound.parameters == {"k_mat": k}
+        assert bound.terms[-1].weight == k and bound.terms[-1].describe()["weight"] == k
+        assert P.terms[-1].weight == 0.3  # the original is unchanged
+        got, want = _function_values(bound, z, lam), _function_values(ref, z, lam)
+        for key in want:
+            for a, b in zip(got[key], want[key]):
+                assert a.shape == b.shape
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14 * np.abs(b).max(),
+                                           err_msg=key)
+        for key in ("jac_g", "hess_lag"):
+            assert (bound.functions[key].sparsity_out(len(want[key]) - 1)
+                    == ref.functions[key].sparsity_out(len(want[key]) - 1))
+    # the bound problem solves: one IPOPT iteration count for both
+    r1 = solve(P.with_parameters(k_mat=1.0), "ipopt")
+    r2 = solve(build_problem(fem, base + [BinaryPenalty(1.0)], n_poses=1), "ipopt")
+    assert r1.success and r2.success
+    assert r1.objective == pytest.approx(r2.objective, rel=1e-8)
+    with pytest.raises(ProblemError, match=r"unknown problem parameter.*k_soft.*has: k_mat"):
+        P.with_parameters(k_soft=1.0)
+    with pytest.raises(ProblemError, match="finite"):
+        P.with_parameters(k_mat=float("nan"))
+    with pytest.raises(ProblemError, match=">= 0"):
+        P.with_parameters(k_mat=-1.0)
+    with pytest.raises(ProblemError, match="has: none"):
+        build_problem(fem, base + [BinaryPenalty(1.0)], n_poses=1).with_parameters(k_mat=1.0)
+    with pytest.raises(ProblemError, match="declared twice"):
+        build_problem(fem, base + [BinaryPenalty(1.0, parameter="w"),
+                                   SoftMaterial(2.0, parameter="w")], n_poses=1)
+    with pytest.raises(ProblemError, match="non-empty name"):
+        BinaryPenalty(1.0, parameter="")
+
+
+def test_k_mat_steps_share_one_build(monkeypatch):
+    """Stage 3 builds the k_mat steps' problem once and binds each step's k_mat to it."""
+    import characterdesign.stages as stages_mod
+
+    builds, solved = [], []
+    real_build, real_solve = stages_mod.build_problem, stages_mod.solve
+
+    def counting_build(fem, terms, **kw):
+        builds.append([type(t).__name__ for t in terms])
+        return real_build(fem, terms, **kw)
+
+    def recording_solve(problem, solver, **kw):
+        solved.append(dict(problem.parameters))
+        return real_solve(problem, solver, **kw)
+
+    monkeypatch.setattr(stages_mod, "build_problem", counting_build)
+    monkeypatch.setattr(stages_mod, "solve", recording_solve)
+    fem, X, B, pins, clamp, homog = _planted()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(), x_init=homog.x,
+                               start=homog)
+    k_steps = [s["k_mat"] for s in st.steps if s["k_mat"] > 0]
+    assert len(k_steps) >= 2
+    assert sum("BinaryPenalty" in b for b in builds) == 1
+    assert [p["k_mat"] for p in solved if "k_mat" in p] == k_steps
+    assert st.binary and st.result.success
 
 
 def test_islands_are_reported():
