@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import numbers
 import time
 import weakref
 from dataclasses import dataclass, field
@@ -124,7 +125,11 @@ class Term:
 
     def with_parameters(self, values: dict[str, float]) -> "Term":
         """This term with its parameters set from ``values`` (names it does not declare are
-        ignored): what :meth:`DesignProblem.with_parameters` reports as the problem's terms."""
+        ignored; a bad value raises ProblemError): what :meth:`DesignProblem.with_parameters`
+        reports as the problem's terms. A term that declares parameters must override it."""
+        if self.parameters():
+            raise NotImplementedError(f"{type(self).__name__} declares parameters "
+                                      f"{sorted(self.parameters())} but no with_parameters")
         return self
 
 
@@ -201,7 +206,8 @@ def _nonzeros(M: ca.SX) -> ca.SX:
 # Contributions over at least this many variables are differentiated once per process and
 # reused (keyed by a digest of their serialized function): R_smooth over questionmark3d's 4,836
 # elements took 1.19 s of a 2.1 s build (casadi's SX Hessian of ||M rho||^2), serializing it
-# 0.11 s, and stage 3 builds the same R_smooth at every k_mat step.
+# 0.11 s, and stage 3 builds the same R_smooth for its continuous solve, its k_mat steps (one
+# build, k_mat a parameter) and its snapped layouts.
 _COMPILE_CACHE_MIN_VARIABLES = 1000
 _COMPILE_CACHE_SIZE = 16
 _COMPILE_CACHE: dict[str, "_Compiled"] = {}
@@ -286,8 +292,12 @@ class DesignProblem:
     fixed_rho : (m,) material weights used when no term owns ``rho``.
     build_seconds : wall time of :func:`build_problem`.
     parameters : name -> value of the scalar parameters the terms declare
-        (:meth:`Term.parameters`), at which ``functions`` are evaluated;
-        :meth:`with_parameters` gives the problem at other values without a new build.
+        (:meth:`Term.parameters`), in the order of the parameter vector, at which
+        ``functions`` are evaluated; :meth:`with_parameters` gives the problem at other
+        values without a new build. With parameters, ``functions`` are calls of
+        ``parametric_functions`` (the same functions with the parameter vector as a last
+        input) with the values bound, and ``functions["symbols"]`` is ``(z, f(z), g(z))``
+        for nlpsol.
     """
 
     fem: FemModel
@@ -315,7 +325,9 @@ class DesignProblem:
         """The same problem with some parameters set to other values (the others keep theirs):
         the functions are the built ones with the new values bound, so no term is rebuilt or
         differentiated again. The terms are reported with the new values
-        (:meth:`Term.with_parameters`).
+        (:meth:`Term.with_parameters`). ``functions`` are bound anew from
+        ``parametric_functions``: wrappers put in place of ``functions`` (e.g.
+        :mod:`characterdesign.bench`'s deadline) are not carried over.
 
         Raises ProblemError for a name the problem does not have or a non-finite value.
         """
@@ -324,15 +336,21 @@ class DesignProblem:
             known = ", ".join(sorted(self.parameters)) or "none"
             raise ProblemError(f"unknown problem parameter(s) {', '.join(unknown)} "
                                f"(this problem has: {known})")
-        new = dict(self.parameters)
+        if not values:
+            return self
+        checked = {}
         for name, v in values.items():
-            if isinstance(v, bool) or not np.isfinite(v):
-                raise ProblemError(f"parameter {name!r} must be a finite number, got {v!r}")
-            new[name] = float(v)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+                raise ProblemError(f"parameter {name!r} must be a real number, got {v!r}")
+            if not np.isfinite(v):
+                raise ProblemError(f"parameter {name!r} must be finite, got {v!r}")
+            checked[name] = float(v)
+        # in the build's order (the parameter vector's)
+        new = {name: checked.get(name, old) for name, old in self.parameters.items()}
+        terms = tuple(t.with_parameters(new) for t in self.terms)  # the terms check values
         return dataclasses.replace(
-            self, parameters=new, functions=_bind(self.parametric_functions, new,
-                                                  self.n_variables),
-            terms=tuple(t.with_parameters(new) for t in self.terms))
+            self, parameters=new, terms=terms,
+            functions=_bind(self.parametric_functions, new, self.n_variables))
 
     # ------------------------------------------------------------------ packing
     def unpack(self, z: np.ndarray) -> dict[str, np.ndarray]:
@@ -491,15 +509,18 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
             value = float(value)
             if not np.isfinite(value):
                 raise ProblemError(f"{type(term).__name__}: parameter {name!r} is {value!r}")
-            if name in params and params[name] != value:
-                raise ProblemError(f"parameter {name!r} declared twice, as {params[name]!r} "
-                                   f"and {value!r}")
+            if name in params:
+                raise ProblemError(f"parameter {name!r} is declared by two terms")
             params[name] = value
     for c in contribs:
         if c.parameter is not None and (c.kind != "objective" or c.parameter not in params):
             raise ProblemError(f"{c.label}: parameter {c.parameter!r} "
                                + ("is for objective contributions only" if c.kind != "objective"
                                   else "is declared by no term"))
+    unused = sorted(set(params) - {c.parameter for c in contribs})
+    if unused:
+        raise ProblemError(f"parameter(s) {', '.join(unused)} declared but used by no "
+                           "contribution")
     # Scalar parameters multiply their objective contributions; the functions are built with
     # them as one last input, and bound (see DesignProblem.with_parameters).
     P = ca.MX.sym("params", len(params))
@@ -667,8 +688,11 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     grad_f = ca.gradient(f_all, zs)  # objective terms are small SX pieces: cheap
 
     # The distance objective alone, for reporting.
-    ed_terms = [cc.fn(zphys[cc.vidx.tolist()]) for cc in compiled
-                if cc.kind == "objective" and cc.label.startswith("E_d")]
+    ed_terms = []
+    for cc in compiled:
+        if cc.kind == "objective" and cc.label.startswith("E_d"):
+            e = cc.fn(zphys[cc.vidx.tolist()])
+            ed_terms.append(e * P[p_index[cc.parameter]] if cc.parameter is not None else e)
     E_d = ca.sum1(ca.vertcat(*ed_terms)) if ed_terms else ca.MX(0)
     p = ca.MX.sym("p", 0)
     extra = [P] if params else []  # the parameters: a last input, bound below

@@ -131,10 +131,10 @@ class _RhoRegularizer(Term):
     def with_parameters(self, values: dict[str, float]) -> "_RhoRegularizer":
         if self.parameter is None or self.parameter not in values:
             return self
-        out = copy.copy(self)
         value = float(values[self.parameter])
-        if not value >= 0:
-            raise ProblemError(f"{self.label} weight must be >= 0, got {value!r}")
+        if not (np.isfinite(value) and value >= 0):
+            raise ProblemError(f"{self.label} weight must be finite and >= 0, got {value!r}")
+        out = copy.copy(self)
         out.weight = value
         return out
 

@@ -94,15 +94,19 @@ def test_gauss_newton_hessian_is_objective_curvature_only(soft, stiff, rng):
 @pytest.mark.parametrize("solver", ["ipopt", "ipopt-gn", "ipopt-gn-exact", "alm"])
 def test_planted_pins_2d_recovered(soft, stiff, solver):
     """Each solver recovers planted pin forces from zero forces; all but ``ipopt`` start at
-    the rest shape. The exact Hessian from the rest shape is not robust on this problem (on
-    an AMD EPYC host it diverged, residual 2e4 after 500 iterations; on the CI host of
-    2026-12-17 it converged): ``ipopt`` starts from the targets' positions, and the cold
-    start with exact curvature is ``ipopt-gn-exact``'s job."""
+    the rest shape. The exact Hessian from the rest shape is not robust on this problem: on
+    an AMD EPYC host it diverged (residual 2e4 after 500 iterations, the Hessian shift at
+    1e17), while session 12's CI host converged, from the same code and packages; from
+    half-way between rest and the planted poses it did not converge in 500 iterations on
+    the EPYC host either. So ``ipopt`` starts 80 % of the way to the planted poses (its
+    forces from zero), and the cold start with exact curvature is ``ipopt-gn-exact``'s job,
+    as in the pipeline."""
     fem, X, pins, left, Q = _planted_2d(soft, stiff)
     B = fem.mesh.boundary_vertices
+    V = fem.mesh.vertices
     P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins),
                             ClampActuators([left])], n_poses=3,
-                      x_init=X if solver == "ipopt" else None)
+                      x_init=V + 0.8 * (X - V) if solver == "ipopt" else None)
     if solver == "alm":
         r = solve_alm(P)
     elif solver == "ipopt-gn-exact":

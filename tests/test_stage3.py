@@ -189,48 +189,86 @@ def _function_values(P, z, lam):
     return out
 
 
-def test_a_parameter_changes_a_weight_without_a_new_build(rng):
-    """A regularizer weight made a problem parameter (stage 3's k_mat): the problem bound to
-    other values evaluates as a problem built with those weights (to rounding), keeps its
-    variables and sparsity, and reports the new weight; bad names and values are refused."""
-    from characterdesign.problem import ProblemError
+@pytest.mark.parametrize("cached", [False, True])
+def test_parameters_change_weights_without_a_new_build(rng, monkeypatch, cached):
+    """Regularizer weights made problem parameters (stage 3's k_mat): the problem bound to
+    other values (all or some of them) evaluates as a problem built with those weights (to
+    rounding), without differentiating anything again, keeps its variables and sparsity, and
+    reports the new weights; bad names and values are refused. ``cached``: the contributions
+    go through the process-wide compile cache, after a plain R_mat of the same key."""
+    import characterdesign.problem as problem_mod
+    from characterdesign.problem import ProblemError, Term
 
+    if cached:
+        monkeypatch.setattr(problem_mod, "_COMPILE_CACHE_MIN_VARIABLES", 0)
     fem, base = _material_terms(rng)
-    P = build_problem(fem, base + [BinaryPenalty(0.3, parameter="k_mat")], n_poses=1)
-    assert P.parameters == {"k_mat": 0.3}
+    base = base[:-1]  # R_soft is a parameter below
+
+    def fresh(k_mat, k_soft):
+        return build_problem(fem, base + [SoftMaterial(k_soft), BinaryPenalty(k_mat)],
+                             n_poses=1)
+
+    if cached:
+        fresh(1.0, 1.0)  # the unit-weight functions' cache keys, built without parameters
+    P = build_problem(fem, base + [SoftMaterial(0.1, parameter="k_soft"),
+                                   BinaryPenalty(0.3, parameter="k_mat")], n_poses=1)
+    assert P.parameters == {"k_soft": 0.1, "k_mat": 0.3}
     z = P.z0 + 1e-4 * rng.standard_normal(P.n_variables)
     lam = rng.standard_normal(P.n_constraints)
-    for k in (0.3, 0.0, 2.5):
-        bound = P.with_parameters(k_mat=k)
-        ref = build_problem(fem, base + [BinaryPenalty(k)], n_poses=1)
-        assert bound.parameters == {"k_mat": k}
-        assert bound.terms[-1].weight == k and bound.terms[-1].describe()["weight"] == k
-        assert P.terms[-1].weight == 0.3  # the original is unchanged
+
+    cases = (({}, (0.3, 0.1)), ({"k_mat": 0.0}, (0.0, 0.1)),
+             ({"k_mat": 2.5, "k_soft": 0.7}, (2.5, 0.7)), ({"k_soft": 0.02}, (0.3, 0.02)))
+    refs = [fresh(*weights) for _, weights in cases]
+    reference_1 = fresh(1.0, 0.1)
+    real_differentiate = problem_mod._differentiate
+
+    def no_differentiation(*a, **k):
+        raise AssertionError("with_parameters differentiated a contribution")
+
+    monkeypatch.setattr(problem_mod, "_differentiate", no_differentiation)
+    for (values, (k_mat, k_soft)), ref in zip(cases, refs):
+        bound = P.with_parameters(**values)
+        assert bound.parameters == {"k_soft": k_soft, "k_mat": k_mat}
+        assert [t.weight for t in bound.terms[-2:]] == [k_soft, k_mat]
+        assert bound.terms[-1].describe() == {"term": "BinaryPenalty", "weight": k_mat,
+                                              "parameter": "k_mat"}
+        assert [t.weight for t in P.terms[-2:]] == [0.1, 0.3]  # the original is unchanged
         got, want = _function_values(bound, z, lam), _function_values(ref, z, lam)
         for key in want:
             for a, b in zip(got[key], want[key]):
                 assert a.shape == b.shape
                 np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14 * np.abs(b).max(),
                                            err_msg=key)
-        for key in ("jac_g", "hess_lag"):
-            assert (bound.functions[key].sparsity_out(len(want[key]) - 1)
-                    == ref.functions[key].sparsity_out(len(want[key]) - 1))
-    # the bound problem solves: one IPOPT iteration count for both
+        for key in ("jac_g", "hess_lag", "ipopt_jac_g", "ipopt_hess_lag"):
+            F, G = bound.functions[key], ref.functions[key]
+            assert F.sparsity_out(F.n_out() - 1) == G.sparsity_out(G.n_out() - 1), key
+    # the bound problem solves as the fresh one
     r1 = solve(P.with_parameters(k_mat=1.0), "ipopt")
-    r2 = solve(build_problem(fem, base + [BinaryPenalty(1.0)], n_poses=1), "ipopt")
+    r2 = solve(reference_1, "ipopt")
     assert r1.success and r2.success
     assert r1.objective == pytest.approx(r2.objective, rel=1e-8)
-    with pytest.raises(ProblemError, match=r"unknown problem parameter.*k_soft.*has: k_mat"):
-        P.with_parameters(k_soft=1.0)
-    with pytest.raises(ProblemError, match="finite"):
-        P.with_parameters(k_mat=float("nan"))
-    with pytest.raises(ProblemError, match=">= 0"):
-        P.with_parameters(k_mat=-1.0)
+    assert P.with_parameters() is P
+    with pytest.raises(ProblemError, match=r"unknown problem parameter.*k_smooth.*has: k_mat"):
+        P.with_parameters(k_smooth=1.0)
+    for bad, match in ((float("nan"), "finite"), ("1", "real number"), (True, "real number"),
+                       (np.ones(2), "real number"), (-1.0, ">= 0")):
+        with pytest.raises(ProblemError, match=match):
+            P.with_parameters(k_mat=bad)
+    monkeypatch.setattr(problem_mod, "_differentiate", real_differentiate)
     with pytest.raises(ProblemError, match="has: none"):
-        build_problem(fem, base + [BinaryPenalty(1.0)], n_poses=1).with_parameters(k_mat=1.0)
-    with pytest.raises(ProblemError, match="declared twice"):
+        fresh(1.0, 1.0).with_parameters(k_mat=1.0)
+    with pytest.raises(ProblemError, match="declared by two terms"):
         build_problem(fem, base + [BinaryPenalty(1.0, parameter="w"),
-                                   SoftMaterial(2.0, parameter="w")], n_poses=1)
+                                   SoftMaterial(1.0, parameter="w")], n_poses=1)
+
+    class Declares(Term):
+        def parameters(self):
+            return {"w": 1.0}
+
+    with pytest.raises(ProblemError, match="used by no contribution"):
+        build_problem(fem, base + [Declares()], n_poses=1)
+    with pytest.raises(NotImplementedError, match="no with_parameters"):
+        Declares().with_parameters({"w": 2.0})
     with pytest.raises(ProblemError, match="non-empty name"):
         BinaryPenalty(1.0, parameter="")
 
