@@ -67,4 +67,9 @@ def test_paper_tables_on_bar2d(tmp_path):
     assert t2[0]["converged"] is True
     with open(tmp_path / "tables" / "table2.csv") as fh:
         assert next(csv.DictReader(fh))["elements"] == str(t2[0]["elements"])
-    assert "## Table 2" in (tmp_path / "tables" / "paper_tables.md").read_text()
+    md = (tmp_path / "tables" / "paper_tables.md").read_text()
+    assert "## Table 2" in md
+    import characterdesign
+
+    assert f"characterdesign {characterdesign.__version__}" in md  # which code, on which CPU
+    assert mod["_cpu_model"]() in md
