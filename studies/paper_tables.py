@@ -79,6 +79,11 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def _ratio(r: float) -> str:
+    """A speed-up as printed: one decimal below 100 (99.7 is not 100x), whole numbers above."""
+    return f"{r:.1f}" if r < 100 else f"{r:.0f}"
+
+
 def _version() -> str:
     import characterdesign
 
@@ -134,7 +139,7 @@ def tables(runs):
                    "actuation points": _n_actuators(run),
                    "time [s]": f"{secs:.1f}",
                    "paper time [s]": "" if paper is None else str(paper),
-                   "x faster": "" if paper is None else f"{paper / secs:.0f}",
+                   "x faster": "" if paper is None else _ratio(paper / secs),
                    "stages": ",".join(s.name for s in run.stages),
                    "weights k_sparse/k_soft/k_smooth": _weights(run),
                    "converged": run.ok})

@@ -73,3 +73,4 @@ def test_paper_tables_on_bar2d(tmp_path):
 
     assert f"characterdesign {characterdesign.__version__}" in md  # which code, on which CPU
     assert mod["_cpu_model"]() in md
+    assert mod["_ratio"](17040 / 170.9) == "99.7" and mod["_ratio"](17040 / 136.3) == "125"
