@@ -666,10 +666,23 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
         cols = np.concatenate(cols) if cols else np.zeros(0, np.int64)
         w = np.concatenate(weights) if weights else np.zeros(0)
-        asm = (_cached_assembler(fem, rows, cols, shape, upper, w) if cached
-               else TripletAssembler(rows, cols, shape, upper=upper, weights=w))
         v = ca.vertcat(*vals) if vals else ca.MX(0, 1)
-        return asm(v), asm
+        if not cached:
+            asm = TripletAssembler(rows, cols, shape, upper=upper, weights=w)
+            return asm(v), asm
+        # The cached (elastic) triplets touch the positions (and rho) only: their assembler is
+        # made for the columns up to the last one used and padded with empty columns, so
+        # problems that differ in later blocks (stage 1's candidates, stage 2's locations,
+        # stage 3's snaps) share it. grampolo3d: 2.6 s to make them for stage 2's first build.
+        k = int(max(rows.max(), cols.max())) + 1 if cols.size else 0
+        k = min(max(k, 1), shape[1])
+        small = (k, k) if upper else (shape[0], k)
+        asm = _cached_assembler(fem, rows, cols, small, upper, w)
+        M = asm(v)
+        if k < shape[1]:
+            pad = shape[1] - k
+            M = ca.diagcat(M, ca.MX(pad, pad)) if upper else ca.horzcat(M, ca.MX(shape[0], pad))
+        return M, asm
 
     # The elastic parts (most of the triplets) have the same pattern and weights in every
     # problem of a stage's rounds or continuation steps: their assemblers are cached on the

@@ -287,3 +287,36 @@ def test_gauss_newton_then_exact_hessian(soft, stiff, monkeypatch, caplog):
     assert "Gauss-Newton resumes" in caplog.text
     assert r1.success and r1.objective == pytest.approx(gn.objective, rel=1e-6)
 
+
+
+def test_elastic_assemblers_are_shared_by_problems_with_other_blocks(soft, stiff, rng):
+    """The elastic Jacobian and Hessian assemblers depend on the positions' pattern only:
+    a problem with more design variables after the positions (here more pins) reuses them,
+    and evaluates as when built with an empty cache."""
+    import characterdesign.problem as problem_mod
+
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+
+    def build(pin_vertices):
+        return build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pin_vertices),
+                                   ClampActuators([left])], n_poses=2, x_init=X)
+
+    problem_mod._ASSEMBLERS.pop(fem, None)
+    P1 = build(pins)
+    made = len(problem_mod._ASSEMBLERS[fem])
+    more = np.append(pins, B[3])
+    P2 = build(more)
+    assert P2.n_variables > P1.n_variables
+    assert len(problem_mod._ASSEMBLERS[fem]) == made  # both assemblers reused
+    problem_mod._ASSEMBLERS.pop(fem, None)
+    P2_cold = build(more)
+    z = P2.z0 + 1e-3 * rng.standard_normal(P2.n_variables)
+    lam = rng.standard_normal(P2.n_constraints)
+    for key, args in (("jac_g", [z]), ("hess_lag", [z, 1.0, lam])):
+        A = P2.functions[key](*args)
+        A = A[-1] if isinstance(A, tuple) else A
+        C = P2_cold.functions[key](*args)
+        C = C[-1] if isinstance(C, tuple) else C
+        assert A.sparsity() == C.sparsity()
+        assert np.array_equal(np.asarray(A.nonzeros()), np.asarray(C.nonzeros())), key
