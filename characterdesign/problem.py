@@ -329,7 +329,8 @@ class DesignProblem:
         ``parametric_functions``: wrappers put in place of ``functions`` (e.g.
         :mod:`characterdesign.bench`'s deadline) are not carried over.
 
-        Raises ProblemError for a name the problem does not have or a non-finite value.
+        Raises ProblemError for a name the problem does not have, a value that is not a
+        finite real number, or one its term refuses (a negative regularizer weight).
         """
         unknown = sorted(set(values) - set(self.parameters))
         if unknown:
@@ -673,7 +674,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         # The cached (elastic) triplets touch the positions (and rho) only: their assembler is
         # made for the columns up to the last one used and padded with empty columns, so
         # problems that differ in later blocks (stage 1's candidates, stage 2's locations,
-        # stage 3's snaps) share it. grampolo3d: 2.6 s to make them for stage 2's first build.
+        # stage 3's snaps) share it (grampolo3d stage 2's first build: 4.13 -> 3.29 s).
         k = int(max(rows.max(), cols.max())) + 1 if cols.size else 0
         k = min(max(k, 1), shape[1])
         small = (k, k) if upper else (shape[0], k)
