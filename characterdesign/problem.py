@@ -327,7 +327,8 @@ class DesignProblem:
         differentiated again. The terms are reported with the new values
         (:meth:`Term.with_parameters`). ``functions`` are bound anew from
         ``parametric_functions``: wrappers put in place of ``functions`` (e.g.
-        :mod:`characterdesign.bench`'s deadline) are not carried over.
+        :mod:`characterdesign.bench`'s deadline) are not carried over. Asked for the values
+        it has (or none), it returns itself.
 
         Raises ProblemError for a name the problem does not have, a value that is not a
         finite real number, or one its term refuses (a negative regularizer weight).
@@ -337,8 +338,6 @@ class DesignProblem:
             known = ", ".join(sorted(self.parameters)) or "none"
             raise ProblemError(f"unknown problem parameter(s) {', '.join(unknown)} "
                                f"(this problem has: {known})")
-        if not values:
-            return self
         checked = {}
         for name, v in values.items():
             if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
@@ -348,6 +347,8 @@ class DesignProblem:
             checked[name] = float(v)
         # in the build's order (the parameter vector's)
         new = {name: checked.get(name, old) for name, old in self.parameters.items()}
+        if new == self.parameters:  # the values it is bound to already
+            return self
         terms = tuple(t.with_parameters(new) for t in self.terms)  # the terms check values
         return dataclasses.replace(
             self, parameters=new, terms=terms,

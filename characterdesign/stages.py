@@ -973,8 +973,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 kmat_problem = build_problem(
                     fem, base + [BinaryPenalty(k_mat, parameter="k_mat")], n_poses=n_poses,
                     x_init=x_init)
-            prob = (kmat_problem if kmat_problem.parameters["k_mat"] == k_mat
-                    else kmat_problem.with_parameters(k_mat=k_mat))
+            prob = kmat_problem.with_parameters(k_mat=k_mat)
         else:
             prob = build_problem(fem, base, n_poses=n_poses, x_init=x_init)
         res = run(prob, warm_start=warm, **step_options(k_mat))

@@ -288,7 +288,6 @@ def test_gauss_newton_then_exact_hessian(soft, stiff, monkeypatch, caplog):
     assert r1.success and r1.objective == pytest.approx(gn.objective, rel=1e-6)
 
 
-
 def test_elastic_assemblers_are_shared_by_problems_with_other_blocks(soft, stiff, rng):
     """The elastic Jacobian and Hessian assemblers depend on the positions' pattern only:
     a problem with more design variables after the positions (here more pins) reuses them,

@@ -247,7 +247,7 @@ def test_parameters_change_weights_without_a_new_build(rng, monkeypatch, cached)
     r2 = solve(reference_1, "ipopt")
     assert r1.success and r2.success
     assert r1.objective == pytest.approx(r2.objective, rel=1e-8)
-    assert P.with_parameters() is P
+    assert P.with_parameters() is P and P.with_parameters(k_mat=0.3) is P  # already bound
     with pytest.raises(ProblemError, match=r"unknown problem parameter.*k_smooth.*has: k_mat"):
         P.with_parameters(k_smooth=1.0)
     for bad, match in ((float("nan"), "finite"), ("1", "real number"), (True, "real number"),
