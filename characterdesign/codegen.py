@@ -7,6 +7,11 @@ run 6-9x faster (measured on questionmark3d's kernels: element Hessian 0.128 -> 
 Lagrangian Hessian 0.249 -> 0.039 s per call over 4,836 elements; values agree to 1e-14
 relative). The expressions, and so the derivatives, are unchanged: only where they are evaluated.
 
+A compiled kernel has no derivatives of its own. The kernels that enter an expression casadi
+differentiates (the element gradient: the NLP's equilibrium rows, which ``nlpsol``
+differentiates once when it is created) get their Jacobian compiled into the same library
+(``jac_<name>``, which ``casadi.external`` finds and differentiates through).
+
 All kernels of one :class:`~characterdesign.fem.ElementKernels` set go into one C file, compiled
 once per machine into a shared library kept in a cache folder and named by a hash of the C
 source and the compiler command, then loaded with ``casadi.external``. A second run (or a second
@@ -101,17 +106,24 @@ def _warn_once(key: str, msg: str) -> None:
         log.warning(msg)
 
 
-def compiled_functions(functions: dict[str, ca.Function]) -> dict[str, ca.Function] | None:
+def compiled_functions(functions: dict[str, ca.Function], with_jacobian=()
+                       ) -> dict[str, ca.Function] | None:
     """The given SX Functions compiled into one shared library and loaded, by key; None if
-    that is not possible (the reason is logged once as a warning)."""
+    that is not possible (the reason is logged once as a warning). The functions named in
+    ``with_jacobian`` get their Jacobian compiled too, so the loaded function has a first
+    derivative (an expression built from it can be differentiated once)."""
     cc = _compiler()
     if cc is None:
         _warn_once("cc", "no C compiler found (set CC): element kernels run in casadi's "
                          "virtual machine (same results, slower)")
         return None
     gen = ca.CodeGenerator("characterdesign_kernels", {"with_header": False})
-    for f in functions.values():
+    for name, f in functions.items():
         gen.add(f)
+        if name in with_jacobian:
+            # casadi's external() finds "jac_<name>" in the library and differentiates
+            # the loaded function through it.
+            gen.add(f.jacobian())
     src = gen.dump()
     key = hashlib.blake2b("\0".join([src, cc, *CFLAGS, ca.__version__]).encode(),
                           digest_size=12).hexdigest()

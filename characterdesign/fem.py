@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -148,11 +149,14 @@ class ElementKernels:
         )
 
     _NAMES = ("energy", "grad", "hess", "grad_rho", "hess_lag", "jdet")
-    # Compiled: the derivative kernels, which only enter the Jacobian and Hessian functions
-    # handed to the solvers. energy and grad (~340 instructions) stay symbolic: they build the
-    # NLP's f and g, which casadi differentiates (nlpsol's own gradient function), and a
-    # compiled kernel has no derivatives.
-    _COMPILED = ("hess", "grad_rho", "hess_lag")
+    # Compiled: the kernels the solvers evaluate. grad builds the NLP's equilibrium rows g,
+    # which casadi's nlpsol differentiates once when it is created (a compiled kernel has no
+    # derivatives of its own), so its Jacobian is compiled with it (``_WITH_JACOBIAN``).
+    # questionmark3d's stage-3 problem, the same 40 IPOPT iterations: function evaluations
+    # 1.86-2.78 -> 1.33 s (g 0.42-0.54 -> 0.08 s), with bit-identical g and Jacobian values.
+    # energy and jdet serve the forward solver (grampolo3d: 25.6 -> 4.0 and 12.0 -> 2.8 ms).
+    _COMPILED = ("energy", "grad", "hess", "grad_rho", "hess_lag", "jdet")
+    _WITH_JACOBIAN = ("grad",)
 
     @property
     def is_compiled(self) -> bool:
@@ -165,7 +169,8 @@ class ElementKernels:
 
         if self.is_compiled:
             return self
-        funcs = compiled_functions({n: getattr(self, n) for n in self._COMPILED})
+        funcs = compiled_functions({n: getattr(self, n) for n in self._COMPILED},
+                                   with_jacobian=self._WITH_JACOBIAN)
         if funcs is None:
             return self
         return dataclasses.replace(self, **funcs)
@@ -178,6 +183,49 @@ def _element_kernels(dim: int, soft: Material, stiff: Material, interpolation: s
     process."""
     k = ElementKernels.build(dim, soft, stiff, interpolation)
     return k.compiled() if compiled else k
+
+
+class BufferedCall:
+    """A casadi Function evaluated into numpy buffers (``Function.buffer``), one set per
+    thread: no conversion of its inputs and outputs to and from casadi matrices. On
+    grampolo3d's 20.7k tets the stiffness nonzeros (550k) took 98 ms per matrix through a
+    plain call, about half of it converting the output. Inputs are given dense (as many
+    values as the input has nonzeros); returns copies of the outputs' nonzeros."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.fn = fn
+        self._local = threading.local()
+
+    def __getstate__(self):  # the buffers are per thread and process: made anew
+        return {"fn": self.fn}
+
+    def __setstate__(self, state) -> None:
+        self.fn = state["fn"]
+        self._local = threading.local()
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        st = getattr(self._local, "state", None)
+        if st is None:
+            fn = self.fn
+            buf, trigger = fn.buffer()
+            ins = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+            outs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+            for i, a in enumerate(ins):
+                buf.set_arg(i, memoryview(a))
+            for i, r in enumerate(outs):
+                buf.set_res(i, memoryview(r))
+            st = self._local.state = (buf, trigger, ins, outs)
+        buf, trigger, ins, outs = st
+        if len(args) != len(ins):
+            raise ValueError(f"{self.fn.name()} takes {len(ins)} inputs, got {len(args)}")
+        for a, v in zip(ins, args):
+            v = np.ravel(np.asarray(v, dtype=float))
+            if v.size != a.size:
+                raise ValueError(f"{self.fn.name()}: an input of {v.size} values for "
+                                 f"{a.size} nonzeros")
+            a[:] = v
+        trigger()
+        return [r.copy() for r in outs]
 
 
 class TripletAssembler:
@@ -436,13 +484,26 @@ class FemModel:
             raise ValueError("material weights rho contain non-finite values")
         return r
 
+    @cached_property
+    def _calls(self) -> dict[str, BufferedCall]:
+        """The numeric functions evaluated into numpy buffers (their outputs are dense)."""
+        out = {}
+        for name in ("energy", "grad", "stiffness_nonzeros", "jdet"):
+            fn = self.functions[name]
+            if not all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out())):
+                # e.g. the forces of a vertex in no element: a structural zero, made explicit
+                args = fn.mx_in()
+                fn = ca.Function(name, args, [ca.densify(o) for o in fn(*args)])
+            out[name] = BufferedCall(fn)
+        return out
+
     def energy(self, x: np.ndarray, rho=None) -> float:
         """Total elastic energy [J] at positions ``x`` (n, d) or (n_dof,) [unit]."""
-        return float(self.functions["energy"](np.ravel(x), self.rho_or_soft(rho)))
+        return float(self._calls["energy"](np.ravel(x), self.rho_or_soft(rho))[0][0])
 
     def grad(self, x: np.ndarray, rho=None) -> np.ndarray:
         """dW/dx = -f_int [N], shape (n_dof,)."""
-        return np.asarray(self.functions["grad"](np.ravel(x), self.rho_or_soft(rho))).ravel()
+        return self._calls["grad"](np.ravel(x), self.rho_or_soft(rho))[0]
 
     def internal_forces(self, x: np.ndarray, rho=None) -> np.ndarray:
         """f_int of eq. 2 [N], shape (n, d)."""
@@ -459,13 +520,13 @@ class FemModel:
     def stiffness(self, x: np.ndarray, rho=None) -> sp.csc_matrix:
         """Sparse tangent stiffness d grad / dx [N/unit], (n_dof, n_dof), symmetric.
 
-        Built from the nonzeros and the assembler's constant indices: on grampolo3d 0.07 s
-        per matrix, against 0.11 s for converting the sparse casadi matrix (DM.sparse())."""
-        f = self.functions["stiffness_nonzeros"]
+        Built from the nonzeros (evaluated into a buffer) and the assembler's constant
+        indices: on grampolo3d 0.032 s per matrix, against 0.098 s through a plain casadi
+        call and its conversion of the 550k nonzeros."""
         rows, colind = self._stiffness_csc
-        data = np.asarray(f(np.ravel(x), self.rho_or_soft(rho))).ravel()
+        data = self._calls["stiffness_nonzeros"](np.ravel(x), self.rho_or_soft(rho))[0]
         return sp.csc_matrix((data, rows, colind), shape=(self.n_dof, self.n_dof))
 
     def jdet(self, x: np.ndarray) -> np.ndarray:
         """(m,) det F of each element at ``x``; <= 0 means inverted."""
-        return np.asarray(self.functions["jdet"](np.ravel(x))).ravel()
+        return self._calls["jdet"](np.ravel(x))[0]

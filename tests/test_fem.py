@@ -225,3 +225,80 @@ def test_compiled_kernels_fall_back_without_a_compiler(soft, stiff, monkeypatch,
     monkeypatch.setenv("CHARACTERDESIGN_COMPILE", "sometimes")
     with pytest.raises(ValueError, match="CHARACTERDESIGN_COMPILE"):
         FemModel(grid2d(3, 2), soft, stiff, unit="mm", thickness=5.0)
+
+
+def test_compiled_gradient_kernel_is_differentiable_and_solves_the_same(soft, stiff, rng,
+                                                                       kernel_cache):
+    """The compiled element gradient carries its compiled Jacobian: an expression built from
+    it differentiates to the virtual machine's derivative, and IPOPT (whose nlpsol
+    differentiates the equilibrium rows when it is created) takes the same path."""
+    import casadi as ca
+
+    from characterdesign.actuators import PinActuators, TargetDistance
+    from characterdesign.codegen import _compiler
+    from characterdesign.problem import build_problem
+    from characterdesign.solvers import solve
+
+    if _compiler() is None:
+        pytest.skip("no C compiler on this machine (CI has one, so this runs there)")
+    mesh = grid2d(6, 3)
+    vm = FemModel(mesh, soft, stiff, unit="mm", thickness=5.0, compiled=False)
+    cc = FemModel(mesh, soft, stiff, unit="mm", thickness=5.0, compiled=True)
+    assert cc.kernels.grad.is_a("External") and not vm.kernels.grad.is_a("External")
+    x = ca.MX.sym("x", vm.n_dof)
+    rho = ca.DM(rng.random(mesh.n_cells))
+    x0 = (mesh.vertices + 0.03 * rng.standard_normal(mesh.vertices.shape)).ravel()
+    jac = {name: np.asarray(ca.Function("j", [x], [ca.jacobian(f.grad_expr(x, rho), x)])(x0))
+           for name, f in (("vm", vm), ("cc", cc))}
+    np.testing.assert_allclose(jac["cc"], jac["vm"], rtol=0,
+                               atol=1e-13 * np.abs(jac["vm"]).max())
+    # One pinned pose: the same IPOPT solve with either kernel set.
+    targets = (mesh.vertices + np.c_[np.zeros(mesh.n_vertices), 0.02 * mesh.vertices[:, 0] ** 2]
+               )[None]
+    pins = np.flatnonzero(mesh.vertices[:, 0] > mesh.vertices[:, 0].max() - 1e-9)
+    fixed = np.flatnonzero(mesh.vertices[:, 0] < 1e-9)
+    from characterdesign.actuators import ClampActuators
+
+    out = {}
+    for name, f in (("vm", vm), ("cc", cc)):
+        prob = build_problem(f, [TargetDistance(targets, np.arange(mesh.n_vertices)),
+                                 PinActuators(pins), ClampActuators([fixed], fixed=True)],
+                             n_poses=1)
+        out[name] = solve(prob, "ipopt")
+    assert out["cc"].success and out["vm"].success
+    assert out["cc"].iterations == out["vm"].iterations
+    assert out["cc"].objective == pytest.approx(out["vm"].objective, rel=1e-10)
+
+
+def test_numeric_functions_are_thread_safe_and_survive_pickling(fem2d, rng):
+    """The numeric FEM functions evaluate into per-thread buffers: concurrent calls from
+    several threads, and a pickled copy, give the plain casadi calls' values."""
+    import pickle
+    from concurrent.futures import ThreadPoolExecutor
+
+    V = fem2d.mesh.vertices
+    xs = [V + 0.02 * rng.standard_normal(V.shape) for _ in range(8)]
+    rho = rng.random(fem2d.mesh.n_cells)
+    fns = fem2d.functions
+
+    def plain(x):
+        return (float(fns["energy"](x.ravel(), rho)),
+                np.asarray(fns["grad"](x.ravel(), rho)).ravel(),
+                np.asarray(fns["stiffness"](x.ravel(), rho).sparse().toarray()),
+                np.asarray(fns["jdet"](x.ravel())).ravel())
+
+    def buffered(f, x):
+        return f.energy(x, rho), f.grad(x, rho), f.stiffness(x, rho).toarray(), f.jdet(x)
+
+    want = [plain(x) for x in xs]
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda x: buffered(fem2d, x), xs * 5))
+    copy = pickle.loads(pickle.dumps(fem2d))
+    got += [buffered(copy, x) for x in xs]
+    for k, g in enumerate(got):
+        w = want[k % len(xs)]
+        assert g[0] == w[0]
+        for a, b in zip(g[1:], w[1:]):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="nonzeros"):
+        fem2d.grad(V[:-1], rho)
