@@ -155,8 +155,9 @@ class ElementKernels:
     # questionmark3d's stage-3 problem, the same 40 IPOPT iterations: function evaluations
     # 1.86-2.78 -> 1.33 s (g 0.42-0.54 -> 0.08 s), with bit-identical g and Jacobian values.
     # energy and jdet serve the forward solver (grampolo3d: 25.6 -> 4.0 and 12.0 -> 2.8 ms).
+    # energy gets its Jacobian too, so that energy_expr stays differentiable (once).
     _COMPILED = ("energy", "grad", "hess", "grad_rho", "hess_lag", "jdet")
-    _WITH_JACOBIAN = ("grad",)
+    _WITH_JACOBIAN = ("energy", "grad")
 
     @property
     def is_compiled(self) -> bool:
@@ -225,6 +226,9 @@ class BufferedCall:
                                  f"{a.size} nonzeros")
             a[:] = v
         trigger()
+        if buf.ret():
+            raise RuntimeError(f"evaluating {self.fn.name()} failed (casadi return code "
+                               f"{buf.ret()})")
         return [r.copy() for r in outs]
 
 
@@ -497,13 +501,23 @@ class FemModel:
             out[name] = BufferedCall(fn)
         return out
 
+    def _positions(self, x) -> np.ndarray:
+        """``x`` as (n_dof,): given as (n, d) or (n_dof,), nothing else (a transposed array
+        has the right size and the wrong meaning)."""
+        x = np.asarray(x, dtype=float)
+        n, d = self.mesh.n_vertices, self.dim
+        if x.shape not in ((n, d), (n * d,)):
+            raise ValueError(f"positions of shape {x.shape}; this mesh needs ({n}, {d}) or "
+                             f"({n * d},)")
+        return x.ravel()
+
     def energy(self, x: np.ndarray, rho=None) -> float:
         """Total elastic energy [J] at positions ``x`` (n, d) or (n_dof,) [unit]."""
-        return float(self._calls["energy"](np.ravel(x), self.rho_or_soft(rho))[0][0])
+        return float(self._calls["energy"](self._positions(x), self.rho_or_soft(rho))[0][0])
 
     def grad(self, x: np.ndarray, rho=None) -> np.ndarray:
         """dW/dx = -f_int [N], shape (n_dof,)."""
-        return self._calls["grad"](np.ravel(x), self.rho_or_soft(rho))[0]
+        return self._calls["grad"](self._positions(x), self.rho_or_soft(rho))[0]
 
     def internal_forces(self, x: np.ndarray, rho=None) -> np.ndarray:
         """f_int of eq. 2 [N], shape (n, d)."""
@@ -524,9 +538,9 @@ class FemModel:
         indices: on grampolo3d 0.032 s per matrix, against 0.098 s through a plain casadi
         call and its conversion of the 550k nonzeros."""
         rows, colind = self._stiffness_csc
-        data = self._calls["stiffness_nonzeros"](np.ravel(x), self.rho_or_soft(rho))[0]
+        data = self._calls["stiffness_nonzeros"](self._positions(x), self.rho_or_soft(rho))[0]
         return sp.csc_matrix((data, rows, colind), shape=(self.n_dof, self.n_dof))
 
     def jdet(self, x: np.ndarray) -> np.ndarray:
         """(m,) det F of each element at ``x``; <= 0 means inverted."""
-        return self._calls["jdet"](np.ravel(x))[0]
+        return self._calls["jdet"](self._positions(x))[0]

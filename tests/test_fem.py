@@ -252,6 +252,10 @@ def test_compiled_gradient_kernel_is_differentiable_and_solves_the_same(soft, st
            for name, f in (("vm", vm), ("cc", cc))}
     np.testing.assert_allclose(jac["cc"], jac["vm"], rtol=0,
                                atol=1e-13 * np.abs(jac["vm"]).max())
+    # The compiled energy differentiates too: its gradient is the force kernel's value.
+    ge = np.asarray(ca.Function("ge", [x], [ca.gradient(cc.energy_expr(x, rho), x)])(x0)).ravel()
+    gk = np.asarray(ca.Function("gk", [x], [cc.grad_expr(x, rho)])(x0)).ravel()
+    np.testing.assert_allclose(ge, gk, rtol=0, atol=1e-12 * np.abs(gk).max())
     # One pinned pose: the same IPOPT solve with either kernel set.
     targets = (mesh.vertices + np.c_[np.zeros(mesh.n_vertices), 0.02 * mesh.vertices[:, 0] ** 2]
                )[None]
@@ -270,12 +274,20 @@ def test_compiled_gradient_kernel_is_differentiable_and_solves_the_same(soft, st
     assert out["cc"].objective == pytest.approx(out["vm"].objective, rel=1e-10)
 
 
-def test_numeric_functions_are_thread_safe_and_survive_pickling(fem2d, rng):
+@pytest.mark.parametrize("compiled", [False, True])
+def test_numeric_functions_are_thread_safe_and_survive_pickling(compiled, soft, stiff, rng,
+                                                                kernel_cache):
     """The numeric FEM functions evaluate into per-thread buffers: concurrent calls from
     several threads, and a pickled copy, give the plain casadi calls' values."""
     import pickle
     from concurrent.futures import ThreadPoolExecutor
 
+    from characterdesign.codegen import _compiler
+
+    if compiled and _compiler() is None:
+        pytest.skip("no C compiler on this machine (CI has one, so this runs there)")
+    fem2d = FemModel(grid2d(12, 3), soft, stiff, unit="mm", thickness=5.0, compiled=compiled)
+    assert fem2d.kernels.is_compiled == compiled
     V = fem2d.mesh.vertices
     xs = [V + 0.02 * rng.standard_normal(V.shape) for _ in range(8)]
     rho = rng.random(fem2d.mesh.n_cells)
@@ -300,5 +312,7 @@ def test_numeric_functions_are_thread_safe_and_survive_pickling(fem2d, rng):
         assert g[0] == w[0]
         for a, b in zip(g[1:], w[1:]):
             np.testing.assert_array_equal(a, b)
-    with pytest.raises(ValueError, match="nonzeros"):
+    with pytest.raises(ValueError, match="positions of shape"):
         fem2d.grad(V[:-1], rho)
+    with pytest.raises(ValueError, match="positions of shape"):
+        fem2d.energy(V.T, rho)  # the right size, transposed
