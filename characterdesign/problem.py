@@ -203,33 +203,40 @@ def _nonzeros(M: ca.SX) -> ca.SX:
     return ca.vertcat(*M.nonzeros()) if M.nnz() else ca.SX(0, 1)
 
 
-# Contributions over at least this many variables are differentiated once per process and
-# reused (keyed by a digest of their serialized function): R_smooth over questionmark3d's 4,836
-# elements took 1.19 s of a 2.1 s build (casadi's SX Hessian of ||M rho||^2), serializing it
-# 0.11 s, and stage 3 builds the same R_smooth for its continuous solve, its k_mat steps (one
-# build, k_mat a parameter) and its snapped layouts.
+# Contributions are differentiated once per process and reused (keyed by a digest of their
+# serialized function): R_smooth over questionmark3d's 4,836 elements took 1.19 s of a 2.1 s
+# build (casadi's SX Hessian of ||M rho||^2), serializing it 0.11 s, and stage 3 builds the
+# same R_smooth for its continuous solve, its k_mat steps (one build, k_mat a parameter) and
+# its snapped layouts. Small contributions repeat across the builds of a stage too:
+# toureiffel2d's 10 builds differentiated 104 distinct functions instead of 217 (builds
+# 4.44 -> 4.05 s, the same design). Contributions over at least
+# _COMPILE_CACHE_MIN_VARIABLES variables are kept in a short list (their SX graphs are large).
 _COMPILE_CACHE_MIN_VARIABLES = 1000
 _COMPILE_CACHE_SIZE = 16
 _COMPILE_CACHE: dict[str, "_Compiled"] = {}
+_SMALL_CACHE_SIZE = 1024
+_SMALL_CACHE: dict[str, "_Compiled"] = {}
 # Contributions of one build that share a casadi Function are differentiated once (False: each
 # on its own; the tests compare the two).
 _SHARE_FUNCTIONS = True
 
 
 def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
-    """The contribution's value, Jacobian and Hessian functions (cached for large ones)."""
-    if np.size(c.variables) < _COMPILE_CACHE_MIN_VARIABLES:
-        return _differentiate(c, grows)
+    """The contribution's value, Jacobian and Hessian functions (cached per process)."""
     import hashlib
 
-    key = hashlib.blake2b(f"{c.kind}\0{c.label}\0{np.size(c.rows)}\0".encode()
-                          + c.function.serialize().encode(), digest_size=16).hexdigest()
-    hit = _COMPILE_CACHE.pop(key, None)
+    large = np.size(c.variables) >= _COMPILE_CACHE_MIN_VARIABLES
+    cache, size = ((_COMPILE_CACHE, _COMPILE_CACHE_SIZE) if large
+                   else (_SMALL_CACHE, _SMALL_CACHE_SIZE))
+    key = hashlib.blake2b(f"{c.kind}\0{c.label}\0{np.size(c.rows)}\0{np.size(c.variables)}\0"
+                          .encode() + c.function.serialize().encode(),
+                          digest_size=16).hexdigest()
+    hit = cache.pop(key, None)
     if hit is None:
         hit = _differentiate(c, grows)
-    _COMPILE_CACHE[key] = hit  # most recent last
-    while len(_COMPILE_CACHE) > _COMPILE_CACHE_SIZE:
-        _COMPILE_CACHE.pop(next(iter(_COMPILE_CACHE)))
+    cache[key] = hit  # most recent last
+    while len(cache) > size:
+        cache.pop(next(iter(cache)))
     return _bound(hit, c, grows)
 
 
