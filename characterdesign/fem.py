@@ -469,13 +469,15 @@ class FemModel:
         jd = ca.vec(self._maps["jdet"](self.gather(x), self.geo))
         return {
             # The stiffness' CSC nonzeros as one dense vector (see :meth:`stiffness`).
+            # Dense outputs (a structural zero made explicit): BufferedCall hands out the
+            # nonzeros.
             "stiffness_nonzeros": ca.Function("stiffness_nonzeros", [x, rho],
-                                              [ca.mtimes(asm.scatter, kv)]),
+                                              [ca.densify(ca.mtimes(asm.scatter, kv))]),
             "energy": ca.Function("energy", [x, rho], [self.energy_to_joule
                                                        * self.energy_expr(x, rho)]),
-            "grad": ca.Function("grad", [x, rho], [self.grad_expr(x, rho)]),
+            "grad": ca.Function("grad", [x, rho], [ca.densify(self.grad_expr(x, rho))]),
             "stiffness": ca.Function("stiffness", [x, rho], [K]),
-            "jdet": ca.Function("jdet", [x], [jd]),
+            "jdet": ca.Function("jdet", [x], [ca.densify(jd)]),
         }
 
     def rho_or_soft(self, rho: np.ndarray | float | None) -> np.ndarray:
@@ -490,16 +492,9 @@ class FemModel:
 
     @cached_property
     def _calls(self) -> dict[str, BufferedCall]:
-        """The numeric functions evaluated into numpy buffers (their outputs are dense)."""
-        out = {}
-        for name in ("energy", "grad", "stiffness_nonzeros", "jdet"):
-            fn = self.functions[name]
-            if not all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out())):
-                # e.g. the forces of a vertex in no element: a structural zero, made explicit
-                args = fn.mx_in()
-                fn = ca.Function(name, args, [ca.densify(o) for o in fn(*args)])
-            out[name] = BufferedCall(fn)
-        return out
+        """The numeric functions evaluated into numpy buffers."""
+        return {name: BufferedCall(self.functions[name])
+                for name in ("energy", "grad", "stiffness_nonzeros", "jdet")}
 
     def _positions(self, x) -> np.ndarray:
         """``x`` as (n_dof,): given as (n, d) or (n_dof,), nothing else (a transposed array

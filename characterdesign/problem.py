@@ -228,9 +228,8 @@ def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
     large = np.size(c.variables) >= _COMPILE_CACHE_MIN_VARIABLES
     cache, size = ((_COMPILE_CACHE, _COMPILE_CACHE_SIZE) if large
                    else (_SMALL_CACHE, _SMALL_CACHE_SIZE))
-    key = hashlib.blake2b(f"{c.kind}\0{c.label}\0{np.size(c.rows)}\0{np.size(c.variables)}\0"
-                          .encode() + c.function.serialize().encode(),
-                          digest_size=16).hexdigest()
+    key = hashlib.blake2b(f"{c.kind}\0{c.label}\0{np.size(c.rows)}\0".encode()
+                          + c.function.serialize().encode(), digest_size=16).hexdigest()
     hit = cache.pop(key, None)
     if hit is None:
         hit = _differentiate(c, grows)

@@ -254,17 +254,9 @@ class ReducedSpace:
     def _setup_evaluation(self):
         """Buffered casadi evaluation of g and jac_g (no per-call conversions) and a constant
         map from jac_g's nonzeros (and the gauge rows) to the state Jacobian's nonzeros."""
-        out = {}
-        for key in ("g", "jac_g"):
-            fn = self.fns[key]
-            buf, trigger = fn.buffer()
-            arg = np.zeros(fn.nnz_in(0))
-            res = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-            buf.set_arg(0, memoryview(arg))
-            for i, r in enumerate(res):
-                buf.set_res(i, memoryview(r))
-            out[key] = (buf, trigger, arg, res)
-        self._eval = out
+        from ..fem import BufferedCall
+
+        self._eval = {key: BufferedCall(self.fns[key]) for key in ("g", "jac_g")}
         P = self.problem
         indptr, indices = self.fns["jac_g"].sparsity_out(1).get_ccs()
         self._jac_ccs = (np.asarray(indices, dtype=np.int64), np.asarray(indptr, dtype=np.int64))
@@ -289,10 +281,7 @@ class ReducedSpace:
         self._ju_src = np.where(pos > 0, pos - 1, -pos - 1)
 
     def _evaluate(self, key, z):
-        buf, trigger, arg, res = self._eval[key]
-        arg[:] = z
-        trigger()
-        return [r.copy() for r in res]
+        return self._eval[key](z)
 
     def _system(self, u, y, need_jac=True):
         """(z, G, g, J, dG/du) at (u, y); G, g None if non-finite."""
