@@ -29,6 +29,7 @@ regularizer, so the reported error is that of the chosen layout.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import numbers
@@ -589,6 +590,16 @@ class Stage3Config:
         never worsens a pose. Lowest E_d alone let wormeye2d's pose 3 max error rise 0.518 ->
         0.593 mm while E_d fell 10.53 -> 8.39. The layouts it turns away are in
         ``Stage3Result.gated``. False: lowest E_d wins.
+    freeze_tol : None (the default) or a tolerance: each k_mat step fixes the elements whose
+        weight in the step before satisfied rho (1 - rho) < ``freeze_tol`` at the nearer bound
+        (0 or 1; lower bound = upper bound, so the solver holds them there and IPOPT drops
+        them from its KKT system). A fixed element stays binary, so the fixed set only grows;
+        the elements still gray are optimized as before. A different path, not an
+        approximation of the same one, and not better everywhere (``studies/stage3_bench.md``,
+        session 15): with 1e-4, questionmark3d ended at E_d 27.21 instead of 36.07 in about
+        the same time (26.32 in 24 % less with ``k_mat_factor`` 6), wormeye2d found a layout
+        below the homogeneous one (E_d 9.23 against 10.53, 11 s against 31 s), and
+        questionmark2d ended at 5.64 instead of 2.92 (1,104 against 168 iterations).
     """
 
     k_soft: float = 1e-5
@@ -614,6 +625,7 @@ class Stage3Config:
     shift_always: bool = True
     shift_decrease: float = 1.0 / 3.0
     error_gate: bool = True
+    freeze_tol: float | None = None
 
     def __post_init__(self):
         from .fem import INTERPOLATIONS
@@ -655,6 +667,11 @@ class Stage3Config:
         if not (isinstance(self.shift_decrease, numbers.Real)
                 and 0 < self.shift_decrease < 1):
             raise ValueError(f"shift_decrease must lie in (0, 1), got {self.shift_decrease!r}")
+        if self.freeze_tol is not None and (
+                isinstance(self.freeze_tol, bool) or not isinstance(self.freeze_tol, numbers.Real)
+                or not 0 < self.freeze_tol < 0.25):
+            raise ValueError(f"freeze_tol must be None or lie in (0, 0.25), got "
+                             f"{self.freeze_tol!r}")
         for name in ("manifold", "error_gate", "shift_always"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -672,7 +689,8 @@ class Stage3Result:
     result : SolveResult of the actuation re-optimized for the binary layout.
     problem : its DesignProblem (``fixed_rho = rho``).
     steps : per outer step: k_mat, max and mean rho (1 - rho), E_d, iterations, solver status,
-        and with ``track_best`` E_d of its snapped layout (``snapped_distance``).
+        with ``track_best`` E_d of its snapped layout (``snapped_distance``), and with
+        ``freeze_tol`` the number of weights the step held fixed (``fixed_elements``).
     binary : whether rho (1 - rho) < binary_eps was reached before snapping.
     islands : list of (material, element indices) regions of at most ``island_size`` elements.
     chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
@@ -974,6 +992,11 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                     fem, base + [BinaryPenalty(k_mat, parameter="k_mat")], n_poses=n_poses,
                     x_init=x_init)
             prob = kmat_problem.with_parameters(k_mat=k_mat)
+            n_fixed = 0
+            if config.freeze_tol is not None:
+                prob, n_fixed = _fix_binary(prob, warm.values["rho"], config.freeze_tol)
+                note(f"stage 3: k_mat {k_mat:.3g}: {n_fixed} of {m} material weights fixed "
+                     "at their bounds")
         else:
             prob = build_problem(fem, base, n_poses=n_poses, x_init=x_init)
         res = run(prob, warm_start=warm, **step_options(k_mat))
@@ -988,6 +1011,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 "distance": res.distance, "objective": res.objective,
                 "iterations": res.iterations, "status": res.status,
                 "stiff_fraction": float(np.mean(rho > 0.5))}
+        if k_mat > 0 and config.freeze_tol is not None:
+            step["fixed_elements"] = n_fixed
         steps.append(step)
         if not usable:
             if _cut_by_time(res.status) and np.all(np.isfinite(rho)):
@@ -1072,6 +1097,17 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                         seconds=time.perf_counter() - t0, chosen=chosen,
                         start_distance=start_d, stopped=stopped, relabelled=flips,
                         gated=tuple(gated))
+
+
+def _fix_binary(prob, rho: np.ndarray, tol: float):
+    """``prob`` with the material weights whose ``rho (1 - rho) < tol`` fixed at the nearer
+    bound (their lower and upper bounds both set to it), and how many they are."""
+    off, _ = prob.blocks["rho"]
+    idx = off + np.flatnonzero(rho * (1 - rho) < tol)
+    val = (rho[idx - off] >= 0.5) / prob.var_scale[idx]  # 0 or 1 in the NLP's units
+    lb, ub = prob.lbz.copy(), prob.ubz.copy()
+    lb[idx] = ub[idx] = val
+    return dataclasses.replace(prob, lbz=lb, ubz=ub), int(idx.size)
 
 
 def _worse_pose(errors: np.ndarray, start: np.ndarray) -> str:

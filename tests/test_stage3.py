@@ -300,6 +300,41 @@ def test_k_mat_steps_share_one_build(monkeypatch):
     assert st.binary and st.result.success
 
 
+def test_freeze_tol_fixes_decided_weights_at_their_bounds(monkeypatch):
+    """With ``freeze_tol``, each k_mat step holds the weights that were within the tolerance of
+    a bound in the step before at that bound (lower = upper bound), the solution has them
+    there exactly, the fixed set only grows, and the stage still ends binary."""
+    import characterdesign.stages as stages_mod
+
+    tol = 1e-4
+    seen = []  # per k_mat step: (rho of the warm start, fixed mask, rho of the solution)
+    real_solve = stages_mod.solve
+
+    def recording_solve(problem, solver, warm_start=None, **kw):
+        res = real_solve(problem, solver, warm_start=warm_start, **kw)
+        if problem.parameters.get("k_mat", 0) > 0:
+            off, blk = problem.blocks["rho"]
+            sl = slice(off, off + blk.size)
+            fixed = problem.lbz[sl] == problem.ubz[sl]
+            seen.append((warm_start.values["rho"], fixed, res.values["rho"]))
+        return res
+
+    monkeypatch.setattr(stages_mod, "solve", recording_solve)
+    fem, X, B, pins, clamp, homog = _planted()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(freeze_tol=tol),
+                               x_init=homog.x, start=homog)
+    assert len(seen) >= 2
+    last = np.zeros(fem.mesh.n_cells, dtype=bool)
+    for (rho_warm, fixed, rho), step in zip(seen, [s for s in st.steps if s["k_mat"] > 0]):
+        np.testing.assert_array_equal(fixed, rho_warm * (1 - rho_warm) < tol)
+        np.testing.assert_array_equal(rho[fixed], (rho_warm[fixed] >= 0.5).astype(float))
+        assert np.all(fixed[last]) and step["fixed_elements"] == fixed.sum()
+        last = fixed
+    assert last.sum() > 0 and not np.all(seen[0][1])  # some fixed, not all from the start
+    assert st.binary and st.result.success and set(np.unique(st.rho)) <= {0.0, 1.0}
+    assert "fixed_elements" not in st.steps[0]  # the continuous solve fixes nothing
+
+
 def test_islands_are_reported():
     mesh = grid2d(6, 6, 6.0, 6.0)
     rho = np.zeros(mesh.n_cells)
@@ -449,6 +484,9 @@ def test_bad_stage3_settings():
             Stage3Config(shift_decrease=bad)
     with pytest.raises(ValueError, match="shift_always"):
         Stage3Config(shift_always="yes")
+    for bad in (0.0, 0.25, -1e-4, True, "1e-4"):
+        with pytest.raises(ValueError, match="freeze_tol"):
+            Stage3Config(freeze_tol=bad)
 
 
 def test_equilibrium_start_is_the_layouts_equilibrium_with_the_pins_held():
