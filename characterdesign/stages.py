@@ -590,16 +590,18 @@ class Stage3Config:
         never worsens a pose. Lowest E_d alone let wormeye2d's pose 3 max error rise 0.518 ->
         0.593 mm while E_d fell 10.53 -> 8.39. The layouts it turns away are in
         ``Stage3Result.gated``. False: lowest E_d wins.
-    freeze_tol : None (the default) or a tolerance: each k_mat step fixes the elements whose
-        weight in the step before satisfied rho (1 - rho) < ``freeze_tol`` at the nearer bound
-        (0 or 1; lower bound = upper bound, so the solver holds them there and IPOPT drops
-        them from its KKT system). A fixed element stays binary, so the fixed set only grows;
-        the elements still gray are optimized as before. A different path, not an
-        approximation of the same one, and not better everywhere (``studies/stage3_bench.md``,
-        session 15): with 1e-4, questionmark3d ended at E_d 27.21 instead of 36.07 in about
-        the same time (26.32 in 24 % less with ``k_mat_factor`` 6), wormeye2d found a layout
-        below the homogeneous one (E_d 9.23 against 10.53, 11 s against 31 s), and
-        questionmark2d ended at 5.64 instead of 2.92 (1,104 against 168 iterations).
+    freeze_tol : 0 or None (the default: off; TOML has no None) or a tolerance: each k_mat
+        step fixes the elements whose weight in the step before satisfied rho (1 - rho) <
+        ``freeze_tol`` at the nearer bound (0 or 1; lower bound = upper bound, so the solver
+        holds them there and IPOPT drops them from its KKT system). A fixed element stays
+        binary, so the fixed set only grows; the elements still gray are optimized as before.
+        A different path, not an approximation of the same one, and not better everywhere
+        (``studies/stage3_bench.md``, session 15): with 1e-4, questionmark3d ended at E_d
+        27.21 instead of 36.07 in about the same time, and with ``k_mat_factor`` 6 and
+        ``k_mat_rel`` 4 (its model's settings) at 26.96 in 60.6-65.7 s against the defaults'
+        81.6 s; wormeye2d found a layout below the homogeneous one (E_d 9.23 against 10.53,
+        11 s against 31 s); questionmark2d ended at 5.64 instead of 2.92 (1,104 against 168
+        iterations).
     """
 
     k_soft: float = 1e-5
@@ -669,8 +671,8 @@ class Stage3Config:
             raise ValueError(f"shift_decrease must lie in (0, 1), got {self.shift_decrease!r}")
         if self.freeze_tol is not None and (
                 isinstance(self.freeze_tol, bool) or not isinstance(self.freeze_tol, numbers.Real)
-                or not 0 < self.freeze_tol < 0.25):
-            raise ValueError(f"freeze_tol must be None or lie in (0, 0.25), got "
+                or not 0 <= self.freeze_tol < 0.25):
+            raise ValueError(f"freeze_tol must be None or lie in [0, 0.25) (0: off), got "
                              f"{self.freeze_tol!r}")
         for name in ("manifold", "error_gate", "shift_always"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
@@ -993,7 +995,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                     x_init=x_init)
             prob = kmat_problem.with_parameters(k_mat=k_mat)
             n_fixed = 0
-            if config.freeze_tol is not None:
+            if config.freeze_tol:  # None or 0: off
                 prob, n_fixed = _fix_binary(prob, warm.values["rho"], config.freeze_tol)
                 note(f"stage 3: k_mat {k_mat:.3g}: {n_fixed} of {m} material weights fixed "
                      "at their bounds")
@@ -1011,7 +1013,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 "distance": res.distance, "objective": res.objective,
                 "iterations": res.iterations, "status": res.status,
                 "stiff_fraction": float(np.mean(rho > 0.5))}
-        if k_mat > 0 and config.freeze_tol is not None:
+        if k_mat > 0 and config.freeze_tol:
             step["fixed_elements"] = n_fixed
         steps.append(step)
         if not usable:
@@ -1104,9 +1106,8 @@ def _fix_binary(prob, rho: np.ndarray, tol: float):
     bound (their lower and upper bounds both set to it), and how many they are."""
     off, _ = prob.blocks["rho"]
     idx = off + np.flatnonzero(rho * (1 - rho) < tol)
-    val = (rho[idx - off] >= 0.5) / prob.var_scale[idx]  # 0 or 1 in the NLP's units
     lb, ub = prob.lbz.copy(), prob.ubz.copy()
-    lb[idx] = ub[idx] = val
+    lb[idx] = ub[idx] = np.where(rho[idx - off] >= 0.5, prob.ubz[idx], prob.lbz[idx])
     return dataclasses.replace(prob, lbz=lb, ubz=ub), int(idx.size)
 
 

@@ -323,9 +323,10 @@ def test_freeze_tol_fixes_decided_weights_at_their_bounds(monkeypatch):
     fem, X, B, pins, clamp, homog = _planted()
     st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(freeze_tol=tol),
                                x_init=homog.x, start=homog)
-    assert len(seen) >= 2
+    k_steps = [s for s in st.steps if s["k_mat"] > 0]
+    assert len(seen) == len(k_steps) >= 2
     last = np.zeros(fem.mesh.n_cells, dtype=bool)
-    for (rho_warm, fixed, rho), step in zip(seen, [s for s in st.steps if s["k_mat"] > 0]):
+    for (rho_warm, fixed, rho), step in zip(seen, k_steps):
         np.testing.assert_array_equal(fixed, rho_warm * (1 - rho_warm) < tol)
         np.testing.assert_array_equal(rho[fixed], (rho_warm[fixed] >= 0.5).astype(float))
         assert np.all(fixed[last]) and step["fixed_elements"] == fixed.sum()
@@ -484,9 +485,10 @@ def test_bad_stage3_settings():
             Stage3Config(shift_decrease=bad)
     with pytest.raises(ValueError, match="shift_always"):
         Stage3Config(shift_always="yes")
-    for bad in (0.0, 0.25, -1e-4, True, "1e-4"):
+    for bad in (0.25, -1e-4, True, "1e-4"):
         with pytest.raises(ValueError, match="freeze_tol"):
             Stage3Config(freeze_tol=bad)
+    assert Stage3Config(freeze_tol=0).freeze_tol == 0  # 0: off (TOML has no None)
 
 
 def test_equilibrium_start_is_the_layouts_equilibrium_with_the_pins_held():

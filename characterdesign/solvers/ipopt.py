@@ -89,11 +89,13 @@ IPOPT_DEFAULTS = {
     "mu_strategy": "adaptive",
     "linear_solver": "mumps",
     "mumps_pivot_order": 5,
-    # MUMPS' workspace: 5 % above its estimate instead of IPOPT's 1000 %. IPOPT doubles it
-    # and factorizes again when MUMPS reports too little (INFO(1) -8/-9). The default's
-    # 11x workspace (~280 MB on questionmark3d's stage-3 KKT system) is above glibc's
-    # largest mmap threshold (32 MB), so each factorization mapped it anew and faulted its
-    # pages in: the same iterates, 12-15 % less wall time (studies/PERFORMANCE.md).
+    # MUMPS' workspace: 5 % above its estimate instead of IPOPT's 1000 %. When MUMPS reports
+    # too little (INFO(1) -8/-9), IPOPT doubles the percentage (10, 20, 40 ... %) and
+    # factorizes again, silently at print level 0; each solve starts at 5 % again. The
+    # default's 11x workspace (~280 MB on questionmark3d's stage-3 KKT system) is above
+    # glibc's largest mmap threshold (32 MB), so each factorization mapped it anew and
+    # faulted its pages in: the same iterates, about 10-12 % less wall time (7 % on
+    # grampolo3d's user layout, one run; studies/PERFORMANCE.md).
     "mumps_mem_percent": 5,
     "nlp_scaling_method": "none",
     "bound_relax_factor": 0.0,  # bounds hold exactly (tensions >= 0, 0 <= rho <= 1)

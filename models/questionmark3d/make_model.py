@@ -71,7 +71,7 @@ k_smooth = 0.3
 # Weights within 1e-4 of a bound fixed there for the later k_mat steps, k_mat growing 6x per
 # step from 4x the relative start (session 15, version 0.3.11, studies/stage3_bench.md): E_d
 # 26.96 (max/mean 0.829/0.231 mm), 335 IPOPT iterations, 60.6 and 65.7 s in two runs, against
-# the defaults' 36.07 (1.02/0.264 mm), 411 iterations, 81.6 s in the same runs. Every
+# the defaults' 36.07 (1.02/0.264 mm), 411 iterations, 81.6 s in the first of them. Every
 # freeze_tol setting tried here (1e-3, 1e-4; k_mat_factor 3, 4, 6, 10) ended at E_d 25-28.
 freeze_tol = 1e-4
 k_mat_factor = 6.0
