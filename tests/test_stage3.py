@@ -361,20 +361,25 @@ def test_time_budget_ends_the_continuation(track_best):
         assert st.result.distance <= st.start_distance
 
 
-def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch):
+@pytest.mark.parametrize("freeze_tol", [None, 1e-4])
+def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch, freeze_tol):
     """A k_mat step that fails (staged: the first one's result is marked failed, far off
     equilibrium) is solved again from the last usable step with half the log increment; the
-    continuation goes on from there."""
+    continuation goes on from there. With ``freeze_tol`` the retry fixes the weights the
+    failed attempt fixed (both from the last usable step)."""
     import dataclasses
 
     import characterdesign.stages as stages_mod
 
     real = stages_mod.solve
     calls = {"k_mat": 0}
+    fixed = []  # per k_mat solve: the rho block's mask of lower = upper bound
 
     def fail_first_k_mat(problem, solver, **kw):
         res = real(problem, solver, **kw)
         if any(type(t).__name__ == "BinaryPenalty" for t in problem.terms):
+            off, blk = problem.blocks["rho"]
+            fixed.append(problem.lbz[off:off + blk.size] == problem.ubz[off:off + blk.size])
             calls["k_mat"] += 1
             if calls["k_mat"] == 1:
                 return dataclasses.replace(res, success=False, status="Staged_Failure",
@@ -383,7 +388,7 @@ def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch):
 
     monkeypatch.setattr(stages_mod, "solve", fail_first_k_mat)
     fem, X, B, pins, clamp, homog = _planted()
-    cfg = Stage3Config()
+    cfg = Stage3Config(freeze_tol=freeze_tol)
     st = material_optimization(fem, X[:, B], B, [pins, clamp], cfg, x_init=homog.x,
                                start=homog)
     i = next(j for j, s in enumerate(st.steps) if s["status"] == "Staged_Failure")
@@ -392,6 +397,11 @@ def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch):
                                                      / cfg.k_mat_factor ** 0.5)
     assert st.binary and st.result.success and st.stopped == ""
     assert st.result.distance < st.start_distance
+    if freeze_tol is None:
+        assert not any(f.any() for f in fixed)
+    else:
+        np.testing.assert_array_equal(fixed[1], fixed[0])  # the retry: the same fixed set
+        assert fixed[0].any() and fixed[-1].sum() > fixed[0].sum()
     with pytest.raises(ValueError, match="max_retries"):
         Stage3Config(max_retries=-1)
 
