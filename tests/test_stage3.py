@@ -300,6 +300,12 @@ def test_k_mat_steps_share_one_build(monkeypatch):
     assert st.binary and st.result.success
 
 
+def _fixed_weights(problem) -> np.ndarray:
+    """Mask of the material weights a problem holds fixed (lower bound = upper bound)."""
+    off, blk = problem.blocks["rho"]
+    return problem.lbz[off:off + blk.size] == problem.ubz[off:off + blk.size]
+
+
 def test_freeze_tol_fixes_decided_weights_at_their_bounds(monkeypatch):
     """With ``freeze_tol``, each k_mat step holds the weights that were within the tolerance of
     a bound in the step before at that bound (lower = upper bound), the solution has them
@@ -313,10 +319,7 @@ def test_freeze_tol_fixes_decided_weights_at_their_bounds(monkeypatch):
     def recording_solve(problem, solver, warm_start=None, **kw):
         res = real_solve(problem, solver, warm_start=warm_start, **kw)
         if problem.parameters.get("k_mat", 0) > 0:
-            off, blk = problem.blocks["rho"]
-            sl = slice(off, off + blk.size)
-            fixed = problem.lbz[sl] == problem.ubz[sl]
-            seen.append((warm_start.values["rho"], fixed, res.values["rho"]))
+            seen.append((warm_start.values["rho"], _fixed_weights(problem), res.values["rho"]))
         return res
 
     monkeypatch.setattr(stages_mod, "solve", recording_solve)
@@ -361,12 +364,12 @@ def test_time_budget_ends_the_continuation(track_best):
         assert st.result.distance <= st.start_distance
 
 
-@pytest.mark.parametrize("freeze_tol", [None, 1e-4])
+@pytest.mark.parametrize("freeze_tol", [None, 0, 1e-4])
 def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch, freeze_tol):
     """A k_mat step that fails (staged: the first one's result is marked failed, far off
     equilibrium) is solved again from the last usable step with half the log increment; the
     continuation goes on from there. With ``freeze_tol`` the retry fixes the weights the
-    failed attempt fixed (both from the last usable step)."""
+    failed attempt fixed (both from the last usable step); None and 0 fix none."""
     import dataclasses
 
     import characterdesign.stages as stages_mod
@@ -378,8 +381,7 @@ def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch, free
     def fail_first_k_mat(problem, solver, **kw):
         res = real(problem, solver, **kw)
         if any(type(t).__name__ == "BinaryPenalty" for t in problem.terms):
-            off, blk = problem.blocks["rho"]
-            fixed.append(problem.lbz[off:off + blk.size] == problem.ubz[off:off + blk.size])
+            fixed.append(_fixed_weights(problem))
             calls["k_mat"] += 1
             if calls["k_mat"] == 1:
                 return dataclasses.replace(res, success=False, status="Staged_Failure",
@@ -397,8 +399,9 @@ def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch, free
                                                      / cfg.k_mat_factor ** 0.5)
     assert st.binary and st.result.success and st.stopped == ""
     assert st.result.distance < st.start_distance
-    if freeze_tol is None:
+    if not freeze_tol:
         assert not any(f.any() for f in fixed)
+        assert all("fixed_elements" not in s for s in st.steps)
     else:
         np.testing.assert_array_equal(fixed[1], fixed[0])  # the retry: the same fixed set
         assert fixed[0].any() and fixed[-1].sum() > fixed[0].sum()

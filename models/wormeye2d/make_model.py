@@ -73,8 +73,8 @@ k_smooth = 0.3
 shift_always = false
 # Weights within 1e-4 of a bound fixed there for the later k_mat steps (session 15, version
 # 0.3.11): a layout of 38 stiff triangles, E_d 9.225 (worst max 0.571 mm, mean over the
-# poses 0.155 mm; no pose worse than the homogeneous design's), 174 IPOPT iterations, 11.1 s, against the
-# homogeneous layout kept after 309 iterations, 30.8 s, in the same run.
+# poses 0.155 mm; no pose worse than the homogeneous design's), 174 IPOPT iterations,
+# 11.1 s, against the homogeneous layout kept after 309 iterations, 30.8 s, in the same run.
 freeze_tol = 1e-4
 """
 
