@@ -356,10 +356,27 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
     w_max = float(np.max(interpolation_weight(rho, fem.soft, fem.stiff, fem.interpolation)))
     stiff_ratio = max(1.0, 1.0 + w_max * (fem.stiff.mu / fem.soft.mu - 1.0))
     tol = rtol * fem.force_scale * stiff_ratio
+    # A loading that does not change along the load path: every load step would be the same
+    # Newton solve from the same state (no forces, no strings, clamps and held points where
+    # x0 has them: stage 3's equilibrium_start). Smaller steps cannot help; the first failed
+    # step is final (palmy2d: 20 identical failures of 60 Newton iterations, 12 s, before).
+    static = (not np.any(pot.f) and not any(s.tension > 0 for s in pot.strings)
+              and not callable(target)
+              and (not pdofs.size or np.array_equal(
+                  np.asarray(target, dtype=float).reshape(-1), start))
+              and (pot.lin is None or float(np.max(np.abs(
+                  pot.lin["A"] @ x - pot.lin["target"]), initial=0.0))
+                   <= 1e-10 * mesh.bbox_size))
     t_done, dt = 0.0, 1.0
     total_it, steps, attempts = 0, 0, 0
     res = np.inf
     while t_done < 1.0:
+        if attempts and static:
+            raise ForwardSolveError(
+                f"forward simulation failed: {total_it} Newton iterations from the start "
+                f"positions left residual {res_t:.3g} N (tolerance {tol:.3g} N); the loading "
+                "does not change along the load path, so smaller load steps cannot help",
+                iterations=total_it, residual=res_t, load_fraction=0.0)
         if attempts >= max_load_steps or dt < 1e-6:
             raise ForwardSolveError(
                 f"forward simulation failed at load fraction {t_done:.4g} after {total_it} Newton "
@@ -372,6 +389,7 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
             xt[pdofs] = prescribed_at(t)
             xt = _predict(pot, x, xt, free, pdofs, t)
         ok = np.min(fem.jdet(xt)) > 0
+        res_t = np.inf
         if ok:
             xt, it, res_t, ok = _newton(pot, xt, free, t, tol, max_iter)
             total_it += it

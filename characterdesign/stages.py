@@ -530,12 +530,14 @@ class Stage3Config:
         end of the homogeneous start's solve (which is never cut). The continuous solve always
         runs (with at least 1 s); a step still running when the budget ends is cut (IPOPT's
         ``max_wall_time``, L-BFGS-B's ``time_limit``; ALM steps are not cut), no further step
-        starts, and the cut step's layout is snapped and competes. Each snapped layout's
-        re-optimization gets ``max_seconds`` (at least 1 s) of its own and counts only if it
-        converges (unless nothing converged), so the stage takes at most a few budgets;
-        without ``track_best`` the one snapped layout is re-solved without a cap. ``stopped``
-        says when the budget ended the continuation. Measured: questionmark3d with 60 s took
-        64-66 s (E_d 200.6 -> 39-45; unbounded: 300-378 s, -> 15.2).
+        starts, and the cut step's layout is snapped and competes. The snapped layouts'
+        re-optimizations share the budget too: each gets what is left of it, but at least
+        ``SNAP_BUDGET_SHARE`` (10 %) of it, and counts only if it converges (unless nothing
+        converged). So the stage ends within about 1.2 budgets after the homogeneous start
+        (plus the snaps' forward solves, :func:`equilibrium_start`); without ``track_best``
+        the one snapped layout is re-solved without a cap. ``stopped`` says when the budget
+        ended the continuation. Measured: questionmark3d with 60 s took 64-66 s (E_d 200.6 ->
+        39-45; unbounded: 300-378 s, -> 15.2), when each snap still got a whole budget.
     snap_max_iter : iteration cap of each snapped layout's re-optimization (None or 0: the
         solver's limit; the homogeneous start, and without ``track_best`` the one snapped
         layout, are never capped); a snap that does not converge within it does not
@@ -732,6 +734,11 @@ _SNAP_MEAN = 0.05
 # The continuous solve on palmy2d (2,728 triangles, 3 poses) was at E_d 1.46 (homogeneous:
 # 30.7) after 150 iterations, residual 0.05, and still not converged after 300.
 _STEP_RESIDUAL = 0.1
+# With ``max_seconds``, a snapped layout's re-solve gets what is left of the budget, but at
+# least this share of it: the snaps after the continuation (of a step the budget cut, and of
+# the last usable step) still get to converge, and the stage ends within about 1.2 budgets.
+# Before, each snap got the whole budget again: palmy2d with 60 s took 70-148 s.
+SNAP_BUDGET_SHARE = 0.1
 
 
 def _cut_by_time(status: str) -> bool:
@@ -898,11 +905,12 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                                  or warm.multipliers.size != prob.n_constraints):
             warm = None
         kw, opts = {}, {}
-        if cap and config.max_seconds is not None:  # each snap gets the budget once more
+        if cap and config.max_seconds is not None:  # what is left of the budget, or 10 %
+            seconds = max(remaining(), SNAP_BUDGET_SHARE * config.max_seconds)
             if config.solver.startswith("ipopt"):
-                opts["max_wall_time"] = max(float(config.max_seconds), 1.0)
+                opts["max_wall_time"] = seconds
             elif config.solver == "lbfgsb":
-                kw["time_limit"] = max(float(config.max_seconds), 1.0)
+                kw["time_limit"] = seconds
         if cap and config.snap_max_iter:  # None or 0: no cap
             if config.solver.startswith("ipopt"):
                 opts["max_iter"] = int(config.snap_max_iter)
@@ -915,7 +923,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     clock = {"start": time.perf_counter()}  # the continuation's budget clock
 
     def remaining() -> float:
-        """Seconds of the budget left for a step (at least 1: a step always gets to start)."""
+        """Seconds of the budget left (at least 1: a solve always gets to start)."""
         return max(config.max_seconds - (time.perf_counter() - clock["start"]), 1.0)
 
     def step_options(k_mat):
@@ -978,8 +986,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     binary = False
     stopped = ""
     k_mat = 0.0
-    # The problems of the k_mat steps differ only in k_mat: built once (~0.5 s on
-    # questionmark3d), bound to each step's k_mat (~0.04 s).
+    # The continuous problem and those of the k_mat steps differ only in k_mat: built once
+    # (~0.5 s on questionmark3d; the continuous solve is the k_mat = 0 one, the same NLP as
+    # one built without R_mat), bound to each step's k_mat (~0.04 s).
     kmat_problem = None
     for outer in range(config.max_outer + 1):
         if (outer > 0 and config.max_seconds is not None
@@ -988,19 +997,16 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                        f"after {outer} step(s)")
             note(f"stage 3: {stopped}")
             break
-        if k_mat > 0:  # the k_mat steps: one build, k_mat a problem parameter
-            if kmat_problem is None:
-                kmat_problem = build_problem(
-                    fem, base + [BinaryPenalty(k_mat, parameter="k_mat")], n_poses=n_poses,
-                    x_init=x_init)
-            prob = kmat_problem.with_parameters(k_mat=k_mat)
-            n_fixed = 0
-            if config.freeze_tol:  # None or 0: off
-                prob, n_fixed = _fix_binary(prob, warm.values["rho"], config.freeze_tol)
-                note(f"stage 3: k_mat {k_mat:.3g}: {n_fixed} of {m} material weights fixed "
-                     "at their bounds")
-        else:
-            prob = build_problem(fem, base, n_poses=n_poses, x_init=x_init)
+        if kmat_problem is None:
+            kmat_problem = build_problem(
+                fem, base + [BinaryPenalty(k_mat, parameter="k_mat")], n_poses=n_poses,
+                x_init=x_init)
+        prob = kmat_problem.with_parameters(k_mat=k_mat)
+        n_fixed = 0
+        if k_mat > 0 and config.freeze_tol:  # None or 0: off
+            prob, n_fixed = _fix_binary(prob, warm.values["rho"], config.freeze_tol)
+            note(f"stage 3: k_mat {k_mat:.3g}: {n_fixed} of {m} material weights fixed at "
+                 "their bounds")
         res = run(prob, warm_start=warm, **step_options(k_mat))
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))

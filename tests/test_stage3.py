@@ -274,7 +274,8 @@ def test_parameters_change_weights_without_a_new_build(rng, monkeypatch, cached)
 
 
 def test_k_mat_steps_share_one_build(monkeypatch):
-    """Stage 3 builds the k_mat steps' problem once and binds each step's k_mat to it."""
+    """Stage 3 builds the continuous and the k_mat steps' problem once and binds each step's
+    k_mat to it (0 for the continuous solve)."""
     import characterdesign.stages as stages_mod
 
     builds, solved = [], []
@@ -296,7 +297,8 @@ def test_k_mat_steps_share_one_build(monkeypatch):
     k_steps = [s["k_mat"] for s in st.steps if s["k_mat"] > 0]
     assert len(k_steps) >= 2
     assert sum("BinaryPenalty" in b for b in builds) == 1
-    assert [p["k_mat"] for p in solved if "k_mat" in p] == k_steps
+    assert sum("MaterialWeights" in b for b in builds) == 1  # no build of its own for k_mat 0
+    assert [p["k_mat"] for p in solved if "k_mat" in p] == [0.0] + k_steps
     assert st.binary and st.result.success
 
 
@@ -364,6 +366,33 @@ def test_time_budget_ends_the_continuation(track_best):
         assert st.result.distance <= st.start_distance
 
 
+
+def test_snapped_re_solves_share_the_time_budget(monkeypatch):
+    """With ``max_seconds`` each snapped layout's re-solve gets what is left of the budget, at
+    least SNAP_BUDGET_SHARE of it, and not the whole budget again (palmy2d with 60 s took
+    70-148 s that way); the homogeneous start is never cut."""
+    import characterdesign.stages as stages_mod
+
+    real = stages_mod.solve
+    walls = []  # max_wall_time of each re-solve of a fixed layout (None: not cut)
+
+    def spy(problem, solver, **kw):
+        if "rho" not in problem.unpack(problem.z0):
+            walls.append((kw.get("options") or {}).get("max_wall_time"))
+        return real(problem, solver, **kw)
+
+    monkeypatch.setattr(stages_mod, "solve", spy)
+    fem, X, B, pins, clamp, homog = _planted()
+    budget = 600.0
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_seconds=budget),
+                               x_init=homog.x, start=homog)
+    assert st.binary and not st.stopped
+    assert walls[0] is None  # the homogeneous start
+    snaps = walls[1:]
+    assert len(snaps) >= 2, walls
+    assert all(stages_mod.SNAP_BUDGET_SHARE * budget <= w < budget for w in snaps), snaps
+    assert snaps == sorted(snaps, reverse=True)  # the rest of one budget, shrinking
+
 @pytest.mark.parametrize("freeze_tol", [None, 0, 1e-4])
 def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch, freeze_tol):
     """A k_mat step that fails (staged: the first one's result is marked failed, far off
@@ -380,7 +409,7 @@ def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch, free
 
     def fail_first_k_mat(problem, solver, **kw):
         res = real(problem, solver, **kw)
-        if any(type(t).__name__ == "BinaryPenalty" for t in problem.terms):
+        if problem.parameters.get("k_mat", 0.0) > 0:  # a k_mat step (not the continuous one)
             fixed.append(_fixed_weights(problem))
             calls["k_mat"] += 1
             if calls["k_mat"] == 1:
