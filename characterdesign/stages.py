@@ -533,7 +533,7 @@ class Stage3Config:
         starts, and the cut step's layout is snapped and competes. The snapped layouts'
         re-optimizations share the budget too: each gets what is left of it, but at least
         ``SNAP_BUDGET_SHARE`` (10 %) of it, and counts only if it converges (unless nothing
-        converged). So the stage ends within about 1.2 budgets after the homogeneous start
+        converged). So the stage ends within about 1.2-1.3 budgets after the homogeneous start
         (plus the snaps' forward solves, :func:`equilibrium_start`); without ``track_best``
         the one snapped layout is re-solved without a cap. ``stopped`` says when the budget
         ended the continuation. Measured: questionmark3d with 60 s took 64-66 s (E_d 200.6 ->
@@ -736,7 +736,7 @@ _SNAP_MEAN = 0.05
 _STEP_RESIDUAL = 0.1
 # With ``max_seconds``, a snapped layout's re-solve gets what is left of the budget, but at
 # least this share of it: the snaps after the continuation (of a step the budget cut, and of
-# the last usable step) still get to converge, and the stage ends within about 1.2 budgets.
+# the last usable step) still get to converge, and the stage ends within about 1.2-1.3 budgets.
 # Before, each snap got the whole budget again: palmy2d with 60 s took 70-148 s.
 SNAP_BUDGET_SHARE = 0.1
 
