@@ -501,8 +501,9 @@ class Stage3Config:
         free: on coarse palmy2d an absolute first weight of 1e-2 was already 7x the objective,
         and every snapped layout of that path was worse than the homogeneous one.
         On questionmark3d the first three steps (k_mat 3.6e-3 to 3.2e-2) take 0 iterations
-        (0.15-0.8 s each, the first of them with the k_mat problem's one build): R_mat's
-        gradient, k_mat / m per element, stays below ``step_tol`` until k_mat is about 0.1.
+        (0.15-0.8 s each, measured when the k_mat problem was built at the first of them):
+        R_mat's gradient, k_mat / m per element, stays below ``step_tol`` until k_mat is
+        about 0.1.
     k_mat_init : an absolute first eq. 16 weight instead (None: use ``k_mat_rel``).
     k_mat_factor : growth of k_mat per outer step.
     max_outer : budget of k_mat steps (retries included).
@@ -736,7 +737,8 @@ _SNAP_MEAN = 0.05
 _STEP_RESIDUAL = 0.1
 # With ``max_seconds``, a snapped layout's re-solve gets what is left of the budget, but at
 # least this share of it: the snaps after the continuation (of a step the budget cut, and of
-# the last usable step) still get to converge, and the stage ends within about 1.2-1.3 budgets.
+# the last usable step) get a chance to converge, and the stage ends within about 1.2-1.3
+# budgets (plus the snaps' forward solves and builds).
 # Before, each snap got the whole budget again: palmy2d with 60 s took 70-148 s.
 SNAP_BUDGET_SHARE = 0.1
 
@@ -987,8 +989,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     stopped = ""
     k_mat = 0.0
     # The continuous problem and those of the k_mat steps differ only in k_mat: built once
-    # (~0.5 s on questionmark3d; the continuous solve is the k_mat = 0 one, the same NLP as
-    # one built without R_mat), bound to each step's k_mat (~0.04 s).
+    # (~0.5 s on questionmark3d) and bound to each step's k_mat (~0.04 s). The continuous
+    # solve is the k_mat = 0 one: the values of one built without R_mat, and its Hessian
+    # pattern too unless k_soft = k_smooth = 0 (then R_mat adds the rho diagonal).
     kmat_problem = None
     for outer in range(config.max_outer + 1):
         if (outer > 0 and config.max_seconds is not None

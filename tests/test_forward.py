@@ -76,12 +76,12 @@ def test_failure_is_an_error_not_a_state(soft):
     assert "residual" in str(info.value)
 
 
-
 @pytest.mark.parametrize("held", [False, True])
 def test_a_loading_constant_along_the_path_fails_after_one_step(soft, held):
     """Clamps (or held points) where x0 has them and no load: every load step would repeat the
-    same Newton solve from the same state, so the first failure is final, while a load that
-    grows along the path is still retried with smaller steps (max_load_steps of them)."""
+    same Newton solve from the same state, so the first failure is final. The same clamps
+    (or held points) moved by 0.5 mm change along the path: those failures are still
+    retried with smaller steps (max_load_steps of them)."""
     import scipy.sparse as sp
 
     fem, left, right = _cantilever(soft)
@@ -90,24 +90,24 @@ def test_a_loading_constant_along_the_path_fails_after_one_step(soft, held):
     x0[:, 0] *= 1.2
     x0[:, 1] += 0.1 * (V[:, 0] - 30.0) ** 2 / 30.0
     ends = np.r_[left, right]
-    if held:
-        W = sp.csr_matrix((np.ones(ends.size), (np.arange(ends.size), ends)),
-                          shape=(ends.size, len(V)))
-        loading = Loading(held_points=(W, x0[ends]))
-    else:
-        loading = Loading(prescribed_vertices=ends, prescribed_positions=x0[ends])
+    W = sp.csr_matrix((np.ones(ends.size), (np.arange(ends.size), ends)),
+                      shape=(ends.size, len(V)))
+
+    def loading(shift):
+        if held:
+            return Loading(held_points=(W, x0[ends] + shift))
+        return Loading(prescribed_vertices=ends, prescribed_positions=x0[ends] + shift)
+
     with pytest.raises(ForwardSolveError, match="does not change along the load path") as info:
-        simulate(fem, loading, x0=x0, max_iter=1)
+        simulate(fem, loading(0.0), x0=x0, max_iter=1)
     assert info.value.iterations == 1  # one step of one Newton iteration, not 200 steps
     assert np.isfinite(info.value.residual) and info.value.residual > 0
-    r = simulate(fem, loading, x0=x0)  # with Newton's iterations it converges from there
+    r = simulate(fem, loading(0.0), x0=x0)  # with Newton's iterations it converges from there
     assert r.residual <= r.tolerance
-    f = np.zeros_like(V)
-    f[right, 1] = 5 * fem.force_scale / right.size
     with pytest.raises(ForwardSolveError, match="failed at load fraction") as info:
-        simulate(fem, Loading(forces=f, prescribed_vertices=left, prescribed_positions=V[left]),
-                 max_iter=1, max_load_steps=3)
+        simulate(fem, loading(np.array([0.5, 0.0])), x0=x0, max_iter=1, max_load_steps=3)
     assert info.value.iterations == 3
+
 
 def test_bad_loading_inputs(soft):
     fem, left, _ = _cantilever(soft)

@@ -366,11 +366,12 @@ def test_time_budget_ends_the_continuation(track_best):
         assert st.result.distance <= st.start_distance
 
 
-
-def test_snapped_re_solves_share_the_time_budget(monkeypatch):
+@pytest.mark.parametrize("share", [None, 1.0])
+def test_snapped_re_solves_share_the_time_budget(monkeypatch, share):
     """With ``max_seconds`` each snapped layout's re-solve gets what is left of the budget, at
     least SNAP_BUDGET_SHARE of it, and not the whole budget again (palmy2d with 60 s took
-    70-148 s that way); the homogeneous start is never cut."""
+    70-148 s that way); the homogeneous start is never cut. With the share set to 1 the
+    floor is what every snap gets."""
     import characterdesign.stages as stages_mod
 
     real = stages_mod.solve
@@ -382,6 +383,8 @@ def test_snapped_re_solves_share_the_time_budget(monkeypatch):
         return real(problem, solver, **kw)
 
     monkeypatch.setattr(stages_mod, "solve", spy)
+    if share is not None:
+        monkeypatch.setattr(stages_mod, "SNAP_BUDGET_SHARE", share)
     fem, X, B, pins, clamp, homog = _planted()
     budget = 600.0
     st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_seconds=budget),
@@ -390,8 +393,12 @@ def test_snapped_re_solves_share_the_time_budget(monkeypatch):
     assert walls[0] is None  # the homogeneous start
     snaps = walls[1:]
     assert len(snaps) >= 2, walls
-    assert all(stages_mod.SNAP_BUDGET_SHARE * budget <= w < budget for w in snaps), snaps
-    assert snaps == sorted(snaps, reverse=True)  # the rest of one budget, shrinking
+    if share is None:
+        assert all(stages_mod.SNAP_BUDGET_SHARE * budget <= w < budget for w in snaps), snaps
+        assert snaps == sorted(snaps, reverse=True)  # the rest of one budget, shrinking
+    else:
+        assert snaps == [budget] * len(snaps)
+
 
 @pytest.mark.parametrize("freeze_tol", [None, 0, 1e-4])
 def test_failed_k_mat_step_is_retried_with_a_smaller_increment(monkeypatch, freeze_tol):

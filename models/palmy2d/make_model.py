@@ -66,10 +66,11 @@ name = "ipopt-gn"
 
 [stage3]
 # From the stage-2 design (E_d 34.44, max/mean 0.834/0.241 mm). Version 0.3.5 (before the
-# error gate) reached E_d 13.31 with k_smooth 0.3 and 120 s (k_smooth 1.0: 19.63). Since 0.3.6
-# every run kept the homogeneous layout (studies/stage3_bench.md, sessions 15-16): the
+# error gate) reached E_d 13.31 with k_smooth 0.3 and 120 s (k_smooth 1.0: 19.63). Every run
+# of 0.3.11-0.3.12 kept the homogeneous layout (studies/stage3_bench.md, sessions 15-16): the
 # continuous layout reaches E_d 3.1 but is gray throughout, and each snapped layout of the
-# path (E_d 20-76) raised some pose's max or mean error, so the error gate turned it away.
+# paths tried (E_d 20-76) raised some pose's max or mean error, so the error gate turned it
+# away.
 k_smooth = 0.3
 max_seconds = 120
 """
