@@ -89,6 +89,12 @@ class Contribution:
     parameter : for ``"objective"``: the name of a scalar problem parameter (declared by the
         term's :meth:`Term.parameters`) that multiplies the value, so that
         :meth:`DesignProblem.with_parameters` changes the weight without a new build.
+    hessian : for an ``"objective"`` whose value is quadratic in its variables: its constant
+        Hessian, a symmetric (k, k) scipy sparse matrix in the function's units. The build
+        uses it instead of differentiating the function twice (casadi's SX Hessian of
+        R_smooth over questionmark3d's 4,836 elements took ~0.5 s, and its whole
+        differentiation 1.0 s). The term vouches for it; ``tests/test_stage3.py`` compares
+        R_smooth's with casadi's.
     """
 
     kind: str
@@ -98,6 +104,7 @@ class Contribution:
     rows: np.ndarray | None = None
     label: str = ""
     parameter: str | None = None
+    hessian: object | None = None
 
 
 class Term:
@@ -205,7 +212,8 @@ def _nonzeros(M: ca.SX) -> ca.SX:
 
 # Contributions are differentiated once per process and reused (keyed by a digest of their
 # serialized function): R_smooth over questionmark3d's 4,836 elements took 1.19 s of a 2.1 s
-# build (casadi's SX Hessian of ||M rho||^2), serializing it 0.11 s, and stage 3 builds the
+# build (casadi's SX Hessian of ||M rho||^2; it now gives its Hessian, Contribution.hessian:
+# the build took 0.84-1.00 s against 1.58-1.78 s), serializing it 0.11 s, and stage 3 builds the
 # same R_smooth for its continuous solve, its k_mat steps (one build, k_mat a parameter) and
 # its snapped layouts. Small contributions repeat across the builds of a stage too:
 # toureiffel2d's 10 builds differentiated 104 distinct functions instead of 217 (builds
@@ -228,8 +236,13 @@ def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
     large = np.size(c.variables) >= _COMPILE_CACHE_MIN_VARIABLES
     cache, size = ((_COMPILE_CACHE, _COMPILE_CACHE_SIZE) if large
                    else (_SMALL_CACHE, _SMALL_CACHE_SIZE))
-    key = hashlib.blake2b(f"{c.kind}\0{c.label}\0{np.size(c.rows)}\0".encode()
-                          + c.function.serialize().encode(), digest_size=16).hexdigest()
+    digest = hashlib.blake2b(f"{c.kind}\0{c.label}\0{np.size(c.rows)}\0".encode()
+                             + c.function.serialize().encode(), digest_size=16)
+    if c.hessian is not None:  # a given Hessian is part of what is compiled
+        H = sp.csc_matrix(c.hessian)
+        for a in (H.indptr, H.indices, H.data):
+            digest.update(np.ascontiguousarray(a).tobytes())
+    key = digest.hexdigest()
     hit = cache.pop(key, None)
     if hit is None:
         hit = _differentiate(c, grows)
@@ -263,17 +276,42 @@ def _differentiate(c: Contribution, grows: np.ndarray | None) -> _Compiled:
     fname = "c_" + "_".join(filter(None, "".join(ch if ch.isalnum() else " " for ch in c.label).split()))
     J = ca.jacobian(out, v)
     jr, jc = J.sparsity().get_triplet()
-    H = ca.hessian(ca.dot(w, out), v)[0]
-    hr, hc = H.sparsity().get_triplet()
+    if c.hessian is not None:
+        hr, hc, hnz = _given_hessian(c, k)
+        hess_fn = ca.Function(f"{fname}_hes", [v, w], [w[0] * ca.DM(hnz)])
+    else:
+        H = ca.hessian(ca.dot(w, out), v)[0]
+        hr, hc = H.sparsity().get_triplet()
+        hess_fn = ca.Function(f"{fname}_hes", [v, w], [_nonzeros(H)])
     return _Compiled(
         kind=c.kind, vidx=np.asarray(c.variables, dtype=np.int64).ravel(), grows=grows,
         fn=ca.Function(f"{fname}_val", [v], [out]),
         jac_rows=np.asarray(jr, dtype=np.int64), jac_cols=np.asarray(jc, dtype=np.int64),
         jac_fn=ca.Function(f"{fname}_jac", [v], [_nonzeros(J)]),
         hess_rows=np.asarray(hr, dtype=np.int64), hess_cols=np.asarray(hc, dtype=np.int64),
-        hess_fn=ca.Function(f"{fname}_hes", [v, w], [_nonzeros(H)]),
+        hess_fn=hess_fn,
         label=c.label, parameter=c.parameter,
     )
+
+
+def _given_hessian(c: Contribution, k: int):
+    """A contribution's constant Hessian (``Contribution.hessian``) as CSC triplets."""
+    if c.kind != "objective":
+        raise ProblemError(f"contribution {c.label!r}: only an objective can give its Hessian")
+    H = sp.csc_matrix(c.hessian, dtype=float)
+    if H.shape != (k, k):
+        raise ProblemError(f"contribution {c.label!r}: its Hessian is {H.shape[0]} x "
+                           f"{H.shape[1]}, expected {k} x {k}")
+    H.sum_duplicates()
+    H.sort_indices()
+    if not np.all(np.isfinite(H.data)):
+        raise ProblemError(f"contribution {c.label!r}: its Hessian has non-finite entries")
+    asym = abs(H - H.T).max() if H.nnz else 0.0
+    if asym > 1e-12 * (abs(H).max() if H.nnz else 0.0):
+        raise ProblemError(f"contribution {c.label!r}: its Hessian is not symmetric "
+                           f"(max |H - H^T| {asym:.3g})")
+    cols = np.repeat(np.arange(k), np.diff(H.indptr))
+    return H.indices.astype(np.int64), cols.astype(np.int64), H.data.tolist()
 
 
 @dataclass(frozen=True, eq=False)

@@ -142,6 +142,11 @@ class _RhoRegularizer(Term):
         """The regularizer's sum over elements (subclasses define it)."""
         raise TypeError(f"{type(self).__name__} does not define its expression")
 
+    def hessian(self, ctx: BuildContext):
+        """The constant Hessian of :meth:`expression` (a scipy sparse matrix) if it is
+        quadratic and cheap to write down, else None (the build differentiates it)."""
+        return None
+
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
         if not ctx.has_block("rho"):
             raise ProblemError(f"{self.label} needs the material weights (MaterialWeights term)")
@@ -150,10 +155,13 @@ class _RhoRegularizer(Term):
         L2 = ctx.mesh.bbox_size ** 2
         # with a parameter, the weight multiplies the contribution in the build
         weight = 1.0 if self.parameter is not None else self.weight
-        e = L2 * weight / m * self.expression(v, ctx)
+        scale = L2 * weight / m
+        e = scale * self.expression(v, ctx)
+        H = self.hessian(ctx)
         return [Contribution(kind="objective", variables=ctx.block_index("rho"),
                              function=ca.Function(self.label, [v], [e]), label=self.label,
-                             parameter=self.parameter)]
+                             parameter=self.parameter,
+                             hessian=None if H is None else scale * H)]
 
     def describe(self) -> dict:
         out = {"term": type(self).__name__, "weight": self.weight}
@@ -177,16 +185,26 @@ class SmoothMaterial(_RhoRegularizer):
 
     label = "R_smooth"
 
-    def expression(self, rho, ctx):
+    @staticmethod
+    def _operator(ctx):
+        """M: (M rho)_j = rho_j - the mean of rho over j's facet neighbours."""
         import scipy.sparse as sp
 
         A = ctx.mesh.adjacency
         deg = np.asarray(A.sum(axis=1)).ravel()
-        M = sp.identity(A.shape[0], format="csr") - sp.diags(1.0 / np.maximum(deg, 1)) @ A
+        return sp.identity(A.shape[0], format="csr") - sp.diags(1.0 / np.maximum(deg, 1)) @ A
+
+    def expression(self, rho, ctx):
         from .fem import sparse_dm
 
-        r = ca.mtimes(sparse_dm(M), rho)
+        r = ca.mtimes(sparse_dm(self._operator(ctx)), rho)
         return ca.sumsqr(r)
+
+    def hessian(self, ctx):
+        # 2 M^T M, written down: casadi's SX Hessian of ||M rho||^2 took ~0.5 s on
+        # questionmark3d (4,836 elements), the contribution's differentiation 1.0 s.
+        M = self._operator(ctx)
+        return 2.0 * (M.T @ M).tocsc()
 
 
 class SoftMaterial(_RhoRegularizer):

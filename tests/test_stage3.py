@@ -180,6 +180,40 @@ def test_material_terms_derivatives(interpolation, rng):
     assert np.all(rates > 1.8), rates
 
 
+
+def test_smoothness_hessian_given_equals_casadis(rng, monkeypatch):
+    """R_smooth gives its constant Hessian (2 M^T M, scaled) instead of letting casadi
+    differentiate it: the built problems agree with the differentiated one at a random point
+    (values, Jacobians, both Hessians); a given Hessian that is not symmetric, has the wrong
+    shape or belongs to a force is refused."""
+    import casadi as ca
+    import scipy.sparse as sp
+
+    import characterdesign.problem as problem_mod
+    from characterdesign.problem import Contribution, ProblemError
+
+    monkeypatch.setattr(problem_mod, "_SMALL_CACHE", {})  # differentiate both anew
+    monkeypatch.setattr(problem_mod, "_COMPILE_CACHE", {})
+    fem, terms = _material_terms(rng, "geometric")
+    given = build_problem(fem, terms, n_poses=1)
+    monkeypatch.setattr(SmoothMaterial, "hessian", lambda self, ctx: None)
+    derived = build_problem(fem, terms, n_poses=1)
+    z = given.z0 * (1 + 0.01 * rng.standard_normal(given.n_variables))
+    lam = rng.standard_normal(given.n_constraints)
+    a, b = _function_values(given, z, lam), _function_values(derived, z, lam)
+    for key in a:
+        for u, v in zip(a[key], b[key]):
+            np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12 * max(np.abs(v).max(), 1))
+    v = ca.SX.sym("v", 3)
+    f = ca.Function("q", [v], [ca.sumsqr(v)])
+    for H, kind, match in ((sp.csc_matrix(np.triu(np.ones((3, 3)))), "objective", "symmetric"),
+                           (sp.identity(2), "objective", "expected 3 x 3"),
+                           (sp.identity(3), "force", "only an objective")):
+        c = Contribution(kind=kind, variables=np.arange(3), function=f, hessian=H,
+                         rows=np.arange(1) if kind == "force" else None, label="q")
+        with pytest.raises(ProblemError, match=match):
+            problem_mod._given_hessian(c, 3)
+
 def _function_values(P, z, lam):
     out = {}
     for key, args in (("f", [z]), ("E_d", [z]), ("grad_f", [z]), ("g", [z]), ("jac_g", [z]),
