@@ -157,7 +157,9 @@ class _RhoRegularizer(Term):
         weight = 1.0 if self.parameter is not None else self.weight
         scale = L2 * weight / m
         e = scale * self.expression(v, ctx)
-        H = self.hessian(ctx)
+        # A given Hessian at weight 0 would keep its pattern (structural zeros that casadi's
+        # differentiation of 0 drops): only for a nonzero weight.
+        H = self.hessian(ctx) if scale != 0 else None
         return [Contribution(kind="objective", variables=ctx.block_index("rho"),
                              function=ca.Function(self.label, [v], [e]), label=self.label,
                              parameter=self.parameter,
