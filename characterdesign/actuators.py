@@ -332,8 +332,18 @@ class ClampActuators(Term):
         self._check(ctx.mesh.n_vertices)
         d, nr, nc = ctx.dim, self._nr(ctx.dim), len(self.groups)
         X = ctx.mesh.vertices
+        L = ctx.mesh.bbox_size
+        scale = np.tile(np.r_[np.ones(nr), np.full(d, L)], ctx.n_poses * nc)
+        shape = (ctx.n_poses, nc, nr + d)
+        if self.init is not None and np.shape(self.init) != shape:
+            raise ProblemError(f"clamp init must have shape {shape}")
+        if self.fixed:  # held at rest (a fixed base): the motion is zero, by bounds
+            # (nothing to fit: the 2D angle unwrapping alone took 40 ms of each of
+            # toureiffel2d's builds)
+            z = np.zeros(int(np.prod(shape)))
+            return [Block(self.block, z.size, init=z, lb=z, ub=z, scale=scale)]
         if self.init is None:
-            init = np.zeros((ctx.n_poses, nc, nr + d))
+            init = np.zeros(shape)
             for i in range(ctx.n_poses):
                 theta = unwrapped_element_angles(ctx.mesh, ctx.x_init[i]) if d == 2 else None
                 for k, g in enumerate(self.groups):
@@ -347,13 +357,6 @@ class ClampActuators(Term):
                     init[i, k] = np.concatenate([r, t])
         else:
             init = np.asarray(self.init, dtype=float)
-            if init.shape != (ctx.n_poses, nc, nr + d):
-                raise ProblemError(f"clamp init must have shape {(ctx.n_poses, nc, nr + d)}")
-        L = ctx.mesh.bbox_size
-        scale = np.tile(np.r_[np.ones(nr), np.full(d, L)], ctx.n_poses * nc)
-        if self.fixed:  # held at rest (a fixed base): the motion is zero, by bounds
-            z = np.zeros(init.size)
-            return [Block(self.block, init.size, init=z, lb=z, ub=z, scale=scale)]
         return [Block(self.block, init.size, init=init.ravel(), scale=scale)]
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:

@@ -23,10 +23,29 @@ def _setup_logging(verbose: int) -> None:
                         stream=sys.stderr)
 
 
+def _overrides(args) -> dict | None:
+    """``--set KEY=VALUE`` options as load_model's overrides (None after printing a
+    malformed one to stderr)."""
+    from .io import parse_override
+
+    out = {}
+    for text in getattr(args, "set", None) or []:
+        try:
+            key, value = parse_override(text)
+        except ValueError as exc:
+            print(str(exc), file=sys.stderr)
+            return None
+        out[key] = value
+    return out
+
+
 def _cmd_validate(args) -> int:
     from .io import validate_model
 
-    rep = validate_model(args.model_dir)
+    overrides = _overrides(args)
+    if overrides is None:
+        return 2
+    rep = validate_model(args.model_dir, overrides)
     for line in rep.found:
         print(f"  found: {line}")
     for line in rep.problems:
@@ -35,12 +54,16 @@ def _cmd_validate(args) -> int:
     return 0 if rep.ok else 2
 
 
-def _load(model_dir):
-    """The model, or None after printing every problem in it to stderr."""
+def _load(args):
+    """The model (with the ``--set`` overrides), or None after printing every problem in it
+    to stderr."""
     from .io import ModelError, load_model
 
+    overrides = _overrides(args)
+    if overrides is None:
+        return None
     try:
-        return load_model(model_dir)
+        return load_model(args.model_dir, overrides)
     except ModelError as exc:
         print(str(exc), file=sys.stderr)
         return None
@@ -49,11 +72,15 @@ def _load(model_dir):
 def _cmd_design(args) -> int:
     from .pipeline import UnsupportedModelError, design_model, write_results
 
-    model = _load(args.model_dir)
+    model = _load(args)
     if model is None:
         return 2
     print(f"model {model.name}: {model.mesh}, {model.n_poses} poses, "
           f"{model.actuator_kind} actuators", flush=True)
+    if model.overrides:
+        print("settings overridden: " + ", ".join(f"{k} = {v!r}"
+                                                  for k, v in model.overrides.items()),
+              flush=True)
     out = Path(args.out) if args.out else Path("results") / model.name
     try:
         run = design_model(model, solver=args.solver,
@@ -100,7 +127,7 @@ def _cmd_simulate(args) -> int:
     from .fem import FemModel
     from .forward import ForwardSolveError, Loading, simulate
 
-    model = _load(args.model_dir)
+    model = _load(args)
     if model is None:
         return 2
     if model.full_targets is None:
@@ -136,8 +163,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings only")
     sub = p.add_subparsers(dest="command", required=True)
+    set_help = ("set a model.toml key for this run, e.g. --set stage3.k_smooth=0.1 or "
+                "--set solver.name=alm (dotted: [table].key; repeatable; the value as TOML "
+                "reads it, a bare word as a string). The checkpoints' keys include it.")
     v = sub.add_parser("validate", help="check a model folder")
     v.add_argument("model_dir")
+    v.add_argument("--set", action="append", metavar="KEY=VALUE", help=set_help)
     v.set_defaults(func=_cmd_validate)
     d = sub.add_parser("design", help="optimize a model's actuation and write results")
     d.add_argument("model_dir")
@@ -149,6 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "ipopt)")
     d.add_argument("--stages", help="comma-separated stages, e.g. actuation,materials "
                                     "(default: the model's 'stages', else actuation)")
+    d.add_argument("--set", action="append", metavar="KEY=VALUE", help=set_help)
     d.add_argument("--restart", action="store_true",
                    help="recompute every stage instead of resuming from the checkpoints in "
                         "the results folder")
@@ -156,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="forward-simulate a model with its actuated vertices "
                                         "held at the target positions")
     s.add_argument("model_dir")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", help=set_help)
     s.set_defaults(func=_cmd_simulate)
     try:
         from .hardware.cli import add_servo_parser

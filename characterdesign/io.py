@@ -62,7 +62,8 @@ from .solvers import PIPELINE_SOLVERS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Model", "ModelError", "load_model", "validate_model", "ValidationReport"]
+__all__ = ["Model", "ModelError", "load_model", "validate_model", "ValidationReport",
+           "parse_override", "parse_value"]
 
 ACTUATOR_KINDS = ("pin", "string", "clamp")
 TOP_KEYS = {"name", "unit", "rest", "poses", "thickness", "materials", "actuators", "solver",
@@ -99,7 +100,9 @@ class Model:
     fixed_groups : vertex groups held at rest (``[actuators].fixed_boxes``, e.g. a base).
     ring : string support ring ``{"centre", "radius", "normal"}`` (strings).
     solver : solver settings from the file.
-    config : the raw TOML table.
+    config : the raw TOML table (with the overrides applied).
+    overrides : the dotted keys set on it when loading (``load_model(overrides=...)``, the
+        CLI's ``--set``), as given; empty if none.
     """
 
     directory: Path
@@ -121,6 +124,7 @@ class Model:
     solver: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     full_targets: np.ndarray | None = None
+    overrides: dict = field(default_factory=dict)
 
     @property
     def n_poses(self) -> int:
@@ -196,6 +200,37 @@ def _toml_value(value):
         return None if any(not isinstance(k, str) or v is None for k, v in items.items()) \
             else items
     return None
+
+
+def parse_value(text: str):
+    """A value as TOML reads it (``1e-3``, ``4``, ``true``, ``"a b"``, ``[1, 3]``); a bare
+    word (``ipopt``) stays a string (the CLI's ``--set`` values and the sweeps' grid values)."""
+    text = text.strip()
+    if not text:
+        raise ValueError("empty value")
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        pass
+    try:
+        return float(text)  # ".5", "1.", which TOML refuses
+    except ValueError:
+        return text
+
+
+def parse_override(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` (the CLI's ``--set``) as (dotted key, :func:`parse_value` of VALUE).
+
+    >>> parse_override("stage3.k_smooth=0.1")
+    ('stage3.k_smooth', 0.1)
+    >>> parse_override("solver.name=alm")
+    ('solver.name', 'alm')
+    """
+    key, eq, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not eq or not key or not raw:
+        raise ValueError(f"--set {text!r}: expected KEY=VALUE, e.g. stage3.k_smooth=0.1")
+    return key, parse_value(raw)
 
 
 def _apply_overrides(cfg: dict, overrides) -> tuple[dict, list[str]]:
@@ -452,7 +487,8 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         tracked=tracked, pose_names=tuple(names), soft=soft, stiff=stiff, thickness=thickness,
         actuator_kind=kind, actuator_vertices=verts, actuator_count=count, clamp_groups=groups,
         fixed_groups=fixed, ring=ring,
-        solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None)
+        solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None,
+        overrides={k: _toml_value(v) for k, v in (overrides or {}).items()})
     return model, found, problems
 
 

@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .io import parse_value
 from .mesh_io import _atomic_stream
 
 log = logging.getLogger(__name__)
@@ -83,22 +84,6 @@ _MAIN = ["n_actuators", "max_error", "mean_error", "iterations", "seconds"]
 
 # ---------------------------------------------------------------------------------------------
 # Grids
-
-
-def parse_value(text: str):
-    """A grid value as TOML reads it (``1e-3``, ``4``, ``true``, ``"a b"``, ``[1, 3]``); a bare
-    word (``ipopt``) stays a string."""
-    text = text.strip()
-    if not text:
-        raise ValueError("empty grid value")
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        pass
-    try:
-        return float(text)  # ".5", "1.", which TOML refuses
-    except ValueError:
-        return text
 
 
 def _split_top(text: str) -> list[str]:

@@ -105,6 +105,43 @@ def test_design_bar2d_end_to_end(tmp_path):
     assert not list(out.glob(".*tmp*"))
 
 
+def test_design_set_changes_one_run_only(bar, tmp_path, capsys):
+    """``--set`` overrides a model.toml key for the run (here the pins in another order): the
+    design uses it, design.json records it, the file stays as it was, and a rerun without it
+    does not resume from its checkpoint."""
+    import json
+
+    before = (bar / "model.toml").read_text()
+    out = tmp_path / "res"
+    assert main(["design", str(bar), "--out", str(out),
+                 "--set", "actuators.vertices=[48, 339, 277, 564]"]) == 0
+    printed = capsys.readouterr().out
+    assert "settings overridden: actuators.vertices = [48, 339, 277, 564]" in printed
+    d = json.loads((out / "design.json").read_text())
+    assert d["overrides"] == {"actuators.vertices": [48, 339, 277, 564]}
+    assert d["stages"][0]["actuators"]["vertices"] == [48, 339, 277, 564]
+    assert (bar / "model.toml").read_text() == before
+    assert main(["-q", "design", str(bar), "--out", str(out)]) == 0
+    d = json.loads((out / "design.json").read_text())
+    assert d["overrides"] == {}
+    assert d["stages"][0]["actuators"]["vertices"] == [564, 277, 339, 48]
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("actuators.vertices", "expected KEY=VALUE"),
+    ("actuators.vertices=[564, 99999]", "outside"),
+    ("stage9.k_init=1", "unknown table or key 'stage9'"),
+])
+def test_bad_set_is_named(bar, tmp_path, capsys, setting, message):
+    out = tmp_path / "res"
+    assert main(["design", str(bar), "--out", str(out), "--set", setting]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+    assert main(["validate", str(bar), "--set", setting]) == 2
+    cap = capsys.readouterr()
+    assert message in cap.err + cap.out
+
+
 def test_ipopt_and_alm_agree_on_bar2d():
     model = load_model(BAR)
     a = design_model(model, solver="ipopt-gn")
