@@ -39,7 +39,8 @@ and errors are measured on them). For a surface rest shape, ``[actuators].vertic
 rest-surface vertex indices, mapped to the nearest boundary vertex of the generated tet mesh.
 
 ``load_model(d, overrides={"stage1.k_init": 1e-2, "solver.name": "ipopt"})`` sets dotted keys
-on the parsed model.toml before validation (a weight sweep's runs), without touching the file.
+on the parsed model.toml before validation (a weight sweep's runs, the CLI's ``--set
+KEY=VALUE``), without touching the file; ``Model.overrides`` keeps them.
 """
 
 from __future__ import annotations
