@@ -605,6 +605,14 @@ class Stage3Config:
         81.6 s; wormeye2d found a layout below the homogeneous one (E_d 9.23 against 10.53,
         11 s against 31 s); questionmark2d ended at 5.64 instead of 2.92 (1,104 against 168
         iterations).
+    diverge_iterations, diverge_residual : a k_mat step (IPOPT) whose max scaled
+        equilibrium residual stays above ``diverge_residual`` for ``diverge_iterations``
+        iterations in a row is stopped as failed (status ``Stopped_Diverging``), and the
+        stage retries a smaller k_mat increment or ends the continuation, as for any failed
+        step (None or 0: off). A step starts next to the last one's solution; healthy steps
+        (questionmark2d/3d, wormeye2d) never stayed above 10 for more than a few iterations,
+        while palmy2d's k_mat 4.04 step (with a 900 s budget) sat at 15-60 from iteration 40,
+        entered IPOPT's restoration phase and then took 10-30 s per iteration.
     """
 
     k_soft: float = 1e-5
@@ -631,6 +639,8 @@ class Stage3Config:
     shift_decrease: float = 1.0 / 3.0
     error_gate: bool = True
     freeze_tol: float | None = None
+    diverge_iterations: int | None = 20
+    diverge_residual: float = 10.0
 
     def __post_init__(self):
         from .fem import INTERPOLATIONS
@@ -654,7 +664,7 @@ class Stage3Config:
         if self.step_tol is not None and not (np.isfinite(self.step_tol) and self.step_tol > 0):
             raise ValueError(f"step_tol must be None or > 0, got {self.step_tol!r}")
         for name, low in (("step_max_iter", 1), ("continuous_max_iter", 1),
-                          ("snap_max_iter", 0)):
+                          ("snap_max_iter", 0), ("diverge_iterations", 0)):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Integral)
                                   or v < low):
@@ -664,6 +674,10 @@ class Stage3Config:
                                              or not np.isfinite(self.max_seconds)
                                              or not self.max_seconds > 0):
             raise ValueError(f"max_seconds must be None or > 0, got {self.max_seconds!r}")
+        if not (isinstance(self.diverge_residual, numbers.Real)
+                and not isinstance(self.diverge_residual, bool)
+                and np.isfinite(self.diverge_residual) and self.diverge_residual > 0):
+            raise ValueError(f"diverge_residual must be > 0, got {self.diverge_residual!r}")
         if self.max_outer < 1 or self.island_size < 0:
             raise ValueError("max_outer must be >= 1 and island_size >= 0")
         if (isinstance(self.max_retries, bool) or not isinstance(self.max_retries, numbers.Integral)
@@ -943,6 +957,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             if config.max_seconds is not None:
                 opts["max_wall_time"] = remaining()
             kw["options"] = opts
+            if k_mat > 0 and config.diverge_iterations:  # None or 0: off
+                kw["stop_diverged"] = (int(config.diverge_iterations),
+                                       float(config.diverge_residual))
         else:
             if cap is not None:
                 kw["max_iter"] = int(cap)

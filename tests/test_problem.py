@@ -221,6 +221,31 @@ def test_unconverged_solve_is_marked(soft, stiff):
     assert not r.success and "maximum" in r.status
 
 
+def test_stop_diverged_stops_a_solve_that_stays_off_equilibrium(soft, stiff):
+    """``stop_diverged=(k, r)`` stops IPOPT once the max scaled residual has been above r for
+    k iterations in a row (not a success, status DIVERGED_STATUS); a bound the solve never
+    exceeds leaves it as it was."""
+    from characterdesign.solvers.ipopt import DIVERGED_STATUS
+
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
+                            ClampActuators([left])], n_poses=2, x_init=X)
+    free = solve_ipopt(P, hessian="gauss-newton")
+    assert free.success and free.iterations > 4
+    high = max(h["residual"] for h in free.history)
+    same = solve_ipopt(P, hessian="gauss-newton", stop_diverged=(1, 2 * high))
+    assert same.success and same.iterations == free.iterations
+    assert same.objective == free.objective
+    # From the targets the residual starts high and falls: 3 iterations above 1e-12 stop it.
+    cut = solve_ipopt(P, hessian="gauss-newton", stop_diverged=(3, 1e-12))
+    assert not cut.success and cut.status == DIVERGED_STATUS
+    assert cut.iterations == 2  # iterates 0, 1, 2 were above
+    for bad in [(0, 1.0), (2, 0.0), (2, float("nan")), (True, 1.0)]:
+        with pytest.raises(ValueError, match="stop_diverged"):
+            solve_ipopt(P, stop_diverged=bad)
+
+
 def test_long_ipopt_solve_logs_its_progress(soft, stiff, monkeypatch, caplog):
     """A solve longer than PROGRESS_SECONDS logs iteration, objective and residual (here every
     iteration: the interval is set to 0), and the last logged objective is IPOPT's history."""

@@ -667,6 +667,46 @@ def test_stage3_solves_get_shift_always(monkeypatch, shift):
     assert steps and any(o.get("max_iter") == 300 for o in steps)
 
 
+def test_diverging_k_mat_steps_are_stopped_and_retried(monkeypatch):
+    """The k_mat steps (and only they) get ``stop_diverged`` from the config; a step it stops
+    counts as failed: the stage retries smaller increments, then ends the continuation at the
+    step before, and says so."""
+    import characterdesign.stages as stages_mod
+    from characterdesign.solvers.ipopt import DIVERGED_STATUS
+
+    fem, X, B, pins, clamp, homog = _planted()
+    calls = []
+    real = stages_mod.solve
+
+    def spy(prob, solver, **kw):
+        calls.append((prob.parameters.get("k_mat", 0.0), kw.get("stop_diverged")))
+        return real(prob, solver, **kw)
+
+    monkeypatch.setattr(stages_mod, "solve", spy)
+    cfg = Stage3Config(diverge_iterations=2, diverge_residual=1e-30, max_retries=1)
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], cfg, x_init=homog.x,
+                               start=homog)
+    kmat = [(k, sd) for k, sd in calls if k > 0]
+    assert kmat and all(sd == (2, 1e-30) for _, sd in kmat)
+    assert all(sd is None for k, sd in calls if k == 0)  # continuous solve, snaps
+    failed = [s for s in st.steps if s["status"] == DIVERGED_STATUS]
+    # stopped at iterate 1 (iterates 0 and 1 above the bound); the last two steps are the
+    # failed step and its one retry (a step that converged at iterate 0 was never stopped)
+    assert len(failed) >= 2 and all(s["iterations"] == 1 for s in failed)
+    assert [s["status"] for s in st.steps[-2:]] == [DIVERGED_STATUS] * 2
+    assert "Stopped_Diverging" in st.stopped and "after 1 smaller retries" in st.stopped
+    for bad in (dict(diverge_iterations=-1), dict(diverge_residual=0.0),
+                dict(diverge_residual=float("inf"))):
+        with pytest.raises(ValueError, match="diverge"):
+            Stage3Config(**bad)
+    # off: no step gets it
+    calls.clear()
+    material_optimization(fem, X[:, B], B, [pins, clamp],
+                          Stage3Config(diverge_iterations=0, max_outer=2), x_init=homog.x,
+                          start=homog)
+    assert calls and all(sd is None for _, sd in calls)
+
+
 def test_gauss_newton_then_exact_forwards_shift_always(monkeypatch):
     """ipopt-gn-exact hands ``shift_always`` to each of its sub-solves."""
     from characterdesign.solvers import ipopt as ipopt_mod

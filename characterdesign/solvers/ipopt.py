@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import numbers
 import time
 
 import casadi as ca
@@ -14,9 +15,13 @@ from .result import SolveResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["solve_ipopt", "solve_ipopt_gn_exact", "IPOPT_DEFAULTS", "SWITCH_RESIDUAL",
+__all__ = ["solve_ipopt", "solve_ipopt_gn_exact", "IPOPT_DEFAULTS", "DIVERGED_STATUS",
+           "SWITCH_RESIDUAL",
            "SWITCH_MIN_ITERATIONS"]
 
+
+# The status of a solve stopped by ``stop_diverged``.
+DIVERGED_STATUS = "Stopped_Diverging"
 
 # A solve that runs longer than this logs its iteration, objective and residual every
 # PROGRESS_SECONDS (INFO), so the CLI's progress does not freeze during a long sub-solve.
@@ -28,7 +33,7 @@ class _IterationClock(ca.Callback):
     history; IPOPT's own statistics have no per-iteration times) and logs progress every
     ``PROGRESS_SECONDS``."""
 
-    def __init__(self, nx: int, ng: int, t0: float, stop_below=None):
+    def __init__(self, nx: int, ng: int, t0: float, stop_below=None, stop_diverged=None):
         ca.Callback.__init__(self)
         self.nx, self.ng, self.t0 = nx, ng, t0
         self.times: list[float] = []
@@ -36,6 +41,11 @@ class _IterationClock(ca.Callback):
         # (min_iterations, max_residual): stop IPOPT at the first iterate from
         # ``min_iterations`` on whose max |g| is below ``max_residual``.
         self.stop_below = stop_below
+        # (iterations, residual): stop IPOPT once max |g| has been above ``residual`` for
+        # ``iterations`` iterations in a row (``diverged_at``: that iteration).
+        self.stop_diverged = stop_diverged
+        self.above = 0
+        self.diverged_at = None
         self.construct("iteration_clock", {})
 
     def get_n_in(self):
@@ -78,6 +88,12 @@ class _IterationClock(ca.Callback):
             min_iterations, max_residual = self.stop_below
             if k >= min_iterations and max_g() < max_residual:
                 return [1]  # IPOPT stops: User_Requested_Stop
+        if self.stop_diverged is not None:
+            iterations, residual = self.stop_diverged
+            self.above = self.above + 1 if not max_g() <= residual else 0  # NaN counts
+            if self.above >= iterations:
+                self.diverged_at = k
+                return [1]
         return [0]
 
 IPOPT_DEFAULTS = {
@@ -107,6 +123,7 @@ IPOPT_DEFAULTS = {
 def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None,
                 warm_start=None, tol: float | None = None, max_iter: int | None = None,
                 options: dict | None = None, shift_always: bool = False,
+                stop_diverged: tuple[int, float] | None = None,
                 _stop_below=None) -> SolveResult:
     """Solve ``problem`` with IPOPT.
 
@@ -131,6 +148,13 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         variable that appears in no function (zero row and column: the unshifted matrix is
         singular), so IPOPT makes that classification. Meant for problems whose exact Hessian
         is indefinite at most iterates (stage 3's rho-x coupling).
+    stop_diverged : (iterations, residual): stop once the max scaled equilibrium residual
+        has been above ``residual`` (or NaN) for ``iterations`` iterations in a row; the
+        result is not a success and its status is :data:`DIVERGED_STATUS`. For solves
+        warm-started next to a solution (stage 3's k_mat steps), where such a run means the
+        iterates left it: on palmy2d a k_mat step sat at residual 20-60 from iteration 40,
+        went through IPOPT's restoration phase, and its iterations then took 10-30 s each
+        (Hessian shifts up to 1e3) for more than 10 minutes.
     """
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
@@ -173,7 +197,14 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         "show_eval_warnings": False,
     }
     t0 = time.perf_counter()
-    clock = _IterationClock(n + int(shift_always), problem.n_constraints, t0, _stop_below)
+    if stop_diverged is not None:
+        its, res_ = stop_diverged
+        if isinstance(its, bool) or not isinstance(its, numbers.Integral) or its < 1 \
+                or not (isinstance(res_, numbers.Real) and res_ > 0):
+            raise ValueError("stop_diverged must be (iterations >= 1, residual > 0), got "
+                             f"{stop_diverged!r}")
+    clock = _IterationClock(n + int(shift_always), problem.n_constraints, t0, _stop_below,
+                            stop_diverged)
     opts["iteration_callback"] = clock
     solver = ca.nlpsol("design", "ipopt", {"x": zs, "f": f, "g": g}, opts)
     sol = solver(**args)
@@ -197,10 +228,14 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
                         "regularization": float(it["regularization_size"][k])
                         if k < len(it.get("regularization_size", [])) else float("nan")})
     name = "ipopt" if hessian == "exact" else "ipopt-gn"
+    status = str(stats.get("return_status"))
+    if clock.diverged_at is not None and status == "User_Requested_Stop":
+        status = DIVERGED_STATUS
     res = SolveResult(
         solver=name, z=z, values=problem.unpack(z), objective=float(sol["f"]),
         distance=problem.distance_objective(z), max_residual=problem.max_residual(z),
-        success=bool(stats.get("success", False)), status=str(stats.get("return_status")),
+        success=bool(stats.get("success", False)) and status != DIVERGED_STATUS,
+        status=status,
         iterations=int(stats.get("iter_count", len(history))), seconds=secs,
         factorizations=None, history=history,
         multipliers=np.asarray(sol["lam_g"]).ravel(),
