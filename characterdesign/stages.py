@@ -610,7 +610,7 @@ class Stage3Config:
         iterations in a row is stopped as failed (status ``Stopped_Diverging``), and the
         stage retries a smaller k_mat increment or ends the continuation, as for any failed
         step (None or 0: off). A step starts next to the last one's solution; healthy steps
-        (questionmark2d/3d, wormeye2d) never stayed above 10 for more than a few iterations,
+        of questionmark2d/3d and wormeye2d never triggered it (their paths are unchanged),
         while palmy2d's k_mat 4.04 step (with a 900 s budget) sat at 15-60 from iteration 40,
         entered IPOPT's restoration phase and then took 10-30 s per iteration.
     """
