@@ -26,7 +26,8 @@ def _setup_logging(verbose: int) -> None:
 def _overrides(args) -> dict | None:
     """``--set KEY=VALUE`` options as load_model's overrides (None after printing a
     malformed one to stderr)."""
-    from .io import parse_override
+    from .io import ModelError, parse_override
+    from .sweep import check_override_keys
 
     out = {}
     for text in getattr(args, "set", None) or []:
@@ -36,6 +37,11 @@ def _overrides(args) -> dict | None:
             print(str(exc), file=sys.stderr)
             return None
         out[key] = value
+    try:  # the stage tables' keys too, before anything runs
+        check_override_keys(out, args.model_dir)
+    except ModelError as exc:
+        print(str(exc), file=sys.stderr)
+        return None
     return out
 
 

@@ -103,7 +103,8 @@ class Model:
     solver : solver settings from the file.
     config : the raw TOML table (with the overrides applied).
     overrides : the dotted keys set on it when loading (``load_model(overrides=...)``, the
-        CLI's ``--set``), as given; empty if none.
+        CLI's ``--set``), as TOML values (tuples and numpy values converted); empty
+        if none.
     """
 
     directory: Path

@@ -608,11 +608,13 @@ class Stage3Config:
     diverge_iterations, diverge_residual : a k_mat step (IPOPT) whose max scaled
         equilibrium residual stays above ``diverge_residual`` for ``diverge_iterations``
         iterations in a row is stopped as failed (status ``Stopped_Diverging``), and the
-        stage retries a smaller k_mat increment or ends the continuation, as for any failed
-        step (None or 0: off). A step starts next to the last one's solution; healthy steps
-        of questionmark2d/3d and wormeye2d never triggered it (their paths are unchanged),
-        while palmy2d's k_mat 4.04 step (with a 900 s budget) sat at 15-60 from iteration 40,
-        entered IPOPT's restoration phase and then took 10-30 s per iteration.
+        stage retries a smaller k_mat increment (while ``max_retries`` lasts) or ends the
+        continuation, as for any failed step (None or 0: off; IPOPT solvers only, the ALM and
+        L-BFGS-B have no such stop). A step starts next to the last one's solution; the
+        steps of questionmark2d/3d and wormeye2d never triggered it (their paths are
+        unchanged; at most 4.4 for one iteration, 0.21 held for 20), while palmy2d's k_mat 4.04 step (with a 900 s budget) stayed at residual
+        20-225 from iteration 40 on, entered IPOPT's restoration phase and from iteration
+        ~90 took 10-30 s per iteration.
     """
 
     k_soft: float = 1e-5
@@ -691,7 +693,8 @@ class Stage3Config:
                 or not 0 <= self.freeze_tol < 0.25):
             raise ValueError(f"freeze_tol must be None or lie in [0, 0.25) (0: off), got "
                              f"{self.freeze_tol!r}")
-        for name in ("manifold", "error_gate", "shift_always"):
+        for name in ("manifold", "error_gate", "shift_always", "track_best",
+                     "equilibrium_start"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 

@@ -131,6 +131,7 @@ def test_design_set_changes_one_run_only(bar, tmp_path, capsys):
     ("actuators.vertices", "expected KEY=VALUE"),
     ("actuators.vertices=[564, 99999]", "outside"),
     ("stage9.k_init=1", "unknown table or key 'stage9'"),
+    ("stage3.k_smoth=0.1", "has no key 'k_smoth'"),
 ])
 def test_bad_set_is_named(bar, tmp_path, capsys, setting, message):
     out = tmp_path / "res"

@@ -244,6 +244,32 @@ def test_stop_diverged_stops_a_solve_that_stays_off_equilibrium(soft, stiff):
     for bad in [(0, 1.0), (2, 0.0), (2, float("nan")), (True, 1.0)]:
         with pytest.raises(ValueError, match="stop_diverged"):
             solve_ipopt(P, stop_diverged=bad)
+    # ipopt-gn-exact hands it to its solves: here its Gauss-Newton solve is stopped
+    gx = solve_ipopt_gn_exact(P, stop_diverged=(3, 1e-12))
+    assert not gx.success and gx.status == DIVERGED_STATUS and gx.iterations == 2
+
+
+def test_stop_diverged_counts_nan_residuals_as_above():
+    """The iteration callback's count: iterates above the bound (or NaN) in a row; one at or
+    below it starts the count again."""
+    import casadi as ca
+
+    from characterdesign.solvers.ipopt import _IterationClock
+
+    import time
+
+    clock = _IterationClock(2, 3, time.perf_counter(), stop_diverged=(3, 1.0))
+    names = ca.nlpsol_out()
+
+    def it(g):
+        arg = [ca.DM(0, 1)] * len(names)
+        arg[names.index("f")] = ca.DM(0.0)
+        arg[names.index("g")] = ca.DM(g)
+        return clock.eval(arg)[0]
+
+    assert [it([2, 0, 0]), it([np.nan, 0, 0]), it([0.5, 0, 0])] == [0, 0, 0]  # reset
+    assert [it([0, -3, 0]), it([0, 0, np.nan]), it([1.5, 0, 0])] == [0, 0, 1]
+    assert clock.diverged_at == 5
 
 
 def test_long_ipopt_solve_logs_its_progress(soft, stiff, monkeypatch, caplog):

@@ -699,6 +699,9 @@ def test_diverging_k_mat_steps_are_stopped_and_retried(monkeypatch):
                 dict(diverge_residual=float("inf"))):
         with pytest.raises(ValueError, match="diverge"):
             Stage3Config(**bad)
+    for name in ("track_best", "equilibrium_start"):  # "False" from a --set would be truthy
+        with pytest.raises(ValueError, match=name):
+            Stage3Config(**{name: "False"})
     # off: no step gets it
     calls.clear()
     material_optimization(fem, X[:, B], B, [pins, clamp],

@@ -152,9 +152,10 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         has been above ``residual`` (or NaN) for ``iterations`` iterations in a row; the
         result is not a success and its status is :data:`DIVERGED_STATUS`. For solves
         warm-started next to a solution (stage 3's k_mat steps), where such a run means the
-        iterates left it: on palmy2d a k_mat step sat at residual 20-60 from iteration 40,
-        went through IPOPT's restoration phase, and its iterations then took 10-30 s each
-        (Hessian shifts up to 1e3) for more than 10 minutes.
+        iterates left it: on palmy2d a k_mat step stayed at residual 20-225 from iteration 40
+        on, went through IPOPT's restoration phase, and from iteration ~90 its iterations
+        took 10-30 s each (Hessian shifts up to 10^3.4); it was still running after 11
+        minutes.
     """
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
@@ -289,6 +290,7 @@ def _joined(name: str, parts: list[SolveResult], last: SolveResult) -> SolveResu
 def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=None,
                          tol: float | None = None, max_iter: int | None = None,
                          options: dict | None = None, shift_always: bool = False,
+                         stop_diverged: tuple[int, float] | None = None,
                          switch_residual: float = SWITCH_RESIDUAL,
                          switch_min_iterations: int = SWITCH_MIN_ITERATIONS) -> SolveResult:
     """IPOPT with the Gauss-Newton Hessian until near equilibrium, then the exact Hessian.
@@ -299,13 +301,15 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     at the first iterate, from ``switch_min_iterations`` on, whose max scaled residual is below
     ``switch_residual`` (or converges before: then that is the result); the exact-Hessian
     solve is warm-started there. If it does not converge, Gauss-Newton resumes from the switch
-    point. Each solve gets ``max_iter``, ``options`` (a ``max_wall_time`` holds per solve) and
-    ``shift_always`` (see :func:`solve_ipopt`);
+    point. Each solve gets ``max_iter``, ``options`` (a ``max_wall_time`` holds per solve),
+    ``shift_always`` and ``stop_diverged`` (see :func:`solve_ipopt`; a Gauss-Newton solve it
+    stops is the result);
     the result's iterations, seconds and history cover all of them (solver name
     ``"ipopt-gn-exact"``; ``status`` is the last solve's).
     """
     name = "ipopt-gn-exact"
-    kw = {"tol": tol, "max_iter": max_iter, "options": options, "shift_always": shift_always}
+    kw = {"tol": tol, "max_iter": max_iter, "options": options, "shift_always": shift_always,
+          "stop_diverged": stop_diverged}
     gn = solve_ipopt(problem, hessian="gauss-newton", z0=z0, warm_start=warm_start,
                      _stop_below=(int(switch_min_iterations), float(switch_residual)), **kw)
     if gn.status != "User_Requested_Stop":  # converged or failed before the switch
