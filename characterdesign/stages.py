@@ -612,9 +612,9 @@ class Stage3Config:
         continuation, as for any failed step (None or 0: off; IPOPT solvers only, the ALM and
         L-BFGS-B have no such stop). A step starts next to the last one's solution; the
         steps of questionmark2d/3d and wormeye2d never triggered it (their paths are
-        unchanged; at most 4.4 for one iteration, 0.21 held for 20), while palmy2d's k_mat 4.04 step (with a 900 s budget) stayed at residual
-        20-225 from iteration 40 on, entered IPOPT's restoration phase and from iteration
-        ~90 took 10-30 s per iteration.
+        unchanged; at most 4.4 for one iteration, 0.21 held for 20), while palmy2d's k_mat
+        4.04 step (with a 900 s budget) stayed at residual 20-225 from iteration 40 on,
+        entered IPOPT's restoration phase and from iteration ~90 took 10-30 s per iteration.
     """
 
     k_soft: float = 1e-5
