@@ -16,8 +16,7 @@ from .result import SolveResult
 log = logging.getLogger(__name__)
 
 __all__ = ["solve_ipopt", "solve_ipopt_gn_exact", "IPOPT_DEFAULTS", "DIVERGED_STATUS",
-           "SWITCH_RESIDUAL",
-           "SWITCH_MIN_ITERATIONS"]
+           "SWITCH_RESIDUAL", "SWITCH_MIN_ITERATIONS"]
 
 
 # The status of a solve stopped by ``stop_diverged``.
