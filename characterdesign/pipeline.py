@@ -844,7 +844,7 @@ def design_dict(run: DesignRun) -> dict:
         stages.append(rec)
     out = {"schema": "characterdesign.design/1", "model": m.name, "unit": m.unit,
            "size": m.size, "elements": m.mesh.n_cells, "poses": list(m.pose_names),
-           "overrides": dict(getattr(m, "overrides", None) or {}),
+           "overrides": dict(m.overrides),
            "stages": stages, "wall_seconds": run.seconds}
     final_strings = stages[-1]["actuators"].get("strings")
     if final_strings is not None:
