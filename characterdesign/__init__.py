@@ -4,6 +4,6 @@ Implements Skouras et al., "Computational Design of Actuated Deformable Characte
 ACM Trans. Graph. 32(4), 2013. See README.md for the workflow.
 """
 
-__version__ = "0.3.13"
+__version__ = "0.3.14"
 
 __all__ = ["__version__"]

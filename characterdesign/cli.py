@@ -139,18 +139,28 @@ def _cmd_simulate(args) -> int:
     if model.full_targets is None:
         print("error: simulate needs poses given for every rest vertex", file=sys.stderr)
         return 2
-    fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
-                   thickness=model.thickness)
+    if model.actuator_kind == "string":
+        print("error: simulate holds a model's pin or clamp vertices at the targets; strings "
+              "pull through a ring and hold no vertex (run `characterdesign design`, which "
+              "re-simulates the string design)", file=sys.stderr)
+        return 2
     held = (model.actuator_vertices if model.actuator_kind == "pin"
             else np.concatenate(model.clamp_groups))
     if held is None:
         print("error: simulate needs user-selected actuator vertices", file=sys.stderr)
         return 2
+    # A fixed base ([actuators].fixed_boxes) stays at rest, as in the design problem.
+    base = (np.setdiff1d(np.concatenate(model.fixed_groups), held) if model.fixed_groups
+            else np.zeros(0, np.int64))
+    fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
+                   thickness=model.thickness)
     status = 0
     for i, name in enumerate(model.pose_names):
         try:
-            r = simulate(fem, Loading(prescribed_vertices=held,
-                                      prescribed_positions=model.full_targets[i][held]))
+            r = simulate(fem, Loading(
+                prescribed_vertices=np.concatenate([held, base]),
+                prescribed_positions=np.vstack([model.full_targets[i][held],
+                                                model.mesh.vertices[base]])))
         except ForwardSolveError as exc:
             print(f"{name}: {exc}")
             status = 1

@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "ExportError",
+    "check_material_names",
     "ExportReport",
     "export_fabrication",
     "manifold_layout",
@@ -159,19 +160,23 @@ def _binary_layout(mesh: Mesh, rho) -> np.ndarray:
     return r.astype(np.int8)
 
 
-def _check_names(names) -> tuple[str, str]:
+def check_material_names(names) -> tuple[str, str]:
+    """The two base-material names (soft, stiff), checked for use as file names and as the
+    3MF materials' names: printable, not blank, no path or shell-special characters, and
+    distinct also without regard to case (``Soft.stl`` and ``soft.stl`` are one file on a
+    case-insensitive file system). Raises ExportError naming the problem."""
     if isinstance(names, str) or len(tuple(names)) != 2:
         raise ExportError(f"material_names must be two names (soft, stiff), got {names!r}")
     out = tuple(str(n) for n in names)
     for n in out:
         if (not n.strip() or n in (".", "..") or any(c in n for c in '/\\\0:*?"<>|')
-                or n != n.strip()):
+                or n != n.strip() or not n.isprintable()):
             raise ExportError(
                 f"material name {n!r} cannot be used as a file name; use letters, digits, '-', "
                 "'_' or '.'"
             )
-    if out[0] == out[1]:
-        raise ExportError(f"the two material names must differ, got {out!r}")
+    if out[0].casefold() == out[1].casefold():
+        raise ExportError(f"the two material names must differ (ignoring case), got {out!r}")
     return out  # type: ignore[return-value]
 
 
@@ -832,7 +837,7 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
     labels_in = _binary_layout(mesh, rho)
     if unit not in _UNITS:
         raise ExportError(f"unknown length unit {unit!r}; use one of {sorted(_UNITS)}")
-    names = _check_names(material_names)
+    names = check_material_names(material_names)
     points = _check_points(mesh, actuator_points)
     if pin_hole_diameter is not None:
         dia = float(pin_hole_diameter)

@@ -46,6 +46,7 @@ KEY=VALUE``), without touching the file; ``Model.overrides`` keeps them.
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import math
 import tomllib
@@ -68,7 +69,16 @@ __all__ = ["Model", "ModelError", "load_model", "validate_model", "ValidationRep
 
 ACTUATOR_KINDS = ("pin", "string", "clamp")
 TOP_KEYS = {"name", "unit", "rest", "poses", "thickness", "materials", "actuators", "solver",
-            "meshing", "weights", "stages", "description", "pose_weights", "stage1", "stage2", "stage3"}
+            "meshing", "stages", "description", "stage1", "stage2", "stage3"}
+# The keys of the tables that are not stage tables (those are checked against their config
+# dataclasses); a misspelt key would otherwise be ignored (e.g. fixed_box: no base held).
+TABLE_KEYS = {
+    "materials": {"soft", "stiff"},
+    "actuators": {"kind", "vertices", "count", "groups", "boxes", "fixed_boxes", "ring"},
+    "actuators.ring": {"centre", "radius", "normal"},
+    "solver": {"name", "tol", "start", "homotopy_steps"},
+    "meshing": {"edge_length_fac", "epsilon", "coarsen", "cache"},
+}
 
 
 class ModelError(ValueError):
@@ -291,6 +301,14 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
     unknown = set(cfg) - TOP_KEYS
     if unknown:
         problems.append(f"model.toml: unknown keys {sorted(unknown)}")
+    for table, keys in TABLE_KEYS.items():
+        head, _, sub = table.partition(".")
+        t = cfg.get(head)
+        if sub and isinstance(t, dict):
+            t = t.get(sub)
+        if isinstance(t, dict) and set(t) - keys:
+            problems.append(f"[{table}]: unknown keys {sorted(set(t) - keys)}; allowed: "
+                            f"{sorted(keys)}")
     name = cfg.get("name", d.name)
     unit = cfg.get("unit")
     if unit not in UNIT_TO_METRE:
@@ -332,6 +350,11 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
     if not isinstance(poses, list) or not poses or not all(isinstance(p, str) for p in poses):
         problems.append("model.toml: 'poses' must be a non-empty list of mesh files")
         poses = []
+    stems = [Path(p).stem for p in poses]
+    twice = sorted({n for n in stems if stems.count(n) > 1})
+    if twice:  # the poses are named by their file stems (poses.vtu's arrays, design.json)
+        problems.append(f"model.toml: pose files with the same name {twice}: the poses are "
+                        "named by their file names without the extension; rename one")
     n_expected = None
     if mesh is not None:
         n_expected = tracked.shape[0] if surface_rest else mesh.n_vertices
@@ -370,21 +393,32 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         problems.append("model.toml: [materials] must be a table")
         mats = {}
     try:
-        soft = material_from_spec(mats.get("soft", "silicone"), where="[materials].soft")
+        soft = material_from_spec(mats.get("soft", "silicone"), where="[materials].soft",
+                                  default_name="soft")
     except ValueError as exc:
         problems.append(str(exc))
     try:
-        stiff = material_from_spec(mats.get("stiff", "veroclear"), where="[materials].stiff")
+        stiff = material_from_spec(mats.get("stiff", "veroclear"), where="[materials].stiff",
+                                   default_name="stiff")
     except ValueError as exc:
         problems.append(str(exc))
     if soft is not None and stiff is not None:
+        # The fabrication files (STL shells, 3MF materials) are named by the materials:
+        # checked here, not after the stages have run.
+        from .export import ExportError, check_material_names
+
+        try:
+            check_material_names((soft.name, stiff.name))
+        except ExportError as exc:
+            problems.append(f"[materials]: {exc} (set name = \"...\" in a custom material's "
+                            "table)")
         found.append(f"materials: soft {soft.name} (mu {soft.mu:.3g} Pa), stiff {stiff.name} "
                      f"(mu {stiff.mu:.3g} Pa)")
     # ---------------- thickness
     thickness = None
     if mesh is not None and mesh.dim == 2:
         thickness = cfg.get("thickness", 5.0)
-        if not isinstance(thickness, (int, float)) or not math.isfinite(thickness) or thickness <= 0:
+        if not _is_number(thickness) or thickness <= 0:
             problems.append(f"model.toml: thickness must be a positive number, got {thickness!r}")
             thickness = None
         else:
@@ -405,7 +439,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         nv = mesh.n_vertices if mesh is not None else None
         if "vertices" in act:
             v = act["vertices"]
-            if not isinstance(v, list) or not v or not all(isinstance(i, int) for i in v):
+            if not isinstance(v, list) or not v or not all(_is_int(i) for i in v):
                 problems.append("[actuators].vertices must be a non-empty list of vertex indices")
             else:
                 verts = np.asarray(v, dtype=np.int64)
@@ -429,7 +463,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                     problems.append("[actuators].vertices: repeated indices")
         if "count" in act:
             c = act["count"]
-            if (not isinstance(c, list) or len(c) != 2 or not all(isinstance(i, int) for i in c)
+            if (not isinstance(c, list) or len(c) != 2 or not all(_is_int(i) for i in c)
                     or c[0] < 1 or c[0] > c[1]):
                 problems.append(f"[actuators].count must be [min, max] with 1 <= min <= max, "
                                 f"got {c!r}")
@@ -440,15 +474,29 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             if groups:
                 found.append(f"{len(groups)} clamps with {[len(g) for g in groups]} vertices")
         if kind in ("pin", "string") and "fixed_boxes" in act:
-            fixed = _clamp_groups({"boxes": act["fixed_boxes"]}, mesh, problems)
+            fb = act["fixed_boxes"]
+            if not isinstance(fb, list) or not fb:
+                problems.append(f"[actuators].fixed_boxes must be a non-empty list of boxes, "
+                                f"got {fb!r}")
+            else:
+                sub: list[str] = []
+                fixed = _clamp_groups({"boxes": fb}, mesh, sub)
+                problems.extend(p.replace("[actuators].boxes", "[actuators].fixed_boxes")
+                                for p in sub)
             if fixed:
                 found.append(f"fixed base: {sum(len(g) for g in fixed)} vertices held at rest")
+        if verts is not None and fixed:
+            inside = np.intersect1d(verts, np.concatenate(fixed))
+            if inside.size and kind != "clamp":
+                problems.append(f"[actuators].vertices {inside.tolist()} lie in the fixed base "
+                                "(fixed_boxes), which is held at rest: such a pin could not act")
         if kind == "string":
             ring = _ring(act.get("ring"), mesh, problems)
             if ring is not None:
                 found.append(f"string support ring: centre {ring['centre']}, radius "
                              f"{ring['radius']}")
-        elif kind in ("pin", "string") and verts is None and count is None:
+        if kind in ("pin", "string") and verts is None and count is None \
+                and "vertices" not in act and "count" not in act:
             problems.append("[actuators]: give 'vertices' (user layout) or 'count' (range)")
         if verts is not None:
             found.append(f"{verts.size} user-selected {kind} actuators")
@@ -466,7 +514,8 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                                 ("stage1", stage_tables["stage1"], "solver"),
                                 ("stage1", stage_tables["stage1"], "string_solver"),
                                 ("stage2", stage_tables["stage2"], "solver"),
-                                ("stage2", stage_tables["stage2"], "string_solver")):
+                                ("stage2", stage_tables["stage2"], "string_solver"),
+                                ("stage3", stage_tables["stage3"], "solver")):
         value = table.get(field, "ipopt") if isinstance(table, dict) else "ipopt"
         if value not in PIPELINE_SOLVERS:
             problems.append(f"[{label}].{field} must be one of {', '.join(PIPELINE_SOLVERS)}, "
@@ -482,6 +531,13 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         elif st == "equilibrium" and kind == "clamp":
             problems.append("[solver].start = 'equilibrium' is for user pin layouts; clamps "
                             "start at the targets")
+    if isinstance(solver, dict) and "tol" in solver:
+        tol = solver["tol"]
+        if not _is_number(tol) or not tol > 0:
+            problems.append(f"[solver].tol must be a positive number, got {tol!r}")
+    if soft is not None and stiff is not None and not stiff.mu > soft.mu:
+        problems.append(f"[materials]: the stiff material ({stiff.name}, mu {stiff.mu:.3g} Pa) "
+                        f"must be stiffer than the soft one ({soft.name}, mu {soft.mu:.3g} Pa)")
     if problems or mesh is None:
         return None, found, problems
     model = Model(
@@ -491,7 +547,22 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         fixed_groups=fixed, ring=ring,
         solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None,
         overrides={k: _toml_value(v) for k, v in (overrides or {}).items()})
+    from .pipeline import check_stage_tables  # the stage configs, as the stages read them
+
+    problems.extend(check_stage_tables(model))
+    if problems:
+        return None, found, problems
     return model, found, problems
+
+
+def _is_int(v) -> bool:
+    """An integer that is not a boolean (TOML's true is not vertex 1)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    """A finite real number that is not a boolean."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _is_3d_surface(path: Path) -> bool:
@@ -512,10 +583,10 @@ def _ring(spec, mesh: Mesh | None, problems: list[str]) -> dict | None:
     d = mesh.dim if mesh is not None else len(spec.get("centre", []))
     c, r, n = spec.get("centre"), spec.get("radius"), spec.get("normal")
     ok = True
-    if not isinstance(c, list) or len(c) != d or not all(isinstance(v, (int, float)) for v in c):
+    if not isinstance(c, list) or len(c) != d or not all(_is_number(v) for v in c):
         problems.append(f"[actuators.ring].centre must be {d} numbers, got {c!r}")
         ok = False
-    if not isinstance(r, (int, float)) or not r > 0:
+    if not _is_number(r) or not r > 0:
         problems.append(f"[actuators.ring].radius must be a positive number, got {r!r}")
         ok = False
     if d == 3 and (not isinstance(n, list) or len(n) != 3 or not any(n)):
@@ -530,9 +601,13 @@ def _ring(spec, mesh: Mesh | None, problems: list[str]) -> dict | None:
 
 def _clamp_groups(act: dict, mesh: Mesh | None, problems: list[str]) -> list[np.ndarray]:
     groups = []
+    for key in ("groups", "boxes"):
+        if key in act and (not isinstance(act[key], list) or not act[key]):
+            problems.append(f"[actuators].{key} must be a non-empty list, got {act[key]!r}")
+            return groups
     if "groups" in act:
         for k, g in enumerate(act["groups"]):
-            if not isinstance(g, list) or not g or not all(isinstance(i, int) for i in g):
+            if not isinstance(g, list) or not g or not all(_is_int(i) for i in g):
                 problems.append(f"[actuators].groups[{k}] must be a non-empty list of indices")
                 continue
             groups.append(np.asarray(g, dtype=np.int64))
@@ -541,9 +616,9 @@ def _clamp_groups(act: dict, mesh: Mesh | None, problems: list[str]) -> list[np.
             return groups
         d = mesh.dim
         for k, b in enumerate(act["boxes"]):
-            if not isinstance(b, list) or len(b) != 2 * d:
+            if not isinstance(b, list) or len(b) != 2 * d or not all(_is_number(v) for v in b):
                 problems.append(f"[actuators].boxes[{k}] must list {2 * d} numbers "
-                                f"(min corner, max corner)")
+                                f"(min corner, max corner), got {b!r}")
                 continue
             lo, hi = np.asarray(b[:d], float), np.asarray(b[d:], float)
             inside = np.flatnonzero(np.all((mesh.vertices >= lo) & (mesh.vertices <= hi), axis=1))
@@ -565,21 +640,81 @@ def _clamp_groups(act: dict, mesh: Mesh | None, problems: list[str]) -> list[np.
     return groups
 
 
+def _meshing_settings(meshing: dict) -> dict:
+    """The [meshing] settings that determine the tetrahedra (with their defaults)."""
+    return {"edge_length_fac": float(meshing.get("edge_length_fac", 0.05)),
+            "epsilon": float(meshing.get("epsilon", 1e-3)),
+            "coarsen": bool(meshing.get("coarsen", False))}
+
+
+def tet_cache_record(surface: Path, meshing: dict) -> dict:
+    """What a cached tetrahedralization was made from: the surface file (its name and a
+    SHA-256 of its bytes) and the meshing settings. Stored next to the cache as
+    ``<cache>.json``; a cache whose record differs is made again."""
+    import hashlib
+
+    return {"surface": Path(surface).name,
+            "surface_sha256": hashlib.sha256(Path(surface).read_bytes()).hexdigest(),
+            **_meshing_settings(meshing)}
+
+
+def write_tet_cache(cache: Path, mesh: Mesh, surface: Path, meshing: dict) -> None:
+    """Write a tetrahedralization cache and its record (:func:`tet_cache_record`), each
+    atomically; the record last, so an interrupted write leaves no valid-looking cache."""
+    from .mesh_io import _atomic_stream, write_mesh_vtu
+
+    cache = Path(cache)
+    record = _record_path(cache)
+    record.unlink(missing_ok=True)
+    write_mesh_vtu(cache, mesh)
+    text = json.dumps(tet_cache_record(surface, meshing), indent=1) + "\n"
+    _atomic_stream(record, lambda fh: fh.write(text.encode()))
+
+
+def _record_path(cache: Path) -> Path:
+    return cache.with_name(cache.name + ".json")
+
+
 def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
-    from .mesh_io import read_mesh, read_surface, write_mesh_vtu
+    from .mesh_io import read_mesh, read_surface
     from .meshing import tetrahedralize_surface
 
     V, F = read_surface(path)
     cache = d / meshing.get("cache", "rest_tets.vtu")
+    why = None
     if cache.is_file():
-        mesh = read_mesh(cache)
-        found.append(f"tetrahedra read from cache {cache.name}")
-    else:
-        mesh = tetrahedralize_surface(
-            V, F, edge_length_fac=float(meshing.get("edge_length_fac", 0.05)),
-            epsilon=float(meshing.get("epsilon", 1e-3)), coarsen=bool(meshing.get("coarsen", False)))
-        write_mesh_vtu(cache, mesh)
-        found.append(f"tetrahedralized the rest surface; cached as {cache.name}")
+        rec = _record_path(cache)
+        try:
+            stored = json.loads(rec.read_text())
+        except FileNotFoundError:
+            stored = None
+        except (OSError, ValueError) as exc:
+            stored = {"unreadable": str(exc)}
+        if stored is None:
+            mesh = read_mesh(cache)
+            found.append(f"tetrahedra read from cache {cache.name} (it has no record "
+                         f"{rec.name} of the surface and settings it was made from: delete it "
+                         "to tetrahedralize the surface again)")
+            log.warning("%s has no record %s: it is used as it is, though the surface or the "
+                        "[meshing] settings may have changed since", cache, rec.name)
+            return mesh, _embed(V, mesh), V
+        if stored == tet_cache_record(path, meshing):
+            mesh = read_mesh(cache)
+            found.append(f"tetrahedra read from cache {cache.name}")
+            return mesh, _embed(V, mesh), V
+        now = tet_cache_record(path, meshing)
+        changed = [k for k in [*now, *sorted(set(stored) - set(now))]
+                   if stored.get(k) != now.get(k)]  # the surface first, as in the record
+        why = ", ".join({"surface": "the surface file name",
+                         "surface_sha256": "the surface file"}.get(k, k) for k in changed)
+    s = _meshing_settings(meshing)
+    mesh = tetrahedralize_surface(V, F, edge_length_fac=s["edge_length_fac"],
+                                  epsilon=s["epsilon"], coarsen=s["coarsen"])
+    write_tet_cache(cache, mesh, path, meshing)
+    found.append(f"tetrahedralized the rest surface; cached as {cache.name}"
+                 + (f" (replacing a cache made before a change of {why})" if why else ""))
+    if why:
+        log.info("%s: %s changed since the cache was made: tetrahedralized again", cache, why)
     return mesh, _embed(V, mesh), V
 
 

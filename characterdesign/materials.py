@@ -120,10 +120,15 @@ def get_material(name: str) -> Material:
     return MATERIALS[key]
 
 
-def material_from_spec(spec: Any, *, where: str = "material") -> Material:
-    """A material from a model-file entry: a library name or a table ``{mu = .., kappa = ..}``.
+def material_from_spec(spec: Any, *, where: str = "material",
+                       default_name: str = "custom") -> Material:
+    """A material from a model-file entry: a library name or a table ``{mu = .., kappa = ..}``
+    (optional ``name`` and ``source``).
 
-    ``where`` names the entry in error messages (e.g. ``"[materials].soft"``).
+    ``where`` names the entry in error messages (e.g. ``"[materials].soft"``);
+    ``default_name`` is the name of a table without ``name`` (the model loader passes the
+    role, ``"soft"`` or ``"stiff"``, so that two custom materials get distinct names: the
+    fabrication files are named by them).
     """
     if isinstance(spec, Material):
         return spec
@@ -137,13 +142,14 @@ def material_from_spec(spec: Any, *, where: str = "material") -> Material:
         missing = {"mu", "kappa"} - set(spec)
         if unknown or missing:
             raise ValueError(
-                f"{where}: a custom material needs exactly the keys mu and kappa (in Pa)"
+                f"{where}: a custom material needs the keys mu and kappa (in Pa), and may have "
+                "name and source"
                 + (f"; missing {sorted(missing)}" if missing else "")
                 + (f"; unknown {sorted(unknown)}" if unknown else "")
             )
         try:
             return Material(
-                name=str(spec.get("name", "custom")), mu=spec["mu"], kappa=spec["kappa"],
+                name=str(spec.get("name", default_name)), mu=spec["mu"], kappa=spec["kappa"],
                 source=str(spec.get("source", "user-defined")),
             )
         except ValueError as exc:

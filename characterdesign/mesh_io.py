@@ -223,8 +223,19 @@ def _read_off(path: Path) -> tuple[np.ndarray, np.ndarray]:
     try:
         v, f, _ = igl.readOFF(str(path))
     except Exception as exc:
-        raise MeshFileError(f"cannot read {path} as OFF: {exc}") from exc
-    return np.asarray(v, dtype=np.float64), np.asarray(f, dtype=np.int64).reshape(-1, 3)
+        raise MeshFileError(f"cannot read {path} as OFF: {exc} (libigl reads OFF files whose "
+                            "faces all have the same number of vertices)") from exc
+    f = np.asarray(f, dtype=np.int64)
+    if f.size == 0:
+        f = f.reshape(0, 3)
+    if f.ndim != 2 or f.shape[1] < 3:
+        raise MeshFileError(f"{path}: OFF faces read as an array of shape {f.shape}; expected "
+                            "polygons of at least 3 vertices")
+    if f.shape[1] > 3:  # polygons (libigl keeps them whole): fan-triangulated, as OBJ's are
+        k = f.shape[1]
+        log.info("%s: fan-triangulated %d polygons of %d vertices", path, f.shape[0], k)
+        f = np.concatenate([f[:, [0, j, j + 1]] for j in range(1, k - 1)], axis=1).reshape(-1, 3)
+    return np.asarray(v, dtype=np.float64), f
 
 
 def _read_msh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -362,7 +373,7 @@ def read_surface(path, *, unit_scale: float = 1.0) -> tuple[np.ndarray, np.ndarr
     """Read a triangle surface (OBJ, PLY, STL, OFF), vertices in file order.
 
     Nothing is repaired or merged, except that STL corners are merged (see the module notes);
-    check the result with ``meshing.check_surface``. OBJ polygons are fan-triangulated.
+    check the result with ``meshing.check_surface``. OBJ and OFF polygons are fan-triangulated.
 
     Returns
     -------

@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["DesignRun", "StageRecord", "design_model", "stage_config", "stage_key",
            "save_checkpoint", "load_checkpoint", "pose_errors", "resimulate", "write_results",
-           "SOLVERS", "solve"]
+           "actuator_points", "model_stages", "check_stage_tables", "SOLVERS", "solve"]
 
 class UnsupportedModelError(ValueError):
     """The model asks for a feature that is not implemented yet."""
@@ -430,8 +430,9 @@ def stage_key(model: Model, solver: str, options: dict, stages: list[str]) -> st
     cfg = {k: v for k, v in model.config.items()
            if k not in later and k not in ("stages", "name", "description")}
     h = hashlib.sha256()
+    # The full poses too: the solves start from them (the interior vertices of the targets).
     for part in (__version__, model.mesh.vertices, model.mesh.cells, model.targets,
-                 model.tracked, cfg, solver, options, list(stages)):
+                 model.full_targets, model.tracked, cfg, solver, options, list(stages)):
         _digest(h, part)
     return h.hexdigest()[:20]
 
@@ -489,25 +490,18 @@ def load_checkpoint(directory, index: int, name: str, key: str) -> StageRecord |
         return None
 
 
-def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
-                 progress=None, stages=None, checkpoint_dir=None, restart: bool = False,
-                 **solver_options) -> DesignRun:
-    """Design a model with the stages it asks for (``stages`` in model.toml, or the argument):
-
-    - ``"actuation"``: stage 1 if [actuators].count gives a range, else the user's layout;
-    - ``"locations"``: stage 2, pins or strings (stage 1 makes a string model's layout
-      strings) slide along the surface, a round kept only if E_d and no pose's error grows;
-    - ``"materials"``: stage 3, the two-material layout for the actuators found before.
-
-    With ``checkpoint_dir`` every finished stage is stored there (``checkpoints/N-NAME.pkl``,
-    written atomically), and a later call with the same inputs restores finished stages
-    instead of recomputing them, so an interrupted run resumes at the first unfinished stage.
-    A checkpoint made with other inputs (mesh, targets, settings of this or an earlier stage,
-    solver) is ignored. ``restart=True`` recomputes every stage (and replaces the checkpoints).
-    """
+def model_stages(model: Model, stages=None) -> list[str]:
+    """The stages a run does: ``stages``, or the model's ``stages`` key, or the default
+    (``["actuation"]``; strings: ``["actuation", "locations"]``), checked against the model.
+    Raises UnsupportedModelError naming the problem."""
     default = ["actuation", "locations"] if model.actuator_kind == "string" else ["actuation"]
-    wanted = list(stages if stages is not None else model.config.get("stages", default))
+    given = stages if stages is not None else model.config.get("stages", default)
     order = list(STAGE_TABLES)
+    if (isinstance(given, str) or not isinstance(given, (list, tuple))
+            or not all(isinstance(s, str) for s in given)):
+        raise UnsupportedModelError(f"model {model.name}: stages must be a list of stage names "
+                                    f"({', '.join(order)}); got {given!r}")
+    wanted = list(given)
     if (not wanted or wanted[0] != "actuation" or set(wanted) - set(order)
             or wanted != sorted(wanted, key=order.index) or len(set(wanted)) != len(wanted)):
         raise UnsupportedModelError(
@@ -524,6 +518,70 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     if model.actuator_count is not None and model.actuator_kind == "clamp":
         raise UnsupportedModelError(
             f"model {model.name}: automatic selection is for pins and strings, not clamps")
+    return wanted
+
+
+def check_stage_tables(model: Model) -> list[str]:
+    """Problems of the model's stage tables ([stage1], [stage2], [stage3]) and of its
+    ``stages`` list, found without running anything: each table is read into its config
+    (unknown keys, bad values and types are named), as the stages will read it."""
+    from .stages import Stage1Config, Stage2Config, Stage3Config
+
+    problems = []
+    try:
+        model_stages(model)
+    except UnsupportedModelError as exc:
+        problems.append(str(exc))
+    for table, cls, fixed in (("stage1", Stage1Config, {"count": model.actuator_count or (1, 1)}),
+                              ("stage2", Stage2Config, {}), ("stage3", Stage3Config, {})):
+        cfg = model.config.get(table, {})
+        if not isinstance(cfg, dict):
+            continue  # named by the model loader
+        defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+        bad = False
+        for key, value in cfg.items():  # a value of the default's type (None: any)
+            default = defaults.get(key, dataclasses.MISSING)
+            if isinstance(default, bool):
+                ok = isinstance(value, bool)
+                what = "true or false"
+            elif isinstance(default, (int, float)):
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+                what = "a number"
+            elif isinstance(default, str):
+                ok = isinstance(value, str)
+                what = "a string"
+            else:
+                continue
+            if not ok:
+                problems.append(f"[{table}].{key} must be {what}, got {value!r}")
+                bad = True
+        if bad:
+            continue
+        try:
+            stage_config(model, table, cls, **fixed)
+        except (TypeError, ValueError) as exc:
+            msg = str(exc)
+            problems.append(msg if msg.startswith(f"[{table}]") else f"[{table}]: {msg}")
+    return problems
+
+
+def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
+                 progress=None, stages=None, checkpoint_dir=None, restart: bool = False,
+                 **solver_options) -> DesignRun:
+    """Design a model with the stages it asks for (``stages`` in model.toml, or the argument):
+
+    - ``"actuation"``: stage 1 if [actuators].count gives a range, else the user's layout;
+    - ``"locations"``: stage 2, pins or strings (stage 1 makes a string model's layout
+      strings) slide along the surface, a round kept only if E_d and no pose's error grows;
+    - ``"materials"``: stage 3, the two-material layout for the actuators found before.
+
+    With ``checkpoint_dir`` every finished stage is stored there (``checkpoints/N-NAME.pkl``,
+    written atomically), and a later call with the same inputs restores finished stages
+    instead of recomputing them, so an interrupted run resumes at the first unfinished stage.
+    A checkpoint made with other inputs (mesh, targets, settings of this or an earlier stage,
+    solver) is ignored. ``restart=True`` recomputes every stage (and replaces the checkpoints).
+    """
+    wanted = model_stages(model, stages)
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness, parallel=parallel)
@@ -866,6 +924,19 @@ def _stage1_dict(st) -> dict:
                       "objective": p.objective, "success": p.success} for p in st.path]}
 
 
+def actuator_points(terms, mesh) -> np.ndarray | None:
+    """(k, d) rest positions of the actuators' attachment points [unit], for the fabrication
+    files (``actuators.csv``, and pin holes in 2D): the pins' kernel points and the strings'
+    attachment points, in the order of ``terms``; None if there are none (clamps only)."""
+    pts = []
+    for t in terms:
+        if isinstance(t, PinActuators):
+            pts.append(t.rest_positions(mesh.vertices))
+        elif isinstance(t, SlidingStrings):
+            pts.append(np.asarray(t.locations, dtype=float).reshape(-1, mesh.dim))
+    return np.concatenate(pts) if pts else None
+
+
 def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     """Write the results folder, every file atomically: ``design.json``, ``poses.vtu`` (rest
     mesh with material and simulated/target displacements per pose), ``sparsity_path.png``
@@ -875,6 +946,16 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # design.json is written last: an older one goes first, so that a write cut short
+    # (Ctrl-C while rendering) leaves no design.json of another run beside this run's files.
+    (out / "design.json").unlink(missing_ok=True)
+    stale = out / "fabrication"
+    if run.final.name != "materials" and stale.is_dir():
+        import shutil
+
+        log.warning("%s is from an earlier run with a material stage; removed (this run has "
+                    "none)", stale)
+        shutil.rmtree(stale)
     m = run.model
     pdata = {}
     for i, name in enumerate(m.pose_names):
@@ -897,10 +978,8 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     if run.final.name == "materials":
         from .export import export_fabrication
 
-        pts = [t.rest_positions(m.mesh.vertices) for t in run.terms
-               if isinstance(t, PinActuators)]
         rep = export_fabrication(m.mesh, run.final.details.rho, out / "fabrication", unit=m.unit,
-                                 actuator_points=np.concatenate(pts) if pts else None,
+                                 actuator_points=actuator_points(run.terms, m.mesh),
                                  material_names=(m.soft.name, m.stiff.name),
                                  # 2D: keep the optimized layout (loops split at pinch
                                  # vertices); 3D: manifold shells need relabelling.
@@ -920,5 +999,22 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
         if run.stage1 is not None:
             images.append(out / "sparsity_path.png")
         write_report(run, out, images)
-    _atomic_text(out / "design.json", json.dumps(d, indent=2, allow_nan=True))
+    _atomic_text(out / "design.json", design_json(d))
     return out
+
+
+def _finite_or_null(obj):
+    """``obj`` with every non-finite float replaced by None (JSON has no NaN or infinity)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_null(v) for v in obj]
+    return obj
+
+
+def design_json(d: dict) -> str:
+    """design.json's text: standard JSON, a non-finite number (e.g. the distance of a
+    re-simulation that failed) written as null."""
+    return json.dumps(_finite_or_null(d), indent=2, allow_nan=False)

@@ -72,9 +72,10 @@ RUNS = "runs"
 MANIFEST = "sweep.json"
 
 # Keys of the stage tables: the config dataclass fields that pipeline.stage_config accepts
-# (design_model passes count, candidates and solver of stages 1 and 2 itself).
-_STAGE_TABLES = {"stage1": ("Stage1Config", {"count", "candidates", "solver"}),
-                 "stage2": ("Stage2Config", {"solver"}),
+# (count and candidates of stage 1 come from [actuators]; a table's solver key is read by the
+# pipeline, which passes it on).
+_STAGE_TABLES = {"stage1": ("Stage1Config", {"count", "candidates"}),
+                 "stage2": ("Stage2Config", set()),
                  "stage3": ("Stage3Config", set())}
 
 # Columns first in the table, after the override columns.
@@ -335,7 +336,7 @@ def _actuator_count(acts: dict) -> int:
 
 def _summary_of(run) -> tuple[dict, dict]:
     """The metrics row and the arrays of a finished DesignRun."""
-    from .pipeline import design_dict
+    from .pipeline import design_dict, design_json
 
     d = design_dict(run)
     m = run.model
@@ -389,7 +390,7 @@ def _summary_of(run) -> tuple[dict, dict]:
         arrays["clamp_motions"] = np.asarray([p["motions"] for p in acts["poses"]], float)
     if run.final.name == "materials":
         arrays["rho"] = np.asarray(run.final.details.rho, float)  # (m,) 0 soft, 1 stiff
-    arrays["design_json"] = np.array(json.dumps(d, allow_nan=True))
+    arrays["design_json"] = np.array(design_json(d))
     return row, arrays
 
 

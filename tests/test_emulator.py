@@ -137,12 +137,47 @@ def test_emulator_watchdog_stops_and_locks_goals():
     assert s.watchdog_error and s.get("bus_watchdog") == -1
     assert s.get("goal_position") == s.get("present_position") < 3000  # stopped where it was
     stopped = s.get("present_position")
-    assert _write(emu, 1, 116, 3000, 4)[0].params[0] == protocol.ERR_ACCESS
+    # e-Manual (Bus Watchdog 98): goal values become read-only and a write gets a Data Range Error
+    assert _write(emu, 1, 116, 3000, 4)[0].params[0] == protocol.ERR_DATA_RANGE
+    assert _write(emu, 1, 102, 10, 2)[0].params[0] == protocol.ERR_DATA_RANGE
     t[0] = 0.5
     emu.tick()
     assert s.get("present_position") == stopped
     assert _write(emu, 1, 98, 0, 1)[0].params[0] == 0  # clears the error
     assert _write(emu, 1, 116, 3000, 4)[0].params[0] == 0
+
+
+def test_emulator_watchdog_runs_only_with_torque_on():
+    """e-Manual: the bus watchdog monitors the communication interval while Torque Enable is 1."""
+    t = [0.0]
+    emu = Emulator(EmulatorConfig(servo_ids=(1,), positions=(1000,)), clock=lambda: t[0])
+    _write(emu, 1, 98, 5, 1)  # 100 ms, torque off
+    t[0] = 1.0
+    emu.tick()
+    s = emu.servos[1]
+    assert not s.watchdog_error and s.get("bus_watchdog") == 5
+    assert _write(emu, 1, 116, 1500, 4)[0].params[0] == 0  # goals still accepted
+    _write(emu, 1, 64, 1, 1)  # torque on at t = 1.0
+    t[0] = 1.09
+    emu.tick()
+    assert not s.watchdog_error
+    t[0] = 1.2
+    emu.tick()
+    assert s.watchdog_error and s.get("bus_watchdog") == -1
+
+
+def test_lose_fault_also_drops_broadcasts():
+    """A lost instruction never arrives, broadcast or not: servo 2 keeps its torque."""
+    emu = Emulator(EmulatorConfig(servo_ids=(1, 2, 3)))
+    for sid in (1, 2, 3):
+        _write(emu, sid, 64, 1, 1)
+    emu.add_fault(Fault("lose", servo_id=2))
+    torque_off = protocol.build_packet(protocol.BROADCAST_ID, protocol.INST_WRITE, bytes([64, 0, 0]))
+    assert emu.receive(torque_off) == b""  # no status packets for a broadcast
+    assert [emu.servos[sid].get("torque_enable") for sid in (1, 2, 3)] == [0, 1, 0]
+    out = protocol.PacketParser().feed(emu.receive(protocol.build_packet(protocol.BROADCAST_ID, protocol.INST_PING)))
+    assert sorted(p.id for p in out) == [1, 3]
+    assert emu.lost == 2
 
 
 def test_emulator_hardware_error_alert_shutdown_and_reboot():

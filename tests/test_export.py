@@ -77,6 +77,19 @@ def cube_checkerboard(mesh):
     return (c.sum(axis=1) % 2).astype(float)
 
 
+@pytest.mark.parametrize("names, message", [
+    (("soft", "Soft"), "must differ"),  # one file on a case-insensitive file system
+    (("soft\nendsolid soft", "stiff"), "file name"),  # would end the STL solid early
+    (("a/b", "stiff"), "file name"),
+])
+def test_material_names_that_cannot_name_files_are_refused(tmp_path, names, message):
+    mesh = box3d(2, 1, 1)
+    with pytest.raises(ExportError, match=message):
+        export_fabrication(mesh, np.array([0.0, 1.0] * (mesh.n_cells // 2)), tmp_path,
+                           material_names=names)
+    assert list(tmp_path.iterdir()) == []
+
+
 # ---------------------------------------------------------------------- 3D
 def test_3d_shells_stl_3mf_vtu(tmp_path):
     mesh = box3d(4, 2, 2)  # 4 x 1 x 1
@@ -312,3 +325,31 @@ def test_2d_points_outside_are_named_with_their_distance(tmp_path):
     msg = [w for w in rep.warnings if "outside" in w]
     assert len(msg) == 1 and msg[0].startswith(
         "actuator points 0, 1 lie outside the character, by up to 0.5 mm"), msg
+
+
+def test_fabrication_gets_the_pins_and_the_strings_attachment_points():
+    from characterdesign.actuators import ClampActuators, PinActuators
+    from characterdesign.pipeline import actuator_points
+    from characterdesign.sliding import SlidingStrings
+
+    mesh = grid2d(4, 2, 4.0, 2.0)
+    pins = PinActuators(vertices=[0, 3])
+    strings = SlidingStrings([[1.0, 2.0], [3.0, 2.0]], [[1.0, 9.0], [3.0, 9.0]], np.zeros((1, 2)),
+                             centre=[2.0, 1.0], radius=8.0)
+    P = actuator_points([pins, ClampActuators([np.array([4])], fixed=True), strings], mesh)
+    np.testing.assert_array_equal(P, np.vstack([mesh.vertices[[0, 3]],
+                                                [[1.0, 2.0], [3.0, 2.0]]]))
+    assert actuator_points([ClampActuators([np.array([4])])], mesh) is None
+
+
+def test_design_json_has_no_nan():
+    import json
+
+    from characterdesign.pipeline import design_json
+
+    text = design_json({"resimulation": {"max_distance": float("nan"), "ok": False},
+                        "errors": [1.5, float("inf")]})
+    assert json.loads(text) == {"resimulation": {"max_distance": None, "ok": False},
+                                "errors": [1.5, None]}
+    assert "NaN" not in text and "Infinity" not in text
+

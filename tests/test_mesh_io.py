@@ -187,6 +187,27 @@ def test_unreadable_files(tmp_path):
         read_mesh(tmp_path / "x.foo")
 
 
+def test_off_polygons_are_fan_triangulated(tmp_path):
+    """libigl reads an all-quad OFF as (k, 4) faces: they are split as OBJ polygons are (the
+    indices used to be regrouped into wrong triangles)."""
+    V = [(0, 0), (1, 0), (1, 1), (0, 1), (2, 0), (2, 1), (3, 0), (3, 1)]
+    quads = [(0, 1, 2, 3), (1, 4, 5, 2), (4, 6, 7, 5)]
+    (tmp_path / "q.off").write_text(
+        f"OFF\n{len(V)} {len(quads)} 0\n" + "".join(f"{x} {y} 0\n" for x, y in V)
+        + "".join("4 " + " ".join(map(str, q)) + "\n" for q in quads))
+    (tmp_path / "q.obj").write_text("".join(f"v {x} {y} 0\n" for x, y in V)
+                                    + "".join("f " + " ".join(str(i + 1) for i in q) + "\n"
+                                              for q in quads))
+    off, obj = read_mesh(tmp_path / "q.off"), read_mesh(tmp_path / "q.obj")
+    assert off.n_cells == 6
+    np.testing.assert_array_equal(off.cells, obj.cells)
+    assert off.volumes.sum() == pytest.approx(3.0)
+    (tmp_path / "two.off").write_text(  # 2 quads: 8 indices, not a multiple of 3
+        "OFF\n6 2 0\n" + "".join(f"{x} {y} 0\n" for x, y in V[:6])
+        + "4 0 1 2 3\n4 1 4 5 2\n")
+    assert read_mesh(tmp_path / "two.off").n_cells == 4
+
+
 def test_mixed_cell_types_rejected(tmp_path):
     import pyvista as pv
 

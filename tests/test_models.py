@@ -1,6 +1,7 @@
 """Model folders: validation of good and bad models, the design command end to end."""
 
 import functools
+import re
 import shutil
 from pathlib import Path
 
@@ -44,17 +45,72 @@ def test_bundled_model_is_valid():
         (d / "pose1.obj").read_text().replace("v ", "v nan ", 1).replace("nan ", "", 0)),
      "pose1"),
     (lambda d: _edit(d, 'unit = "mm"', 'unit = "parsec"'), "unit"),
+    # The fabrication files are named by the materials: checked before anything runs.
+    (lambda d: (_edit(d, 'soft = "silicone"', 'soft = {name = "rubber", mu = 1e5, kappa = 1e7}'),
+                _edit(d, 'stiff = "veroclear"',
+                      'stiff = {name = "Rubber", mu = 1e8, kappa = 1e9}')), "must differ"),
+    (lambda d: _edit(d, 'soft = "silicone"', 'soft = {name = "a/b", mu = 1e5, kappa = 1e7}'),
+     "file name"),
+    (lambda d: _edit(d, 'stiff = "veroclear"', 'stiff = "silicone"'), "must be stiffer"),
+    # Misspelt keys of the other tables would be ignored (here: no base held).
+    (lambda d: _edit(d, 'kind = "pin"', 'kind = "pin"\nfixed_box = [[0, 0, 1, 1]]'),
+     "[actuators]: unknown keys ['fixed_box']"),
+    (lambda d: _edit(d, 'name = "ipopt-gn"', 'nmae = "alm"'), "[solver]: unknown keys"),
+    (lambda d: _edit(d, 'name = "ipopt-gn"', 'tol = -1'), "[solver].tol must be a positive"),
+    (lambda d: _edit(d, 'vertices = [564, 277, 339, 48]', 'vertices = [564, 277, 339, true]'),
+     "list of vertex indices"),
+    (lambda d: _edit(d, 'thickness = 5.0', 'thickness = true'), "thickness must be"),
+    (lambda d: _edit(d, 'kind = "pin"', 'kind = "pin"\nfixed_boxes = []'),
+     "[actuators].fixed_boxes must be a non-empty list"),
+    (lambda d: _edit(d, 'kind = "pin"', 'kind = "pin"\nfixed_boxes = [[0, 0, "a", 7]]'),
+     "[actuators].fixed_boxes[0] must list 4 numbers"),
+    (lambda d: (_edit(d, 'kind = "pin"', 'kind = "clamp"\ngroups = 5'),
+                _edit(d, "vertices = [564, 277, 339, 48]\n", "")),
+     "[actuators].groups must be a non-empty list"),
+    (lambda d: (shutil.copy(d / "pose1.obj", d / "pose1.ply"),
+                _edit(d, 'poses = ["pose1.obj",', 'poses = ["pose1.obj", "pose1.ply",')),
+     "pose files with the same name ['pose1']"),
+    # The stage tables and the stage list, checked before anything runs.
+    (lambda d: _edit(d, 'thickness = 5.0', 'thickness = 5.0\nstages = ["actuation", "materialz"]'),
+     "stages must be"),
+    (lambda d: _edit(d, 'thickness = 5.0', 'thickness = 5.0\nstages = 5'),
+     "stages must be a list"),
+    (lambda d: _edit(d, 'name = "ipopt-gn"', 'name = "ipopt-gn"\n[stage3]\nk_smoth = 0.1'),
+     "[stage3]: unknown keys ['k_smoth']"),
+    (lambda d: _edit(d, 'name = "ipopt-gn"', 'name = "ipopt-gn"\n[stage3]\nk_soft = "abc"'),
+     "[stage3].k_soft must be a number"),
+    (lambda d: _edit(d, 'name = "ipopt-gn"', 'name = "ipopt-gn"\n[stage3]\nk_mat_factor = 0.5'),
+     "[stage3]"),
+    (lambda d: _edit(d, 'name = "ipopt-gn"', 'name = "ipopt-gn"\n[stage3]\nsolver = "bogus"'),
+     "[stage3].solver must be one of"),
 ])
 def test_bad_models_give_clear_errors(bar, tmp_path, breakage, message):
     breakage(bar)
     rep = validate_model(bar)
     assert not rep.ok
     assert any(message in p for p in rep.problems), rep.problems
-    with pytest.raises(ModelError, match=message):
+    with pytest.raises(ModelError, match=re.escape(message)):
         load_model(bar)
     out = tmp_path / "out"
     assert main(["design", str(bar), "--out", str(out)]) == 2
     assert not out.exists()  # nothing written for an invalid model
+
+
+def test_string_model_needs_vertices_or_count(tmp_path):
+    d = tmp_path / "te"
+    shutil.copytree(TE, d)
+    _edit(d, "count = [5, 5]\n", "")
+    rep = validate_model(d)
+    assert any("give 'vertices' (user layout) or 'count'" in p for p in rep.problems), \
+        rep.problems
+
+
+def test_unnamed_custom_materials_are_named_by_their_role(bar):
+    _edit(bar, 'soft = "silicone"', 'soft = {mu = 1e5, kappa = 1e7}')
+    _edit(bar, 'stiff = "veroclear"', 'stiff = {mu = 1e8, kappa = 1e9}')
+    m = load_model(bar)
+    assert (m.soft.name, m.stiff.name) == ("soft", "stiff")
+    assert (m.soft.mu, m.stiff.mu) == (1e5, 1e8)
 
 
 def test_nan_in_pose_is_named(bar):
@@ -132,6 +188,7 @@ def test_design_set_changes_one_run_only(bar, tmp_path, capsys):
     ("actuators.vertices=[564, 99999]", "outside"),
     ("stage9.k_init=1", "unknown table or key 'stage9'"),
     ("stage3.k_smoth=0.1", "has no key 'k_smoth'"),
+    ("stage1.count=[1, 2]", "has no key 'count'"),  # [actuators].count sets it
 ])
 def test_bad_set_is_named(bar, tmp_path, capsys, setting, message):
     out = tmp_path / "res"
@@ -141,6 +198,13 @@ def test_bad_set_is_named(bar, tmp_path, capsys, setting, message):
     assert main(["validate", str(bar), "--set", setting]) == 2
     cap = capsys.readouterr()
     assert message in cap.err + cap.out
+
+
+@pytest.mark.parametrize("setting", ["stage1.solver=ipopt", "stage2.solver=ipopt",
+                                     "stage3.solver=ipopt"])
+def test_set_takes_the_stage_solver_keys(bar, setting):
+    """The stage tables' solver keys are model.toml keys (README): --set takes them too."""
+    assert main(["validate", str(bar), "--set", setting]) == 0
 
 
 def test_ipopt_and_alm_agree_on_bar2d():
@@ -156,6 +220,39 @@ def test_simulate_command_holds_pins_at_targets(capsys):
     assert main(["-q", "simulate", str(BAR)]) == 0
     out = capsys.readouterr().out
     assert out.count("Newton iterations") == 3
+
+
+def test_simulate_holds_a_fixed_base_at_rest(bar, capsys, monkeypatch):
+    import characterdesign.forward as fwd
+
+    _edit(bar, "vertices = [564, 277, 339, 48]",
+          "vertices = [564, 277, 339, 48]\nfixed_boxes = [[-1.0, -1.0, 0.5, 11.0]]")
+    # A pin in the base is refused (it could not act)...
+    assert any("lie in the fixed base" in p for p in validate_model(bar).problems)
+    _edit(bar, "vertices = [564, 277, 339, 48]", "vertices = [277, 339, 48]")
+    model = load_model(bar)  # ... one pin fewer
+    base = np.concatenate(model.fixed_groups)
+    assert base.size > 0 and not np.isin(base, model.actuator_vertices).any()
+    seen = []
+    inner = fwd.simulate
+
+    def spy(fem, loading, **kw):
+        seen.append(loading)
+        return inner(fem, loading, **kw)
+
+    monkeypatch.setattr(fwd, "simulate", spy)
+    assert main(["-q", "simulate", str(bar)]) == 0
+    assert len(seen) == 3
+    for ld in seen:
+        at = np.flatnonzero(np.isin(ld.prescribed_vertices, base))
+        assert at.size == base.size
+        np.testing.assert_array_equal(ld.prescribed_positions[at],
+                                      model.mesh.vertices[ld.prescribed_vertices[at]])
+
+
+def test_simulate_refuses_string_models(capsys):
+    assert main(["-q", "simulate", str(TE)]) == 2
+    assert "strings pull through a ring" in capsys.readouterr().err
 
 
 def test_rest_surface_out_of_plane_is_not_a_2d_mesh(bar):
@@ -207,6 +304,39 @@ vertices = {ends}
 edge_length_fac = 0.1
 """)
     return V
+
+
+def test_tet_cache_is_made_again_when_its_surface_or_settings_change(tmp_path):
+    d = tmp_path / "box3d"
+    _write_surface_model(d)
+    assert any("tetrahedralized" in f for f in validate_model(d).found)
+    record = d / "rest_tets.vtu.json"
+    assert record.is_file()
+    assert any(f == "tetrahedra read from cache rest_tets.vtu" for f in validate_model(d).found)
+    n_cells = load_model(d).mesh.n_cells
+    # Another [meshing] setting (here as a --set would give it): tetrahedralized again.
+    rep = validate_model(d, overrides={"meshing.edge_length_fac": 0.2})
+    assert any("replacing a cache made before a change of edge_length_fac" in f
+               for f in rep.found), rep.found
+    assert load_model(d, overrides={"meshing.edge_length_fac": 0.2}).mesh.n_cells < n_cells
+    # The surface scaled by 2 (a changed file): tetrahedralized again, at the new size.
+    text = (d / "rest.obj").read_text().splitlines()
+    scaled = [" ".join(["v"] + [f"{2 * float(c):.17g}" for c in ln.split()[1:]])
+              if ln.startswith("v ") else ln for ln in text]
+    (d / "rest.obj").write_text("\n".join(scaled) + "\n")
+    for k in (1, 2):  # the poses too, so the model stays valid
+        p = d / f"pose{k}.obj"
+        lines = p.read_text().splitlines()
+        p.write_text("\n".join(" ".join(["v"] + [f"{2 * float(c):.17g}" for c in ln.split()[1:]])
+                               if ln.startswith("v ") else ln for ln in lines) + "\n")
+    rep = validate_model(d)
+    assert rep.ok, rep.problems
+    assert any("a change of the surface file, edge_length_fac" in f for f in rep.found), rep.found
+    assert load_model(d).size == pytest.approx(60.0, rel=0.01)
+    # A cache without its record is used, with a message that says so.
+    record.unlink()
+    rep = validate_model(d)
+    assert any("has no record rest_tets.vtu.json" in f for f in rep.found), rep.found
 
 
 def test_surface_model_3d_embedded_targets(tmp_path):

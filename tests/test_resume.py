@@ -95,10 +95,41 @@ def test_interrupted_in_stage_2_resumes_at_stage_2(model_dir, reference, tmp_pat
     # A restored run writes a complete results folder.
     again = design_model(load_model(model_dir), checkpoint_dir=out)
     assert all(s.restored for s in again.stages)
+    # Files of an earlier run with a material stage: not left to look like this run's.
+    (out / "fabrication").mkdir()
+    (out / "fabrication" / "soft.stl").write_text("solid soft\nendsolid soft\n")
+    (out / "design.json").write_text('{"stages": "an older run"}')
     write_results(again, out, render=False)
+    assert not (out / "fabrication").exists()
     d = json.loads((out / "design.json").read_text())
     assert [s["name"] for s in d["stages"]] == ["initial_actuation", "locations"]
     assert (out / "poses.vtu").is_file() and (out / "sparsity_path.png").is_file()
+
+
+def test_ctrl_c_inside_an_ipopt_solve_is_not_taken_for_a_result(model_dir, monkeypatch,
+                                                                 tmp_path):
+    """A real SIGINT while IPOPT iterates in stage 2: casadi catches its KeyboardInterrupt and
+    ends IPOPT with a failure status. The run must stop (not carry on, not checkpoint stage 2
+    as a failed result)."""
+    import characterdesign.solvers.ipopt as ipopt_mod
+
+    out = tmp_path / "out"
+    fired = []
+    inner = ipopt_mod._IterationClock.eval
+
+    def eval_with_ctrl_c(self, arg):
+        if not fired and len(self.times) == 2 and (out / "checkpoints" /
+                                                   "1-actuation.pkl").exists():
+            fired.append(True)
+            signal.raise_signal(signal.SIGINT)  # as the terminal sends it
+        return inner(self, arg)
+
+    monkeypatch.setattr(ipopt_mod._IterationClock, "eval", eval_with_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        design_model(load_model(model_dir), checkpoint_dir=out)
+    assert fired
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["1-actuation.pkl"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
 
 
 def test_restart_and_changed_inputs_recompute(model_dir, tmp_path):
@@ -124,6 +155,24 @@ def test_restart_and_changed_inputs_recompute(model_dir, tmp_path):
                                                         "stage1.max_candidates": 20}),
                        checkpoint_dir=out)
     assert run.stages[0].restored and not run.stages[1].restored
+
+
+def test_checkpoint_key_covers_every_target_vertex(model_dir):
+    """The solves start from the full target poses: an interior vertex moved in a pose file
+    (not a tracked point) makes another key."""
+    import dataclasses
+
+    from characterdesign.pipeline import stage_key
+
+    m = load_model(model_dir)
+    inner = np.setdiff1d(np.arange(m.mesh.n_vertices), m.mesh.boundary_vertices)
+    assert inner.size and m.full_targets is not None
+    moved = m.full_targets.copy()
+    moved[0, inner[0]] += 0.1
+    key = stage_key(m, "ipopt-gn", {}, ["actuation"])
+    assert stage_key(m, "ipopt-gn", {}, ["actuation"]) == key
+    assert stage_key(dataclasses.replace(m, full_targets=moved), "ipopt-gn", {},
+                     ["actuation"]) != key
 
 
 def test_cli_killed_with_sigkill_resumes(model_dir, reference, tmp_path):

@@ -492,3 +492,155 @@ def test_emulator_launcher_script(rig):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+# --- torque off that is not confirmed ---------------------------------------------------------------
+
+def _cli_play(tmp_path, rig, emu, *extra):
+    folder = write_design(tmp_path / "result", REST, POSES)
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(rig_to_toml(rig))
+    args = build_parser().parse_args(["servo", "play", str(folder), "--rig", str(rig_file), "--port", emu.port,
+                                      "--seconds-per-pose", "0.3", "--hold", "0.2", *extra])
+    out, err = io.StringIO(), io.StringIO()
+    return run(args, stdout=out, stderr=err), out.getvalue(), err.getvalue()
+
+
+def test_torque_off_not_confirmed_after_playback_is_reported(tmp_path, rig, emulator, monkeypatch):
+    """Servo 3 stops hearing the bus at the end (cable fault): it keeps its torque, and the CLI
+    must say so and exit 1 instead of reporting success."""
+    from characterdesign.hardware import controller
+
+    real_play = controller.play
+
+    def play_then_cable_fault(*args, **kwargs):
+        report = real_play(*args, **kwargs)
+        emulator.inject(kind="lose", servo_id=3)
+        return report
+
+    monkeypatch.setattr(controller, "play", play_then_cable_fault)
+    code, out, err = _cli_play(tmp_path, rig, emulator)
+    assert emulator.state()[3]["torque_enable"] == 1  # really still on
+    assert code == 1
+    assert "torque off NOT confirmed" in out.splitlines()[-1]
+    assert "servo(s) 3" in err and "Switch the servo power off" in err
+
+    emulator.clear_faults()
+    emulator.poke(3, "torque_enable", 0)
+    monkeypatch.setattr(controller, "play", play_then_cable_fault)
+    report = run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert report.frames_sent == report.frames_planned and report.torque_unconfirmed == (3,)
+
+
+def test_torque_off_not_confirmed_after_an_error_is_reported(tmp_path, rig, emulator, monkeypatch):
+    from characterdesign.hardware import controller
+
+    real_play = controller.play
+
+    def cable_fault_then_play(*args, **kwargs):
+        emulator.inject(kind="lose", servo_id=3)  # servo 3 hears nothing: playback stops
+        return real_play(*args, **kwargs)
+
+    monkeypatch.setattr(controller, "play", cable_fault_then_play)
+    code, out, err = _cli_play(tmp_path, rig, emulator)
+    assert code == 1
+    assert "error: string3 (servo 3): sync read of present state: no status packet" in err
+    assert "torque was switched off on every servo" not in err
+    assert "servo(s) 3" in err and "Switch the servo power off" in err
+    assert emulator.state()[3]["torque_enable"] == 1
+    assert all(emulator.state()[sid]["torque_enable"] == 0 for sid in (1, 2, 4, 5))
+
+
+# --- a second signal during the cleanup ---------------------------------------------------------------
+
+def test_signal_guard_raises_only_for_the_first_signal():
+    from characterdesign.hardware.controller import signal_guard
+    from characterdesign.hardware.errors import PlaybackInterrupted
+
+    with signal_guard():
+        with pytest.raises(PlaybackInterrupted) as info:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)  # the handler runs here
+        assert info.value.signum == signal.SIGINT
+        os.kill(os.getpid(), signal.SIGTERM)  # recorded, not raised
+        time.sleep(0.05)
+
+
+def test_second_ctrl_c_while_stopping_still_switches_torque_off(tmp_path, rig, emulator, monkeypatch):
+    """The second Ctrl-C arrives while ServoSession.__exit__ logs why it stops, before it starts
+    switching off: torque must still be switched off on every servo."""
+    import logging
+
+    from characterdesign.hardware import controller
+    from characterdesign.hardware.errors import PlaybackInterrupted
+
+    fired = []
+
+    class SecondCtrlC(logging.Handler):
+        def emit(self, record):
+            if record.getMessage().startswith("stopping") and not fired:
+                fired.append(record.getMessage())
+                os.kill(os.getpid(), signal.SIGINT)
+
+    def ctrl_c_during_play(*args, **kwargs):
+        assert all(s["torque_enable"] == 1 for s in emulator.state().values())
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(1.0)
+        pytest.fail("SIGINT did not interrupt playback")
+
+    monkeypatch.setattr(controller, "play", ctrl_c_during_play)
+    handler = SecondCtrlC()
+    log = logging.getLogger("characterdesign.hardware.controller")
+    log.addHandler(handler)
+    try:
+        with pytest.raises(PlaybackInterrupted):
+            run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    finally:
+        log.removeHandler(handler)
+    assert fired
+    state = emulator.state()
+    assert all(s["torque_enable"] == 0 and s["bus_watchdog"] == 0 for s in state.values()), state
+
+
+# --- checked before the servos move ------------------------------------------------------------------
+
+@pytest.mark.parametrize("rate, text", [(5.0, "watchdog_ms = 300.0: shorter than two update periods"),
+                                        (500.0, "on the wire, more than 80% of the 2 ms period")])
+def test_rate_option_gets_the_rigs_watchdog_and_wire_time_checks(tmp_path, rig, emulator, rate, text):
+    options = PlaybackOptions(seconds_per_pose=0.3, hold_s=0.2, rate_hz=rate)
+    with pytest.raises(ValueError, match="rate_hz = ") as info:
+        run_playback(_design(tmp_path), rig, _bus(rig, emulator), options)
+    assert text in str(info.value)
+    assert emulator.stats()["counts"] == {}  # no port traffic at all
+    code, _, err = _cli_play(tmp_path, rig, emulator, "--rate", f"{rate:g}")
+    assert code == 2 and text in err
+    assert emulator.stats()["counts"] == {}
+
+
+def test_watchdog_error_latched_by_a_crashed_run_does_not_block_the_next(tmp_path, rig, emulator):
+    """A controller armed the servos and died without its cleanup (SIGKILL, USB unplugged): the
+    watchdog trips and latches. The next playback clears it before writing any goal."""
+    bus = _bus(rig, emulator)
+    crashed = ServoSession(bus, rig)
+    crashed.__enter__()
+    crashed.arm(crashed.present_positions())
+    bus.close()  # no __exit__
+    time.sleep(3 * WATCHDOG_MS / 1e3)
+    assert all(s["watchdog_error"] and s["torque_enable"] == 1 for s in emulator.state().values())
+    report = run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert report.frames_sent == report.frames_planned
+    state = emulator.state()
+    assert all(not s["watchdog_error"] and s["torque_enable"] == 0 for s in state.values())
+    assert emulator.rejected() == []
+
+
+def test_unwritable_log_is_refused_before_the_port_is_opened(tmp_path, rig, emulator):
+    in_the_way = tmp_path / "a_file"
+    in_the_way.write_text("not a folder")
+    for log in (in_the_way / "log.csv", tmp_path):  # a file where a folder should be; a folder
+        with pytest.raises(ValueError, match="cannot write"):
+            run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST, log_path=log)
+        assert emulator.stats()["counts"] == {} and emulator.torque_log() == []
+    code, _, err = _cli_play(tmp_path, rig, emulator, "--log", str(in_the_way / "log.csv"))
+    assert code == 2 and "cannot write" in err and "Traceback" not in err
+    assert emulator.stats()["counts"] == {}

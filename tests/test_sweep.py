@@ -238,7 +238,8 @@ def test_progress_exception_stops_the_sweep_and_a_rerun_resumes(tiny, tmp_path, 
 
 @pytest.fixture(scope="module")
 def failing_sweep(tiny, scheduler, tmp_path_factory):
-    """k_init in {1e-3, -1, 1e-1}: the negative weight is refused by Stage1Config."""
+    """k_init in {1e-3, -1, 1e-1}: the negative weight is refused (Stage1Config's check, when
+    the model is read)."""
     out = tmp_path_factory.mktemp("failing") / "sweep"
     rows = []
     table = run_sweep(tiny, {"stage1.k_init": [1e-3, -1.0, 1e-1]}, out, scheduler=scheduler,
@@ -251,8 +252,9 @@ def test_failed_run_is_recorded_and_the_others_complete(failing_sweep, tiny, sch
     assert [r[:2] for r in rows] == [(1, 3), (2, 3), (3, 3)]
     assert table["stage1.k_init"].tolist() == [1e-3, -1.0, 1e-1]  # grid order
     bad = table[table["stage1.k_init"] < 0].iloc[0]
-    assert bad["status"] == "failed" and bad["error"].startswith("ValueError: ")
-    assert "k_init must be > 0" in bad["error"]
+    # refused when the model is read with the override, before anything runs
+    assert bad["status"] == "failed" and bad["error"].startswith("ModelError: ")
+    assert "[stage1]: k_init must be > 0" in bad["error"]
     assert np.isnan(bad["max_error"])
     good = table[table["stage1.k_init"] > 0]
     assert (good["status"] == "ok").all() and good["error"].isna().all()

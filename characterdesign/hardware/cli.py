@@ -4,8 +4,9 @@ The main CLI calls :func:`add_servo_parser` on its subparsers and :func:`run` wi
 arguments (the parser also sets ``func=run``). This module imports nothing heavy at import
 time: dynamixel-sdk is loaded only when a command talks to a real bus.
 
-Exit codes: 0 success, 1 refused design / servo or bus error, 2 bad arguments or files,
-128 + signal number when interrupted (130 for Ctrl-C, 143 for SIGTERM).
+Exit codes: 0 success, 1 refused design / servo or bus error / torque off not confirmed on
+some servo, 2 bad arguments or files (rig, design, ``--rate``, ``--log``), 128 + signal number
+when interrupted (130 for Ctrl-C, 143 for SIGTERM).
 """
 
 from __future__ import annotations
@@ -85,6 +86,12 @@ def _err(out: TextIO, text: str) -> None:
     print(f"error: {text}", file=out)
 
 
+def _power_warning(out: TextIO, unconfirmed) -> None:
+    ids = ", ".join(str(i) for i in unconfirmed)
+    print(f"WARNING: torque off could NOT be confirmed on servo(s) {ids}: they may still hold or pull their "
+          "strings. Switch the servo power off now.", file=out)
+
+
 def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO | None = None) -> int:
     """Execute a parsed ``servo`` command; returns the exit code."""
     from .errors import DesignRefused, PlaybackInterrupted, ServoError
@@ -97,7 +104,7 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
         if args.servo_command == "calibrate":
             return _calibrate(args, out)
         if args.servo_command == "play":
-            return _play(args, out)
+            return _play(args, out, err)
         _err(err, f"unknown servo command {args.servo_command!r}")
         return 2
     except DesignRefused as exc:
@@ -105,12 +112,24 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
         return 1
     except ValueError as exc:
         _err(err, str(exc))
+        unconfirmed = getattr(exc, "torque_unconfirmed", ())
+        if unconfirmed:
+            _power_warning(err, unconfirmed)
+            return 1
         return 2
     except ServoError as exc:
-        _err(err, f"{exc}\ntorque was switched off on every servo that answered.")
+        if exc.torque_unconfirmed:
+            _err(err, str(exc))
+            _power_warning(err, exc.torque_unconfirmed)
+        else:
+            _err(err, f"{exc}\ntorque was switched off on every servo that answered.")
         return 1
     except PlaybackInterrupted as exc:
-        print(f"{exc}; torque switched off on every servo.", file=err)
+        if exc.torque_unconfirmed:
+            print(f"{exc}.", file=err)
+            _power_warning(err, exc.torque_unconfirmed)
+        else:
+            print(f"{exc}; torque switched off on every servo.", file=err)
         return 128 + exc.signum
     except KeyboardInterrupt:
         print("interrupted", file=err)
@@ -252,7 +271,7 @@ def _calibrate(args, out: TextIO) -> int:
     return 0
 
 
-def _play(args, out: TextIO) -> int:
+def _play(args, out: TextIO, err: TextIO) -> int:
     from .controller import PlaybackOptions, run_playback
     from .design import load_string_design
 
@@ -278,10 +297,14 @@ def _play(args, out: TextIO) -> int:
         _print_packets(bus, out, args.packets)
         print(f"dry run: nothing was sent; goals logged to {report.log_path}", file=out)
     else:
+        torque = "torque off NOT confirmed" if report.torque_unconfirmed else "torque off"
         print(f"played {report.frames_sent}/{report.frames_planned} frames in {report.duration_s:.2f} s "
               f"({report.achieved_rate_hz:.1f} Hz achieved, max lateness {report.max_late_ms:.1f} ms, "
               f"{report.late_frames} late frames, {report.retries} retries, {report.clamped_goals} clamped goals); "
-              f"log {report.log_path}; torque off", file=out)
+              f"log {report.log_path}; {torque}", file=out)
+    if report.torque_unconfirmed:
+        _power_warning(err, report.torque_unconfirmed)
+        return 1
     return 0
 
 

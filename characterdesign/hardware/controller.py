@@ -30,7 +30,7 @@ import pathlib
 import signal
 import threading
 import time
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Iterator, Sequence, TextIO
 
 import numpy as np
 
@@ -51,6 +51,7 @@ __all__ = [
     "configure_eeprom",
     "defer_signals",
     "eeprom_settings",
+    "open_log",
     "play",
     "plan_playback",
     "run_playback",
@@ -70,16 +71,23 @@ def _in_main_thread() -> bool:
 
 @contextlib.contextmanager
 def signal_guard() -> Iterator[None]:
-    """Turn SIGINT and SIGTERM into :class:`PlaybackInterrupted` inside the block.
+    """Turn the first SIGINT or SIGTERM into :class:`PlaybackInterrupted` inside the block.
 
     Without this, SIGTERM would kill the process without running ``finally`` blocks, and the
-    servos would keep their torque. Does nothing outside the main thread.
+    servos would keep their torque. Only the first signal raises: later ones are logged and
+    ignored, so a second Ctrl-C cannot cut short the cleanup the first one started (before it
+    reaches :func:`defer_signals`). Does nothing outside the main thread.
     """
     if not _in_main_thread():
         yield
         return
+    raised: list[int] = []
 
     def handler(signum, frame):  # noqa: ARG001
+        if raised:
+            logger.warning("signal %d received again; switching the servos off first", signum)
+            return
+        raised.append(signum)
         raise PlaybackInterrupted(signum)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -205,17 +213,30 @@ class ServoSession:
                 raise ServoCommError(f"could not switch torque off on servo(s) {unconfirmed} before configuring")
             if self.configure:
                 self.changes = configure_eeprom(self.bus, self.rig)
-        except BaseException:
-            self._shutdown()
+        except BaseException as exc:
+            with defer_signals():
+                self._shutdown()
+                self._mark(exc)
             raise
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc is not None and not isinstance(exc, Exception):
-            logger.warning("stopping: %s", exc or exc_type.__name__)
-        elif exc is not None:
-            logger.error("stopping after error: %s", exc)
-        self._shutdown()
+        with defer_signals():  # first: a second signal must not skip the torque off
+            if exc is not None and not isinstance(exc, Exception):
+                logger.warning("stopping: %s", exc or exc_type.__name__)
+            elif exc is not None:
+                logger.error("stopping after error: %s", exc)
+            self._shutdown()
+            if exc is not None:
+                self._mark(exc)
+
+    def _mark(self, exc: BaseException) -> None:
+        """Record on a propagating exception which servos may still have torque."""
+        if self.unconfirmed:
+            try:
+                exc.torque_unconfirmed = tuple(self.unconfirmed)
+            except AttributeError:  # pragma: no cover - an exception type without a __dict__
+                pass
 
     def _shutdown(self) -> None:
         with defer_signals():
@@ -248,16 +269,21 @@ class ServoSession:
         return out
 
     def arm(self, positions: dict[int, int]) -> None:
-        """Tension cap, profile velocity, goal = present, watchdog, then torque on (verified)."""
+        """Clear the watchdog, tension cap, profile velocity, goal = present, watchdog, torque on (verified).
+
+        The watchdog is cleared first: while a watchdog error is latched (a previous controller
+        died with the servos armed), the servos refuse every goal write.
+        """
         rig, bus = self.rig, self.bus
+        self.armed = True
+        for s in rig.strings:
+            bus.write(s.servo_id, "bus_watchdog", 0)  # clears a latched watchdog error
         for k, s in enumerate(rig.strings):
             bus.set_goal_current(s.servo_id, rig.goal_current_units(k))
             bus.write_verified(s.servo_id, "profile_velocity", rig.servo.velocity_limit_units)
             bus.set_goal_position(s.servo_id, positions[s.servo_id])
         watchdog = int(math.ceil(rig.bus.watchdog_ms / rig.servo.table.watchdog_unit_ms))
-        self.armed = True
         for s in rig.strings:
-            bus.write(s.servo_id, "bus_watchdog", 0)  # clears a latched watchdog error
             if watchdog:
                 bus.write_verified(s.servo_id, "bus_watchdog", watchdog)
         for s in rig.strings:
@@ -333,10 +359,19 @@ def plan_playback(design: StringDesign, rig: Rig, options: PlaybackOptions,
     ------
     DesignRefused
         If a pose breaks a travel, tension or current limit.
+    ValueError
+        If ``options.rate_hz`` does not fit the rig (watchdog shorter than two periods, or a
+        frame's wire time above 80 % of the period), as for the rig's own ``update_rate_hz``.
     """
     validate_design(design, rig)
     profile = options.profile or rig.motion.profile
     rate = options.rate_hz or rig.bus.update_rate_hz
+    if rate != rig.bus.update_rate_hz:
+        try:  # the rig's checks of bus.update_rate_hz, run again at the rate actually used
+            dataclasses.replace(rig, bus=dataclasses.replace(rig.bus, update_rate_hz=rate))
+        except ValueError as exc:
+            raise ValueError(f"rate_hz = {rate:g} (--rate) does not fit the rig {rig.source or rig.name}: "
+                             f"{exc}") from None
     waypoints = waypoints_from_design(design, options.seconds_per_pose, options.hold_s, options.poses)
     start = tuple(start_mm) if start_mm is not None else design.rest_length_mm
     traj = plan_trajectory(start, waypoints, profile, rig.motion.max_speed_mm_s, rig.motion.max_accel_mm_s2)
@@ -373,26 +408,55 @@ class PlaybackReport:
     """Bus transactions that needed another attempt."""
     log_path: str | None
     """CSV log written."""
+    torque_unconfirmed: tuple[int, ...] = ()
+    """Servos whose torque could not be confirmed off at the end (see :meth:`ServoSession.__exit__`);
+    non-empty means: switch the servo power off."""
+
+
+def open_log(log_path: str | pathlib.Path) -> TextIO:
+    """Create the CSV log file (and its folder) for writing.
+
+    Raises
+    ------
+    ValueError
+        If the path cannot be written (a missing permission, a folder in the way, ...).
+    """
+    path = pathlib.Path(log_path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path.open("w", newline="", encoding="utf-8")
+    except OSError as exc:
+        where = f": {exc.filename}" if exc.filename and str(exc.filename) != str(path) else ""
+        raise ValueError(f"log {path}: cannot write it ({exc.strerror or exc}{where})") from None
 
 
 def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Path | None = None,
          realtime: bool = True, clock: Callable[[], float] = time.perf_counter,
-         sleep: Callable[[float], None] = time.sleep) -> PlaybackReport:
+         sleep: Callable[[float], None] = time.sleep, log_file: TextIO | None = None) -> PlaybackReport:
     """Send the plan's frames: Sync Write goals, Sync Read state, log, keep the rate.
 
     The servos must be armed (see :class:`ServoSession`). Frames are not skipped when late;
     lateness is measured and reported.
+
+    Parameters
+    ----------
+    log_path : str or Path, optional
+        CSV log; opened here with :func:`open_log` unless ``log_file`` is given.
+    log_file : text file, optional
+        The log already opened by the caller (who closes it), so that a bad path is found
+        before the servos are armed.
     """
     ids = plan.servo_ids
     period = 1.0 / plan.rate_hz
     names = [seg.name for seg in plan.trajectory.segments] or ["rest"]
     table = rig.servo.table
-    fh = None
+    fh = log_file
+    own = False
     writer = None
-    if log_path is not None:
-        log_path = pathlib.Path(log_path)
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        fh = log_path.open("w", newline="", encoding="utf-8")
+    if fh is None and log_path is not None:
+        fh = open_log(log_path)
+        own = True
+    if fh is not None:
         writer = csv.writer(fh)
         header = ["t_s", "wall_s", "segment"]
         for sid in ids:
@@ -431,8 +495,10 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
                 if k % 25 == 0:
                     fh.flush()
     finally:
-        if fh is not None:
+        if own:
             fh.close()
+        elif fh is not None:
+            fh.flush()
     elapsed = clock() - t_start
     rate = (sent - 1) / elapsed if sent > 1 and elapsed > 0 else 0.0
     return PlaybackReport(sent, len(plan.times), elapsed, rate, max_late * 1e3, late,
@@ -471,21 +537,36 @@ def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: Playbac
     ------
     DesignRefused
         Before the port is opened, if the design breaks a limit.
+    ValueError
+        Before the port is opened, if ``options.rate_hz`` does not fit the rig or the log
+        cannot be written.
     ServoError
-        On a bus or servo failure (torque has been switched off when it propagates).
+        On a bus or servo failure (torque has been switched off when it propagates, except on
+        the servos in its ``torque_unconfirmed``).
     PlaybackInterrupted
-        On SIGINT/SIGTERM (torque has been switched off when it propagates).
+        On SIGINT/SIGTERM (as for ServoError).
+
+    The report's ``torque_unconfirmed`` lists the servos whose torque could not be confirmed
+    off at the end.
     """
     plan_playback(design, rig, options)  # refuse before touching the bus
-    with signal_guard():
-        with ServoSession(bus, rig) as session:
-            positions = session.present_positions()
-            start = lengths_from_ticks(rig, design.rest_length_mm, [positions[sid] for sid in rig.servo_ids])
-            plan = plan_playback(design, rig, options, start_mm=start)
-            if on_plan is not None:
-                on_plan(plan)
-            session.arm(positions)
-            return play(bus, rig, plan, log_path, realtime=options.realtime)
+    log_file = open_log(log_path) if log_path is not None else None  # a bad path, before any torque
+    try:
+        with signal_guard():
+            with ServoSession(bus, rig) as session:
+                positions = session.present_positions()
+                start = lengths_from_ticks(rig, design.rest_length_mm, [positions[sid] for sid in rig.servo_ids])
+                plan = plan_playback(design, rig, options, start_mm=start)
+                if on_plan is not None:
+                    on_plan(plan)
+                session.arm(positions)
+                report = play(bus, rig, plan, log_path, realtime=options.realtime, log_file=log_file)
+    finally:
+        if log_file is not None:
+            log_file.close()
+    if session.unconfirmed:
+        report = dataclasses.replace(report, torque_unconfirmed=tuple(session.unconfirmed))
+    return report
 
 
 # ---------------------------------------------------------------------------------------------

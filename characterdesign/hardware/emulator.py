@@ -20,9 +20,9 @@ What it implements
   (limit: Profile Velocity, or Velocity Limit if that is 0); Present Current follows the
   position error plus a constant load (the string), capped by Goal Current (mode 5) or the
   Current Limit;
-* bus watchdog (98, units of 20 ms): if no packet for a servo arrives in time, the servo stops
-  (goal := present), register 98 reads -1 and goal registers refuse writes (access error)
-  until 98 is written with 0, as the e-Manual describes;
+* bus watchdog (98, units of 20 ms), monitored while torque is on: if no packet for a servo
+  arrives in time, the servo stops (goal := present), register 98 reads -1 and goal registers
+  refuse writes (data range error) until 98 is written with 0, as the e-Manual describes;
 * hardware errors: setting Hardware Error Status raises the alert bit in every reply, and
   bits that are also set in Shutdown (63) switch torque off; only Reboot clears them;
 * injectable faults, at start-up (:class:`EmulatorConfig`) or at run time over the control
@@ -156,7 +156,8 @@ class Fault:
     * ``"drop"``: matching replies are not sent;
     * ``"corrupt"``: matching replies are sent with a wrong CRC;
     * ``"lose"``: matching instructions never reach the servo (noise on the wire); for a sync
-      write or sync read only that servo's part is lost;
+      write or sync read only that servo's part is lost, for a broadcast write or ping that
+      servo does not hear it;
     * ``"hardware_error"``: Hardware Error Status of ``servo_id`` gets ``bits`` once the
       servo has accepted ``after_goal_writes`` goal-position writes (0: at once).
     """
@@ -297,7 +298,8 @@ class _Servo:
     # motion ---------------------------------------------------------------------------------
     def step(self, dt: float, now: float, watchdog: bool = True) -> None:
         wd = self.get("bus_watchdog")
-        if watchdog and 1 <= wd <= 127 and not self.watchdog_error and now - self.last_comm > wd * 0.020:
+        if (watchdog and self.torque and 1 <= wd <= 127 and not self.watchdog_error
+                and now - self.last_comm > wd * 0.020):  # the e-Manual: monitored with torque on
             self.watchdog_error = True
             self.set("bus_watchdog", -1)
             self.set("goal_position", int(round(self.pos)))
@@ -367,7 +369,7 @@ class _Servo:
             if reg.eeprom and self.torque:
                 return protocol.ERR_ACCESS, []
             if self.watchdog_error and reg.name in _GOALS:
-                return protocol.ERR_ACCESS, []
+                return protocol.ERR_DATA_RANGE, []  # the e-Manual: goals are read-only, Data Range Error
             err = self._range_error(reg.name, value, pending)
             if err:
                 return err, []
@@ -542,6 +544,8 @@ class Emulator:
         if pkt.id == protocol.BROADCAST_ID:
             if inst == protocol.INST_PING:
                 for s in self.servos.values():
+                    if self._lost(s.id, inst):
+                        continue
                     s.last_comm = now
                     replies.append((s.id, inst, self._status(s, 0, self._ping_params(s))))
             elif inst == protocol.INST_SYNC_READ and len(p) >= 4:
@@ -569,6 +573,8 @@ class Emulator:
             elif inst == protocol.INST_WRITE and len(p) >= 3:
                 address = p[0] | p[1] << 8
                 for s in self.servos.values():
+                    if self._lost(s.id, inst):
+                        continue
                     s.last_comm = now
                     self._write(s, address, p[2:], name, now)
             return replies  # no status packets for other broadcasts

@@ -25,6 +25,10 @@ __all__ = [
 class ServoError(Exception):
     """Base class of bus and servo failures."""
 
+    torque_unconfirmed: tuple[int, ...] = ()
+    """Servos whose torque could not be confirmed off while this error propagated (set by
+    :class:`~.controller.ServoSession`); non-empty means: switch the servo power off."""
+
     def __init__(self, message: str, servo_id: int | None = None) -> None:
         super().__init__(message)
         self.servo_id = servo_id
@@ -86,7 +90,13 @@ class DesignRefused(ValueError):
 
 
 class PlaybackInterrupted(BaseException):
-    """Playback stopped by a signal (SIGINT / SIGTERM); the servos were switched off."""
+    """Playback stopped by a signal (SIGINT / SIGTERM); the servos were switched off.
+
+    ``torque_unconfirmed`` lists the servos whose torque could not be confirmed off.
+    """
+
+    torque_unconfirmed: tuple[int, ...] = ()
+    """Servos whose torque could not be confirmed off (set by :class:`~.controller.ServoSession`)."""
 
     def __init__(self, signum: int) -> None:
         try:

@@ -3,9 +3,12 @@ Jacobian and either its exact Lagrangian Hessian or a Gauss-Newton Hessian."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import numbers
+import signal
+import threading
 import time
 
 import casadi as ca
@@ -207,7 +210,15 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
                             stop_diverged)
     opts["iteration_callback"] = clock
     solver = ca.nlpsol("design", "ipopt", {"x": zs, "f": f, "g": g}, opts)
-    sol = solver(**args)
+    with _interrupts_noted() as interrupted:
+        sol = solver(**args)
+    if interrupted:
+        # casadi catches the KeyboardInterrupt of a Ctrl-C and ends IPOPT with a status
+        # (NonIpopt_Exception_Thrown or User_Requested_Stop) as if the solve had failed; a
+        # caller would then carry on (stage 3 retried the step) or checkpoint the stage.
+        log.warning("ipopt: interrupted (signal %d) after %.1f s", interrupted[0],
+                    time.perf_counter() - t0)
+        raise KeyboardInterrupt("IPOPT solve interrupted")
     secs = time.perf_counter() - t0
     stats = solver.stats()
     z_all = np.asarray(sol["x"]).ravel()
@@ -243,6 +254,35 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     stopped = _stop_below is not None and res.status == "User_Requested_Stop"  # by design
     (log.info if res.success or stopped else log.warning)(res.summary())
     return res
+
+
+@contextlib.contextmanager
+def _interrupts_noted():
+    """Note a SIGINT (Ctrl-C) that arrives while casadi runs IPOPT: yields a list that gets
+    the signal number. The previous handler still runs (by default it raises
+    KeyboardInterrupt, which casadi catches to stop IPOPT). Outside the main thread, where
+    Python delivers no signals, it notes nothing."""
+    noted: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield noted
+        return
+    previous = signal.getsignal(signal.SIGINT)
+    if previous is None or previous == signal.SIG_IGN:  # not Python's, or ignored: leave it
+        yield noted
+        return
+
+    def note(signum, frame):
+        noted.append(signum)
+        if callable(previous):
+            previous(signum, frame)
+        else:  # SIG_DFL
+            raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, note)
+    try:
+        yield noted
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _with_free_variable(n: int, ng: int, fns: dict, grad_f, jac_g, hess):

@@ -25,11 +25,13 @@ Run: python models/grampolo3d/make_model.py   (regenerates this folder in place,
 
 import os
 import tempfile
+import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from characterdesign.mesh_io import write_mesh_vtu, write_obj
+from characterdesign.io import write_tet_cache
+from characterdesign.mesh_io import write_obj
 from characterdesign.meshing import check_surface, decimate_surface, tetrahedralize_surface
 from characterdesign.rigs import (Skeleton, bone_weights, principal_stretches, rotation_3d,
                                   skeleton_lbs)
@@ -233,9 +235,12 @@ def build(out_dir, coarse: bool = False, tets=None) -> Path:
         raise ValueError(f"pose: stretches {s.min():.3f}-{s.max():.3f} leave [{lo}, {hi}]")
     write_obj(out / "rest.obj", V, F)
     write_obj(out / "pose1.obj", poses(V)[0])
-    write_mesh_vtu(out / "rest_tets.vtu", tets)
     _write_text(out / "model.toml", MODEL_TOML.format(pins=pin_vertices(V), fac=fac, eps=eps,
                                                       coarsen=str(coarsen).lower()))
+    # The cache, and its record of the surface and the [meshing] settings as model.toml has
+    # them (load_model makes the tetrahedra again when either changes).
+    write_tet_cache(out / "rest_tets.vtu", tets, out / "rest.obj",
+                    tomllib.loads((out / "model.toml").read_text())["meshing"])
     return out
 
 

@@ -23,11 +23,13 @@ Run: python models/palmy3d/make_model.py   (regenerates this folder in place, ne
 
 import os
 import tempfile
+import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from characterdesign.mesh_io import write_mesh_vtu, write_obj
+from characterdesign.io import write_tet_cache
+from characterdesign.mesh_io import write_obj
 from characterdesign.meshing import check_surface, decimate_surface, tetrahedralize_surface
 from characterdesign.rigs import (Skeleton, bone_weights, principal_stretches, rotation_3d,
                                   segment_distances, skeleton_lbs)
@@ -235,9 +237,12 @@ def build(out_dir, coarse: bool = False, tets=None) -> Path:
     write_obj(out / "rest.obj", V, F)
     for i, P in enumerate(poses(V), start=1):
         write_obj(out / f"pose{i}.obj", P)
-    write_mesh_vtu(out / "rest_tets.vtu", tets)
     _write_text(out / "model.toml", MODEL_TOML.format(pins=pin_vertices(V), fac=fac, eps=eps,
                                                       coarsen=str(coarsen).lower()))
+    # The cache, and its record of the surface and the [meshing] settings as model.toml has
+    # them (load_model makes the tetrahedra again when either changes).
+    write_tet_cache(out / "rest_tets.vtu", tets, out / "rest.obj",
+                    tomllib.loads((out / "model.toml").read_text())["meshing"])
     return out
 
 
