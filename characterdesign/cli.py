@@ -17,10 +17,31 @@ from .solvers import PIPELINE_SOLVERS
 __all__ = ["main"]
 
 
+class _DefaultView(logging.Filter):
+    """What the default verbosity shows of the logs: warnings and errors, and the notes a long
+    sub-solve logs while it runs (records with ``extra={"progress": True}``). The stages'
+    progress lines are printed by the CLI itself (their INFO records say the same), and
+    ``-v`` shows every INFO record."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= logging.WARNING or getattr(record, "progress", False)
+
+
 def _setup_logging(verbose: int) -> None:
-    level = logging.WARNING if verbose < 0 else logging.INFO if verbose == 0 else logging.DEBUG
-    logging.basicConfig(level=level, format="%(levelname)-7s %(name)s: %(message)s",
-                        stream=sys.stderr)
+    """-q: warnings; default: warnings and long solves' notes (progress is printed); -v: INFO
+    of this package and WARNING of other libraries; -vv: DEBUG."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)-7s %(name)s: %(message)s"))
+    if verbose < 0:
+        level = logging.WARNING
+    elif verbose == 0:
+        level = logging.INFO
+        handler.addFilter(_DefaultView())
+    else:
+        level = logging.DEBUG if verbose > 1 else logging.INFO
+    logging.basicConfig(level=logging.WARNING if verbose < 2 else logging.DEBUG,
+                        handlers=[handler])
+    logging.getLogger("characterdesign").setLevel(level)
 
 
 def _overrides(args) -> dict | None:
@@ -176,7 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="characterdesign",
                                 description="Computational design of actuated deformable "
                                             "characters (Skouras et al. 2013).")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more log output (-v: every step's log, -vv: debug)")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings only")
     sub = p.add_subparsers(dest="command", required=True)
     set_help = ("set a model.toml key for this run, e.g. --set stage3.k_smooth=0.1 or "

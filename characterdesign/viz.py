@@ -50,9 +50,21 @@ def _save(plotter, path: Path, dim: int) -> None:
     os.replace(tmp, path)
 
 
+def _headless_window() -> None:
+    """Without a display, ask VTK for its EGL render window first (when libEGL is there):
+    VTK would try X first and print 'bad X server connection' to the terminal before it falls
+    back to EGL. A user's own VTK_DEFAULT_OPENGL_WINDOW is left alone."""
+    import ctypes.util
+
+    if (not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY")
+            and "VTK_DEFAULT_OPENGL_WINDOW" not in os.environ and ctypes.util.find_library("EGL")):
+        os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkEGLRenderWindow"
+
+
 def _plotter(mesh):
     import pyvista as pv
 
+    _headless_window()
     p = pv.Plotter(off_screen=True, window_size=(900, 700))
     p.set_background("white")
     return p

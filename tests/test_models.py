@@ -721,3 +721,21 @@ def test_clamp_flip_parity_reads_the_twist_of_the_pose(turn):
     R = Rotation.from_rotvec(r_end).as_matrix()
     xr = (X - X.mean(axis=0)) @ R.T + X.mean(axis=0)
     assert clamp_flip_parity(fem, xr, [end, fixed], [r_end, r_end]) == [False, False]
+
+
+def test_default_verbosity_shows_progress_once():
+    """The CLI prints the stages' progress; at its default verbosity their INFO records (the
+    same text) are not shown again, while warnings and a long solve's notes are."""
+    import logging
+
+    from characterdesign.cli import _DefaultView
+
+    def rec(level, name="characterdesign.stages", **extra):
+        r = logging.LogRecord(name, level, __file__, 1, "msg", (), None)
+        r.__dict__.update(extra)
+        return r
+
+    view = _DefaultView()
+    assert not view.filter(rec(logging.INFO))
+    assert view.filter(rec(logging.WARNING)) and view.filter(rec(logging.ERROR, "ezdxf"))
+    assert view.filter(rec(logging.INFO, "characterdesign.solvers.ipopt", progress=True))

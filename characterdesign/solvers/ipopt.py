@@ -85,7 +85,8 @@ class _IterationClock(ca.Callback):
         if now - self.last_note >= PROGRESS_SECONDS:  # a long solve shows that it moves
             self.last_note = now
             log.info("ipopt iteration %d: objective %.6g, max residual %.2e, %.0f s",
-                     k, float(arg[names.index("f")]), max_g(), now)
+                     k, float(arg[names.index("f")]), max_g(), now,
+                     extra={"progress": True})  # shown by the CLI at its default verbosity
         if self.stop_below is not None:
             min_iterations, max_residual = self.stop_below
             if k >= min_iterations and max_g() < max_residual:
