@@ -485,9 +485,18 @@ class FemModel:
         m = self.mesh.n_cells
         if rho is None:
             return np.zeros(m)
-        r = np.broadcast_to(np.asarray(rho, dtype=float), (m,)).copy()
+        a = np.asarray(rho, dtype=float)
+        if a.ndim > 1 or (a.ndim == 1 and a.size != m):
+            raise ValueError(f"material weights rho must be one value or {m} (one per element), "
+                             f"got shape {a.shape}")
+        r = np.broadcast_to(a, (m,)).copy()
         if not np.all(np.isfinite(r)):
             raise ValueError("material weights rho contain non-finite values")
+        # (IPOPT may end a bound's width of 1e-8 outside it: bound_relax_factor.)
+        out = np.flatnonzero((r < -1e-6) | (r > 1 + 1e-6))
+        if out.size:
+            raise ValueError(f"material weights rho must lie in [0, 1] (0 soft, 1 stiff); "
+                             f"elements {out[:10].tolist()} have {r[out[:10]].round(6).tolist()}")
         return r
 
     @cached_property

@@ -168,13 +168,38 @@ class _Potential:
             if W.shape[1] != n or P.shape != (W.shape[0], d):
                 raise ValueError(f"held_points: W must have {n} columns and P shape "
                                  f"({W.shape[0]}, {d})")
+            if not np.all(np.isfinite(P)) or not np.all(np.isfinite(W.data)):
+                raise ValueError("held_points: W and P must be finite")
+            rows = np.asarray(W.sum(axis=1)).ravel()
+            off = np.flatnonzero(np.abs(rows - 1.0) > 1e-9)
+            if off.size:
+                raise ValueError(f"held_points: the rows of W must sum to 1 (points are "
+                                 f"weighted means of vertices); rows {off[:10].tolist()} sum to "
+                                 f"{rows[off[:10]].round(6).tolist()}")
             A = sp.kron(W, sp.identity(d), format="csr")  # rows: point-major coordinates
             K0 = fem.stiffness(fem.mesh.vertices, rho)
             self.lin = {"A": A, "target": P.ravel(), "rho": 1e3 * float(np.mean(np.abs(
                 K0.diagonal()))), "mult": np.zeros(A.shape[0]), "start": None}
-        for s in self.strings:
+        for k, s in enumerate(self.strings):
             if not np.isfinite(s.tension) or s.tension < 0:
                 raise ValueError(f"string tension must be finite and >= 0, got {s.tension}")
+            sv = np.asarray(s.vertices)
+            sw = np.asarray(s.weights, dtype=float)
+            a = np.asarray(s.anchor, dtype=float)
+            if (sv.ndim != 1 or sv.size == 0 or not np.issubdtype(sv.dtype, np.integer)
+                    or sv.min() < 0 or sv.max() >= n):
+                raise ValueError(f"string {k}: vertices must be indices in [0, {n - 1}], got "
+                                 f"{sv.tolist()}")
+            if sw.shape != sv.shape or not np.all(np.isfinite(sw)) or np.any(sw < 0) \
+                    or abs(sw.sum() - 1.0) > 1e-9:
+                raise ValueError(f"string {k}: weights must be {sv.size} finite values >= 0 "
+                                 f"summing to 1, got {sw.tolist()}")
+            if a.shape != (d,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"string {k}: anchor must be {d} finite coordinates, got "
+                                 f"{a.tolist()}")
+            if np.linalg.norm(a - sw @ fem.mesh.vertices[sv]) == 0:
+                raise ValueError(f"string {k}: the anchor is at the attachment point (a string "
+                                 "of length 0 has no direction)")
 
     def lin_residual(self, x: np.ndarray, t: float) -> np.ndarray:
         """Held-point violation A x - b(t), the targets moving linearly from the start."""
@@ -326,29 +351,41 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
     n, d = mesh.n_vertices, fem.dim
     rho = fem.rho_or_soft(rho)
     pot = _Potential(fem, loading, rho)
-    x = (mesh.vertices if x0 is None else np.asarray(x0, dtype=float)).reshape(-1).copy()
-    if x.size != n * d or not np.all(np.isfinite(x)):
-        raise ValueError(f"x0 must be a finite ({n}, {d}) array")
+    x0a = mesh.vertices if x0 is None else np.asarray(x0, dtype=float)
+    if x0a.shape != (n, d) or not np.all(np.isfinite(x0a)):
+        raise ValueError(f"x0 must be a finite ({n}, {d}) array, got shape {x0a.shape}")
+    x = x0a.reshape(-1).copy()
     if np.min(fem.jdet(x)) <= 0:
         raise ValueError("x0 has inverted elements")
-    pv = np.asarray(loading.prescribed_vertices, dtype=np.int64).ravel()
+    pv_in = np.asarray(loading.prescribed_vertices).ravel()
+    if pv_in.size and not np.issubdtype(pv_in.dtype, np.integer):
+        if not np.all(np.isfinite(pv_in)) or not np.all(np.mod(pv_in, 1) == 0):
+            raise ValueError(f"prescribed vertices must be integer indices, got "
+                             f"{pv_in[:10].tolist()}")
+    pv = pv_in.astype(np.int64)
     if pv.size and (pv.min() < 0 or pv.max() >= n):
         raise ValueError(f"prescribed vertex indices must lie in [0, {n - 1}]")
+    if np.unique(pv).size != pv.size:
+        u, c = np.unique(pv, return_counts=True)
+        raise ValueError(f"prescribed vertices repeat: {u[c > 1][:10].tolist()}")
     pdofs = dof_indices(pv, d).ravel()
     free = np.setdiff1d(np.arange(n * d), pdofs)
     start = x[pdofs].copy()
     target = loading.prescribed_positions
     if pv.size and target is None:
         raise ValueError("prescribed_vertices given without prescribed_positions")
+    if not pv.size and target is not None:
+        raise ValueError("prescribed_positions given without prescribed_vertices")
 
     def prescribed_at(t: float) -> np.ndarray:
-        if callable(target):
-            p = np.asarray(target(t), dtype=float).reshape(-1)
-        else:
-            p = start + t * (np.asarray(target, dtype=float).reshape(-1) - start)
-        if p.size != pdofs.size:
-            raise ValueError(f"prescribed positions must have shape ({pv.size}, {d})")
-        return p
+        p = np.asarray(target(t) if callable(target) else target, dtype=float)
+        if p.shape != (pv.size, d):  # (d, k) would reshape silently into wrong points
+            raise ValueError(f"prescribed positions must have shape ({pv.size}, {d}), got "
+                             f"{p.shape}")
+        if not np.all(np.isfinite(p)):
+            raise ValueError("prescribed positions contain non-finite values")
+        p = p.reshape(-1)
+        return p if callable(target) else start + t * (p - start)
 
     # Force scale of the stiffest material present: round-off grows with the stiffness.
     from .fem import interpolation_weight

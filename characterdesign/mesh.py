@@ -113,6 +113,16 @@ class Mesh:
         unref = np.setdiff1d(np.arange(n), c.ravel())
         if unref.size:
             raise MeshError(f"vertices {_fmt_indices(unref)} are not referenced by any element")
+        _, first, inverse, count = np.unique(v, axis=0, return_index=True, return_inverse=True,
+                                             return_counts=True)
+        if np.any(count > 1):
+            dup = np.flatnonzero(count[inverse.ravel()] > 1)
+            pairs = [(int(first[inverse.ravel()[k]]), int(k)) for k in dup
+                     if first[inverse.ravel()[k]] != k]
+            raise MeshError(
+                f"{len(pairs)} vertices repeat the coordinates of another (pairs "
+                f"{', '.join(f'{a}-{b}' for a, b in pairs[:8])}{', ...' if len(pairs) > 8 else ''}"
+                "): elements on either side are not connected there (a crack); merge them")
         vol = simplex_volumes(v, c)
         x = v[c]
         pairs = [(i, j) for i in range(d + 1) for j in range(i + 1, d + 1)]
@@ -198,6 +208,26 @@ class Mesh:
             raise MeshError(
                 f"non-manifold mesh: {over.size} facets are shared by more than two elements "
                 f"(elements {_fmt_indices(elems)})"
+            )
+        # Two positively oriented elements that share a facet list it in opposite orders
+        # (they lie on its two sides). The same order means they overlap: a duplicated
+        # element, or two elements on the same side of the facet.
+        parity = np.zeros(len(facets), dtype=np.int64)
+        for i in range(d):
+            for j in range(i + 1, d):
+                parity += facets[:, i] > facets[:, j]
+        parity %= 2
+        order = np.argsort(inv, kind="stable")
+        shared = counts[inv[order]] == 2
+        first = order[shared][0::2]
+        second = order[shared][1::2]
+        same = parity[first] == parity[second]
+        if np.any(same):
+            elems = np.unique(np.concatenate([owner[first[same]], owner[second[same]]]))
+            raise MeshError(
+                f"overlapping elements: {int(same.sum())} facets are shared by two elements on the "
+                f"same side of them (elements {_fmt_indices(elems)}; duplicated elements, or a "
+                "fold in the mesh)"
             )
         return facets, owner, inv
 

@@ -567,6 +567,7 @@ def tetrahedralize_surface(
     epsilon: float = 1e-3,
     coarsen: bool = False,
     check: bool = True,
+    max_volume_error: float = 0.03,
 ) -> Mesh:
     """Fill a closed triangle surface with tetrahedra (fTetWild via pytetwild).
 
@@ -594,6 +595,11 @@ def tetrahedralize_surface(
     check : bool, default True
         Run :func:`check_surface` first and refuse a surface with problems. (fTetWild would
         silently fill holes of an open surface and mesh through other defects.)
+    max_volume_error : float, default 0.03
+        With ``check``: refuse a result whose volume differs from the surface's enclosed
+        volume by more than this fraction. fTetWild fills what the surface's winding number
+        calls inside, so a part whose faces point inward, or a surface nested in another
+        one, is lost or filled without a word (the bundled coarse models are 0.02-1.6 % off).
 
     Returns
     -------
@@ -605,7 +611,10 @@ def tetrahedralize_surface(
     SurfaceError
         If ``check`` and the surface has problems; the message lists them.
     MeshingError
-        If fTetWild fails or returns inverted or degenerate tetrahedra.
+        If fTetWild fails, returns inverted tetrahedra, or (with ``check``) a mesh whose
+        volume is off the surface's by more than ``max_volume_error``.
+    MeshError
+        If it returns degenerate tetrahedra.
     """
     v, f = _as_surface(vertices, faces)
     if not (np.isfinite(edge_length_fac) and 0 < edge_length_fac <= 1):
@@ -672,6 +681,14 @@ def tetrahedralize_surface(
             "tetrahedralized: %d vertices, %d tets, volume %.6g (surface %.6g, %.2f%% off)",
             mesh.n_vertices, mesh.n_cells, total, surface_volume, 100 * rel,
         )
+        if rel > max_volume_error:
+            raise MeshingError(
+                f"the tetrahedra's volume {total:.6g} is {100 * rel:.1f}% off the surface's "
+                f"{surface_volume:.6g} (more than {100 * max_volume_error:g}%): a part of the "
+                "surface may face inward, or one surface lies inside another (fTetWild fills "
+                "what the winding number calls inside); fix the surface, or use a finer "
+                "edge_length_fac / epsilon if the mesh is just coarse"
+            )
     else:
         log.info("tetrahedralized: %d vertices, %d tets, volume %.6g",
                  mesh.n_vertices, mesh.n_cells, total)

@@ -437,7 +437,8 @@ class DesignProblem:
         return self.constraints(z) / self.row_scale
 
     def max_residual(self, z) -> float:
-        """Largest equilibrium-row residual relative to the force scale (dimensionless)."""
+        """Largest scaled constraint residual (dimensionless): equilibrium rows relative to the
+        force scale, kinematic (clamp) rows relative to the model size."""
         r = self.constraints(z)
         return float(np.max(np.abs(r))) if r.size else 0.0
 

@@ -36,8 +36,7 @@ class SparseForces(Term):
     weight : k_sparse (>= 0).
     alpha : exponent, > 2 (the paper's alpha; 1/alpha < 1/2 makes R concave in ||q||).
     eps : smoothing, relative to F0.
-    force_scale : F0 [N]; None = the FEM model's force scale. Stage 1 passes the largest
-        force of a dense reference solution, so eps means the same on every model.
+    force_scale : F0 [N]; None = the FEM model's force scale (what stage 1 uses).
     """
 
     name = "sparse_forces"

@@ -35,13 +35,16 @@ def curve_deform(points: np.ndarray, kappa, length: float, centre_y: float) -> n
     """Bend a shape lying along x in [0, length] around its centreline y = centre_y.
 
     The rest point (s, centre_y + v) goes to c(s) + v n(s) (+ (0, centre_y)); a third
-    coordinate, if present, is kept (a 3D bar bends in the x-y plane).
+    coordinate, if present, is kept (a 3D bar bends in the x-y plane). Points with x outside
+    [0, length] move rigidly with the nearer end (along its tangent).
     """
     P = np.asarray(points, dtype=float)
     s, c, nrm = curve_frame(kappa, length)
     x = np.clip(P[:, 0], 0.0, length)
+    beyond = P[:, 0] - x  # points past the curve's ends continue along its end tangents
     cx, cy = np.interp(x, s, c[:, 0]), np.interp(x, s, c[:, 1])
     nx, ny = np.interp(x, s, nrm[:, 0]), np.interp(x, s, nrm[:, 1])
+    cx, cy = cx + beyond * ny, cy - beyond * nx  # the tangent is (n_y, -n_x)
     v = P[:, 1] - centre_y
     out = P.copy()
     out[:, 0] = cx + v * nx
@@ -172,6 +175,10 @@ def forward_kinematics(skeleton: Skeleton, rotations, root_translation=None) -> 
         raise ValueError(f"rotations must have shape {(nb, d, d)}, got {R.shape}")
     if not np.allclose(np.einsum("bij,bkj->bik", R, R), np.eye(d), atol=1e-9):
         raise ValueError("rotations must be orthogonal matrices")
+    flipped = np.flatnonzero(np.linalg.det(R) <= 0)
+    if flipped.size:
+        raise ValueError(f"rotations of bones {flipped.tolist()} are reflections (det -1), not "
+                         "rotations: they would invert the skinned poses")
     M = np.zeros((nb, d + 1, d + 1))
     for j in range(nb):
         local = np.eye(d + 1)  # rotate about the rest head: x -> h + R (x - h)

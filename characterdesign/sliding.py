@@ -168,7 +168,11 @@ class SlidingPins(Term):
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
         mesh, d = ctx.mesh, ctx.dim
-        h, _, eps = self._params(mesh)
+        h, move, eps = self._params(mesh)
+        # A location moves up to move sqrt(d) (its box's corners): eq. 9's field there needs
+        # the boundary points within h of it, and two pins can close in by twice that.
+        far = max(2.0 * h, move * np.sqrt(d))
+        reach = h + far
         na = self.n_pins
         nbs = self.neighbourhoods(mesh)
         B = mesh.boundary_vertices
@@ -189,7 +193,7 @@ class SlidingPins(Term):
                     kind="force", variables=np.concatenate([lidx, qidx]), function=f_slide,
                     pose=i, rows=rows, label=f"sliding pin {j}[pose {i}]"))
             # Eq. 9 over all boundary vertices near the neighbourhood (the field needs them).
-            near = B[np.linalg.norm(mesh.vertices[B] - self.locations[j], axis=1) < 2 * h + h]
+            near = B[np.linalg.norm(mesh.vertices[B] - self.locations[j], axis=1) < reach]
             lv = ca.SX.sym("l", d)
             phi_val = imls_expr(lv, mesh.vertices[near], mesh.vertex_normals[near], h)
             out.append(Contribution(kind="objective", variables=lidx,
@@ -199,7 +203,7 @@ class SlidingPins(Term):
             f_rep = self._repulsion(mesh.bbox_size ** 2, eps, d)
             for j in range(na):
                 for k in range(j + 1, na):
-                    if np.linalg.norm(self.locations[j] - self.locations[k]) > eps + 4 * h:
+                    if np.linalg.norm(self.locations[j] - self.locations[k]) > eps + 2 * far:
                         continue  # cannot come within eps in this problem
                     idx = np.concatenate([ctx.block_index("pin_locations", j * d + np.arange(d)),
                                           ctx.block_index("pin_locations", k * d + np.arange(d))])
@@ -311,7 +315,8 @@ class SlidingStrings(_RingStrings, Term):
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
         mesh, d = ctx.mesh, ctx.dim
-        h, _, eps = self.pins._params(mesh)
+        h, move, eps = self.pins._params(mesh)
+        far = max(2.0 * h, move * np.sqrt(d))  # as for SlidingPins
         na = self.n_strings
         L2 = mesh.bbox_size ** 2
         nbs = self.pins.neighbourhoods(mesh)
@@ -371,7 +376,7 @@ class SlidingStrings(_RingStrings, Term):
             out.append(Contribution(kind="objective", variables=aidx, function=f_ring,
                                     label=f"E_string[{j}]"))
             # eq. 9
-            near = B[np.linalg.norm(mesh.vertices[B] - self.locations[j], axis=1) < 3 * h]
+            near = B[np.linalg.norm(mesh.vertices[B] - self.locations[j], axis=1) < h + far]
             lv = ca.SX.sym("l", d)
             phi_val = imls_expr(lv, mesh.vertices[near], mesh.vertex_normals[near], h)
             out.append(Contribution(kind="objective", variables=lidx,

@@ -325,8 +325,13 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
     for _ in range(config.max_solves):
         pt = sp_.solve(k)
         if nmin <= pt.n_active <= nmax:
-            found = pt
-            break
+            if pt.success:
+                found = pt
+                break
+            # In range, but the solve did not converge: its active set is not a selection.
+            # A nearby weight (half a bracket step) is tried; it stays a fallback (gap below).
+            k = k * math.sqrt(config.bracket_factor)
+            continue
         if pt.n_active > nmax:
             lo = k if lo is None else max(lo, k)
         else:
@@ -340,12 +345,18 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
     if found is None:
         # The closest count to the range (a layout with no actuator only if there is no
         # other), then the smallest E_d.
+        # The closest count to the range among converged solves (a failed one only if none
+        # converged), a layout with no actuator only if there is no other, then lowest E_d.
         def gap(p):
-            return (p.n_active == 0, max(nmin - p.n_active, p.n_active - nmax, 0), p.distance)
+            return (p.n_active == 0, not p.success,
+                    max(nmin - p.n_active, p.n_active - nmax, 0), p.distance)
 
         found = min(path, key=gap)
-        status = (f"range {nmin}-{nmax} not met within {config.max_solves} k_sparse values; "
-                  f"closest: {found.n_active} actuators at k_sparse {found.k_sparse:.3g}")
+        status = (f"range {nmin}-{nmax} not met by a converged solve within "
+                  f"{config.max_solves} k_sparse values; closest: {found.n_active} actuators "
+                  f"at k_sparse {found.k_sparse:.3g}"
+                  + ("" if found.success else f" (its solve did not converge: "
+                     f"{found.result.status})"))
         log.warning(status)
     else:
         status = f"{found.n_active} actuators at k_sparse {found.k_sparse:.3g}"
@@ -373,6 +384,8 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
     n_solves = sp_.n_solves + 1
     sp_.note(f"stage 1 debiased: {sel.size} {'strings' if ring is not None else 'actuators'}, "
              f"E_d {deb.distance:.4g} ({'converged' if deb.success else deb.status})")
+    if not deb.success:
+        status += f"; the debias solve did not converge ({deb.status})"
     path.sort(key=lambda p: p.k_sparse)
     return Stage1Result(
         vertices=sel, forces=forces,
@@ -519,7 +532,8 @@ class Stage3Config:
         solver's limit near an equilibrium (max scaled residual below 0.1) still leads the path;
         any other failed step is retried with a smaller increment (``max_retries``), and
         then ends the continuation (its point is not used). If even the
-        continuous solve fails, the homogeneous start is kept (``stopped`` says why). Off
+        continuous solve fails, the homogeneous start is kept with ``track_best``
+        (``stopped`` says why; without it the stage raises RuntimeError). Off
         by default: on coarse palmy2d (268 triangles) a cap of 100 left the k_mat 4e-3 step
         at residual 1.2 (uncapped it converges in 129 iterations), which ended the path.
     continuous_max_iter : iteration cap of the continuous (k_mat = 0) solve (None: the
@@ -758,6 +772,13 @@ _STEP_RESIDUAL = 0.1
 # budgets (plus the snaps' forward solves and builds).
 # Before, each snap got the whole budget again: palmy2d with 60 s took 70-148 s.
 SNAP_BUDGET_SHARE = 0.1
+
+
+def _at_iteration_limit(status: str) -> bool:
+    """Whether a solve ended at its iteration limit: IPOPT's Maximum_Iterations_Exceeded, the
+    ALM's "maximum ... iterations reached", L-BFGS-B's "TOTAL NO. OF ITERATIONS REACHED"."""
+    return ("Maximum_Iterations" in status or "iterations reached" in status
+            or "NO. OF ITERATIONS" in status.upper())
 
 
 def _cut_by_time(status: str) -> bool:
@@ -1034,7 +1055,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))
         cap = config.step_max_iter if k_mat > 0 else config.continuous_max_iter
-        capped = ("Maximum_Iterations" in res.status or _cut_by_time(res.status)
+        capped = (_at_iteration_limit(res.status) or _cut_by_time(res.status)
                   or res.iterations >= (cap or np.inf))
         usable = res.success or (capped and res.max_residual < _STEP_RESIDUAL)
         step = {"k_mat": k_mat, "max_rho_1_minus_rho": bin_err,
@@ -1295,9 +1316,13 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
         rnd, res, (prob, loc, q) = gate.best
     status = "converged" if res.success else f"solver: {res.status}"
     if not accepted:
-        status = (f"stage 2: no round stayed at or below the start (E_d {start_distance:.4g}"
-                  f"{' and every pose error' if start_x is not None else ''}); the last ended "
-                  f"at E_d {res.distance:.4g}; the previous layout is kept")
+        bounds = ([f"E_d {start_distance:.4g}"] if start_distance is not None else []) + \
+            (["every pose error"] if start_x is not None else [])
+        status = (f"stage 2: no round converged"
+                  + (f" and stayed at or below the start ({' and '.join(bounds)})"
+                     if bounds else "")
+                  + f"; the last ended at E_d {res.distance:.4g} ({gate.why(None)}); the "
+                  "previous layout is kept")
         log.warning(status)
     elif rnd != last:
         status += f"; {gate.why(rnd)}"
@@ -1309,8 +1334,9 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
 
 
 class _RoundGate:
-    """Which stage-2 rounds count: E_d at most the start's, and (given the start positions)
-    no pose's max or mean error above the start's; keeps the counting round of lowest E_d."""
+    """Which stage-2 rounds count: a converged solve, E_d at most the start's, and (given the
+    start positions) no pose's max or mean error above the start's; keeps the counting round
+    of lowest E_d."""
 
     def __init__(self, dist: TargetDistance, start_distance, start_x):
         self.dist, self.start_distance = dist, start_distance
@@ -1319,6 +1345,9 @@ class _RoundGate:
         self.rejected: dict = {}
 
     def offer(self, rnd, res: SolveResult, payload) -> bool:
+        if not res.success:  # off equilibrium, its E_d says nothing about the design
+            self.rejected[rnd] = f"its solve did not converge ({res.status})"
+            return False
         if self.start_distance is not None and \
                 not res.distance <= self.start_distance * (1 + 1e-9):
             self.rejected[rnd] = (f"E_d {res.distance:.4g} above the start's "
@@ -1334,8 +1363,10 @@ class _RoundGate:
         return True
 
     def why(self, kept) -> str:
-        """Which round was kept, and why the others were not."""
+        """Which round was kept (None: none), and why the others were not."""
         reasons = ", ".join(f"round {r}: {w}" for r, w in self.rejected.items())
+        if kept is None:
+            return f"not counted: {reasons}" if reasons else "no round"
         return f"round {kept} kept" + (f" (not counted: {reasons})" if reasons else "")
 
 
@@ -1474,8 +1505,8 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
     last = len(rounds) - 2
     if gate.best is None:
         status = (f"sliding stayed above the strings at the stage-1 points (E_d "
-                  f"{start.distance:.4g}) in E_d or a pose's error (last round: E_d "
-                  f"{res.distance:.4g}); those are kept")
+                  f"{start.distance:.4g}) in E_d or a pose's error, or did not converge (last "
+                  f"round: E_d {res.distance:.4g}; {gate.why(None)}); those are kept")
         log.warning(status)
         loc, res, prob = loc0, start, start_prob
         anchors, tens = start_state

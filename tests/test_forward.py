@@ -236,3 +236,47 @@ def test_cholmod_factors_are_kept_per_thread():
     t.start()
     t.join()
     np.testing.assert_allclose(A @ solve(b), b, rtol=1e-12)
+
+
+def test_bad_loadings_are_named(soft):
+    """Each of these was accepted before and gave a wrong state or a misleading error."""
+    fem, left, right = _cantilever(soft)
+    V = fem.mesh.vertices
+    held = np.r_[left, right]
+    moved = np.r_[V[left], V[right] + [1.0, 0.0]]
+    cases = [
+        (Loading(prescribed_vertices=held, prescribed_positions=moved.T), "shape"),
+        (Loading(prescribed_vertices=np.r_[held, left[:1]],
+                 prescribed_positions=np.r_[moved, V[left[:1]]]), "repeat"),
+        (Loading(prescribed_vertices=np.r_[left, [1.7]], prescribed_positions=np.r_[
+            V[left], V[[1]]]), "integer"),
+        (Loading(prescribed_positions=moved), "without prescribed_vertices"),
+        (Loading(prescribed_vertices=held, prescribed_positions=np.r_[moved[:-1],
+                                                                      [[np.nan, 0]]]),
+         "non-finite"),
+        (Loading(prescribed_vertices=left, prescribed_positions=V[left],
+                 strings=[StringLoad(np.array([right[0]]), np.array([2.0]),
+                                     np.array([80.0, 3.0]), 1.0)]), "summing to 1"),
+        (Loading(prescribed_vertices=left, prescribed_positions=V[left],
+                 strings=[StringLoad(np.array([right[0]]), np.array([1.0]),
+                                     np.array([np.nan, 3.0]), 1.0)]), "anchor"),
+        (Loading(prescribed_vertices=left, prescribed_positions=V[left],
+                 strings=[StringLoad(np.array([10 ** 6]), np.array([1.0]),
+                                     np.array([80.0, 3.0]), 1.0)]), "indices"),
+        (Loading(prescribed_vertices=left, prescribed_positions=V[left],
+                 strings=[StringLoad(np.array([right[0]]), np.array([1.0]),
+                                     V[right[0]].copy(), 1.0)]), "length 0"),
+    ]
+    for loading, message in cases:
+        with pytest.raises(ValueError, match=message):
+            simulate(fem, loading)
+    with pytest.raises(ValueError, match="x0 must be"):
+        simulate(fem, Loading(prescribed_vertices=left, prescribed_positions=V[left]),
+                 x0=V.T.copy())
+    with pytest.raises(ValueError, match=r"rho must lie in \[0, 1\]"):
+        simulate(fem, Loading(prescribed_vertices=left, prescribed_positions=V[left]),
+                 rho=np.full(fem.mesh.n_cells, 1.5))
+    with pytest.raises(ValueError, match="one per element"):
+        simulate(fem, Loading(prescribed_vertices=left, prescribed_positions=V[left]),
+                 rho=np.zeros(3))
+

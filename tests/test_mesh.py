@@ -151,6 +151,25 @@ def test_facet_shared_by_three_tetrahedra():
         Mesh(v, c)
 
 
+def test_overlapping_elements_named():
+    """Two positively oriented elements sharing a facet in the same order lie on one side of
+    it: a duplicate (here a cyclic renumbering) or a fold. Both were accepted before."""
+    with pytest.raises(MeshError, match=r"overlapping elements: 3 facets.*elements 0, 1"):
+        Mesh(np.array([[0, 0], [1, 0], [0, 1.0]]), np.array([[0, 1, 2], [1, 2, 0]]))
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0.2, 0.2, 0.5]])
+    with pytest.raises(MeshError, match=r"overlapping elements: 1 facets"):
+        Mesh(v, np.array([[0, 1, 2, 3], [0, 1, 2, 4]]))  # both above the face 0-1-2
+    Mesh(np.vstack([v[:4], [0.2, 0.2, -0.5]]), np.array([[0, 1, 2, 3], [0, 2, 1, 4]]))
+
+
+def test_coincident_vertices_named():
+    """Two squares whose shared side has its own vertices in each: a crack, not one body."""
+    v = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [1, 0], [2, 0], [2, 1], [1, 1.0]])
+    c = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    with pytest.raises(MeshError, match=r"2 vertices repeat the coordinates.*1-4, 2-7"):
+        Mesh(v, c)
+
+
 def test_arrays_are_read_only_copies():
     v = TRI_V.copy()
     m = Mesh(v, TRI_C)

@@ -220,6 +220,21 @@ def test_tetrahedralize_refuses_inward_surface(sphere):
         tetrahedralize_surface(v, f[:, ::-1])
 
 
+def test_tetrahedralize_refuses_a_part_that_faces_inward(sphere, tmp_path, monkeypatch):
+    """A second, smaller sphere with reversed faces beside the first: the surface check sees
+    a closed, positive total volume, and fTetWild drops the reversed part without a word.
+    The volume comparison catches it."""
+    from characterdesign.meshing import MeshingError
+
+    v, f = sphere
+    v2 = 0.5 * v + [3.0, 0.0, 0.0]
+    V, F = np.vstack([v, v2]), np.vstack([f, f[:, ::-1] + len(v)])
+    assert check_surface(V, F).ok  # total volume positive
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(MeshingError, match="% off the surface's"):
+        tetrahedralize_surface(V, F, edge_length_fac=0.2)
+
+
 def test_check_closed_surface_ok(sphere):
     v, f = sphere
     r = check_surface(v, f)

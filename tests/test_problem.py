@@ -370,3 +370,32 @@ def test_elastic_assemblers_are_shared_by_problems_with_other_blocks(soft, stiff
         C = C[-1] if isinstance(C, tuple) else C
         assert A.sparsity() == C.sparsity()
         assert np.array_equal(np.asarray(A.nonzeros()), np.asarray(C.nonzeros())), key
+
+
+def test_gn_exact_shares_one_wall_time_budget(monkeypatch):
+    """ipopt-gn-exact's sub-solves share a max_wall_time (each later one gets what is left),
+    and an exact-Hessian solve cut by it is the result (no Gauss-Newton solve with a whole
+    new budget after it)."""
+    import time as time_mod
+
+    import characterdesign.solvers.ipopt as ipopt_mod
+    from characterdesign.solvers.result import SolveResult
+
+    calls = []
+    statuses = iter(["User_Requested_Stop", "Maximum_WallTime_Exceeded", "Solve_Succeeded"])
+
+    def fake(problem, *, hessian, options=None, **kw):
+        calls.append((hessian, dict(options or {})))
+        time_mod.sleep(0.05)
+        status = next(statuses)
+        return SolveResult(solver="ipopt", z=np.zeros(1), values={}, objective=0.0,
+                           distance=0.0, max_residual=0.0, success=status == "Solve_Succeeded",
+                           status=status, iterations=3, seconds=0.05)
+
+    monkeypatch.setattr(ipopt_mod, "solve_ipopt", fake)
+    r = solve_ipopt_gn_exact(object(), options={"max_wall_time": 10.0, "tol": 1e-6})
+    assert [c[0] for c in calls] == ["gauss-newton", "exact"]
+    assert calls[0][1]["max_wall_time"] == 10.0
+    assert 9.0 < calls[1][1]["max_wall_time"] <= 10.0 - 0.05
+    assert calls[1][1]["tol"] == 1e-6
+    assert r.status == "Maximum_WallTime_Exceeded" and r.iterations == 6

@@ -102,6 +102,17 @@ def test_bad_rig_input_is_named():
         forward_kinematics(sk, np.tile(2 * np.eye(2), (3, 1, 1)))
     with pytest.raises(ValueError, match="blend"):
         bone_weights(np.zeros((1, 2)), sk, blend=0.0)
+    with pytest.raises(ValueError, match="reflections"):  # orthogonal, but det -1
+        forward_kinematics(sk, np.stack([np.eye(2), np.diag([1.0, -1.0]), np.eye(2)]))
+
+
+def test_curve_deform_continues_past_the_curve_ends():
+    """Points beyond [0, length] move with the nearer end (they used to collapse onto it)."""
+    P = np.array([[5.0, 0.0], [6.0, 0.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(curve_deform(P, lambda s: 0 * s, 4.0, 0.0), P)
+    R = 8 / np.pi  # a quarter circle of length 4: the end points up (+y)
+    Q = curve_deform(P, lambda s: 0 * s + 1 / R, 4.0, 0.0)
+    np.testing.assert_allclose(Q, [[R, R + 1], [R, R + 2], [-1.0, 0.0]], atol=1e-3)
 
 
 def test_curve_deform_is_an_isometry_of_the_centreline():

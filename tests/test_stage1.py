@@ -56,6 +56,33 @@ def test_path_is_monotone_in_k_sparse(planted):
     assert counts[0] >= 3 and counts[-1] == 0  # dense enough at small k, all off at large k
 
 
+def test_a_path_solve_that_failed_does_not_select(planted, monkeypatch):
+    """The first k_sparse's solve marked as not converged: its active set is not taken, a
+    nearby k_sparse is solved instead (before, the failed point selected the pins)."""
+    import dataclasses
+
+    import characterdesign.stages as stages_mod
+
+    fem, X, _ = planted
+    B = fem.mesh.boundary_vertices
+    real = stages_mod._SparsityPath.solve
+    ks = []
+
+    def first_fails(self, k):
+        pt = real(self, k)
+        ks.append(k)
+        if len(ks) == 1:
+            pt = dataclasses.replace(pt, success=False)
+            self.path[-1] = pt
+        return pt
+
+    monkeypatch.setattr(stages_mod._SparsityPath, "solve", first_fails)
+    r = initial_actuation(fem, X[:, B], B, Stage1Config(count=(2, 4)), x_init=X)
+    assert len(ks) >= 2 and r.in_range
+    assert f"at k_sparse {ks[0]:.3g}" not in r.status, (ks, r.status)
+    assert any(not p.success for p in r.path)
+
+
 def test_unreachable_range_and_budget(planted):
     fem, X, _ = planted
     B = fem.mesh.boundary_vertices

@@ -88,6 +88,24 @@ def test_stage2_moves_a_pin_between_vertices():
     assert e2 <= 0.1 * e1, (e1, e2)
 
 
+def test_rounds_whose_solve_failed_do_not_count(monkeypatch):
+    """Every round capped at 2 IPOPT iterations (so none converges): the stage keeps the
+    start layout, says why, and does not fail on a start given by positions only."""
+    import characterdesign.stages as stages_mod
+
+    p, fem, X, left, mesh, B, start, r1 = _pin_between_vertices()
+    real = stages_mod.solve
+    monkeypatch.setattr(stages_mod, "solve",
+                        lambda prob, name, **kw: real(prob, name, max_iter=2, **kw))
+    for start_distance, start_x in ((r1.distance, r1.x), (None, r1.x), (None, None)):
+        st = actuator_locations(fem, X[:, B], B, mesh.vertices[[start]],
+                                r1.values["pin_forces"].reshape(1, 1, 2), Stage2Config(),
+                                other_terms=[ClampActuators([left])], x_init=r1.x,
+                                start_distance=start_distance, start_x=start_x)
+        assert not st.accepted
+        assert "no round converged" in st.status and "did not converge" in st.status
+
+
 def test_move_factor_bounds_each_rounds_move():
     """move_factor sets how far a pin may move per round (a box of half-width move_factor x
     h): with 0.1 no round moves it further, and it still reaches the planted point in more
@@ -329,9 +347,11 @@ def test_round_gate_keeps_the_best_round_that_worsens_no_pose():
     def at(offsets):  # positions of 3 vertices: pose i's points at distance offsets[i]
         return np.array([[[o, 0.0]] * 3 for o in offsets])
 
-    def result(offsets):
+    def result(offsets, success=True):
         x = at(offsets)
-        return SimpleNamespace(x=x, distance=0.5 * float(np.sum(x**2)))
+        return SimpleNamespace(x=x, distance=0.5 * float(np.sum(x**2)), success=success,
+                               status="Solve_Succeeded" if success else
+                               "Maximum_Iterations_Exceeded")
 
     gate = _RoundGate(TargetDistance(T, np.arange(3)), result([1.0, 1.0]).distance,
                       at([1.0, 1.0]))
@@ -339,9 +359,43 @@ def test_round_gate_keeps_the_best_round_that_worsens_no_pose():
     assert not gate.offer(1, result([0.1, 1.2]), "r1")  # lower E_d, but pose 2 got worse
     assert gate.offer(2, result([0.8, 0.95]), "r2")
     assert not gate.offer(3, result([1.5, 0.1]), "r3")  # E_d above the start
+    # A solve that did not converge is off equilibrium: its lower E_d does not count.
+    assert not gate.offer(4, result([0.1, 0.1], success=False), "r4")
     assert gate.best[0] == 2 and gate.best[2] == "r2"
     assert "round 1: pose 2 max error 1.2 above the start's 1" in gate.why(2)
     assert "round 3: E_d" in gate.why(2)
+    assert "round 4: its solve did not converge (Maximum_Iterations_Exceeded)" in gate.why(2)
     # Without start positions only E_d counts.
     gate = _RoundGate(TargetDistance(T, np.arange(3)), 3.0, None)
     assert gate.offer(0, result([0.1, 1.2]), "r0") and not gate.offer(1, result([2.0, 0.0]), "r1")
+
+
+def test_imls_term_is_the_field_at_every_reachable_location_for_a_large_move():
+    """With move = 3 h a location can reach h + 3 h sqrt(2) from where the problem was built:
+    eq. 9's term must still use every boundary point within h of it (it used a fixed 3 h
+    set: 4.09 instead of the field's 1.20 near the bar's corner)."""
+    import itertools
+
+    import casadi as ca
+
+    from characterdesign.problem import BuildContext
+
+    mesh = grid2d(20, 3, 40.0, 6.0)
+    fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+    h = support_radius(mesh)
+    l0 = np.array([4.0, 6.0])  # near the corner (0, 6)
+    pins = SlidingPins(l0[None], np.zeros((1, 1, 2)), move=3 * h)
+    ctx = BuildContext(fem, 1, mesh.vertices[None])
+    for blk in pins.blocks(ctx):
+        ctx._add_block(blk)
+    term = next(c for c in pins.contributions(ctx) if c.label.startswith("E_IMLS"))
+    checked = 0
+    for a, b in itertools.product(np.linspace(-1, 1, 9), repeat=2):  # over the box l0 +- 3 h
+        p = l0 + 3 * h * np.array([a, b])
+        field = float(imls_field(mesh, p[None], h)[0])
+        if not np.isfinite(field):
+            continue  # farther than h from every boundary vertex: no field there
+        value = float(term.function(ca.DM(p)))
+        assert value == pytest.approx(pins.k_imls * field**2, rel=1e-9, abs=1e-12), (a, b)
+        checked += 1
+    assert checked > 20

@@ -728,3 +728,18 @@ def test_gauss_newton_then_exact_forwards_shift_always(monkeypatch):
                                    switch_residual=1e9)
     assert [h for h, _ in seen][:2] == ["gauss-newton", "exact"]
     assert all(flag is True for _, flag in seen)
+
+
+def test_every_solvers_iteration_limit_is_recognised():
+    """A capped k_mat step near equilibrium still leads the path: the iteration limits of
+    the ALM and of L-BFGS-B count as IPOPT's does (only IPOPT's was recognised)."""
+    from characterdesign.stages import _at_iteration_limit
+
+    for status in ("Maximum_Iterations_Exceeded", "maximum Newton iterations reached",
+                   "maximum outer iterations reached",
+                   "L-BFGS-B stopped: STOP: TOTAL NO. OF ITERATIONS REACHED LIMIT "
+                   "(stationarity 1.2e-03)"):
+        assert _at_iteration_limit(status), status
+    for status in ("Solve_Succeeded", "line search failed", "Stopped_Diverging",
+                   "Newton matrix could not be made positive definite"):
+        assert not _at_iteration_limit(status), status

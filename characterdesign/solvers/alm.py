@@ -179,7 +179,7 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         if status in ("line search failed", "Newton matrix could not be made positive definite"):
             if mu >= mu_max:
                 break
-            mu *= mu_factor
+            mu = min(mu * mu_factor, mu_max)
             status = "maximum outer iterations reached"
             continue
         if cviol <= decrease * c_prev or cviol <= ctol or mu >= mu_max:

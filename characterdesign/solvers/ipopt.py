@@ -341,25 +341,35 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     at the first iterate, from ``switch_min_iterations`` on, whose max scaled residual is below
     ``switch_residual`` (or converges before: then that is the result); the exact-Hessian
     solve is warm-started there. If it does not converge, Gauss-Newton resumes from the switch
-    point. Each solve gets ``max_iter``, ``options`` (a ``max_wall_time`` holds per solve),
-    ``shift_always`` and ``stop_diverged`` (see :func:`solve_ipopt`; a Gauss-Newton solve it
-    stops is the result);
+    point. Each solve gets ``max_iter``, ``options``, ``shift_always`` and ``stop_diverged``
+    (see :func:`solve_ipopt`; a Gauss-Newton solve it stops is the result); a
+    ``max_wall_time`` in ``options`` holds for the solves together (each later one gets what
+    is left of it, and a solve it cuts is the result, with IPOPT's status);
     the result's iterations, seconds and history cover all of them (solver name
     ``"ipopt-gn-exact"``; ``status`` is the last solve's).
     """
     name = "ipopt-gn-exact"
     kw = {"tol": tol, "max_iter": max_iter, "options": options, "shift_always": shift_always,
           "stop_diverged": stop_diverged}
+    budget = (options or {}).get("max_wall_time")
+    t_start = time.perf_counter()
+
+    def rest_of_budget() -> dict:
+        if budget is None:
+            return kw
+        left = float(budget) - (time.perf_counter() - t_start)
+        return {**kw, "options": {**options, "max_wall_time": max(left, 1e-3)}}
+
     gn = solve_ipopt(problem, hessian="gauss-newton", z0=z0, warm_start=warm_start,
                      _stop_below=(int(switch_min_iterations), float(switch_residual)), **kw)
     if gn.status != "User_Requested_Stop":  # converged or failed before the switch
         return _joined(name, [gn], gn)
     log.info("ipopt-gn-exact: switching to the exact Hessian after %d Gauss-Newton iterations "
              "(max residual %.2e)", gn.iterations, gn.max_residual)
-    ex = solve_ipopt(problem, hessian="exact", warm_start=gn, **kw)
-    if ex.success:
+    ex = solve_ipopt(problem, hessian="exact", warm_start=gn, **rest_of_budget())
+    if ex.success or "WallTime" in ex.status:
         return _joined(name, [gn, ex], ex)
     log.warning("ipopt-gn-exact: the exact-Hessian solve did not converge (%s); Gauss-Newton "
                 "resumes from the switch point", ex.status)
-    rest = solve_ipopt(problem, hessian="gauss-newton", warm_start=gn, **kw)
+    rest = solve_ipopt(problem, hessian="gauss-newton", warm_start=gn, **rest_of_budget())
     return _joined(name, [gn, ex, rest], rest)

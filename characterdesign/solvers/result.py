@@ -15,7 +15,8 @@ class SolveResult:
 
     Attributes
     ----------
-    solver : ``"ipopt"``, ``"ipopt-gn"``, ``"ipopt-gn-exact"``, ``"alm"`` or ``"lbfgsb"``.
+    solver : ``"ipopt"``, ``"ipopt-gn"``, ``"ipopt-gn-exact"``, ``"alm"``, ``"alm-gn"`` or
+        ``"lbfgsb"``.
     z : (n_variables,) scaled NLP solution; ``values`` holds it unpacked in physical units
         (``"x"`` (n_poses, n, d) [model unit] and every variable block).
     objective : scaled NLP objective at ``z`` (E_d / L^2 plus regularizers).
