@@ -29,7 +29,11 @@ class _DefaultView(logging.Filter):
 
 def _setup_logging(verbose: int) -> None:
     """-q: warnings; default: warnings and long solves' notes (progress is printed); -v: INFO
-    of this package and WARNING of other libraries; -vv: DEBUG."""
+    of this package and WARNING of other libraries; -vv: DEBUG. Only if logging is not set up
+    yet (a caller's own configuration, e.g. a notebook's or pytest's, is left as it is)."""
+    root = logging.getLogger()
+    if root.handlers:
+        return
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(levelname)-7s %(name)s: %(message)s"))
     if verbose < 0:
@@ -39,8 +43,8 @@ def _setup_logging(verbose: int) -> None:
         handler.addFilter(_DefaultView())
     else:
         level = logging.DEBUG if verbose > 1 else logging.INFO
-    logging.basicConfig(level=logging.WARNING if verbose < 2 else logging.DEBUG,
-                        handlers=[handler])
+    root.addHandler(handler)
+    root.setLevel(logging.WARNING if verbose < 2 else logging.DEBUG)
     logging.getLogger("characterdesign").setLevel(level)
 
 

@@ -486,7 +486,7 @@ class FemModel:
         if rho is None:
             return np.zeros(m)
         a = np.asarray(rho, dtype=float)
-        if a.ndim > 1 or (a.ndim == 1 and a.size != m):
+        if a.ndim > 1 or (a.ndim == 1 and a.size not in (1, m)):
             raise ValueError(f"material weights rho must be one value or {m} (one per element), "
                              f"got shape {a.shape}")
         r = np.broadcast_to(a, (m,)).copy()

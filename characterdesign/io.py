@@ -30,8 +30,9 @@ A model folder holds::
                                       # (default 1; pins with start = "targets": 4)
                                       # (start and homotopy_steps: user layouts only)
     [meshing]                         # optional, for a surface rest shape
-    edge_length_fac = 0.05
-    cache = "rest_tets.vtu"
+    edge_length_fac = 0.05            # also epsilon (1e-3), coarsen (false) and
+    cache = "rest_tets.vtu"           # max_volume_error (0.03: the tets' volume vs the
+                                      # surface's, see meshing.tetrahedralize_surface)
 
 Target poses have the same vertex count and order as the rest mesh (for a surface rest shape:
 as the rest surface; the surface vertices are then embedded barycentrically in the tet mesh
@@ -60,7 +61,7 @@ import scipy.sparse as sp
 from .fem import UNIT_TO_METRE
 from .materials import Material, material_from_spec
 from .mesh import Mesh, MeshError
-from .solvers import PIPELINE_SOLVERS
+from .solvers import PIPELINE_SOLVERS, SOLVERS
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +78,7 @@ TABLE_KEYS = {
     "actuators": {"kind", "vertices", "count", "groups", "boxes", "fixed_boxes", "ring"},
     "actuators.ring": {"centre", "radius", "normal"},
     "solver": {"name", "tol", "start", "homotopy_steps"},
-    "meshing": {"edge_length_fac", "epsilon", "coarsen", "cache"},
+    "meshing": {"edge_length_fac", "epsilon", "coarsen", "cache", "max_volume_error"},
 }
 
 
@@ -331,7 +332,9 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             problems.append(f"rest mesh {path} does not exist")
         except ValueError as exc:  # MeshError, MeshFileError
             problems.append(f"rest mesh {path}: {exc}")
-        if surface_rest:
+        if surface_rest and any(p.startswith("[meshing]") for p in problems):
+            problems.append(f"rest surface {path}: not tetrahedralized (fix [meshing] first)")
+        elif surface_rest:
             try:
                 mesh, tracked, surface_pts = _tets_from_surface(d, path, cfg.get("meshing", {}),
                                                                 found)
@@ -517,8 +520,10 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                                 ("stage2", stage_tables["stage2"], "string_solver"),
                                 ("stage3", stage_tables["stage3"], "solver")):
         value = table.get(field, "ipopt") if isinstance(table, dict) else "ipopt"
-        if value not in PIPELINE_SOLVERS:
-            problems.append(f"[{label}].{field} must be one of {', '.join(PIPELINE_SOLVERS)}, "
+        # stage 3 runs the reduced-space baseline too (with its time limit)
+        allowed = SOLVERS if label == "stage3" else PIPELINE_SOLVERS
+        if value not in allowed:
+            problems.append(f"[{label}].{field} must be one of {', '.join(allowed)}, "
                             f"got {value!r}")
     if isinstance(solver, dict) and "homotopy_steps" in solver:
         hs = solver["homotopy_steps"]
@@ -539,6 +544,8 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         problems.append(f"[materials]: the stiff material ({stiff.name}, mu {stiff.mu:.3g} Pa) "
                         f"must be stiffer than the soft one ({soft.name}, mu {soft.mu:.3g} Pa)")
     if problems or mesh is None:
+        # The stage tables too, so that one validation lists every problem.
+        problems.extend(_stage_table_problems(cfg, kind, count, name))
         return None, found, problems
     model = Model(
         directory=d, name=str(name), unit=unit, mesh=mesh, targets=np.asarray(targets),
@@ -547,12 +554,22 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         fixed_groups=fixed, ring=ring,
         solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None,
         overrides={k: _toml_value(v) for k, v in (overrides or {}).items()})
-    from .pipeline import check_stage_tables  # the stage configs, as the stages read them
-
-    problems.extend(check_stage_tables(model))
+    problems.extend(_stage_table_problems(cfg, kind, count, name))
     if problems:
         return None, found, problems
     return model, found, problems
+
+
+def _stage_table_problems(cfg: dict, kind, count, name) -> list[str]:
+    """The stage tables read into their configs, as the stages will read them, and the
+    ``stages`` list (:func:`characterdesign.pipeline.check_stage_tables`), from the raw
+    configuration (also when other problems keep the model from being built)."""
+    from types import SimpleNamespace
+
+    from .pipeline import check_stage_tables
+
+    return check_stage_tables(SimpleNamespace(config=cfg, actuator_kind=kind,
+                                              actuator_count=count, name=str(name)))
 
 
 def _is_int(v) -> bool:
@@ -709,7 +726,8 @@ def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
                          "surface_sha256": "the surface file"}.get(k, k) for k in changed)
     s = _meshing_settings(meshing)
     mesh = tetrahedralize_surface(V, F, edge_length_fac=s["edge_length_fac"],
-                                  epsilon=s["epsilon"], coarsen=s["coarsen"])
+                                  epsilon=s["epsilon"], coarsen=s["coarsen"],
+                                  max_volume_error=float(meshing.get("max_volume_error", 0.03)))
     write_tet_cache(cache, mesh, path, meshing)
     found.append(f"tetrahedralized the rest surface; cached as {cache.name}"
                  + (f" (replacing a cache made before a change of {why})" if why else ""))

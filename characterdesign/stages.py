@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .actuators import PinActuators, TargetDistance
+from .actuators import ClampActuators, PinActuators, TargetDistance
 from .fem import FemModel
 from .problem import build_problem
 from .regularizers import SparseForces
@@ -185,6 +185,11 @@ class _SparsityPath:
                  ring=None):
         self.fem, self.cand, self.config = fem, cand, config
         self.other_terms = list(other_terms)
+        # Candidates that a clamp holds (a fixed base): their forces act on rows the clamp
+        # replaces, so they do nothing and are never selected.
+        self.held = np.concatenate([np.concatenate(t.groups) for t in self.other_terms
+                                    if isinstance(t, ClampActuators) and t.groups] or
+                                   [np.zeros(0, np.int64)])
         self.x_init, self.progress = x_init, progress
         self.n_poses = targets.shape[0]
         self.ring = ring
@@ -256,7 +261,8 @@ class _SparsityPath:
                 else:
                     off |= small
         floor = 10.0 * cfg.eps_schedule[-1] * F0
-        active = np.flatnonzero((norms >= cfg.active_threshold * norms.max()) & (norms > floor))
+        active = np.flatnonzero((norms >= cfg.active_threshold * norms.max()) & (norms > floor)
+                                & ~np.isin(cand, self.held))
         pt = PathPoint(k_sparse=k, n_active=int(active.size), active=cand[active],
                        distance=res.distance, objective=res.objective, success=res.success,
                        group_norms=norms, result=res)
@@ -329,8 +335,9 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
                 found = pt
                 break
             # In range, but the solve did not converge: its active set is not a selection.
-            # A nearby weight (half a bracket step) is tried; it stays a fallback (gap below).
-            k = k * math.sqrt(config.bracket_factor)
+            # Another weight inside the bracket is tried (between k and the smallest weight
+            # known to give too few, or half a bracket step up); the point stays a fallback.
+            k = math.sqrt(k * hi) if hi is not None else k * math.sqrt(config.bracket_factor)
             continue
         if pt.n_active > nmax:
             lo = k if lo is None else max(lo, k)
@@ -343,8 +350,6 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
         else:
             k = k / config.bracket_factor
     if found is None:
-        # The closest count to the range (a layout with no actuator only if there is no
-        # other), then the smallest E_d.
         # The closest count to the range among converged solves (a failed one only if none
         # converged), a layout with no actuator only if there is no other, then lowest E_d.
         def gap(p):
@@ -352,9 +357,11 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
                     max(nmin - p.n_active, p.n_active - nmax, 0), p.distance)
 
         found = min(path, key=gap)
-        status = (f"range {nmin}-{nmax} not met by a converged solve within "
-                  f"{config.max_solves} k_sparse values; closest: {found.n_active} actuators "
-                  f"at k_sparse {found.k_sparse:.3g}"
+        hit = nmin <= found.n_active <= nmax  # then only by a solve that did not converge
+        status = (f"range {nmin}-{nmax} {'met only by a solve that did not converge' if hit else 'not met'}"
+                  f" within {config.max_solves} k_sparse values; "
+                  f"{'taken' if hit else 'closest'}: {found.n_active} actuators at k_sparse "
+                  f"{found.k_sparse:.3g}"
                   + ("" if found.success else f" (its solve did not converge: "
                      f"{found.result.status})"))
         log.warning(status)
@@ -820,7 +827,6 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
     ``x`` and their forces (logged). Returns the positions, the values with the pin forces
     replaced (a copy), and how many poses were solved.
     """
-    from .actuators import ClampActuators
     from .forward import ForwardSolveError, Loading, simulate
     from .sliding import SlidingStrings
 

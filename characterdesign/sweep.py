@@ -59,8 +59,8 @@ from .mesh_io import _atomic_stream
 log = logging.getLogger(__name__)
 
 __all__ = ["parse_value", "parse_grid", "grid_product", "check_override_keys", "model_hash",
-           "run_key", "run_sweep", "read_sweep", "rebuild_table", "plot_sweep",
-           "add_sweep_parsers", "STATUSES"]
+           "run_key", "with_override_files", "run_sweep", "read_sweep", "rebuild_table",
+           "plot_sweep", "add_sweep_parsers", "STATUSES"]
 
 STATUSES = ("ok", "not_converged", "failed")
 """Run statuses: every stage converged and re-simulated to the optimizer's poses; finished but
@@ -268,6 +268,21 @@ def model_hash(model_dir) -> str:
     for p in sorted(files):
         rel = os.path.relpath(p, d)
         h.update(rel.encode() + b"\0")
+        h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def with_override_files(model_dir, model_digest: str, overrides: Mapping) -> str:
+    """``model_digest`` (:func:`model_hash`) extended by the contents of the folder's files
+    that override values name (``--grid rest=other.obj``, ``poses=[...]``), so that a run
+    with such an override is keyed by what the files hold, as model.toml's own are."""
+    root = Path(model_dir).resolve()
+    named = sorted(_named_files(root, list(overrides.values())))
+    if not named:
+        return model_digest
+    h = hashlib.sha256(model_digest.encode())
+    for p in named:
+        h.update(os.path.relpath(p, root).encode() + b"\0")
         h.update(hashlib.sha256(p.read_bytes()).digest())
     return h.hexdigest()
 
@@ -606,7 +621,7 @@ def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_work
     specs: dict[str, dict] = {}
     for ov in combos:
         ov = {k: _jsonable(v) for k, v in ov.items()}
-        key = run_key(digest, ov, stages, __version__)
+        key = run_key(with_override_files(model_dir, digest, ov), ov, stages, __version__)
         specs.setdefault(key, {"key": key, "overrides": ov, "config": config,
                                "model_dir": str(model_dir), "out_dir": str(out)})
     (out / RUNS).mkdir(parents=True, exist_ok=True)

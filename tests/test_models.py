@@ -739,3 +739,35 @@ def test_default_verbosity_shows_progress_once():
     assert not view.filter(rec(logging.INFO))
     assert view.filter(rec(logging.WARNING)) and view.filter(rec(logging.ERROR, "ezdxf"))
     assert view.filter(rec(logging.INFO, "characterdesign.solvers.ipopt", progress=True))
+
+
+def test_validate_lists_stage_table_problems_beside_others(bar):
+    _edit(bar, 'name = "ipopt-gn"', 'tol = -1\n[stage3]\nk_soft = "abc"')
+    problems = validate_model(bar).problems
+    assert any("[solver].tol" in p for p in problems), problems
+    assert any("[stage3].k_soft must be a number" in p for p in problems), problems
+    # stage 3 also runs the reduced-space baseline
+    _edit(bar, 'tol = -1\n[stage3]\nk_soft = "abc"', 'name = "ipopt-gn"\n[stage3]\nsolver = "lbfgsb"')
+    assert validate_model(bar).ok
+
+
+def test_misspelt_meshing_key_is_named_before_tetrahedralizing(tmp_path):
+    d = tmp_path / "box3d"
+    _write_surface_model(d)
+    _edit(d, "edge_length_fac = 0.1", "edge_lenght_fac = 0.1")
+    rep = validate_model(d)
+    assert any("[meshing]: unknown keys ['edge_lenght_fac']" in p for p in rep.problems)
+    assert not (d / "rest_tets.vtu").exists()  # no cache made for the default settings
+
+
+def test_cli_logging_leaves_a_configured_logging_alone(monkeypatch):
+    import logging
+
+    from characterdesign.cli import _setup_logging
+
+    root, pkg = logging.getLogger(), logging.getLogger("characterdesign")
+    handler = logging.NullHandler()
+    monkeypatch.setattr(root, "handlers", [handler])
+    before = pkg.level
+    _setup_logging(1)
+    assert root.handlers == [handler] and pkg.level == before

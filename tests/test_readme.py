@@ -20,5 +20,7 @@ def test_readme_example_runs(k, tmp_path, monkeypatch, capsys):
     (tmp_path / "models").symlink_to(ROOT / "models")
     monkeypatch.chdir(tmp_path)
     exec(compile(BLOCKS[k], f"README.md python block {k}", "exec"), {"__name__": "__readme__"})
-    out = capsys.readouterr().out
-    assert "Solve_Succeeded" in out or "converged" in out, out
+    out = capsys.readouterr().out.splitlines()
+    assert out, "the example printed nothing"
+    # every line it prints reports a converged solve: a stage's status or a solver summary
+    assert all("Solve_Succeeded" in ln or ": converged (" in ln for ln in out), out

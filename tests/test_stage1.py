@@ -57,8 +57,9 @@ def test_path_is_monotone_in_k_sparse(planted):
 
 
 def test_a_path_solve_that_failed_does_not_select(planted, monkeypatch):
-    """The first k_sparse's solve marked as not converged: its active set is not taken, a
-    nearby k_sparse is solved instead (before, the failed point selected the pins)."""
+    """The first solve whose count is in the range is marked as not converged: its active set
+    is not taken, another k_sparse inside the bracket is solved instead (before, the failed
+    point selected the pins)."""
     import dataclasses
 
     import characterdesign.stages as stages_mod
@@ -66,21 +67,24 @@ def test_a_path_solve_that_failed_does_not_select(planted, monkeypatch):
     fem, X, _ = planted
     B = fem.mesh.boundary_vertices
     real = stages_mod._SparsityPath.solve
-    ks = []
+    seen, failed = [], []
 
-    def first_fails(self, k):
+    def first_in_range_fails(self, k):
         pt = real(self, k)
-        ks.append(k)
-        if len(ks) == 1:
+        seen.append((k, pt.n_active))
+        if not failed and 2 <= pt.n_active <= 4:
+            failed.append(k)
             pt = dataclasses.replace(pt, success=False)
             self.path[-1] = pt
         return pt
 
-    monkeypatch.setattr(stages_mod._SparsityPath, "solve", first_fails)
+    monkeypatch.setattr(stages_mod._SparsityPath, "solve", first_in_range_fails)
     r = initial_actuation(fem, X[:, B], B, Stage1Config(count=(2, 4)), x_init=X)
-    assert len(ks) >= 2 and r.in_range
-    assert f"at k_sparse {ks[0]:.3g}" not in r.status, (ks, r.status)
-    assert any(not p.success for p in r.path)
+    assert failed, seen
+    assert r.in_range and "did not converge" not in r.status, r.status
+    chosen = float(r.status.rsplit("k_sparse ", 1)[1])
+    assert not np.isclose(chosen, failed[0], rtol=1e-2), (seen, r.status)
+    assert len({k for k, _ in seen}) == len(seen), seen  # no weight solved twice
 
 
 def test_unreachable_range_and_budget(planted):

@@ -115,6 +115,18 @@ def test_grid_product_and_run_keys(tiny, tmp_path):
     pose = other / "pose2.obj"
     pose.write_text(pose.read_text().replace("v ", "v  ", 1))
     assert model_hash(other) != h
+    # A file only an override names (not model.toml) keys the run by its contents too.
+    from characterdesign.sweep import with_override_files
+
+    shutil.copy(other / "pose2.obj", other / "alt.obj")
+    h2 = model_hash(other)
+    ov = {"poses": ["pose1.obj", "alt.obj"]}
+    k1 = run_key(with_override_files(other, h2, ov), ov)
+    assert with_override_files(other, h2, {"stage1.k_init": 1e-3}) == h2
+    alt = other / "alt.obj"
+    alt.write_text(alt.read_text().replace("v ", "v  ", 1))
+    assert model_hash(other) == h2  # model.toml does not name it
+    assert run_key(with_override_files(other, h2, ov), ov) != k1
 
 
 # ------------------------------------------------------------------------------- overrides
