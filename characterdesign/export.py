@@ -956,10 +956,15 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
     jobs.append(("layout.vtu", lambda p: write_mesh_vtu(
         p, mesh, cell_data={"material": material, "relabelled": flipped})))
 
-    if mesh.dim == 3:
-        for k in (0, 1):
-            stale = out / f"{names[k]}.stl"
-            if counts[names[k]] == 0 and stale.exists():
+    # Files of an earlier export into this folder that this one does not write (a material
+    # now empty, other material names, no actuator points): named, not removed.
+    if out.is_dir():
+        ours = {name for name, _ in jobs}
+        for stale in sorted(out.iterdir()):
+            if (stale.is_file() and stale.name not in ours
+                    and (stale.suffix in (".stl", ".3mf") or stale.name in (
+                        "actuators.csv", "layout.vtu") or stale.name.endswith(
+                        ("_regions.svg", "_regions.dxf")))):
                 warnings.append(f"{stale} is left from an earlier export and does not belong "
                                 "to this layout")
 

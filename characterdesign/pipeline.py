@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -949,10 +950,8 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     # design.json is written last: an older one goes first, so that a write cut short
     # (Ctrl-C while rendering) leaves no design.json of another run beside this run's files.
     (out / "design.json").unlink(missing_ok=True)
-    stale = out / "fabrication"
+    stale = out / "fabrication"  # an earlier run's: written anew after stage 3, else removed
     if run.final.name != "materials" and stale.is_dir():
-        import shutil
-
         log.warning("%s is from an earlier run with a material stage; removed (this run has "
                     "none)", stale)
         shutil.rmtree(stale)
@@ -977,6 +976,9 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     d = design_dict(run)
     if run.final.name == "materials":
         from .export import export_fabrication
+
+        if stale.is_dir():  # made anew: no file of an earlier layout (or material) stays
+            shutil.rmtree(stale)
 
         rep = export_fabrication(m.mesh, run.final.details.rho, out / "fabrication", unit=m.unit,
                                  actuator_points=actuator_points(run.terms, m.mesh),

@@ -353,3 +353,17 @@ def test_design_json_has_no_nan():
                                 "errors": [1.5, None]}
     assert "NaN" not in text and "Infinity" not in text
 
+
+
+def test_files_of_an_earlier_export_are_named(tmp_path):
+    """An export into a folder that holds another layout's files (other material names, an
+    actuators.csv this export does not write) names each of them in its warnings."""
+    mesh = grid2d(6, 2, 6.0, 2.0)
+    c = mesh.vertices[mesh.cells].mean(axis=1)
+    rho = (c[:, 0] > 3.0).astype(float)
+    export_fabrication(mesh, rho, tmp_path, material_names=("rubber", "plastic"),
+                       actuator_points=np.array([[0.0, 1.0]]))
+    rep = export_fabrication(mesh, rho, tmp_path, material_names=("soft", "stiff"))
+    stale = sorted(w.split(" is left")[0].rsplit("/", 1)[1] for w in rep.warnings
+                   if "earlier export" in w)
+    assert stale == ["actuators.csv", "plastic_regions.dxf", "plastic_regions.svg"], rep.warnings
