@@ -45,6 +45,12 @@ class TargetDistance(Term):
         if not np.all(np.isfinite(self.targets)):
             raise ProblemError("targets contain non-finite values")
         self.points = points
+        if pose_weights is not None:
+            w = np.asarray(pose_weights, dtype=float)
+            if w.shape != (self.targets.shape[0],) or not np.all(np.isfinite(w)) \
+                    or np.any(w < 0):
+                raise ProblemError(f"pose_weights must be {self.targets.shape[0]} finite "
+                                   f"numbers >= 0 (one per pose), got {pose_weights!r}")
         self.pose_weights = pose_weights
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:

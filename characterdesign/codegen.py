@@ -37,8 +37,11 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import platform
+import shlex
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 from pathlib import Path
@@ -93,11 +96,15 @@ def cache_dir() -> Path:
     return base / "kernels"
 
 
-def _compiler() -> str | None:
+def _compiler() -> list[str] | None:
+    """The compiler command (``$CC`` may hold arguments, e.g. ``ccache gcc``), or None."""
     cc = os.environ.get("CC")
     if cc:
-        return shutil.which(cc) or None
-    return shutil.which("cc") or shutil.which("gcc")
+        parts = shlex.split(cc)
+        exe = shutil.which(parts[0]) if parts else None
+        return [exe, *parts[1:]] if exe else None
+    exe = shutil.which("cc") or shutil.which("gcc")
+    return [exe] if exe else None
 
 
 def _warn_once(key: str, msg: str) -> None:
@@ -125,7 +132,8 @@ def compiled_functions(functions: dict[str, ca.Function], with_jacobian=()
             # the loaded function through it.
             gen.add(f.jacobian())
     src = gen.dump()
-    key = hashlib.blake2b("\0".join([src, cc, *CFLAGS, ca.__version__]).encode(),
+    key = hashlib.blake2b("\0".join([src, *cc, *CFLAGS, ca.__version__, sys.platform,
+                                      platform.machine()]).encode(),
                           digest_size=12).hexdigest()
     with _lock:
         if key in _loaded:
@@ -149,7 +157,7 @@ def compiled_functions(functions: dict[str, ca.Function], with_jacobian=()
         return out
 
 
-def _build(cc: str, src: str, lib: Path) -> None:
+def _build(cc: list[str], src: str, lib: Path) -> None:
     """Compile ``src`` into ``lib`` (atomically: a temporary name in the same folder, renamed
     when complete, so concurrent runs and interrupted compiles never leave a broken library)."""
     lib.parent.mkdir(parents=True, exist_ok=True)
@@ -158,9 +166,9 @@ def _build(cc: str, src: str, lib: Path) -> None:
         c_file = Path(tmp) / "kernels.c"
         c_file.write_text(src)
         tmp_lib = Path(tmp) / lib.name
-        proc = subprocess.run([cc, *CFLAGS, str(c_file), "-o", str(tmp_lib), "-lm"],
+        proc = subprocess.run([*cc, *CFLAGS, str(c_file), "-o", str(tmp_lib), "-lm"],
                               capture_output=True, text=True, timeout=600)
         if proc.returncode != 0:
             raise subprocess.SubprocessError(
-                f"{Path(cc).name} exited with {proc.returncode}: {proc.stderr.strip()[:500]}")
+                f"{Path(cc[0]).name} exited with {proc.returncode}: {proc.stderr.strip()[:500]}")
         os.replace(tmp_lib, lib)

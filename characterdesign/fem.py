@@ -15,8 +15,10 @@ Conventions
   ``grad(x, rho) = f_ext``. Stiffness is d grad / dx [N per model unit].
 * ``rho`` is the material weight per element, 1 = stiff, 0 = soft; the energy is eq. 15,
   ``w W_stiff + (1 - w) W_soft`` with the interpolation weight ``w = rho`` (``"linear"``, the
-  paper's) or ``w = (c^rho - 1) / (c - 1)``, c = mu_stiff / mu_soft (``"geometric"``: the
-  moduli grow log-uniformly with rho, mu(rho) = mu_soft c^rho). Both agree at rho = 0 and 1.
+  paper's) or ``w = (c^rho - 1) / (c - 1)``, c = mu_stiff / mu_soft (``"geometric"``: mu
+  grows log-uniformly with rho, mu(rho) = mu_soft c^rho; the bulk modulus is blended with the
+  same weight, so it is log-uniform only if kappa has the same contrast). Both agree at rho = 0
+  and 1.
 * Elements with det F <= 0 (inverted) give an infinite energy and NaN forces and stiffness:
   never a finite, misleading value.
 """

@@ -750,7 +750,8 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     # The distance objective alone, for reporting.
     ed_terms = []
     for cc in compiled:
-        if cc.kind == "objective" and cc.label.startswith("E_d"):
+        # TargetDistance's "E_d[pose i]" (eq. 3) only: eq. 14's "E_dir[...]" is a penalty
+        if cc.kind == "objective" and cc.label.startswith("E_d["):
             e = cc.fn(zphys[cc.vidx.tolist()])
             ed_terms.append(e * P[p_index[cc.parameter]] if cc.parameter is not None else e)
     E_d = ca.sum1(ca.vertcat(*ed_terms)) if ed_terms else ca.MX(0)

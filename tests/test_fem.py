@@ -227,6 +227,33 @@ def test_compiled_kernels_fall_back_without_a_compiler(soft, stiff, monkeypatch,
         FemModel(grid2d(3, 2), soft, stiff, unit="mm", thickness=5.0)
 
 
+def test_cc_may_hold_arguments(monkeypatch):
+    """CC="ccache gcc" or "gcc -O0" names a command with arguments (it was looked up whole,
+    and taken for a missing compiler)."""
+    import shutil
+
+    from characterdesign.codegen import _compiler
+
+    gcc = shutil.which("gcc") or shutil.which("cc")
+    if gcc is None:
+        pytest.skip("no C compiler on this machine")
+    monkeypatch.setenv("CC", f"{gcc} -O0")
+    assert _compiler() == [gcc, "-O0"]
+    monkeypatch.setenv("CC", "/nonexistent/cc -O0")
+    assert _compiler() is None
+
+
+def test_pose_weights_are_checked():
+    from characterdesign.actuators import TargetDistance
+    from characterdesign.problem import ProblemError
+
+    T = np.zeros((2, 3, 2))
+    TargetDistance(T, np.arange(3), pose_weights=[1.0, 2.0])
+    for bad in ([1.0, 2.0, 99.0], [-1.0, 1.0], [1.0], [np.nan, 1.0]):
+        with pytest.raises(ProblemError, match="pose_weights"):
+            TargetDistance(T, np.arange(3), pose_weights=bad)
+
+
 def test_compiled_gradient_kernel_is_differentiable_and_solves_the_same(soft, stiff, rng,
                                                                        kernel_cache):
     """The compiled element gradient carries its compiled Jacobian: an expression built from

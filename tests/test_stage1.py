@@ -145,6 +145,30 @@ def test_candidate_strings_derivatives(dim, rng):
     assert np.all(rates > 1.8), rates
 
 
+def test_distance_is_eq_3_alone_beside_the_string_direction_penalty(rng):
+    """E_d (the problem's distance objective, every result's ``distance``) is eq. 3: eq. 14's
+    E_dir contributions, whose labels also begin with "E_d", are not part of it."""
+    from characterdesign.actuators import ClampActuators, TargetDistance
+    from characterdesign.problem import build_problem
+    from characterdesign.sliding import CandidateStrings
+    from characterdesign.stages import candidate_string_start
+
+    mesh, fem, ring, base = _string_tower(2)
+    B = mesh.boundary_vertices
+    cand = B[~np.isin(B, base)][::3]
+    a0, k0 = candidate_string_start(fem, cand, None, ring, 1)
+    cs = CandidateStrings(cand, a0 + 2.0 * rng.standard_normal(a0.shape), k0,
+                          centre=ring["centre"], radius=ring["radius"], k_dir=1.0)
+    T = mesh.vertices[B][None] + 0.3 * rng.standard_normal((1,) + mesh.vertices[B].shape)
+    dist = TargetDistance(T, B)
+    clamp = ClampActuators([base], fixed=True)
+    with_strings = build_problem(fem, [dist, cs, clamp], n_poses=1)
+    alone = build_problem(fem, [dist, clamp], n_poses=1)
+    d = with_strings.distance_objective(with_strings.z0)
+    assert d > 0 and d == pytest.approx(alone.distance_objective(alone.z0), rel=1e-12)
+    assert with_strings.objective(with_strings.z0) / with_strings.obj_scale > 1.01 * d
+
+
 def test_string_candidates_find_the_planted_strings(monkeypatch):
     """Targets from two known strings (attached at vertices, anchors on the ring, tensions per
     pose); stage 1 with string candidates selects those two places, and its debiased layout
