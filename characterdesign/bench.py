@@ -73,10 +73,15 @@ class StageProblem:
 
 
 def _model_digest(model) -> str:
-    """Hash of a model folder's files (model.toml, meshes, poses): a cache key."""
+    """Hash of a model folder's files (model.toml, meshes, poses), the overrides and the
+    package version (the stage-1 code that chose the pins): a cache key."""
     import hashlib
+    import json
 
-    h = hashlib.sha256()
+    from . import __version__
+
+    h = hashlib.sha256(__version__.encode())
+    h.update(json.dumps(model.overrides, sort_keys=True, default=str).encode())
     for p in sorted(Path(model.directory).iterdir()):
         if p.is_file() and p.suffix in (".toml", ".obj", ".vtu", ".stl", ".ply", ".off"):
             h.update(p.name.encode())
@@ -95,7 +100,11 @@ def _stage1_pins(model, fem, x0, base, progress, cache_dir):
     if cache_dir is not None:
         cache = Path(cache_dir) / f"{model.name}_stage1_pins.json"
         if cache.exists():
-            data = json.loads(cache.read_text())
+            try:
+                data = json.loads(cache.read_text())
+            except (OSError, ValueError) as exc:  # unreadable: recomputed, never trusted
+                log.warning("%s is unreadable (%s): stage 1 runs again", cache, exc)
+                data = {}
             if data.get("digest") == _model_digest(model):
                 return np.asarray(data["vertices"], dtype=np.int64), True
     name = model.solver.get("name", "ipopt-gn")
@@ -106,10 +115,12 @@ def _stage1_pins(model, fem, x0, base, progress, cache_dir):
                                          count=model.actuator_count, solver=name),
                             x_init=x0, other_terms=base)
     if cache is not None:
+        from .mesh_io import _atomic_stream
+
         cache.parent.mkdir(parents=True, exist_ok=True)
-        cache.write_text(json.dumps({"model": model.name, "digest": _model_digest(model),
-                                     "vertices": st1.vertices.tolist(),
-                                     "status": st1.status}, indent=1))
+        text = json.dumps({"model": model.name, "digest": _model_digest(model),
+                           "vertices": st1.vertices.tolist(), "status": st1.status}, indent=1)
+        _atomic_stream(cache, lambda fh: fh.write(text.encode()))
     return st1.vertices, False
 
 
@@ -364,22 +375,32 @@ def write_bench(df, out, *, stem: str = "bench", title: str = "Solver comparison
     ``plots``, one convergence plot per model; returns {kind: path}."""
     import json
 
+    from .mesh_io import _atomic_stream
+
+    def text_file(path, text):  # every file written atomically
+        _atomic_stream(path, lambda fh: fh.write(text.encode()))
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"csv": out / f"{stem}.csv", "md": out / f"{stem}.md"}
-    df.to_csv(paths["csv"], index=False)
+    text_file(paths["csv"], df.to_csv(index=False))
     st = df.attrs.get("settings", {})
     hist = df.attrs.get("histories", {})
     if hist:
         paths["histories"] = out / f"{stem}_histories.json"
-        paths["histories"].write_text(json.dumps(
+        text_file(paths["histories"], json.dumps(
             {"settings": st, "runs": [{"model": m, "solver": s, "history": h}
                                       for (m, s), h in hist.items()]}, default=float))
+
+    def num(key):  # a setting as text ('?' when a re-read run file lacks it)
+        v = st.get(key)
+        return f"{v:g}" if isinstance(v, (int, float)) else "?"
+
     lines = [f"# {title}", ""]
     if preamble:
         lines += [preamble.rstrip(), ""]
-    lines += [f"Common stopping test: max residual <= {st.get('constr_tol', '?'):g} and "
-              f"stationarity <= {st.get('tol', '?'):g} (scaled NLP), first met in each "
+    lines += [f"Common stopping test: max residual <= {num('constr_tol')} and "
+              f"stationarity <= {num('tol')} (scaled NLP), first met in each "
               f"solver's history; time limit {st.get('time_limit')} s per run; stage "
               f"`{st.get('stage', 'actuation')}`.", "", markdown_table(df), "",
               "Status per run:", ""]
@@ -389,16 +410,18 @@ def write_bench(df, out, *, stem: str = "bench", title: str = "Solver comparison
     for model in dict.fromkeys(df["model"]):
         png = out / f"{stem}_{model}.png"
         sub = df[df["model"] == model]
-        lines.append(f"![{model}]({png.name})")
         if not plots:
+            if png.is_file():  # drawn before: linked, not redrawn
+                lines.append(f"![{model}]({png.name})")
             continue
+        lines.append(f"![{model}]({png.name})")
         plot_convergence({s: hist.get((model, s), []) for s in sub["solver"]}, png,
                          title=f"{model}: {int(sub['elements'].iloc[0])} elements, "
                                f"{int(sub['variables'].iloc[0])} variables",
                          tol=st.get("tol"), constr_tol=st.get("constr_tol"),
                          fstar=_reference_objective(sub))
         paths[f"png:{model}"] = png
-    paths["md"].write_text("\n".join(lines) + "\n")
+    text_file(paths["md"], "\n".join(lines) + "\n")
     return paths
 
 

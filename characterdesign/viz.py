@@ -11,6 +11,7 @@ import html
 import logging
 import os
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 
@@ -126,6 +127,22 @@ def render_design(run, out_dir) -> list[Path]:
     return files
 
 
+def _actuator_summary(terms, mesh) -> str:
+    """'5 pins', '5 strings', '2 clamps' (a fixed base is not an actuator)."""
+    from .actuators import ClampActuators, PinActuators
+    from .sliding import SlidingStrings
+
+    parts = []
+    for t in terms:
+        if isinstance(t, PinActuators):
+            parts.append(f"{len(t.rest_positions(mesh.vertices))} pins")
+        elif isinstance(t, SlidingStrings):
+            parts.append(f"{t.n_strings} strings")
+        elif isinstance(t, ClampActuators) and not t.fixed:
+            parts.append(f"{len(t.groups)} clamps")
+    return ", ".join(parts) or "none"
+
+
 def write_report(run, out_dir, images: list[Path]) -> Path:
     """``report.html``: Table 1 (errors per stage and pose), Table 2 (elements, actuators,
     time), and the renders."""
@@ -138,22 +155,26 @@ def write_report(run, out_dir, images: list[Path]) -> Path:
         rows.append(f"<tr><th>{esc(m.name)} ({esc(st.name)})</th>{cells}<td>{m.size:.4g}</td>"
                     f"</tr>")
     head = "".join(f"<th>{esc(n)}</th>" for n in m.pose_names)
-    n_act = next((len(t.rest_positions(m.mesh.vertices)) for t in run.terms
-                  if hasattr(t, "rest_positions")), None)
+    acts = _actuator_summary(run.terms, m.mesh)
     ok = "all stages converged and re-simulated" if run.ok else "NOT all stages verified"
-    imgs = "".join(f'<figure><img src="{esc(p.name)}" width="600"><figcaption>{esc(p.stem)}'
-                   f"</figcaption></figure>" for p in images)
+    # The stages' own times (a stage restored from a checkpoint: when it was computed).
+    stage_s = sum(st.seconds for st in run.stages)
+    restored = [st.name for st in run.stages if st.restored]
+    timing = f"stages {stage_s:.1f} s" + (f" ({', '.join(restored)} restored from checkpoints; "
+                                          f"this run {run.seconds:.1f} s)" if restored else "")
+    imgs = "".join(f'<figure><img src="{esc(quote(p.name))}" width="600"><figcaption>'
+                   f"{esc(p.stem)}</figcaption></figure>" for p in images)
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>{esc(m.name)}</title>
 <style>body{{font-family:sans-serif;margin:2em}}td,th{{border:1px solid #aaa;padding:4px 8px}}
 table{{border-collapse:collapse;margin-bottom:1.5em}}figure{{display:inline-block}}</style>
-</head><body><h1>{esc(m.name)}</h1><p>{esc(ok)}; total {run.seconds:.1f} s.</p>
+</head><body><h1>{esc(m.name)}</h1><p>{esc(ok)}; {esc(timing)}.</p>
 <h2>Table 1: max / mean distance to the targets [{esc(m.unit)}]</h2>
 <table><tr><th>stage</th>{head}<th>size</th></tr>{''.join(rows)}</table>
 <h2>Table 2</h2><table><tr><th>elements</th><th>actuators</th><th>time [s]</th></tr>
-<tr><td>{m.mesh.n_cells}</td><td>{n_act if n_act is not None else 'clamps'}</td>
-<td>{run.seconds:.1f}</td></tr></table>{imgs}</body></html>"""
+<tr><td>{m.mesh.n_cells}</td><td>{esc(acts)}</td>
+<td>{stage_s:.1f}</td></tr></table>{imgs}</body></html>"""
     path = out / "report.html"
     tmp = path.with_name(".report.html.tmp")
-    tmp.write_text(doc)
+    tmp.write_text(doc, encoding="utf-8")
     os.replace(tmp, path)
     return path

@@ -30,6 +30,9 @@ from characterdesign.shapes import box3d, grid2d  # noqa: E402
 def case_2d(n_tri: int):
     ny = max(2, int(round(np.sqrt(n_tri / 2 / 10))))
     nx = int(round(n_tri / 2 / ny))
+    # A 1000 x (100 ny / nx) mm strip of 10:1 cells (the expression is what the recorded
+    # numbers in studies/PERFORMANCE.md were measured with; square cells would be
+    # grid2d(nx, ny, 100, 100 ny / nx)).
     return grid2d(nx, ny, 10.0 * nx / nx * 100.0, 100.0 * ny / nx)
 
 

@@ -6,8 +6,8 @@ the two sizes the issue names, run one after the other in one process:
 
 The earlier stages run first through the pipeline (checkpointed in ``--work``, not timed); then
 ``material_optimization`` runs once per configuration, each from the same previous-stage
-solution. A configuration is the model's ``[stage3]`` table with ``--set key=value`` overrides;
-several ``--config`` groups compare settings side by side:
+solution. A configuration is the model's ``[stage3]`` table with ``key=value`` overrides
+(``--config``); several ``--config`` groups compare settings side by side:
 
     python studies/bench_stage3.py                                   # both models, defaults
     python studies/bench_stage3.py --models questionmark3d \\

@@ -15,6 +15,7 @@ import argparse
 import csv
 import logging
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -41,7 +42,8 @@ def _weights(run) -> str:
     ks = soft = smooth = "-"
     for st in run.stages:
         if st.name == "initial_actuation" and st.details is not None:
-            ks = f"{st.details.status.rsplit('k_sparse ', 1)[-1]}"
+            found = re.findall(r"k_sparse ([0-9.eE+-]+)", st.details.status)
+            ks = found[-1] if found else "?"
         if st.name == "materials":
             from characterdesign.pipeline import stage_config
             from characterdesign.stages import Stage3Config

@@ -39,10 +39,11 @@ def fem3d(soft, stiff):
     return FemModel(box3d(4, 1, 1), soft, stiff, unit="mm")
 
 
-def lagrangian_hessian_taylor_rates(P, rng, *, z_noise=1e-4, step=1e-3):
+def lagrangian_hessian_taylor_rates(P, rng, *, z_noise=1e-4, step=1e-3, sigma=0.7):
     """Taylor remainders of the Lagrangian gradient of a DesignProblem along a random
     direction (variables fixed by equal bounds are not perturbed): their halving rates, which
-    are ~2 when ``hess_lag`` is the exact Hessian of f + lam . g."""
+    are ~2 when ``hess_lag`` is the exact Hessian of sigma f + lam . g (sigma, IPOPT's
+    objective factor, not 1, so that a Hessian that drops it is caught)."""
     z = P.z0 + z_noise * rng.standard_normal(P.n_variables)
     dz = step * rng.standard_normal(P.n_variables)
     dz[P.lbz == P.ubz] = 0.0
@@ -51,9 +52,9 @@ def lagrangian_hessian_taylor_rates(P, rng, *, z_noise=1e-4, step=1e-3):
     def grad_L(zz):
         _, gf = P.functions["grad_f"](zz)
         _, J = P.functions["jac_g"](zz)
-        return np.asarray(gf).ravel() + J.sparse().T @ lam
+        return sigma * np.asarray(gf).ravel() + J.sparse().T @ lam
 
-    H = P.functions["hess_lag"](z, 1.0, lam).sparse()
+    H = P.functions["hess_lag"](z, sigma, lam).sparse()
     H = H + H.T - np.diag(H.diagonal())
     g0 = grad_L(z)
     r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]

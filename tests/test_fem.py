@@ -138,7 +138,15 @@ def test_material_interpolation_is_eq15(fem2d, rng):
     # Element-wise linearity summed: the energy for a uniform rho is the interpolation.
     assert fem2d.energy(x, 0.3) == pytest.approx(0.3 * e1 + 0.7 * e0, rel=1e-12)
     assert e1 > e0 > 0
-    assert np.isfinite(fem2d.energy(x, rho))
+    # Per element: the energy is affine in each rho_e, so with the one-hot layouts
+    # E(rho) = E(0) + sum_e rho_e (E(onehot_e) - E(0)); checked on a few elements.
+    m = fem2d.mesh.n_cells
+    some = rng.choice(m, size=5, replace=False)
+    r = np.zeros(m)
+    r[some] = rho[some]
+    gain = [fem2d.energy(x, np.eye(m)[e]) - e0 for e in some]
+    assert fem2d.energy(x, r) == pytest.approx(e0 + float(np.dot(rho[some], gain)), rel=1e-12)
+    assert all(gk > 0 for gk in gain)  # each stiffened element adds energy
 
 
 @pytest.mark.parametrize("which", ["fem2d", "fem3d"])

@@ -156,9 +156,35 @@ def test_design_bar2d_end_to_end(tmp_path):
     assert (out / "poses.vtu").is_file()
     for name in ("render_rest.png", "render_pose1.png", "render_pose3.png"):
         assert (out / name).stat().st_size > 5000  # a picture, not an empty frame
-    report = (out / "report.html").read_text()
+    report = (out / "report.html").read_text(encoding="utf-8")
     assert "Table 1" in report and "pose3" in report and "render_rest.png" in report
+    assert "<td>4 pins</td>" in report
     assert not list(out.glob(".*tmp*"))
+
+
+def test_report_names_strings_and_time_of_restored_stages(tmp_path):
+    """A string design's report says strings (it said clamps), and a rerun restored from the
+    checkpoints reports the stages' own times, not the rerun's."""
+    from characterdesign.pipeline import DesignRun, write_results
+    from characterdesign.viz import _actuator_summary
+
+    model = load_model(TE)
+    from characterdesign.actuators import ClampActuators
+    from characterdesign.sliding import SlidingStrings
+
+    strings = SlidingStrings(np.zeros((5, 2)), np.ones((5, 2)), np.zeros((1, 5)),
+                             centre=[0.0, 0.0], radius=2.0)
+    assert _actuator_summary([ClampActuators([np.array([0])], fixed=True), strings],
+                             model.mesh) == "5 strings"
+    out = tmp_path / "bar"
+    run = design_model(load_model(BAR), checkpoint_dir=out)
+    again = design_model(load_model(BAR), checkpoint_dir=out)
+    assert all(s.restored for s in again.stages)
+    write_results(again, out)
+    report = (out / "report.html").read_text(encoding="utf-8")
+    stage_s = sum(s.seconds for s in again.stages)
+    assert f"<td>{stage_s:.1f}</td>" in report and "restored from checkpoints" in report
+    assert isinstance(run, DesignRun)
 
 
 def test_design_set_changes_one_run_only(bar, tmp_path, capsys):
@@ -216,10 +242,26 @@ def test_ipopt_and_alm_agree_on_bar2d():
     assert np.isclose(a.errors[0]["max"], b.errors[0]["max"], rtol=1e-3)
 
 
-def test_simulate_command_holds_pins_at_targets(capsys):
+def test_simulate_command_holds_pins_at_targets(capsys, monkeypatch):
+    import characterdesign.forward as fwd
+
+    model = load_model(BAR)
+    seen = []
+    inner = fwd.simulate
+
+    def spy(fem, loading, **kw):
+        r = inner(fem, loading, **kw)
+        seen.append((loading, r.x))
+        return r
+
+    monkeypatch.setattr(fwd, "simulate", spy)
     assert main(["-q", "simulate", str(BAR)]) == 0
     out = capsys.readouterr().out
     assert out.count("Newton iterations") == 3
+    pins = model.actuator_vertices
+    for i, (loading, x) in enumerate(seen):
+        np.testing.assert_array_equal(loading.prescribed_vertices, pins)
+        np.testing.assert_allclose(x[pins], model.full_targets[i][pins], atol=1e-9)
 
 
 def test_simulate_holds_a_fixed_base_at_rest(bar, capsys, monkeypatch):

@@ -62,12 +62,14 @@ def test_taylor_jacobian_and_hessian(soft, stiff, with_rho, rng):
     g0, J = P.functions["jac_g"](z)
     g0, J = np.asarray(g0).ravel(), J.sparse()
     f0, gf = P.functions["grad_f"](z)
-    H = _full(P.functions["hess_lag"](z, 1.0, lam).sparse())
+    sigma = 0.7  # IPOPT's objective factor: a Hessian that dropped it would pass at 1
+    H = _full(P.functions["hess_lag"](z, sigma, lam).sparse())
+    assert abs(P.functions["hess_lag"](z, 0.0, 0 * lam).sparse()).max() == 0
 
     def grad_L(zz):
         _, gf_ = P.functions["grad_f"](zz)
         _, J_ = P.functions["jac_g"](zz)
-        return np.asarray(gf_).ravel() + J_.sparse().T @ lam
+        return sigma * np.asarray(gf_).ravel() + J_.sparse().T @ lam
 
     gL = grad_L(z)
     r_g, r_f, r_h = [], [], []
@@ -89,6 +91,9 @@ def test_gauss_newton_hessian_is_objective_curvature_only(soft, stiff, rng):
     assert abs(H0 - H1).max() == 0
     Hex = P.functions["hess_lag"](z, 1.0, 0 * lam).sparse()
     assert abs(Hex - H1).max() < 1e-12 * abs(H1).max()
+    # linear in the objective factor
+    H2 = P.functions["hess_lag_gn"](z, 0.7, lam).sparse()
+    assert abs(H2 - 0.7 * H1).max() < 1e-12 * abs(H1).max()
 
 
 @pytest.mark.parametrize("solver", ["ipopt", "ipopt-gn", "ipopt-gn-exact", "alm"])

@@ -121,6 +121,13 @@ def test_curve_deform_is_an_isometry_of_the_centreline():
     seg = np.linalg.norm(np.diff(Q, axis=0), axis=1)
     np.testing.assert_allclose(seg, 0.5, rtol=1e-3)
     np.testing.assert_allclose(Q[0], P[0], atol=1e-12)
+    # ... and bent: a circle of radius 30, so the end turned by 50 / 30 rad
+    th = 50.0 / 30.0
+    np.testing.assert_allclose(Q[-1] - Q[0], 30.0 * np.array([np.sin(th), 1 - np.cos(th)]),
+                               rtol=1e-4)
+    # A point 1 mm off the centreline stays 1 mm off it, along the normal.
+    O = curve_deform(np.array([[50.0, 3.0]]), lambda s: np.full_like(s, 1 / 30.0), 50.0, 2.0)
+    np.testing.assert_allclose(O[0] - Q[-1], [-np.sin(th), np.cos(th)], rtol=1e-4, atol=1e-4)
 
 
 def test_principal_stretches_of_a_stretch_and_an_inversion():

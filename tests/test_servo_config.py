@@ -33,7 +33,7 @@ def test_shipped_rig_loads_with_five_strings():
     assert rig.servo.operating_mode == 5
     assert rig.servo.table.model_number == 1020
     assert rig.servo.table.addr_goal_position == 116 and rig.servo.table.addr_bus_watchdog == 98
-    # 50 mm of winding on a 12 mm spool = 50/12 rad = 2716 ticks above the zero at 1024
+    # 60 mm of winding on a 20 mm spool = 3 rad = 1956 ticks either side of the zero at 2048
     assert rig.tick_limits(0) == (2048 - round(60 / 20 * 4096 / (2 * math.pi)), 2048 + round(60 / 20 * 4096 / (2 * math.pi)))
 
 

@@ -45,6 +45,15 @@ def test_kernel_distribution_sums_to_the_force(rng):
         np.testing.assert_allclose((w[:, None] * q).sum(axis=0), q, atol=1e-14)
         # the weighted point of the rest vertices stays near p (smooth, local)
         assert np.linalg.norm(w @ mesh.vertices[idx] - p) < support_radius(mesh)
+        # eq. 10's kernel: w_k proportional to (1 - r_k^2 / h^2)^4
+        h = support_radius(mesh)
+        r2 = ((mesh.vertices[idx] - p) ** 2).sum(axis=1)
+        phi = (1 - r2 / h**2) ** 4
+        np.testing.assert_allclose(w, phi / phi.sum(), rtol=1e-12)
+    # Mid-edge (x = 21, between the vertices at 20 and 22): the two nearest get equal weights.
+    idx, w = kernel_weights(mesh, np.array([21.0, 6.0]))
+    near = np.argsort(np.abs(mesh.vertices[idx, 0] - 21.0))[:2]
+    assert w[near[0]] == pytest.approx(w[near[1]], rel=1e-12) and w[near].min() == w.max()
 
 
 def _planted(point):

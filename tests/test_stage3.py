@@ -381,6 +381,21 @@ def test_islands_are_reported():
     rho[[0, 1]] = 1.0  # a two-element stiff island in the corner
     isl = material_islands(mesh, rho, max_size=4)
     assert [(m, sorted(e.tolist())) for m, e in isl] == [(1, [0, 1])]
+    assert material_islands(mesh, rho, max_size=1) == []  # above the size: not an island
+    assert [len(e) for _, e in material_islands(mesh, rho, max_size=2)] == [2]  # at the size
+    # A soft island inside stiff material is one too.
+    inv = 1.0 - rho
+    assert [(m, sorted(e.tolist())) for m, e in material_islands(mesh, inv, max_size=4)] == \
+        [(0, [0, 1])]
+    # Elements that touch only at a vertex are separate regions (connection: shared facets).
+    c = mesh.vertices[mesh.cells].mean(axis=1)
+    a = int(np.argmin(np.linalg.norm(c - [2.6, 2.7], axis=1)))
+    corner = np.flatnonzero(np.isin(mesh.cells, mesh.cells[a]).sum(axis=1) == 1)
+    b = int(corner[np.argmax(np.linalg.norm(c[corner] - c[a], axis=1))])
+    rho2 = np.zeros(mesh.n_cells)
+    rho2[[a, b]] = 1.0
+    regions = material_islands(mesh, rho2, max_size=4)
+    assert sorted(len(e) for _, e in regions) == [1, 1], regions
 
 
 @pytest.mark.parametrize("track_best", [True, False])
