@@ -206,7 +206,10 @@ def _run_solver(problem, solver: str, tol: float, constr_tol: float, time_limit:
     """Run one solver; returns (z, success, status, iterations, seconds, history)."""
     from .solvers import solve
 
-    if solver in ("ipopt", "ipopt-gn", "ipopt-gn-exact"):  # (gn-exact: the limit per phase)
+    if solver in ("ipopt", "ipopt-gn", "ipopt-gn-exact"):
+        # IPOPT's max_wall_time (gn-exact: shared by its phases) is checked between
+        # iterations: a run can end one iteration past the limit (grampolo3d's exact-Hessian
+        # iterations took 30-50 s); its seconds say how long it took.
         opts = {"constr_viol_tol": constr_tol, "max_iter": 3000}
         if time_limit is not None:
             opts["max_wall_time"] = float(time_limit)
