@@ -71,7 +71,8 @@ class TargetDistance(Term):
             e = 0.5 * w[i] * ca.sumsqr(P - T)
             out.append(Contribution(
                 kind="objective", variables=ctx.vertex_x_index(i, used).ravel(),
-                function=ca.Function("E_d", [v], [e]), label=f"E_d[pose {i}]"))
+                function=ca.Function("E_d", [v], [e]), label=f"E_d[pose {i}]",
+                distance=True))
         return out
 
     def matrix(self, n_vertices: int) -> sp.csr_matrix:

@@ -115,12 +115,12 @@ def _stage1_pins(model, fem, x0, base, progress, cache_dir):
                                          count=model.actuator_count, solver=name),
                             x_init=x0, other_terms=base)
     if cache is not None:
-        from .mesh_io import _atomic_stream
+        from .mesh_io import _atomic_text
 
         cache.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps({"model": model.name, "digest": _model_digest(model),
-                           "vertices": st1.vertices.tolist(), "status": st1.status}, indent=1)
-        _atomic_stream(cache, lambda fh: fh.write(text.encode()))
+        _atomic_text(cache, json.dumps({"model": model.name, "digest": _model_digest(model),
+                                        "vertices": st1.vertices.tolist(),
+                                        "status": st1.status}, indent=1))
     return st1.vertices, False
 
 
@@ -378,10 +378,7 @@ def write_bench(df, out, *, stem: str = "bench", title: str = "Solver comparison
     ``plots``, one convergence plot per model; returns {kind: path}."""
     import json
 
-    from .mesh_io import _atomic_stream
-
-    def text_file(path, text):  # every file written atomically
-        _atomic_stream(path, lambda fh: fh.write(text.encode()))
+    from .mesh_io import _atomic_text as text_file  # every file written atomically
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

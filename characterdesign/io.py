@@ -527,7 +527,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                             f"got {value!r}")
     if isinstance(solver, dict) and "homotopy_steps" in solver:
         hs = solver["homotopy_steps"]
-        if isinstance(hs, bool) or not isinstance(hs, int) or hs < 1:
+        if not _is_int(hs) or hs < 1:
             problems.append(f"[solver].homotopy_steps must be an integer >= 1, got {hs!r}")
     if isinstance(solver, dict) and "start" in solver:
         st = solver["start"]
@@ -678,14 +678,13 @@ def tet_cache_record(surface: Path, meshing: dict) -> dict:
 def write_tet_cache(cache: Path, mesh: Mesh, surface: Path, meshing: dict) -> None:
     """Write a tetrahedralization cache and its record (:func:`tet_cache_record`), each
     atomically; the record last, so an interrupted write leaves no valid-looking cache."""
-    from .mesh_io import _atomic_stream, write_mesh_vtu
+    from .mesh_io import _atomic_text, write_mesh_vtu
 
     cache = Path(cache)
     record = _record_path(cache)
     record.unlink(missing_ok=True)
     write_mesh_vtu(cache, mesh)
-    text = json.dumps(tet_cache_record(surface, meshing), indent=1) + "\n"
-    _atomic_stream(record, lambda fh: fh.write(text.encode()))
+    _atomic_text(record, json.dumps(tet_cache_record(surface, meshing), indent=1) + "\n")
 
 
 def _record_path(cache: Path) -> Path:
@@ -715,11 +714,11 @@ def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
             log.warning("%s has no record %s: it is used as it is, though the surface or the "
                         "[meshing] settings may have changed since", cache, rec.name)
             return mesh, _embed(V, mesh), V
-        if stored == tet_cache_record(path, meshing):
+        now = tet_cache_record(path, meshing)
+        if stored == now:
             mesh = read_mesh(cache)
             found.append(f"tetrahedra read from cache {cache.name}")
             return mesh, _embed(V, mesh), V
-        now = tet_cache_record(path, meshing)
         changed = [k for k in [*now, *sorted(set(stored) - set(now))]
                    if stored.get(k) != now.get(k)]  # the surface first, as in the record
         why = ", ".join({"surface": "the surface file name",

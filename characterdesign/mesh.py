@@ -113,12 +113,11 @@ class Mesh:
         unref = np.setdiff1d(np.arange(n), c.ravel())
         if unref.size:
             raise MeshError(f"vertices {_fmt_indices(unref)} are not referenced by any element")
-        _, first, inverse, count = np.unique(v, axis=0, return_index=True, return_inverse=True,
-                                             return_counts=True)
-        if np.any(count > 1):
-            dup = np.flatnonzero(count[inverse.ravel()] > 1)
-            pairs = [(int(first[inverse.ravel()[k]]), int(k)) for k in dup
-                     if first[inverse.ravel()[k]] != k]
+        _, first, inverse = np.unique(v, axis=0, return_index=True, return_inverse=True)
+        orig = first[inverse.ravel()]  # the first vertex with each vertex's coordinates
+        dup = np.flatnonzero(orig != np.arange(n))
+        if dup.size:
+            pairs = list(zip(orig[dup].tolist(), dup.tolist()))
             raise MeshError(
                 f"{len(pairs)} vertices repeat the coordinates of another (pairs "
                 f"{', '.join(f'{a}-{b}' for a, b in pairs[:8])}{', ...' if len(pairs) > 8 else ''}"

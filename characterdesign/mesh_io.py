@@ -504,6 +504,12 @@ def _atomic_stream(path, write: Callable, suffix: str = "") -> Path:
     return _atomic_write(path, to_path, suffix)
 
 
+def _atomic_text(path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`_atomic_stream`)."""
+    data = text.encode()
+    return _atomic_stream(path, lambda fh: fh.write(data))
+
+
 def _data_arrays(data: Mapping | None, n: int, what: str) -> dict[str, np.ndarray]:
     out = {}
     for name, arr in (data or {}).items():

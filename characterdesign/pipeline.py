@@ -23,7 +23,7 @@ from .sliding import SlidingStrings
 from .fem import FemModel
 from .forward import ForwardSolveError, Loading, simulate
 from .io import Model
-from .mesh_io import _atomic_stream, _atomic_write
+from .mesh_io import _atomic_stream, _atomic_text, _atomic_write
 from .problem import DesignProblem, build_problem
 from .solvers import SOLVERS, solve
 from .solvers.result import SolveResult
@@ -824,10 +824,6 @@ def _stage_materials(model, fem, name, opts, base, dist, records, progress) -> S
     return _record("materials", st3.problem, st3.result, pose_errors(model, st3.result.x),
                    resimulate(st3.problem.fem, model, st3.problem, st3.result, terms), terms,
                    0.0, st3)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    _atomic_stream(path, lambda fh: fh.write(text.encode()))
 
 
 def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:

@@ -89,6 +89,9 @@ class Contribution:
     parameter : for ``"objective"``: the name of a scalar problem parameter (declared by the
         term's :meth:`Term.parameters`) that multiplies the value, so that
         :meth:`DesignProblem.with_parameters` changes the weight without a new build.
+    distance : for an ``"objective"``: part of eq. 3's E_d (TargetDistance's), which the
+        problem also reports alone (:meth:`DesignProblem.distance_objective`, every result's
+        ``distance``); penalties and regularizers are not.
     hessian : for an ``"objective"`` whose value is quadratic in its variables: its constant
         Hessian, a symmetric (k, k) scipy sparse matrix in the function's units. The build
         uses it instead of differentiating the function twice (casadi's SX Hessian of
@@ -105,6 +108,7 @@ class Contribution:
     label: str = ""
     parameter: str | None = None
     hessian: object | None = None
+    distance: bool = False
 
 
 class Term:
@@ -203,6 +207,7 @@ class _Compiled:
     hess_fn: ca.Function  # (v, w) -> nonzeros of the Hessian of w . value (full symmetric)
     label: str
     parameter: str | None = None  # Contribution.parameter
+    distance: bool = False  # Contribution.distance
 
 
 def _nonzeros(M: ca.SX) -> ca.SX:
@@ -255,7 +260,8 @@ def _compile(c: Contribution, grows: np.ndarray | None) -> _Compiled:
 def _bound(compiled: "_Compiled", c: Contribution, grows: np.ndarray | None) -> "_Compiled":
     """The compiled functions of an equal contribution, at ``c``'s variables and rows."""
     return dataclasses.replace(compiled, vidx=np.asarray(c.variables, dtype=np.int64).ravel(),
-                               grows=grows, label=c.label, parameter=c.parameter)
+                               grows=grows, label=c.label, parameter=c.parameter,
+                               distance=c.distance)
 
 
 def _differentiate(c: Contribution, grows: np.ndarray | None) -> _Compiled:
@@ -290,7 +296,7 @@ def _differentiate(c: Contribution, grows: np.ndarray | None) -> _Compiled:
         jac_fn=ca.Function(f"{fname}_jac", [v], [_nonzeros(J)]),
         hess_rows=np.asarray(hr, dtype=np.int64), hess_cols=np.asarray(hc, dtype=np.int64),
         hess_fn=hess_fn,
-        label=c.label, parameter=c.parameter,
+        label=c.label, parameter=c.parameter, distance=c.distance,
     )
 
 
@@ -750,8 +756,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     # The distance objective alone, for reporting.
     ed_terms = []
     for cc in compiled:
-        # TargetDistance's "E_d[pose i]" (eq. 3) only: eq. 14's "E_dir[...]" is a penalty
-        if cc.kind == "objective" and cc.label.startswith("E_d["):
+        if cc.kind == "objective" and cc.distance:  # eq. 3's terms, not the penalties
             e = cc.fn(zphys[cc.vidx.tolist()])
             ed_terms.append(e * P[p_index[cc.parameter]] if cc.parameter is not None else e)
     E_d = ca.sum1(ca.vertcat(*ed_terms)) if ed_terms else ca.MX(0)

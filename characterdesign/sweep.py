@@ -264,10 +264,14 @@ def model_hash(model_dir) -> str:
     files = {toml.resolve()} | _named_files(d, cfg)
     if (d / "rest_tets.vtu").is_file():
         files.add((d / "rest_tets.vtu").resolve())
-    h = hashlib.sha256()
+    return _files_digest(hashlib.sha256(), d, files)
+
+
+def _files_digest(h, root: Path, files) -> str:
+    """``h`` fed with each file's path relative to ``root`` and the SHA-256 of its bytes, in
+    sorted order; its hex digest."""
     for p in sorted(files):
-        rel = os.path.relpath(p, d)
-        h.update(rel.encode() + b"\0")
+        h.update(os.path.relpath(p, root).encode() + b"\0")
         h.update(hashlib.sha256(p.read_bytes()).digest())
     return h.hexdigest()
 
@@ -277,14 +281,10 @@ def with_override_files(model_dir, model_digest: str, overrides: Mapping) -> str
     that override values name (``--grid rest=other.obj``, ``poses=[...]``), so that a run
     with such an override is keyed by what the files hold, as model.toml's own are."""
     root = Path(model_dir).resolve()
-    named = sorted(_named_files(root, list(overrides.values())))
+    named = _named_files(root, list(overrides.values()))
     if not named:
         return model_digest
-    h = hashlib.sha256(model_digest.encode())
-    for p in named:
-        h.update(os.path.relpath(p, root).encode() + b"\0")
-        h.update(hashlib.sha256(p.read_bytes()).digest())
-    return h.hexdigest()
+    return _files_digest(hashlib.sha256(model_digest.encode()), root, named)
 
 
 def _canonical(obj) -> str:

@@ -17,7 +17,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["render_design", "write_report"]
+__all__ = ["actuator_summary", "render_design", "write_report"]
 
 SOFT, STIFF, TARGET = "#4a7fd0", "#9a9a9a", "#d04a4a"
 
@@ -127,15 +127,16 @@ def render_design(run, out_dir) -> list[Path]:
     return files
 
 
-def _actuator_summary(terms, mesh) -> str:
-    """'5 pins', '5 strings', '2 clamps' (a fixed base is not an actuator)."""
+def actuator_summary(terms, mesh) -> str:
+    """The actuators of a design's terms: '5 pins', '5 strings', '2 clamps' (a fixed base is
+    not an actuator); 'none' without any. report.html's and the paper tables' column."""
     from .actuators import ClampActuators, PinActuators
     from .sliding import SlidingStrings
 
     parts = []
     for t in terms:
         if isinstance(t, PinActuators):
-            parts.append(f"{len(t.rest_positions(mesh.vertices))} pins")
+            parts.append(f"{t.n_pins(mesh.n_vertices)} pins")
         elif isinstance(t, SlidingStrings):
             parts.append(f"{t.n_strings} strings")
         elif isinstance(t, ClampActuators) and not t.fixed:
@@ -155,7 +156,7 @@ def write_report(run, out_dir, images: list[Path]) -> Path:
         rows.append(f"<tr><th>{esc(m.name)} ({esc(st.name)})</th>{cells}<td>{m.size:.4g}</td>"
                     f"</tr>")
     head = "".join(f"<th>{esc(n)}</th>" for n in m.pose_names)
-    acts = _actuator_summary(run.terms, m.mesh)
+    acts = actuator_summary(run.terms, m.mesh)
     ok = "all stages converged and re-simulated" if run.ok else "NOT all stages verified"
     # The stages' own times (a stage restored from a checkpoint: when it was computed).
     stage_s = sum(st.seconds for st in run.stages)

@@ -131,9 +131,9 @@ def main(argv=None) -> list[dict]:
     text = table(rows, header)
     print(text)
     if args.out is not None:
-        from characterdesign.mesh_io import _atomic_stream
+        from characterdesign.mesh_io import _atomic_text
 
-        _atomic_stream(args.out, lambda fh: fh.write(text.encode()))
+        _atomic_text(args.out, text)
     return rows
 
 

@@ -32,9 +32,9 @@ PAPER_SECONDS = {"toureiffel2d": 20 * 60 + 2, "palmy2d": 5 * 3600 + 26 * 60,
 
 
 def _atomic(path: Path, text: str) -> None:
-    from characterdesign.mesh_io import _atomic_stream
+    from characterdesign.mesh_io import _atomic_text
 
-    _atomic_stream(path, lambda fh: fh.write(text.encode()))
+    _atomic_text(path, text)
 
 
 def _weights(run) -> str:
@@ -51,20 +51,6 @@ def _weights(run) -> str:
             c = stage_config(run.model, "stage3", Stage3Config)
             soft, smooth = f"{c.k_soft:g}", f"{c.k_smooth:g}"
     return f"{ks}/{soft}/{smooth}"
-
-
-def _n_actuators(run) -> str:
-    from characterdesign.actuators import ClampActuators, PinActuators
-    from characterdesign.sliding import SlidingStrings
-
-    for t in run.final.terms:
-        if isinstance(t, SlidingStrings):
-            return f"{t.n_strings} strings"
-        if isinstance(t, PinActuators):
-            return str(t.n_pins(run.model.mesh.n_vertices))
-        if isinstance(t, ClampActuators) and not t.fixed:
-            return f"{len(t.groups)} clamps"
-    return "-"
 
 
 def _cpu_model() -> str:
@@ -114,6 +100,7 @@ def run_models(model_dirs, results: Path, restart: bool = False):
 
 def tables(runs):
     from characterdesign.pipeline import pose_errors
+    from characterdesign.viz import actuator_summary
 
     t1, t2 = [], []
     for run in runs:
@@ -138,7 +125,7 @@ def tables(runs):
         secs = sum(s.seconds for s in run.stages)
         paper = PAPER_SECONDS.get(m.name)
         t2.append({"model": m.name, "elements": m.mesh.n_cells, "dim": m.mesh.dim,
-                   "actuation points": _n_actuators(run),
+                   "actuation points": actuator_summary(run.final.terms, run.model.mesh),
                    "time [s]": f"{secs:.1f}",
                    "paper time [s]": "" if paper is None else str(paper),
                    "x faster": "" if paper is None else _ratio(paper / secs),

@@ -166,7 +166,7 @@ def test_report_names_strings_and_time_of_restored_stages(tmp_path):
     """A string design's report says strings (it said clamps), and a rerun restored from the
     checkpoints reports the stages' own times, not the rerun's."""
     from characterdesign.pipeline import DesignRun, write_results
-    from characterdesign.viz import _actuator_summary
+    from characterdesign.viz import actuator_summary
 
     model = load_model(TE)
     from characterdesign.actuators import ClampActuators
@@ -174,7 +174,7 @@ def test_report_names_strings_and_time_of_restored_stages(tmp_path):
 
     strings = SlidingStrings(np.zeros((5, 2)), np.ones((5, 2)), np.zeros((1, 5)),
                              centre=[0.0, 0.0], radius=2.0)
-    assert _actuator_summary([ClampActuators([np.array([0])], fixed=True), strings],
+    assert actuator_summary([ClampActuators([np.array([0])], fixed=True), strings],
                              model.mesh) == "5 strings"
     out = tmp_path / "bar"
     run = design_model(load_model(BAR), checkpoint_dir=out)
