@@ -201,12 +201,21 @@ class PinActuators(Term):
         return ctx.block_index(self.block, pose * na * d + np.arange(na * d))
 
     def rest_positions(self, rest_vertices: np.ndarray) -> np.ndarray:
-        """(n_a, d) rest positions: the vertices, the given locations, or W X."""
+        """(n_a, d) rest positions: the vertices, the given locations (sliding pins: the
+        points on the outline that stage 2 moves, eq. 9-11, which later stages start from),
+        or W X. For where a pin acts see :meth:`attachment_points`."""
         if self.vertices is not None:
             return rest_vertices[self.vertices]
         if self.locations is not None:
             return self.locations
         return self.weights @ rest_vertices
+
+    def attachment_points(self, rest_vertices: np.ndarray) -> np.ndarray:
+        """(n_a, d) rest points where the pins act: W X, the rest value of the points W x
+        whose motion the design reports per pose (the vertices for vertex pins). For a
+        sliding pin this is eq. 10's kernel average of the vertices near its location, which
+        lies off the location by up to a fraction of the kernel radius (palmy2d: 0.53 mm)."""
+        return np.asarray(self.weight_matrix(rest_vertices.shape[0]) @ rest_vertices)
 
     def nodal_forces(self, values: dict, pose: int, n_vertices: int, dim: int) -> np.ndarray:
         """(n, d) nodal loads [N] of pose ``pose``: W^T q."""

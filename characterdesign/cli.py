@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -106,17 +107,37 @@ def _cmd_design(args) -> int:
     model = _load(args)
     if model is None:
         return 2
-    print(f"model {model.name}: {model.mesh}, {model.n_poses} poses, "
-          f"{model.actuator_kind} actuators", flush=True)
+
+    def say(*a, **kw):  # -q: warnings (logging) and the last line only
+        if not args.quiet:
+            print(*a, **kw)
+
+    say(f"model {model.name}: {model.mesh}, {model.n_poses} poses, "
+        f"{model.actuator_kind} actuators", flush=True)
     if model.overrides:
-        print("settings overridden: " + ", ".join(f"{k} = {v!r}"
-                                                  for k, v in model.overrides.items()),
-              flush=True)
+        say("settings overridden: " + ", ".join(f"{k} = {v!r}"
+                                                for k, v in model.overrides.items()),
+            flush=True)
     out = Path(args.out) if args.out else Path("results") / model.name
+    try:  # the results folder must be writable before anything is computed
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        print(f"error: results folder {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    if args.stages is not None:
+        stages = [s.strip() for s in args.stages.split(",")]
+        if not any(stages):
+            print("error: --stages is empty (give e.g. actuation,materials)", file=sys.stderr)
+            return 2
+    else:
+        stages = None
     try:
-        run = design_model(model, solver=args.solver,
-                           stages=args.stages.split(",") if args.stages else None,
-                           progress=lambda msg: print(msg, flush=True),
+        run = design_model(model, solver=args.solver, stages=stages,
+                           progress=None if args.quiet else (lambda msg: print(msg,
+                                                                              flush=True)),
                            checkpoint_dir=out, restart=args.restart)
     except (UnsupportedModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -126,27 +147,32 @@ def _cmd_design(args) -> int:
               "rerun of the same command resumes after them", file=sys.stderr)
         return 130
     write_results(run, out)
-    print()
+    say()
     for st in run.stages:
         r = st.result
         how = (" (restored from checkpoint)" if st.restored
                else f"; build {st.build_seconds:.2f} s")
-        print(f"[{st.name}] {r.summary()}{how}, stage {st.seconds:.1f} s")
-        status = getattr(st.details, "status", "") if st.name == "locations" else ""
-        if status and status != "converged":  # e.g. which round was kept, and why
-            print(f"[{st.name}] {status}")
+        say(f"[{st.name}] {r.summary()}{how}, stage {st.seconds:.1f} s")
+        if st.name == "locations":
+            status = getattr(st.details, "status", "")
+            if status and status != "converged":  # e.g. which round was kept, and why
+                say(f"[{st.name}] {status}")
+        elif st.name == "materials":  # which layout won, and what ended the continuation
+            det = st.details
+            say(f"[{st.name}] layout from {getattr(det, 'chosen', '') or '?'}"
+                + (f"; {det.stopped}" if getattr(det, "stopped", "") else ""))
     names = [st.name for st in run.stages]
-    print(f"\n{'pose':<14}" + "".join(f"{n:>24}" for n in names)
-          + f"   max/mean error [{model.unit}], size {model.size:.4g}")
+    say(f"\n{'pose':<14}" + "".join(f"{n:>24}" for n in names)
+        + f"   max/mean error [{model.unit}], size {model.size:.4g}")
     for i, pose in enumerate(model.pose_names):
         cells = "".join(f"{st.errors[i]['max']:>12.4g}/{st.errors[i]['mean']:<11.4g}"
                         for st in run.stages)
-        print(f"{pose:<14}{cells}")
+        say(f"{pose:<14}{cells}")
     for st in run.stages:
         rs = st.resim
-        print(f"re-simulation [{st.name}]: max distance to the optimizer's poses "
-              f"{rs['max_distance']:.3g} {model.unit} ({rs['relative']:.2e} of size)"
-              f"{'' if rs['ok'] else ' FAILED'}")
+        say(f"re-simulation [{st.name}]: max distance to the optimizer's poses "
+            f"{rs['max_distance']:.3g} {model.unit} ({rs['relative']:.2e} of size)"
+            f"{'' if rs['ok'] else ' FAILED'}")
     print(f"total {run.seconds:.1f} s; results written to {out}/")
     return 0 if run.ok else 1
 
@@ -172,7 +198,10 @@ def _cmd_simulate(args) -> int:
     held = (model.actuator_vertices if model.actuator_kind == "pin"
             else np.concatenate(model.clamp_groups))
     if held is None:
-        print("error: simulate needs user-selected actuator vertices", file=sys.stderr)
+        print("error: simulate holds user-selected actuator vertices at the targets; this "
+              "model lets stage 1 choose its actuators ([actuators].count): give them as "
+              "[actuators].vertices in model.toml instead of count, or run `characterdesign "
+              "design`", file=sys.stderr)
         return 2
     # A fixed base ([actuators].fixed_boxes) stays at rest, as in the design problem.
     base = (np.setdiff1d(np.concatenate(model.fixed_groups), held) if model.fixed_groups
@@ -201,9 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="characterdesign",
                                 description="Computational design of actuated deformable "
                                             "characters (Skouras et al. 2013).")
-    p.add_argument("-v", "--verbose", action="count", default=0,
-                   help="more log output (-v: every step's log, -vv: debug)")
-    p.add_argument("-q", "--quiet", action="store_true", help="warnings only")
+    p.add_argument("-v", "--verbose", action="count", default=0, help=VERBOSE_HELP)
+    p.add_argument("-q", "--quiet", action="store_true", default=False, help=QUIET_HELP)
     sub = p.add_subparsers(dest="command", required=True)
     set_help = ("set a model.toml key for this run, e.g. --set stage3.k_smooth=0.1 or "
                 "--set solver.name=alm (dotted: [table].key; repeatable; the value as TOML "
@@ -244,7 +272,29 @@ def build_parser() -> argparse.ArgumentParser:
     from .sweep import add_sweep_parsers  # sweep, sweep-plot (dask imported when run)
 
     add_sweep_parsers(sub)
+    for sp in sub.choices.values():
+        _verbosity_flags(sp)
     return p
+
+
+VERBOSE_HELP = "more log output (-v: every step's log, -vv: debug)"
+QUIET_HELP = "no progress lines or summary: warnings and the last line only"
+
+
+def _verbosity_flags(parser: argparse.ArgumentParser) -> None:
+    """-v/-q after a subcommand too (``characterdesign design MODEL -v``); given there they
+    override the top-level ones (SUPPRESS: absent unless given)."""
+    names = {s for a in parser._actions for s in a.option_strings}
+    if "-v" not in names:
+        parser.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                            help=VERBOSE_HELP)
+    if "-q" not in names:
+        parser.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                            help=QUIET_HELP)
+    for a in parser._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for sp in a.choices.values():
+                _verbosity_flags(sp)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -581,8 +581,33 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     instead of recomputing them, so an interrupted run resumes at the first unfinished stage.
     A checkpoint made with other inputs (mesh, targets, settings of this or an earlier stage,
     solver) is ignored. ``restart=True`` recomputes every stage (and replaces the checkpoints).
+
+    ``solver`` (the CLI's ``--solver``; one of ``PIPELINE_SOLVERS``) overrides
+    ``[solver].name`` and the ``[stage1]``/``[stage2]`` solver keys; stage 3 always uses
+    ``[stage3].solver`` (default ``ipopt``: it needs the exact Hessian). ``solver_options``
+    (``tol``, ``max_iter``, ... of :func:`characterdesign.solvers.solve`; ``[solver].tol``
+    too) reach the user layout's solve only: stages 1-3 take their settings from their
+    tables, and a warning names options that no stage of the run uses.
     """
+    from .solvers import PIPELINE_SOLVERS
+
+    if solver is not None and solver not in PIPELINE_SOLVERS:
+        raise ValueError(f"solver {solver!r}: must be one of {', '.join(PIPELINE_SOLVERS)}")
     wanted = model_stages(model, stages)
+    runs = {"stage1": "actuation" in wanted and model.actuator_count is not None,
+            "stage2": "locations" in wanted, "stage3": "materials" in wanted}
+    idle = sorted(k for k in model.overrides if runs.get(k.split(".", 1)[0]) is False)
+    if idle:
+        log.warning("override%s %s change%s nothing: this run's stages (%s) do not include "
+                    "that stage%s", "s" if len(idle) > 1 else "", ", ".join(idle),
+                    "" if len(idle) > 1 else "s", ", ".join(wanted),
+                    "" if model.actuator_count is not None
+                    else "; stage 1 runs only with [actuators].count")
+    if solver_options and not ("actuation" in wanted and model.actuator_count is None):
+        log.warning("solver options %s reach only the user layout's solve; this run's stages "
+                    "(%s) do not use them (stages 1-3 take their settings from [stage1], "
+                    "[stage2], [stage3])", ", ".join(sorted(solver_options)),
+                    ", ".join(wanted))
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness, parallel=parallel)
@@ -597,7 +622,8 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     records: list[StageRecord] = []
     for i, stage in enumerate(wanted):
         stage_solver = _stage_solver(model, stage, solver, name)
-        key = stage_key(model, stage_solver, opts, wanted[:i + 1])
+        user_layout = stage == "actuation" and model.actuator_count is None
+        key = stage_key(model, stage_solver, opts if user_layout else {}, wanted[:i + 1])
         if checkpoint_dir is not None and not restart:
             rec = load_checkpoint(checkpoint_dir, i, stage, key)
             if rec is not None:
@@ -620,7 +646,12 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
 
 def _stage_solver(model: Model, stage: str, solver: str | None, name: str) -> str:
     """The solver of one stage: the run's ``solver`` argument (the CLI's ``--solver``) if
-    given, else the stage's own ``solver`` key (``[stage2] solver``), else ``[solver].name``."""
+    given, else the stage's own ``solver`` key (``[stage2] solver``), else ``[solver].name``;
+    stage 3: ``[stage3].solver`` or its default, always."""
+    if stage == "materials":
+        from .stages import Stage3Config
+
+        return model.config.get("stage3", {}).get("solver", Stage3Config.solver)
     if solver is not None:
         return solver
     return model.config.get(STAGE_TABLES[stage], {}).get("solver", name)
@@ -835,7 +866,11 @@ def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:
             W = t.weight_matrix(m.mesh.n_vertices)
             if t.vertices is not None:
                 acts["vertices"] = t.vertices.tolist()
-            acts["rest_positions"] = t.rest_positions(m.mesh.vertices).tolist()
+            # Where the pins act, W X: the rest value of each pose's `positions` (W x). A
+            # sliding pin's location on the outline (eq. 9-11) is reported beside it.
+            acts["rest_positions"] = t.attachment_points(m.mesh.vertices).tolist()
+            if t.vertices is None and t.locations is not None:
+                acts["locations"] = np.asarray(t.locations, dtype=float).tolist()
             acts["poses"] = [{"name": m.pose_names[i], "positions": (W @ x[i]).tolist(),
                               "forces_N": q[i].tolist()} for i in range(m.n_poses)]
         elif isinstance(t, SlidingStrings):
@@ -881,7 +916,7 @@ def design_dict(run: DesignRun) -> dict:
                           "distance": r.distance,
                           "max_residual": r.max_residual, "build_seconds": st.build_seconds},
                "resimulation": st.resim,
-               "wall_seconds": st.seconds}
+               "wall_seconds": st.seconds, "restored": bool(st.restored)}
         if st.name == "initial_actuation":
             rec["stage1"] = _stage1_dict(st.details)
         elif st.name == "locations":
@@ -907,6 +942,8 @@ def design_dict(run: DesignRun) -> dict:
         out["strings"] = {
             "count": len(final_strings["anchors"]),
             "anchors": [list(a) + [0.0] * (3 - len(a)) for a in final_strings["anchors"]],
+            "rest_attachment": [list(a) + [0.0] * (3 - len(a))
+                                for a in final_strings["rest_attachment"]],
             "rest_length": final_strings["rest_length"],
             "poses": [{"name": p["name"], "length": p["length"], "tension": p["tension_N"]}
                       for p in final_strings["poses"]]}
@@ -923,14 +960,16 @@ def _stage1_dict(st) -> dict:
 
 def actuator_points(terms, mesh) -> np.ndarray | None:
     """(k, d) rest positions of the actuators' attachment points [unit], for the fabrication
-    files (``actuators.csv``, and pin holes in 2D): the pins' kernel points and the strings'
-    attachment points, in the order of ``terms``; None if there are none (clamps only)."""
+    files (``actuators.csv``, and pin holes in 2D): where the pins and strings act, W X
+    (eq. 10's kernel points at rest: design.json's ``rest_positions`` and strings'
+    ``rest_attachment``, not the sliding locations), in the order of ``terms``; None if there
+    are none (clamps only)."""
     pts = []
     for t in terms:
         if isinstance(t, PinActuators):
-            pts.append(t.rest_positions(mesh.vertices))
+            pts.append(t.attachment_points(mesh.vertices))
         elif isinstance(t, SlidingStrings):
-            pts.append(np.asarray(t.locations, dtype=float).reshape(-1, mesh.dim))
+            pts.append(t.rest_attachments(mesh))
     return np.concatenate(pts) if pts else None
 
 
@@ -946,6 +985,11 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     # design.json is written last: an older one goes first, so that a write cut short
     # (Ctrl-C while rendering) leaves no design.json of another run beside this run's files.
     (out / "design.json").unlink(missing_ok=True)
+    # The other files this function writes, from an earlier run (another model or solver,
+    # more poses, a render=False run after a rendered one): removed so that none stays beside
+    # this run's design.json.
+    for old in [out / "report.html", out / "sparsity_path.png", *out.glob("render_*.png")]:
+        old.unlink(missing_ok=True)
     stale = out / "fabrication"  # an earlier run's: written anew after stage 3, else removed
     if run.final.name != "materials" and stale.is_dir():
         log.warning("%s is from an earlier run with a material stage; removed (this run has "

@@ -371,6 +371,14 @@ class DesignProblem:
     # the functions with the parameter vector as their last input (None: no parameters)
     parametric_functions: dict | None = field(default=None, repr=False)
 
+    def __repr__(self) -> str:  # the dataclass repr printed every array and casadi Function
+        blocks = ", ".join(f"{name}[{b.size}]" for name, (_, b) in self.blocks.items())
+        params = (", parameters " + ", ".join(f"{k}={v:.4g}" for k, v in self.parameters.items())
+                  if self.parameters else "")
+        return (f"DesignProblem({self.fem.mesh.dim}D, {self.fem.mesh.n_cells} elements, "
+                f"{self.n_poses} poses, {self.n_variables} variables, {self.n_constraints} "
+                f"constraints, blocks {blocks}{params})")
+
     def with_parameters(self, **values: float) -> "DesignProblem":
         """The same problem with some parameters set to other values (the others keep theirs):
         the functions are the built ones with the new values bound, so no term is rebuilt or

@@ -422,23 +422,43 @@ class SlidingStrings(_RingStrings, Term):
         return out
 
     def summary(self, values: dict, n_poses: int, mesh, x: np.ndarray) -> dict:
-        """Locations, anchors, tensions and string lengths ||a - x_w|| per pose [unit]."""
+        """Locations, anchors, tensions and string lengths ||a - x_w|| per pose [unit].
+
+        ``locations`` are the optimizer's points l (eq. 9-11); a string acts at eq. 10's
+        kernel point x_w = W(l) x, whose rest value is ``rest_attachment`` (where the string
+        is tied to the character; ``rest_length`` = ||a - W(l) X||) and whose pose values are
+        each pose's ``attachment``."""
         loc, anc, ten = self.values_of(values, n_poses, mesh.dim)
-        rest, poses = [], [{"name": None, "length": [], "tension_N": [], "attachment": []}
-                           for _ in range(n_poses)]
+        rest, att0 = [], []
+        poses = [{"name": None, "length": [], "tension_N": [], "attachment": []}
+                 for _ in range(n_poses)]
         for j in range(self.n_strings):
             idx, w = kernel_weights(mesh, loc[j], self.pins.h)
-            rest.append(float(np.linalg.norm(anc[j] - w @ mesh.vertices[idx])))
+            p0 = w @ mesh.vertices[idx]
+            att0.append(p0.tolist())
+            rest.append(float(np.linalg.norm(anc[j] - p0)))
             for i in range(n_poses):
                 p = w @ x[i][idx]
                 poses[i]["length"].append(float(np.linalg.norm(anc[j] - p)))
                 poses[i]["tension_N"].append(float(ten[i, j]))
                 poses[i]["attachment"].append(p.tolist())
-        return {"locations": loc.tolist(), "anchors": anc.tolist(), "rest_length": rest,
+        return {"locations": loc.tolist(), "rest_attachment": att0, "anchors": anc.tolist(),
+                "rest_length": rest,
                 "ring": {"centre": self.centre.tolist(), "radius": self.radius,
                          "normal": None if self.plane_normal is None
                          else self.plane_normal.tolist()},
                 "poses": poses}
+
+    def rest_attachments(self, mesh, locations=None) -> np.ndarray:
+        """(n_strings, d) rest points where the strings are tied: W(l) X (eq. 10), at
+        ``locations`` (default: this term's own)."""
+        loc = np.asarray(self.locations if locations is None else locations,
+                         dtype=float).reshape(-1, mesh.dim)
+        out = []
+        for j in range(self.n_strings):
+            idx, w = kernel_weights(mesh, loc[j], self.pins.h)
+            out.append(w @ mesh.vertices[idx])
+        return np.asarray(out, dtype=float).reshape(-1, mesh.dim)
 
     def describe(self) -> dict:
         return {"term": "SlidingStrings", "k_ring": self.k_ring, "k_dir": self.k_dir,

@@ -4,9 +4,12 @@
 
     from characterdesign.sweep import parse_grid, plot_sweep, run_sweep
 
-    grids = [parse_grid("stage1.k_init=1e-3:1e1:9:log"), parse_grid("solver.name=ipopt,alm")]
-    table = run_sweep("models/bar2d", grids, "sweeps/bar2d")   # a pandas.DataFrame
-    plot_sweep(table, "sweeps/bar2d/sweep.png", x="stage1.k_init")
+    grids = [parse_grid("stage3.k_smooth=1e-3:1e0:4:log"), parse_grid("solver.name=ipopt,alm")]
+    table = run_sweep("models/questionmark2d", grids, "sweeps/qm")   # a pandas.DataFrame
+    plot_sweep(table, "sweeps/qm/sweep.png", x="stage3.k_smooth")
+
+(A key of a stage the model does not run, e.g. ``stage1.*`` on a model with user pins, changes
+nothing; each run's log warns about it.)
 
 A run is :func:`~characterdesign.pipeline.design_model` on
 ``load_model(model_dir, overrides=...)`` for one point of the grids' cartesian product. The
@@ -396,7 +399,7 @@ def _summary_of(run) -> tuple[dict, dict]:
         arrays["forces"] = np.asarray([p["forces_N"] for p in acts["poses"]], float)  # [N]
     elif "strings" in acts:
         s = acts["strings"]
-        arrays["actuator_rest_positions"] = np.asarray(s["locations"], float)
+        arrays["actuator_rest_positions"] = np.asarray(s["rest_attachment"], float)
         arrays["actuator_positions"] = np.asarray([p["attachment"] for p in s["poses"]], float)
         arrays["forces"] = np.asarray([p["tension_N"] for p in s["poses"]], float)  # [N]
         arrays["string_anchors"] = np.asarray(s["anchors"], float)
@@ -550,6 +553,13 @@ class _Cluster:
 
     def __enter__(self):
         from distributed import Client, LocalCluster
+
+        # The scheduler's and nannies' start/stop chatter (INFO, set by distributed's import)
+        # goes to the caller's logging only if the caller asked for it: a level set on the
+        # "distributed" logger is kept, else WARNING.
+        dlog = logging.getLogger("distributed")
+        if dlog.level in (logging.NOTSET, logging.INFO):
+            dlog.setLevel(logging.WARNING)
 
         if self.scheduler is None:
             self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
@@ -833,11 +843,24 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _missing_sweep_packages() -> list[str]:
+    """The packages of the ``sweeps`` extra that cannot be imported."""
+    import importlib.util
+
+    return [name for name in ("distributed", "pandas", "pyarrow")
+            if importlib.util.find_spec(name) is None]
+
+
 def _cmd_sweep(args) -> int:
     import sys
 
     from .io import ModelError
 
+    missing = _missing_sweep_packages()
+    if missing:
+        print(f"error: sweeps need {', '.join(missing)}: pip install 'characterdesign[sweeps]' "
+              "(in a checkout: pip install -e '.[sweeps]')", file=sys.stderr)
+        return 2
     if getattr(args, "verbose", 0) < 1:  # the scheduler's and nannies' start/stop chatter
         import distributed  # noqa: F401  (its import sets its loggers to INFO)
 

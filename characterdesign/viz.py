@@ -84,7 +84,7 @@ def render_design(run, out_dir) -> list[Path]:
     acts_rest, strings = [], []
     for t in run.terms:
         if isinstance(t, PinActuators):
-            acts_rest.append(t.rest_positions(mesh.vertices))
+            acts_rest.append(t.attachment_points(mesh.vertices))
         elif isinstance(t, SlidingStrings):
             strings.append(t)
     p = _plotter(mesh)

@@ -336,9 +336,17 @@ def test_fabrication_gets_the_pins_and_the_strings_attachment_points():
     pins = PinActuators(vertices=[0, 3])
     strings = SlidingStrings([[1.0, 2.0], [3.0, 2.0]], [[1.0, 9.0], [3.0, 9.0]], np.zeros((1, 2)),
                              centre=[2.0, 1.0], radius=8.0)
+    from characterdesign.sliding import kernel_weights
+
     P = actuator_points([pins, ClampActuators([np.array([4])], fixed=True), strings], mesh)
-    np.testing.assert_array_equal(P, np.vstack([mesh.vertices[[0, 3]],
-                                                [[1.0, 2.0], [3.0, 2.0]]]))
+    # The strings are tied where they act: eq. 10's kernel points W(l) X, not the points l
+    # (toureiffel2d: up to 3.9 mm apart, l outside the outline).
+    tied = []
+    for loc in strings.locations:
+        idx, w = kernel_weights(mesh, loc, strings.pins.h)
+        tied.append(w @ mesh.vertices[idx])
+    np.testing.assert_allclose(P, np.vstack([mesh.vertices[[0, 3]], tied]), atol=1e-14)
+    assert np.abs(P[2:] - strings.locations).max() > 1e-3  # this case tells them apart
     assert actuator_points([ClampActuators([np.array([4])])], mesh) is None
 
 

@@ -242,6 +242,32 @@ def test_ipopt_and_alm_agree_on_bar2d():
     assert np.isclose(a.errors[0]["max"], b.errors[0]["max"], rtol=1e-3)
 
 
+def test_overrides_and_options_no_stage_uses_are_named(caplog):
+    """bar2d has user pins and no material stage: a stage-1 or stage-3 key, or solver options
+    with no user-layout solve to reach, change nothing, and the run says so."""
+    import logging
+
+    model = load_model(BAR, overrides={"stage1.k_init": 1e-2, "stage3.k_smooth": 0.1})
+    with caplog.at_level(logging.WARNING, logger="characterdesign.pipeline"):
+        design_model(model, stages=["actuation"])
+    assert "overrides stage1.k_init, stage3.k_smooth change nothing" in caplog.text
+    assert "stage 1 runs only with [actuators].count" in caplog.text
+    with pytest.raises(ValueError, match="solver 'lbfgsb': must be one of"):
+        design_model(model, solver="lbfgsb")
+
+
+def test_alm_converges_from_the_feasible_start_at_its_default_tolerance():
+    """The pipeline starts a user layout at its equilibrium (residual ~1e-10). ALM used to
+    measure its first "sufficient decrease" against that residual, grew mu to mu_max, where
+    its round-off floor is above the tolerance, and ended NOT CONVERGED at the optimum."""
+    from characterdesign import solve
+
+    run = design_model(load_model(BAR), solver="ipopt-gn")
+    r = solve(run.problem, "alm")
+    assert r.success, r.status
+    assert r.objective == pytest.approx(run.result.objective, rel=1e-6)
+
+
 def test_simulate_command_holds_pins_at_targets(capsys, monkeypatch):
     import characterdesign.forward as fwd
 
@@ -422,6 +448,16 @@ def test_toureiffel_strings_end_to_end_and_servo_dry_run(tmp_path):
             ring["radius"], rel=1e-6)
     for p in strings["poses"]:
         assert min(p["tension"]) >= 0
+    # Each string is tied at its rest attachment (on the character), at its rest length from
+    # its anchor; the optimizer's points l may lie off the outline (here by up to ~4 mm).
+    np.testing.assert_allclose(np.linalg.norm(np.subtract(strings["anchors"],
+                                                          strings["rest_attachment"]), axis=1),
+                               strings["rest_length"], rtol=1e-9)
+    from characterdesign.export import _points_outside
+    from characterdesign.io import load_model as _load
+
+    te = _load(TE)
+    assert not _points_outside(te.mesh, np.asarray(strings["rest_attachment"])[:, :2]).size
     for e in d["stages"][-1]["errors"]:
         assert e["mean"] <= 0.005 * d["size"] and e["max"] <= 0.03 * d["size"]
     assert d["stages"][-1]["resimulation"]["ok"]
@@ -614,6 +650,27 @@ def test_coarse_character_through_all_its_stages(name, tmp_path):
 
         pins = next(t for t in run.stages[0].terms if isinstance(t, PinActuators))
         assert lo <= len(pins.rest_positions(model.mesh.vertices)) <= hi
+    # design.json's rest points of the actuators are where they act: at the rest shape each
+    # pose's pin positions (W x) and string attachments (W(l) x) are the rest values, and a
+    # string's rest length is its anchor's distance to its rest attachment.
+    from characterdesign.pipeline import _actuators_dict
+
+    X = np.broadcast_to(model.mesh.vertices, (model.n_poses,) + model.mesh.vertices.shape)
+    for st in run.stages:
+        acts = _actuators_dict(model, st.terms, st.result.values, X)
+        if "rest_positions" in acts:
+            for p in acts["poses"]:
+                np.testing.assert_allclose(p["positions"], acts["rest_positions"], atol=1e-12)
+            if "locations" in acts:  # sliding pins: the outline points stage 2 moved
+                assert np.shape(acts["locations"]) == np.shape(acts["rest_positions"])
+        if "strings" in acts:
+            s = acts["strings"]
+            for p in s["poses"]:
+                np.testing.assert_allclose(p["attachment"], s["rest_attachment"], atol=1e-12)
+                np.testing.assert_allclose(p["length"], s["rest_length"], rtol=1e-12)
+            np.testing.assert_allclose(
+                np.linalg.norm(np.subtract(s["anchors"], s["rest_attachment"]), axis=1),
+                s["rest_length"], rtol=1e-12)
     # Every stage's design, re-simulated forward from the rest shape, lands on its poses.
     bad = [(st.name, st.resim["max_distance"]) for st in run.stages if not st.resim["ok"]]
     assert not bad, bad

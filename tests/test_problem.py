@@ -215,6 +215,32 @@ def test_warm_start_from_a_solution_converges_at_once(soft, stiff):
     assert c.objective == pytest.approx(a.objective, rel=1e-6)
 
 
+def test_solve_checks_its_arguments_and_records_each_iterate_once(soft, stiff):
+    """``solve`` refuses a start or warm start of another size and a tolerance <= 0 before the
+    solver starts, takes None as every solver's default, and ALM's history has one record
+    per iterate (an outer update used to record its start point again)."""
+    from characterdesign.solvers import solve
+
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
+                            ClampActuators([left])], n_poses=2)
+    with pytest.raises(ValueError, match="z0 has 5 values; this problem has"):
+        solve(P, "alm", z0=np.zeros(5))
+    with pytest.raises(ValueError, match="tol must be a positive number"):
+        solve(P, "ipopt", tol=0.0)
+    with pytest.raises(ValueError, match="unknown solver"):
+        solve(P, "IPOPT")
+    r = solve(P, "alm", tol=None, max_iter=None)
+    assert r.success, r.status
+    its = [h["iteration"] for h in r.history]
+    assert its == list(range(r.iterations + 1)), its
+    Q = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins),
+                            ClampActuators([left])], n_poses=2)
+    with pytest.raises(ValueError, match="warm_start is a solution of a problem with"):
+        solve(Q, "ipopt", warm_start=r)
+
+
 def test_unconverged_solve_is_marked(soft, stiff):
     fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
     B = fem.mesh.boundary_vertices
@@ -322,8 +348,9 @@ def test_gauss_newton_then_exact_hessian(soft, stiff, monkeypatch, caplog):
     assert first < gn.iterations
     assert r.success and r.solver == "ipopt-gn-exact"
     assert r.objective == pytest.approx(gn.objective, rel=1e-6)
-    its = [h["iteration"] for h in r.history]
-    assert its == sorted(its) and r.history[-1]["time"] <= r.seconds + 1e-9
+    its = [h["iteration"] for h in r.history]  # one record per iterate: the exact part's
+    assert its == list(range(r.iterations + 1))  # start is the Gauss-Newton part's end
+    assert r.history[-1]["time"] <= r.seconds + 1e-9
     # Never near enough to switch: Gauss-Newton's own result.
     r0 = solve(P, "ipopt-gn-exact", switch_residual=0.0)
     assert r0.success and r0.iterations == gn.iterations

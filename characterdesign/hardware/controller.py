@@ -62,6 +62,22 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 
+@contextlib.contextmanager
+def _muted(name: str):
+    """Drop the records of logger ``name`` inside the block (a pre-check whose warnings the
+    real step repeats)."""
+    lg = logging.getLogger(name)
+
+    def drop(record):
+        return False
+
+    lg.addFilter(drop)
+    try:
+        yield
+    finally:
+        lg.removeFilter(drop)
+
+
 # ---------------------------------------------------------------------------------------------
 # signals
 
@@ -549,7 +565,8 @@ def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: Playbac
     The report's ``torque_unconfirmed`` lists the servos whose torque could not be confirmed
     off at the end.
     """
-    plan_playback(design, rig, options)  # refuse before touching the bus
+    with _muted("characterdesign.hardware.trajectory"):  # its notes come with the real plan
+        plan_playback(design, rig, options)  # refuse before touching the bus
     log_file = open_log(log_path) if log_path is not None else None  # a bad path, before any torque
     try:
         with signal_guard():

@@ -2,6 +2,8 @@
 augmented Lagrangian method and a reduced-space L-BFGS-B baseline, all returning a
 :class:`~.result.SolveResult`."""
 
+import numpy as np
+
 from .result import SolveResult
 
 __all__ = ["SOLVERS", "PIPELINE_SOLVERS", "SolveResult", "solve"]
@@ -15,7 +17,29 @@ PIPELINE_SOLVERS = ("ipopt", "ipopt-gn", "ipopt-gn-exact", "alm")
 def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     """Solve with ``"ipopt"`` (exact Hessian), ``"ipopt-gn"`` (Gauss-Newton),
     ``"ipopt-gn-exact"`` (Gauss-Newton until near equilibrium, then exact), ``"alm"`` or
-    ``"lbfgsb"`` (reduced space: forward solves, adjoint gradients, L-BFGS-B)."""
+    ``"lbfgsb"`` (reduced space: forward solves, adjoint gradients, L-BFGS-B).
+
+    ``tol=None`` and ``max_iter=None`` mean the solver's default (for every solver). A start
+    point ``z0`` or a ``warm_start`` result must have the problem's number of variables, and
+    ``tol`` must be positive (ValueError otherwise, before the solver starts)."""
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
+    for key in ("tol", "max_iter"):
+        if key in kwargs and kwargs[key] is None:
+            del kwargs[key]
+    tol = kwargs.get("tol")
+    if tol is not None and not (isinstance(tol, (int, float)) and not isinstance(tol, bool)
+                                and tol > 0):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    n = problem.n_variables
+    z0 = kwargs.get("z0")
+    if z0 is not None and np.asarray(z0).size != n:
+        raise ValueError(f"z0 has {np.asarray(z0).size} values; this problem has {n} "
+                         "variables")
+    warm = kwargs.get("warm_start")
+    if warm is not None and getattr(warm, "z", None) is not None and warm.z.size != n:
+        raise ValueError(f"warm_start is a solution of a problem with {warm.z.size} variables; "
+                         f"this problem has {n}")
     if solver == "ipopt":
         from .ipopt import solve_ipopt
         return solve_ipopt(problem, hessian="exact", **kwargs)
@@ -31,4 +55,4 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     if solver == "lbfgsb":
         from .lbfgsb import solve_lbfgsb
         return solve_lbfgsb(problem, **kwargs)
-    raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
+    raise AssertionError(solver)  # pragma: no cover

@@ -105,7 +105,11 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         raise ValueError("the initial point has non-finite objective or constraints "
                          "(inverted elements?)")
     omega = 1e-2  # inner tolerance on the projected gradient, tightened to tol
-    c_prev = float(np.max(np.abs(g))) if g.size else 0.0
+    # The first outer step always updates the multipliers: measured against the start's
+    # residual, a feasible start (an equilibrium: the pipeline's default) made every step
+    # miss "sufficient decrease", so mu grew to mu_max, whose round-off floor is above the
+    # tolerance (bar2d: not converged after 116 iterations at the optimum).
+    c_prev = np.inf
     status = "maximum outer iterations reached"
     success = False
     z_recorded = None
@@ -117,10 +121,11 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
             pg = np.clip(z - grad, lb, ub) - z
             pg_norm = float(np.max(np.abs(pg))) if pg.size else 0.0
             cviol = float(np.max(np.abs(g))) if g.size else 0.0
-            history.append({"iteration": total_it, "outer": outer, "objective": f,
-                            "residual": cviol, "stationarity": pg_norm, "mu": mu,
-                            "time": time.perf_counter() - t0})
-            z_recorded = z
+            if z is not z_recorded:  # an outer update starts at the last inner point: once
+                history.append({"iteration": total_it, "outer": outer, "objective": f,
+                                "residual": cviol, "stationarity": pg_norm, "mu": mu,
+                                "time": time.perf_counter() - t0})
+                z_recorded = z
             if pg_norm <= max(omega, tol) or total_it >= max_iter:
                 break
             total_it += 1

@@ -318,8 +318,10 @@ def _joined(name: str, parts: list[SolveResult], last: SolveResult) -> SolveResu
     """One SolveResult for consecutive solves: ``last``'s point and status, summed counts,
     the histories concatenated (iterations and times continued)."""
     history, it0, t0 = [], 0, 0.0
-    for r in parts:
+    for k, r in enumerate(parts):
         for h in r.history:
+            if k and h["iteration"] == 0:  # a later part's start: the last part's end point
+                continue
             history.append({**h, "iteration": h["iteration"] + it0, "time": h["time"] + t0})
         it0 += r.iterations
         t0 += r.seconds
