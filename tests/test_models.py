@@ -256,6 +256,27 @@ def test_overrides_and_options_no_stage_uses_are_named(caplog):
         design_model(model, solver="lbfgsb")
 
 
+def test_cli_verbosity_after_the_subcommand_quiet_and_a_bad_results_folder(bar, tmp_path,
+                                                                           capsys):
+    from characterdesign.cli import build_parser
+
+    args = build_parser().parse_args(["design", str(bar), "-vv"])
+    assert args.verbose == 2 and not args.quiet
+    args = build_parser().parse_args(["-v", "validate", str(bar)])
+    assert args.verbose == 1
+    # -q: no progress lines or summary, the last line only
+    assert main(["design", str(bar), "--out", str(tmp_path / "r"), "-q"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and out[0].startswith("total "), out
+    # a results folder that cannot be made is named before anything is computed (exit 2)
+    (tmp_path / "afile").write_text("x")
+    assert main(["-q", "design", str(bar), "--out", str(tmp_path / "afile" / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "results folder" in err and "afile" in err
+    assert main(["-q", "design", str(bar), "--out", str(tmp_path / "r2"),
+                 "--stages", " actuation "]) == 0
+
+
 def test_alm_converges_from_the_feasible_start_at_its_default_tolerance():
     """The pipeline starts a user layout at its equilibrium (residual ~1e-10). ALM used to
     measure its first "sufficient decrease" against that residual, grew mu to mu_max, where
