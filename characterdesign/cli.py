@@ -47,6 +47,9 @@ def _setup_logging(verbose: int) -> None:
     root.addHandler(handler)
     root.setLevel(logging.WARNING if verbose < 2 else logging.DEBUG)
     logging.getLogger("characterdesign").setLevel(level)
+    if verbose > 1:  # -vv: this package's debug output, not the plotting libraries' internals
+        for name in ("matplotlib", "PIL", "fontTools"):
+            logging.getLogger(name).setLevel(logging.INFO)
 
 
 def _overrides(args) -> dict | None:

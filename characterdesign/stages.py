@@ -1302,15 +1302,16 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
                              block_init=res.values if res is not None else None)
         res = solve(prob, config.solver)
         new = res.values["pin_locations"].reshape(loc.shape)
-        gate.offer(rnd, res, (prob, new, res.values["pin_forces"].reshape(q.shape)))
+        counted = gate.offer(rnd, res, (prob, new, res.values["pin_forces"].reshape(q.shape)))
         moved = float(np.max(np.linalg.norm(new - loc, axis=1)))
         rounds.append({"round": rnd, "distance": res.distance, "objective": res.objective,
                        "max_move": moved, "success": res.success,
                        "iterations": res.iterations})
-        log.info("stage 2 round %d: E_d %.4g, actuators moved up to %.3g", rnd, res.distance,
-                 moved)
+        msg = (f"stage 2 round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}"
+               + ("" if counted else f" (not counted: {gate.rejected[rnd]})"))
+        log.info(msg)
         if progress is not None:
-            progress(f"stage 2 round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}")
+            progress(msg)
         loc, q, x = new, res.values["pin_forces"].reshape(q.shape), res.x
         if moved < 0.5 * config.move_factor * h:  # well inside the move radius: not limited
             break                                   # by the neighbourhood
@@ -1498,14 +1499,15 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         rounds.append({"round": rnd, "distance": res.distance, "objective": res.objective,
                        "max_move": moved, "success": res.success,
                        "iterations": res.iterations})
-        msg = f"stage 2 (strings) round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}"
+        anchors = res.values["string_anchors"].reshape(na, d)
+        tens = np.maximum(res.values["string_tensions"].reshape(n_poses, na), 0.0)
+        counted = gate.offer(rnd, res, (prob, new, anchors, tens))
+        msg = (f"stage 2 (strings) round {rnd}: E_d {res.distance:.4g}, moved {moved:.3g}"
+               + ("" if counted else f" (not counted: {gate.rejected[rnd]})"))
         log.info(msg)
         if progress is not None:
             progress(msg)
         loc, x = new, res.x
-        anchors = res.values["string_anchors"].reshape(na, d)
-        tens = np.maximum(res.values["string_tensions"].reshape(n_poses, na), 0.0)
-        gate.offer(rnd, res, (prob, loc, anchors, tens))
         if moved < 0.5 * config.move_factor * h or _small_gain(rounds[1:], config.min_decrease):
             break
     last = len(rounds) - 2
