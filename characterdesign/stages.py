@@ -248,8 +248,13 @@ class _SparsityPath:
             self.n_solves += 1
             warm = res
             norms = self._norms(res)
-            log.debug("k_sparse %.3g eps %.3g: %d iterations, %d candidates on, E_d %.4g", k, eps,
-                      res.iterations, int((~off).sum()), res.distance)
+            if step + 1 < len(cfg.eps_schedule):  # the last step's line follows below
+                self.note(f"stage 1: k_sparse {k:.3g}, smoothing eps {eps:.3g}: "
+                          f"{res.iterations} iterations, {int((~off).sum())} candidates on, "
+                          f"E_d {res.distance:.4g}")
+            else:
+                log.debug("k_sparse %.3g eps %.3g: %d iterations, %d candidates on, E_d %.4g",
+                          k, eps, res.iterations, int((~off).sum()), res.distance)
             if step + 1 < len(cfg.eps_schedule) and cfg.prune_factor > 0:
                 small = norms < cfg.prune_factor * eps * F0
                 if small.all():
