@@ -122,6 +122,20 @@ def _cmd_design(args) -> int:
                                                 for k, v in model.overrides.items()),
             flush=True)
     out = Path(args.out) if args.out else Path("results") / model.name
+    if args.stages is not None:
+        stages = [s.strip() for s in args.stages.split(",")]
+        if not any(stages):
+            print("error: --stages is empty (give e.g. actuation,materials)", file=sys.stderr)
+            return 2
+    else:
+        stages = None
+    try:  # the stages before any folder is made
+        from .pipeline import model_stages
+
+        model_stages(model, stages)
+    except (UnsupportedModelError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:  # the results folder must be writable before anything is computed
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".write-test-{os.getpid()}"
@@ -130,13 +144,6 @@ def _cmd_design(args) -> int:
     except OSError as exc:
         print(f"error: results folder {out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
-    if args.stages is not None:
-        stages = [s.strip() for s in args.stages.split(",")]
-        if not any(stages):
-            print("error: --stages is empty (give e.g. actuation,materials)", file=sys.stderr)
-            return 2
-    else:
-        stages = None
     try:
         run = design_model(model, solver=args.solver, stages=stages,
                            progress=None if args.quiet else (lambda msg: print(msg,
@@ -281,12 +288,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 VERBOSE_HELP = "more log output (-v: every step's log, -vv: debug)"
-QUIET_HELP = "no progress lines or summary: warnings and the last line only"
+QUIET_HELP = ("less output: warnings only in the log (design: no progress lines or summary, "
+              "the last line only)")
 
 
 def _verbosity_flags(parser: argparse.ArgumentParser) -> None:
     """-v/-q after a subcommand too (``characterdesign design MODEL -v``); given there they
-    override the top-level ones (SUPPRESS: absent unless given)."""
+    replace the top-level ones (``-vv design M -v`` is -v; SUPPRESS: absent unless given)."""
     names = {s for a in parser._actions for s in a.option_strings}
     if "-v" not in names:
         parser.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,

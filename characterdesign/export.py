@@ -889,8 +889,8 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
             warnings.append(
                 f"actuator points {_fmt(outside)} lie outside the character, by up to "
                 f"{gap.max():.3g} {unit} ({100 * gap.max() / mesh.boundary_edge_length:.2g} % "
-                "of the mean boundary edge length; stage 2 places pins on the smooth IMLS "
-                "surface, which bulges slightly past the facets)")
+                "of the mean boundary edge length: a kernel average W X of boundary vertices "
+                "lies past the facets where the outline is concave)")
     if mesh.dim == 3 and pin_hole_diameter is not None:
         warnings.append("pin_hole_diameter is ignored in 3D")
 

@@ -38,14 +38,12 @@ import scipy.sparse as sp
 
 from .materials import Material, neohookean_2d, neohookean_3d
 from .mesh import Mesh
+from .units import UNIT_TO_METRE  # noqa: F401  (also fem.UNIT_TO_METRE)
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ElementKernels", "FemModel", "TripletAssembler", "dof_indices", "sparse_dm",
            "interpolation_weight", "INTERPOLATIONS"]
-
-UNIT_TO_METRE = {"m": 1.0, "dm": 0.1, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "in": 0.0254}
-
 
 def sparse_dm(A) -> ca.DM:
     """A scipy sparse matrix as a casadi DM, built from its CSC arrays.

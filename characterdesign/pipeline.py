@@ -596,13 +596,18 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     wanted = model_stages(model, stages)
     runs = {"stage1": "actuation" in wanted and model.actuator_count is not None,
             "stage2": "locations" in wanted, "stage3": "materials" in wanted}
-    idle = sorted(k for k in model.overrides if runs.get(k.split(".", 1)[0]) is False)
+    # A user layout's solve reads [stage1]'s solver keys too (the solver, the strings' solver).
+    used_anyway = ({"stage1.solver", "stage1.string_solver"} if "actuation" in wanted
+                   else set())
+    idle = sorted(k for k in model.overrides
+                  if runs.get(k.split(".", 1)[0]) is False and k not in used_anyway)
     if idle:
         log.warning("override%s %s change%s nothing: this run's stages (%s) do not include "
                     "that stage%s", "s" if len(idle) > 1 else "", ", ".join(idle),
                     "" if len(idle) > 1 else "s", ", ".join(wanted),
-                    "" if model.actuator_count is not None
-                    else "; stage 1 runs only with [actuators].count")
+                    "; stage 1 runs only with [actuators].count"
+                    if model.actuator_count is None and any(k.startswith("stage1.") for k in idle)
+                    else "")
     if solver_options and not ("actuation" in wanted and model.actuator_count is None):
         log.warning("solver options %s reach only the user layout's solve; this run's stages "
                     "(%s) do not use them (stages 1-3 take their settings from [stage1], "

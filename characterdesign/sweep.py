@@ -8,8 +8,8 @@
     table = run_sweep("models/questionmark2d", grids, "sweeps/qm")   # a pandas.DataFrame
     plot_sweep(table, "sweeps/qm/sweep.png", x="stage3.k_smooth")
 
-(A key of a stage the model does not run, e.g. ``stage1.*`` on a model with user pins, changes
-nothing; each run's log warns about it.)
+(A key of a stage the model does not run, e.g. ``stage1.k_init`` on a model with user pins
+or ``stage3.*`` on one without a material stage, changes nothing; each run's log warns about it.)
 
 A run is :func:`~characterdesign.pipeline.design_model` on
 ``load_model(model_dir, overrides=...)`` for one point of the grids' cartesian product. The
@@ -547,19 +547,20 @@ class _Cluster:
     """A Dask client on a new LocalCluster, or on an existing scheduler; closes what it
     opened."""
 
-    def __init__(self, scheduler, n_workers):
-        self.scheduler, self.n_workers = scheduler, n_workers
+    def __init__(self, scheduler, n_workers, log_level=logging.WARNING):
+        self.scheduler, self.n_workers, self.log_level = scheduler, n_workers, log_level
         self.cluster = self.client = None
 
     def __enter__(self):
         from distributed import Client, LocalCluster
 
-        # The scheduler's and nannies' start/stop chatter (INFO, set by distributed's import)
-        # goes to the caller's logging only if the caller asked for it: a level set on the
-        # "distributed" logger is kept, else WARNING.
+        # The scheduler's and nannies' start/stop chatter: distributed's import sets its
+        # logger to INFO with a handler of its own, whatever the caller's logging says. It is
+        # held at ``log_level`` (WARNING by default) while the cluster runs.
         dlog = logging.getLogger("distributed")
-        if dlog.level in (logging.NOTSET, logging.INFO):
-            dlog.setLevel(logging.WARNING)
+        self._old_level = dlog.level
+        if self.log_level is not None:
+            dlog.setLevel(self.log_level)
 
         if self.scheduler is None:
             self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
@@ -574,16 +575,20 @@ class _Cluster:
         return self.client
 
     def __exit__(self, *exc):
-        if self.client is not None:
-            self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        try:
+            if self.client is not None:
+                self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+        finally:
+            if self.log_level is not None:
+                logging.getLogger("distributed").setLevel(self._old_level)
         return False
 
 
 def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_workers: int = 2,
               stages=None, progress=None, retry_failed: bool = False,
-              table_interval: float = 1.0):
+              table_interval: float = 1.0, dask_log_level: int | None = logging.WARNING):
     """Design a model for every point of a grid of model.toml overrides, on Dask.
 
     Parameters
@@ -601,6 +606,8 @@ def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_work
     retry_failed : rerun keys whose summary says ``"failed"``.
     table_interval : rewrite ``runs.parquet`` at most this often while runs finish [s]
         (always at the end).
+    dask_log_level : level of the ``distributed`` logger while the local cluster runs (its
+        import sets INFO, with its own handler: each worker's start and stop); None leaves it.
 
     Returns
     -------
@@ -644,7 +651,7 @@ def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_work
     log.info("sweep of %s: %d runs, %d finished before, %d to run", base.name, len(specs),
              len(specs) - len(todo), len(todo))
     if todo:
-        with _Cluster(scheduler, n_workers) as client:
+        with _Cluster(scheduler, n_workers, dask_log_level) as client:
             _compute(client, [specs[k] for k in todo], out, recs, progress, table_interval)
     df = _write_table(out, recs.values())
     mine = df.set_index("key").loc[[k for k in specs if k in recs]].reset_index()
@@ -885,8 +892,11 @@ def _cmd_sweep(args) -> int:
     try:
         table = run_sweep(args.model_dir, grids, args.out, scheduler=args.scheduler,
                           n_workers=args.workers,
-                          stages=args.stages.split(",") if args.stages else None,
-                          progress=show, retry_failed=args.retry_failed)
+                          stages=[s.strip() for s in args.stages.split(",")] if args.stages
+                          else None,
+                          progress=show, retry_failed=args.retry_failed,
+                          dask_log_level=None if getattr(args, "verbose", 0) >= 1
+                          else logging.WARNING)
     except (ModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

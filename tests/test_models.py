@@ -247,11 +247,13 @@ def test_overrides_and_options_no_stage_uses_are_named(caplog):
     with no user-layout solve to reach, change nothing, and the run says so."""
     import logging
 
-    model = load_model(BAR, overrides={"stage1.k_init": 1e-2, "stage3.k_smooth": 0.1})
+    model = load_model(BAR, overrides={"stage1.k_init": 1e-2, "stage3.k_smooth": 0.1,
+                                       "stage1.solver": "ipopt-gn"})  # the layout's solver
     with caplog.at_level(logging.WARNING, logger="characterdesign.pipeline"):
         design_model(model, stages=["actuation"])
     assert "overrides stage1.k_init, stage3.k_smooth change nothing" in caplog.text
     assert "stage 1 runs only with [actuators].count" in caplog.text
+    assert "stage1.solver" not in caplog.text
     with pytest.raises(ValueError, match="solver 'lbfgsb': must be one of"):
         design_model(model, solver="lbfgsb")
 

@@ -198,7 +198,7 @@ def test_cli_killed_with_sigkill_resumes(model_dir, reference, tmp_path):
     ref_final = reference.final
     x = np.array(d["stages"][-1]["actuators"]["rest_positions"])
     np.testing.assert_allclose(
-        x, next(t for t in ref_final.terms if hasattr(t, "rest_positions")).rest_positions(
+        x, next(t for t in ref_final.terms if hasattr(t, "attachment_points")).attachment_points(
             reference.model.mesh.vertices), atol=1e-6)
     assert abs(d["stages"][-1]["errors"][0]["max"] - ref_final.errors[0]["max"]) < 1e-6
 

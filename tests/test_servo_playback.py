@@ -644,3 +644,27 @@ def test_unwritable_log_is_refused_before_the_port_is_opened(tmp_path, rig, emul
     code, _, err = _cli_play(tmp_path, rig, emulator, "--log", str(in_the_way / "log.csv"))
     assert code == 2 and "cannot write" in err and "Traceback" not in err
     assert emulator.stats()["counts"] == {}
+
+
+def test_cli_messages_for_a_port_that_does_not_open_and_a_design_of_other_size(tmp_path, rig):
+    """A port that never opens: no "torque was switched off" claim (nothing was sent). A design
+    with another string count than the rig: refused like other unplayable designs (exit 1),
+    not an internal error of the key-pose table. A design in inches is read (every model unit)."""
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(rig_to_toml(rig))
+    folder = write_design(tmp_path / "result", REST, POSES)
+    args = build_parser().parse_args(["servo", "play", str(folder), "--rig", str(rig_file), "--port",
+                                      str(tmp_path / "no-such-device")])
+    err = io.StringIO()
+    assert run(args, stdout=io.StringIO(), stderr=err) == 1
+    assert "this command switched no torque on" in err.getvalue(), err.getvalue()
+    assert "torque was switched off" not in err.getvalue()
+    four = write_design(tmp_path / "four", REST[:4], [(n, L[:4], T[:4]) for n, L, T in POSES])
+    args = build_parser().parse_args(["servo", "play", str(four), "--rig", str(rig_file), "--dry-run"])
+    err = io.StringIO()
+    assert run(args, stdout=io.StringIO(), stderr=err) == 1
+    assert "4 strings" in err.getvalue() and "5" in err.getvalue(), err.getvalue()
+    inch = write_design(tmp_path / "inch", [v / 25.4 for v in REST],
+                        [(n, [v / 25.4 for v in L], T) for n, L, T in POSES], unit="in")
+    d = load_string_design(inch)
+    assert d.rest_length_mm == pytest.approx(REST, rel=1e-12)

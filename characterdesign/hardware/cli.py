@@ -94,7 +94,7 @@ def _power_warning(out: TextIO, unconfirmed) -> None:
 
 def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO | None = None) -> int:
     """Execute a parsed ``servo`` command; returns the exit code."""
-    from .errors import DesignRefused, PlaybackInterrupted, ServoError
+    from .errors import DesignRefused, PlaybackInterrupted, ServoCommError, ServoError
 
     out = stdout or sys.stdout
     err = stderr or sys.stderr
@@ -118,11 +118,20 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
             return 1
         return 2
     except ServoError as exc:
-        if exc.torque_unconfirmed:
+        if (isinstance(exc, ServoCommError) and exc.before_torque_on and exc.torque_unconfirmed
+                and set(exc.torque_unconfirmed) >= set(_rig_ids(args))):
+            # Nothing answered at the session's start: most likely the wrong port, baud
+            # rate or IDs, not servos left holding.
+            _err(err, f"{exc}\nno servo answered: check --port, the baud rate and the servo "
+                      "IDs (`servo scan`). This command switched no torque on; if servos are "
+                      "powered and an earlier run left them holding, switch their power off.")
+        elif exc.torque_unconfirmed:
             _err(err, str(exc))
             _power_warning(err, exc.torque_unconfirmed)
-        else:
+        elif exc.torque_off_sent:
             _err(err, f"{exc}\ntorque was switched off on every servo that answered.")
+        else:
+            _err(err, f"{exc}\nthis command switched no torque on.")
         return 1
     except PlaybackInterrupted as exc:
         if exc.torque_unconfirmed:
@@ -134,6 +143,16 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
     except KeyboardInterrupt:
         print("interrupted", file=err)
         return 130
+
+
+def _rig_ids(args: argparse.Namespace) -> tuple[int, ...]:
+    """The rig's servo IDs (empty if the rig file cannot be read again)."""
+    try:
+        from .rig import load_rig
+
+        return tuple(load_rig(args.rig).servo_ids)
+    except Exception:  # noqa: BLE001 - only for choosing a message
+        return ()
 
 
 def _load(args: argparse.Namespace):
@@ -229,7 +248,8 @@ def _scan(args, out: TextIO) -> int:
 
         hw = "-" if e.hardware_error is None else f"0x{e.hardware_error:02X}"
         print(f"{e.servo_id:>4} {e.label:<26} {fmt(e.model_number):>6} {fmt(e.operating_mode):>5} "
-              f"{fmt(e.torque_enable):>6} {hw:>7} {fmt(e.position):>9}  {e.problem or 'ok'}", file=out)
+              f"{fmt(e.torque_enable):>6} {hw:>7} {fmt(e.position):>9}  {e.problem or 'ok'}"
+              + (f" (note: {e.note})" if e.note else ""), file=out)
     for k in range(len(rig.strings)):
         lo, hi = rig.tick_limits(k)
         print(f"  {rig.label(k)}: travel {list(rig.strings[k].travel_mm)} mm = ticks [{lo}, {hi}], "
@@ -285,6 +305,9 @@ def _play(args, out: TextIO, err: TextIO) -> int:
     bus = _bus(rig, args)
     print(f"design {design.source} ({design.model or 'unnamed'}): {len(design.poses)} poses; rig {rig.source}; "
           f"port {bus.port_name}", file=out)
+    from .mapping import validate_design
+
+    validate_design(design, rig)  # a design the rig cannot play is refused before the table
     _keyframe_table(design, rig, out)
 
     def on_plan(plan) -> None:

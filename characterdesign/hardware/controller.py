@@ -233,6 +233,10 @@ class ServoSession:
             with defer_signals():
                 self._shutdown()
                 self._mark(exc)
+                try:
+                    exc.before_torque_on = True  # this session switched no torque on
+                except AttributeError:  # pragma: no cover
+                    pass
             raise
         return self
 
@@ -247,7 +251,12 @@ class ServoSession:
                 self._mark(exc)
 
     def _mark(self, exc: BaseException) -> None:
-        """Record on a propagating exception which servos may still have torque."""
+        """Record on a propagating exception that torque off was sent to every servo, and
+        which servos may still have torque."""
+        try:
+            exc.torque_off_sent = True
+        except AttributeError:  # pragma: no cover - an exception type without a __dict__
+            pass
         if self.unconfirmed:
             try:
                 exc.torque_unconfirmed = tuple(self.unconfirmed)
@@ -613,6 +622,9 @@ class ScanEntry:
     """Whether the position is inside the rig's travel."""
     problem: str = ""
     """What is wrong with this servo, if anything."""
+    note: str = ""
+    """What calibrate or play will change, not a fault (e.g. the operating mode of a new
+    servo: factory mode 3, which they write)."""
 
 
 def scan(bus: ServoBus, rig: Rig, broadcast: bool = True) -> list[ScanEntry]:
@@ -648,12 +660,13 @@ def scan(bus: ServoBus, rig: Rig, broadcast: bool = True) -> list[ScanEntry]:
             from .protocol import describe_hardware_error
 
             problems.append(f"hardware error 0x{hw:02X} ({describe_hardware_error(hw)})")
-        if mode != rig.servo.operating_mode:
-            problems.append(f"operating mode {mode}, rig wants {rig.servo.operating_mode} (calibrate writes it)")
+        note = ""
+        if mode != rig.servo.operating_mode:  # new servos (factory mode 3): configured later
+            note = f"operating mode {mode}, rig wants {rig.servo.operating_mode} (calibrate and play write it)"
         if not lo <= pos <= hi:
             problems.append(f"position {pos} outside travel [{lo}, {hi}]")
         entries.append(ScanEntry(sid, rig.label(k), True, model, mode, torque, hw, pos, lo <= pos <= hi,
-                                 "; ".join(problems)))
+                                 "; ".join(problems), note))
     for sid, model in sorted(others.items()):
         entries.append(ScanEntry(sid, "not in rig", True, model, problem="answers but is not in the rig file"))
     return entries

@@ -6,7 +6,8 @@ The contract with the optimizer (schema ``characterdesign.design/1``)::
      "strings": {"count": 5, "anchors": [[x, y, z], ...], "rest_length": [...],
                  "poses": [{"name": "pose1", "length": [...], "tension": [...]}, ...]}}
 
-Lengths and anchors are in the design's ``unit`` (``mm``, ``cm`` or ``m``), tensions in newtons.
+Lengths and anchors are in the design's ``unit`` (any model unit: ``um``, ``mm``, ``cm``, ``dm``,
+``m``, ``in``), tensions in newtons.
 This module converts lengths to millimetres, the unit of the rig file.
 """
 
@@ -18,11 +19,13 @@ import math
 import pathlib
 from typing import Any
 
+from ..units import UNIT_TO_METRE
+
 __all__ = ["DESIGN_FILE", "SCHEMA", "StringDesign", "StringPose", "load_string_design", "string_design_from_dict"]
 
 SCHEMA = "characterdesign.design/1"
 DESIGN_FILE = "design.json"
-UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+UNIT_TO_MM = {u: 1000.0 * m for u, m in UNIT_TO_METRE.items()}  # every unit a model may use
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +51,8 @@ class StringDesign:
     poses: tuple[StringPose, ...]
     """Key poses in playback order."""
     anchors_mm: tuple[tuple[float, float, float], ...] = ()
-    """Anchor points of the strings on the character [mm] (informational)."""
+    """Anchor points of the strings on the support ring [mm] (informational; where they are
+    tied to the character is design.json's ``rest_attachment``)."""
     source: str = ""
     """File the design was read from."""
 

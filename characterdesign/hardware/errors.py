@@ -29,6 +29,15 @@ class ServoError(Exception):
     """Servos whose torque could not be confirmed off while this error propagated (set by
     :class:`~.controller.ServoSession`); non-empty means: switch the servo power off."""
 
+    torque_off_sent: bool = False
+    """Whether torque off was sent to every servo while this error propagated (set by
+    :class:`~.controller.ServoSession`); False: the error came before any session (a port
+    that did not open, a scan), and this command switched no torque on."""
+
+    before_torque_on: bool = False
+    """Whether the error came while a session was starting (checks, configuration), before it
+    switched any torque on."""
+
     def __init__(self, message: str, servo_id: int | None = None) -> None:
         super().__init__(message)
         self.servo_id = servo_id

@@ -88,7 +88,7 @@ def check_design(design: StringDesign, rig: Rig) -> list[str]:
                     out.append(f"{where}: goal {ticks[k]} ticks outside tick limits [{lo}, {hi}]")
             tension = pose.tension_n[k]
             if tension < -TENSION_TOLERANCE_N:
-                out.append(f"{where}: tension {tension:.3f} N is negative; a string can only pull")
+                out.append(f"{where}: tension {tension:.3g} N is negative; a string can only pull")
             elif tension > s.max_tension_n:
                 out.append(f"{where}: tension {tension:.3f} N exceeds max_tension_n = {s.max_tension_n} N "
                            f"(needs {s.current_ma(tension):.0f} mA, goal current cap "

@@ -2,6 +2,8 @@
 augmented Lagrangian method and a reduced-space L-BFGS-B baseline, all returning a
 :class:`~.result.SolveResult`."""
 
+import numbers
+
 import numpy as np
 
 from .result import SolveResult
@@ -28,8 +30,8 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
         if key in kwargs and kwargs[key] is None:
             del kwargs[key]
     tol = kwargs.get("tol")
-    if tol is not None and not (isinstance(tol, (int, float)) and not isinstance(tol, bool)
-                                and tol > 0):
+    if tol is not None and not (isinstance(tol, numbers.Real) and not isinstance(tol, bool)
+                                and np.isfinite(tol) and tol > 0):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
     n = problem.n_variables
     z0 = kwargs.get("z0")

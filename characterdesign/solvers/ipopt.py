@@ -320,7 +320,7 @@ def _joined(name: str, parts: list[SolveResult], last: SolveResult) -> SolveResu
     history, it0, t0 = [], 0, 0.0
     for k, r in enumerate(parts):
         for h in r.history:
-            if k and h["iteration"] == 0:  # a later part's start: the last part's end point
+            if k and h["iteration"] == 0:  # a later part starts where an earlier one ended
                 continue
             history.append({**h, "iteration": h["iteration"] + it0, "time": h["time"] + t0})
         it0 += r.iterations
