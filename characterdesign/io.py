@@ -312,7 +312,10 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                             f"{sorted(keys)}")
     name = cfg.get("name", d.name)
     unit = cfg.get("unit")
-    if unit not in UNIT_TO_METRE:
+    if unit is None:
+        problems.append(f"model.toml: 'unit' is required (the length unit of every mesh file: "
+                        f"one of {sorted(UNIT_TO_METRE)})")
+    elif unit not in UNIT_TO_METRE:
         problems.append(f"model.toml: unit must be one of {sorted(UNIT_TO_METRE)}, got {unit!r}")
     # ---------------- rest shape
     mesh = None
@@ -382,6 +385,8 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                             f"{n_expected}")
             continue
         if mesh is not None:
+            rest_pts = surface_pts if surface_rest else mesh.vertices
+            problems.extend(_pose_problems(p, rest_pts, pts, None if surface_rest else mesh))
             if surface_rest:
                 targets.append(pts)
             else:
@@ -454,9 +459,19 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                         problems.append(f"[actuators].vertices: indices {bad.tolist()} outside "
                                         f"the rest surface's [0, {ns - 1}]")
                     else:
+                        given = verts
                         verts = _surface_to_tet_vertices(verts, surface_pts, mesh)
+                        moved = np.linalg.norm(mesh.vertices[verts] - surface_pts[given], axis=1)
                         found.append("actuator vertices given on the rest surface, mapped to "
-                                     f"the nearest tet-mesh boundary vertices {verts.tolist()}")
+                                     f"the nearest tet-mesh boundary vertices {verts.tolist()} "
+                                     f"(moved by up to {moved.max():.3g} {unit}: the tet mesh "
+                                     "does not keep the surface's vertices)")
+                        if np.unique(verts).size != verts.size:
+                            problems.append("[actuators].vertices: surface vertices "
+                                            f"{given.tolist()} map to the same tet-mesh vertices "
+                                            f"{verts.tolist()} (too close together for this "
+                                            "mesh)")
+                            verts = np.unique(verts)
                 if nv is not None:
                     bad = verts[(verts < 0) | (verts >= nv)]
                     if bad.size:
@@ -464,6 +479,12 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                                         f"[0, {nv - 1}]")
                 if np.unique(verts).size != verts.size:
                     problems.append("[actuators].vertices: repeated indices")
+                elif nv is not None and kind in ("pin", "string") and not (
+                        (verts < 0) | (verts >= nv)).any():
+                    inner = np.setdiff1d(verts, mesh.boundary_vertices)
+                    if inner.size:
+                        problems.append(f"[actuators].vertices {inner.tolist()} are not on the "
+                                        "boundary: pins and strings act on the surface")
         if "count" in act:
             c = act["count"]
             if (not isinstance(c, list) or len(c) != 2 or not all(_is_int(i) for i in c)
@@ -495,6 +516,13 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                                 "(fixed_boxes), which is held at rest: such a pin could not act")
         if kind == "string":
             ring = _ring(act.get("ring"), mesh, problems)
+            if ring is not None and mesh is not None:
+                far = _outside_ring(ring, mesh.vertices)
+                if far.size:
+                    problems.append(f"[actuators.ring] does not enclose the character: "
+                                    f"{far.size} rest vertices lie outside it (up to "
+                                    f"{far.max():.3g} {unit} beyond the radius); the strings "
+                                    "run from the ring inwards")
             if ring is not None:
                 found.append(f"string support ring: centre {ring['centre']}, radius "
                              f"{ring['radius']}")
@@ -543,6 +571,15 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
     if soft is not None and stiff is not None and not stiff.mu > soft.mu:
         problems.append(f"[materials]: the stiff material ({stiff.name}, mu {stiff.mu:.3g} Pa) "
                         f"must be stiffer than the soft one ({soft.name}, mu {soft.mu:.3g} Pa)")
+    if fixed and full and mesh is not None and len(full) == len(names):
+        base = np.concatenate(fixed)
+        for pname, P in zip(names, full):
+            move = np.linalg.norm(P[base] - mesh.vertices[base], axis=1).max()
+            if move > 0.05 * mesh.bbox_size:
+                problems.append(f"pose {pname}: the fixed base (fixed_boxes) moves by up to "
+                                f"{move:.3g} {unit} in it ({100 * move / mesh.bbox_size:.0f} % "
+                                "of the size), but it is held at rest: move the boxes onto "
+                                "the part that stays")
     if problems or mesh is None:
         # The stage tables too, so that one validation lists every problem.
         problems.extend(_stage_table_problems(cfg, kind, count, name))
@@ -592,6 +629,61 @@ def _is_3d_surface(path: Path) -> bool:
     return V.shape[1] == 3 and bool(np.any(V[:, 2] != 0))
 
 
+def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, mesh: Mesh | None,
+                   *, inverted_frac: float = 0.1, scale_range=(0.5, 2.0),
+                   torn_ratio: float = 3.0, torn_frac: float = 0.1) -> list[str]:
+    """Signs that a pose file does not belong to the rest shape: each rest point's distance to
+    its nearest rest neighbour, in the pose, is more than ``torn_ratio`` times longer or
+    shorter for more than ``torn_frac`` of the points, unevenly (another vertex order), or
+    alike for all and at median outside ``scale_range`` of the rest value (another unit or
+    scale); with ``mesh`` (poses of
+    every vertex) also more than ``inverted_frac`` of the elements inverted. A few inverted
+    elements are left to the design run (skinned keyframes have them at tight joints)."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    if rest.shape[0] >= 2:
+        d0, j = cKDTree(rest).query(rest, k=2)
+        d0, j = d0[:, 1], j[:, 1]
+        ok = d0 > 0
+        ratio = np.linalg.norm(pose[ok] - pose[j[ok]], axis=1) / d0[ok]
+        if ratio.size:
+            med = float(np.median(ratio))
+            torn = float(np.mean((ratio > torn_ratio) | (ratio < 1.0 / torn_ratio)))
+            q25, q75 = np.percentile(ratio, [25, 75])
+            uniform = q75 <= 2.0 * q25  # a scale moves every neighbour pair alike
+            if torn > torn_frac and not uniform:
+                out.append(f"pose {name}: {100 * torn:.0f} % of the points are more than "
+                           f"{torn_ratio:g}x nearer to or farther from their rest neighbours: "
+                           "is the vertex order the rest mesh's?")
+            elif not scale_range[0] <= med <= scale_range[1]:
+                out.append(f"pose {name}: its points are {med:.3g}x as far apart as the rest "
+                           "shape's (median over nearest neighbours): another unit or scale "
+                           "than the rest mesh?")
+    if mesh is not None and not out:
+        x = pose[mesh.cells]
+        e = x[:, 1:] - x[:, :1]
+        vol = np.linalg.det(e) if mesh.dim == 3 else e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0]
+        bad = np.flatnonzero(vol <= 0)
+        if bad.size > inverted_frac * mesh.n_cells:
+            out.append(f"pose {name}: {bad.size} of {mesh.n_cells} elements are inverted "
+                       f"(e.g. {bad[:5].tolist()}): is the vertex order the rest mesh's?")
+    return out
+
+
+def _outside_ring(ring: dict, X: np.ndarray) -> np.ndarray:
+    """How far beyond the ring's radius each rest vertex outside it lies (in 3D after
+    projection onto the ring plane); empty if the ring encloses them all."""
+    c = np.asarray(ring["centre"], dtype=float)
+    r = X - c
+    n = ring.get("normal")
+    if X.shape[1] == 3 and n is not None:
+        n = np.asarray(n, dtype=float) / np.linalg.norm(n)
+        r = r - np.outer(r @ n, n)
+    gap = np.linalg.norm(r, axis=1) - ring["radius"]
+    return gap[gap >= 0]
+
+
 def _ring(spec, mesh: Mesh | None, problems: list[str]) -> dict | None:
     """``[actuators.ring]``: centre (d), radius > 0, and in 3D the ring plane's normal."""
     if not isinstance(spec, dict):
@@ -609,6 +701,10 @@ def _ring(spec, mesh: Mesh | None, problems: list[str]) -> dict | None:
     if d == 3 and (not isinstance(n, list) or len(n) != 3 or not any(n)):
         problems.append("[actuators.ring].normal (3 numbers, the ring plane's normal) is "
                         "needed in 3D")
+        ok = False
+    if d == 2 and n is not None:
+        problems.append("[actuators.ring].normal applies to 3D rings only (a 2D ring lies in "
+                        "the character's plane)")
         ok = False
     if not ok:
         return None
@@ -713,7 +809,19 @@ def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
                          "to tetrahedralize the surface again)")
             log.warning("%s has no record %s: it is used as it is, though the surface or the "
                         "[meshing] settings may have changed since", cache, rec.name)
-            return mesh, _embed(V, mesh), V
+            # It must at least hold the surface: each surface vertex within fTetWild's
+            # envelope (10 epsilon of the diagonal) of its embedded point.
+            E = _embed(V, mesh)
+            gap = np.linalg.norm(E @ mesh.vertices - V, axis=1)
+            diag = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+            tol = 10.0 * _meshing_settings(meshing)["epsilon"] * diag
+            if gap.max() > tol:
+                raise ValueError(
+                    f"the cached tet mesh {cache.name} (no record) does not fit the surface: "
+                    f"{int((gap > tol).sum())} surface vertices lie up to {gap.max():.3g} "
+                    f"outside it (tolerance {tol:.3g}); delete {cache.name} to tetrahedralize "
+                    "the surface again")
+            return mesh, E, V
         now = tet_cache_record(path, meshing)
         if stored == now:
             mesh = read_mesh(cache)

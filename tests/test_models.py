@@ -35,6 +35,76 @@ def test_bundled_model_is_valid():
     assert main(["validate", str(BAR)]) == 0
 
 
+def _scale_pose(d: Path, name: str, factor: float) -> None:
+    lines = (d / name).read_text().splitlines()
+    out = []
+    for line in lines:
+        if line.startswith("v "):
+            xyz = [float(v) * factor for v in line.split()[1:]]
+            line = "v " + " ".join(repr(v) for v in xyz)
+        out.append(line)
+    (d / name).write_text("\n".join(out) + "\n")
+
+
+def _shuffle_pose(d: Path, name: str) -> None:
+    lines = (d / name).read_text().splitlines()
+    idx = [i for i, line in enumerate(lines) if line.startswith("v ")]
+    vs = [lines[i] for i in idx]
+    perm = np.random.default_rng(3).permutation(len(vs))
+    for i, k in zip(idx, perm):
+        lines[i] = vs[k]
+    (d / name).write_text("\n".join(lines) + "\n")
+
+
+def _pin_inside(d: Path) -> None:
+    from characterdesign.mesh_io import read_mesh
+
+    mesh = read_mesh(d / "rest.obj")
+    inner = int(np.setdiff1d(np.arange(mesh.n_vertices), mesh.boundary_vertices)[0])
+    _edit(d, "vertices = [564, 277, 339, 48]", f"vertices = [564, 277, 339, {inner}]")
+
+
+def _base_on_moving_end(d: Path) -> None:
+    from characterdesign.mesh_io import read_mesh, read_points
+
+    mesh = read_mesh(d / "rest.obj")
+    P = read_points(d / "pose1.obj", dim=2)
+    v = int(np.argmax(np.linalg.norm(P - mesh.vertices, axis=1)))
+    x, y = mesh.vertices[v]
+    _edit(d, 'kind = "pin"', f'kind = "pin"\nfixed_boxes = [[{x - 0.1}, {y - 0.1}, {x + 0.1}, '
+                              f'{y + 0.1}]]')
+
+
+# Pose files that do not belong to the rest mesh, and layouts that cannot act (session 19).
+_BAD_POSES = [
+    (lambda d: _scale_pose(d, "pose2.obj", 0.1), "another unit or scale"),
+    (lambda d: _shuffle_pose(d, "pose2.obj"), "vertex order"),
+    (_pin_inside, "are not on the boundary"),
+    (lambda d: _edit(d, 'unit = "mm"\n', ""), "'unit' is required"),
+    (_base_on_moving_end, "the fixed base (fixed_boxes) moves by up to"),
+]
+
+
+@pytest.mark.parametrize("breakage, message", _BAD_POSES)
+def test_bad_poses_and_layouts_are_named_by_validate(bar, breakage, message):
+    breakage(bar)
+    rep = validate_model(bar)
+    assert not rep.ok
+    assert any(message in p for p in rep.problems), rep.problems
+
+
+def test_string_ring_must_enclose_the_character(tmp_path):
+    d = tmp_path / "te"
+    shutil.copytree(TE, d)
+    _edit(d, "radius = 150.0", "radius = 5.0")
+    rep = validate_model(d)
+    assert any("[actuators.ring] does not enclose the character" in p for p in rep.problems), \
+        rep.problems
+    _edit(d, "radius = 5.0", "radius = 150.0\nnormal = [0.0, 0.0, 1.0]")
+    rep = validate_model(d)
+    assert any("applies to 3D rings only" in p for p in rep.problems), rep.problems
+
+
 @pytest.mark.parametrize("breakage, message", [
     (lambda d: (d / "pose2.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n"), "3 vertices"),
     (lambda d: _edit(d, "vertices = [564, 277, 339, 48]", "vertices = [564, 99999]"),
@@ -428,6 +498,14 @@ def test_tet_cache_is_made_again_when_its_surface_or_settings_change(tmp_path):
     record.unlink()
     rep = validate_model(d)
     assert any("has no record rest_tets.vtu.json" in f for f in rep.found), rep.found
+    # ... unless it does not hold the surface (here stretched 1.5x in x since it was made).
+    for name in ("rest.obj", "pose1.obj", "pose2.obj"):
+        p = d / name
+        p.write_text("\n".join(
+            " ".join(["v", f"{1.5 * float(ln.split()[1]):.17g}", *ln.split()[2:]])
+            if ln.startswith("v ") else ln for ln in p.read_text().splitlines()) + "\n")
+    rep = validate_model(d)
+    assert any("does not fit the surface" in p for p in rep.problems), rep.problems
 
 
 def test_surface_model_3d_embedded_targets(tmp_path):
