@@ -93,18 +93,6 @@ def test_bad_poses_and_layouts_are_named_by_validate(bar, breakage, message):
     assert any(message in p for p in rep.problems), rep.problems
 
 
-def test_string_ring_must_enclose_the_character(tmp_path):
-    d = tmp_path / "te"
-    shutil.copytree(TE, d)
-    _edit(d, "radius = 150.0", "radius = 5.0")
-    rep = validate_model(d)
-    assert any("[actuators.ring] does not enclose the character" in p for p in rep.problems), \
-        rep.problems
-    _edit(d, "radius = 5.0", "radius = 150.0\nnormal = [0.0, 0.0, 1.0]")
-    rep = validate_model(d)
-    assert any("applies to 3D rings only" in p for p in rep.problems), rep.problems
-
-
 @pytest.mark.parametrize("breakage, message", [
     (lambda d: (d / "pose2.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n"), "3 vertices"),
     (lambda d: _edit(d, "vertices = [564, 277, 339, 48]", "vertices = [564, 99999]"),
@@ -166,13 +154,18 @@ def test_bad_models_give_clear_errors(bar, tmp_path, breakage, message):
     assert not out.exists()  # nothing written for an invalid model
 
 
-def test_string_model_needs_vertices_or_count(tmp_path):
+@pytest.mark.parametrize("old, new, message", [
+    ("count = [5, 5]\n", "", "give 'vertices' (user layout) or 'count'"),
+    ("radius = 150.0", "radius = 5.0", "[actuators.ring] does not enclose the character"),
+    ("radius = 150.0", "radius = 150.0\nnormal = [0.0, 0.0, 1.0]", "applies to 3D rings only"),
+])
+def test_string_model_problems(tmp_path, old, new, message):
+    """A string model needs vertices or a count, and a ring around the character."""
     d = tmp_path / "te"
     shutil.copytree(TE, d)
-    _edit(d, "count = [5, 5]\n", "")
+    _edit(d, old, new)
     rep = validate_model(d)
-    assert any("give 'vertices' (user layout) or 'count'" in p for p in rep.problems), \
-        rep.problems
+    assert any(message in p for p in rep.problems), rep.problems
 
 
 def test_unnamed_custom_materials_are_named_by_their_role(bar):
