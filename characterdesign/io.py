@@ -343,6 +343,13 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                                                                 found)
             except (ValueError, RuntimeError) as exc:
                 problems.append(f"rest surface {path}: {exc}")
+        if mesh is not None and mesh.dim == 2:
+            hits = _crossing_boundary_edges(mesh)
+            if hits.size:
+                F = mesh.boundary_facets
+                problems.append(f"rest mesh {path}: it overlaps itself: {len(hits)} pairs of "
+                                "boundary edges cross, e.g. edges "
+                                f"{F[hits[0, 0]].tolist()} and {F[hits[0, 1]].tolist()}")
         if mesh is not None:
             kind = "triangles" if mesh.dim == 2 else "tetrahedra"
             found.append(f"rest mesh {rest}: {mesh.n_vertices} vertices, {mesh.n_cells} {kind}, "
@@ -493,6 +500,17 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                                 f"got {c!r}")
             else:
                 count = (int(c[0]), int(c[1]))
+                if mesh is not None:  # stage 1 picks among boundary vertices (at most
+                    # [stage1].max_candidates of them)
+                    mc = cfg.get("stage1", {}).get("max_candidates", 300) \
+                        if isinstance(cfg.get("stage1", {}), dict) else 300
+                    n_cand = mesh.boundary_vertices.size
+                    if _is_int(mc) and mc > 0:
+                        n_cand = min(n_cand, int(mc))
+                    if count[0] > n_cand:
+                        problems.append(f"[actuators].count {list(c)}: stage 1 chooses among "
+                                        f"{n_cand} candidate boundary vertices, fewer than the "
+                                        f"minimum {count[0]}")
         if kind == "clamp":
             groups = _clamp_groups(act, mesh, problems)
             if groups:
@@ -626,7 +644,49 @@ def _is_3d_surface(path: Path) -> bool:
     if path.suffix.lower() not in (".obj", ".ply", ".stl", ".off"):
         return False
     V, _ = read_surface(path)
-    return V.shape[1] == 3 and bool(np.any(V[:, 2] != 0))
+    if not (V.shape[1] == 3 and bool(np.any(V[:, 2] != 0))):
+        return False
+    # A flat triangle mesh in another plane (a y-up export puts a 2D character in xz) is
+    # neither: refused with that reason, not sent to the tetrahedralizer as an open surface.
+    c = V - V.mean(axis=0)
+    sv = np.linalg.svd(c, compute_uv=False)
+    if sv[0] > 0 and sv[-1] <= 1e-9 * sv[0]:
+        raise ValueError("a flat triangle mesh outside the plane z = 0: 2D meshes must lie in "
+                         "z = 0 (rotate it; a y-up export puts it in the xz plane)")
+    return True
+
+
+def _crossing_boundary_edges(mesh: Mesh, block: int = 512) -> np.ndarray:
+    """(k, 2) pairs of boundary edges of a 2D mesh that cross each other (not at a shared
+    vertex): a mesh that overlaps itself, which the element checks (all counter-clockwise,
+    each edge in at most two triangles) do not see, e.g. a strip wound past a full turn."""
+    F = mesh.boundary_facets
+    P, Q = mesh.vertices[F[:, 0]], mesh.vertices[F[:, 1]]
+    lo, hi = np.minimum(P, Q), np.maximum(P, Q)
+    out = []
+
+    def cross(a, b):
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    for s in range(0, len(F), block):
+        i = np.arange(s, min(s + block, len(F)))
+        # candidates: overlapping bounding boxes, j > i, no shared vertex
+        ov = np.all((lo[i, None] <= hi[None]) & (lo[None] <= hi[i, None]), axis=-1)
+        ov &= np.arange(len(F))[None] > i[:, None]
+        ov &= ~(F[i, None, :, None] == F[None, :, None, :]).any(axis=(-1, -2))
+        a, b = np.nonzero(ov)
+        if not a.size:
+            continue
+        a = i[a]
+        p, r = P[a], Q[a] - P[a]
+        q, t = P[b], Q[b] - P[b]
+        den = cross(r, t)
+        ok = np.abs(den) > 1e-14 * (np.linalg.norm(r, axis=1) * np.linalg.norm(t, axis=1))
+        u = np.where(ok, cross(q - p, t) / np.where(ok, den, 1), -1)
+        v = np.where(ok, cross(q - p, r) / np.where(ok, den, 1), -1)
+        hit = ok & (u > 1e-12) & (u < 1 - 1e-12) & (v > 1e-12) & (v < 1 - 1e-12)
+        out.append(np.column_stack([a[hit], b[hit]]))
+    return np.concatenate(out) if out else np.zeros((0, 2), np.int64)
 
 
 def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, mesh: Mesh | None,

@@ -75,6 +75,24 @@ def _base_on_moving_end(d: Path) -> None:
                               f'{y + 0.1}]]')
 
 
+def _wound_strip(d: Path) -> None:
+    """A strip wound 400 degrees round: every triangle counter-clockwise, each edge in at most
+    two triangles, yet the mesh overlaps itself."""
+    n = 81  # no vertex at 360 degrees (it would coincide with the first: a crack)
+    a = np.linspace(0.0, np.deg2rad(400.0), n + 1)
+    V = np.vstack([np.column_stack([10 * np.cos(a), 10 * np.sin(a)]),
+                   np.column_stack([12 * np.cos(a), 12 * np.sin(a)])])
+    T = []
+    for k in range(n):
+        i0, i1, o0, o1 = k, k + 1, n + 1 + k, n + 2 + k
+        T += [(i0, o0, o1), (i0, o1, i1)]
+    text = "".join(f"v {float(x)!r} {float(y)!r} 0.0\n" for x, y in V)
+    (d / "rest.obj").write_text(text + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in T))
+    for k in (1, 2, 3):
+        (d / f"pose{k}.obj").write_text(text)
+    _edit(d, "vertices = [564, 277, 339, 48]", "vertices = [0, 40]")
+
+
 # Pose files that do not belong to the rest mesh, and layouts that cannot act (session 19).
 _BAD_POSES = [
     (lambda d: _scale_pose(d, "pose2.obj", 0.1), "another unit or scale"),
@@ -82,6 +100,13 @@ _BAD_POSES = [
     (_pin_inside, "are not on the boundary"),
     (lambda d: _edit(d, 'unit = "mm"\n', ""), "'unit' is required"),
     (_base_on_moving_end, "the fixed base (fixed_boxes) moves by up to"),
+    (lambda d: (d / "rest.obj").write_text("\n".join(
+        " ".join(["v", ln.split()[1], "0", ln.split()[2]]) if ln.startswith("v ") else ln
+        for ln in (d / "rest.obj").read_text().splitlines()) + "\n"),  # in the xz plane
+     "2D meshes must lie in z = 0"),
+    (_wound_strip, "it overlaps itself"),
+    (lambda d: _edit(d, "vertices = [564, 277, 339, 48]", "count = [2000, 3000]"),
+     "candidate boundary vertices, fewer than the minimum 2000"),
 ]
 
 
