@@ -320,7 +320,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
     # ---------------- rest shape
     mesh = None
     tracked = None
-    surface_pts = None
+    surface_pts = surface_faces = None
     surface_rest = False
     rest = cfg.get("rest")
     if not isinstance(rest, str):
@@ -339,8 +339,8 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             problems.append(f"rest surface {path}: not tetrahedralized (fix [meshing] first)")
         elif surface_rest:
             try:
-                mesh, tracked, surface_pts = _tets_from_surface(d, path, cfg.get("meshing", {}),
-                                                                found)
+                mesh, tracked, surface_pts, surface_faces = _tets_from_surface(
+                    d, path, cfg.get("meshing", {}), found)
             except (ValueError, RuntimeError) as exc:
                 problems.append(f"rest surface {path}: {exc}")
         if mesh is not None and mesh.dim == 2:
@@ -369,6 +369,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         problems.append(f"model.toml: pose files with the same name {twice}: the poses are "
                         "named by their file names without the extension; rename one")
     n_expected = None
+    pose_edges = None  # the rest shape's edges, for the poses' plausibility check
     if mesh is not None:
         n_expected = tracked.shape[0] if surface_rest else mesh.n_vertices
     for p in poses:
@@ -392,8 +393,11 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                             f"{n_expected}")
             continue
         if mesh is not None:
+            if pose_edges is None:
+                pose_edges = _edges(surface_faces if surface_rest else mesh.cells)
             rest_pts = surface_pts if surface_rest else mesh.vertices
-            problems.extend(_pose_problems(p, rest_pts, pts, None if surface_rest else mesh))
+            problems.extend(_pose_problems(p, rest_pts, pts, pose_edges,
+                                           None if surface_rest else mesh))
             if surface_rest:
                 targets.append(pts)
             else:
@@ -651,75 +655,83 @@ def _is_3d_surface(path: Path) -> bool:
     c = V - V.mean(axis=0)
     sv = np.linalg.svd(c, compute_uv=False)
     if sv[0] > 0 and sv[-1] <= 1e-9 * sv[0]:
-        raise ValueError("a flat triangle mesh outside the plane z = 0: 2D meshes must lie in "
-                         "z = 0 (rotate it; a y-up export puts it in the xz plane)")
+        normal = np.linalg.svd(c, full_matrices=False)[2][-1]
+        if abs(normal[2]) > 1 - 1e-9:
+            raise ValueError(f"a flat triangle mesh whose z is not exactly 0 (max |z| "
+                             f"{np.abs(V[:, 2]).max():.3g}): 2D meshes lie in z = 0; set z = 0")
+        raise ValueError("a flat triangle mesh outside the plane z = 0 (its normal is "
+                         f"{np.round(normal, 3).tolist()}): 2D meshes must lie in z = 0 "
+                         "(rotate it; a y-up export puts it in the xz plane)")
     return True
 
 
-def _crossing_boundary_edges(mesh: Mesh, block: int = 512) -> np.ndarray:
+def _crossing_boundary_edges(mesh: Mesh) -> np.ndarray:
     """(k, 2) pairs of boundary edges of a 2D mesh that cross each other (not at a shared
     vertex): a mesh that overlaps itself, which the element checks (all counter-clockwise,
-    each edge in at most two triangles) do not see, e.g. a strip wound past a full turn."""
+    each edge in at most two triangles) do not see, e.g. a strip wound past a full turn.
+    Sweep and prune on x (edges sorted by their left end), then the exact test."""
     F = mesh.boundary_facets
     P, Q = mesh.vertices[F[:, 0]], mesh.vertices[F[:, 1]]
     lo, hi = np.minimum(P, Q), np.maximum(P, Q)
-    out = []
+    order = np.argsort(lo[:, 0], kind="stable")
+    lox = lo[order, 0]
+    stop = np.searchsorted(lox, hi[order, 0], side="right")  # candidates order[k+1:stop[k]]
+    n = np.maximum(stop - np.arange(len(F)) - 1, 0)
+    if not n.sum():
+        return np.zeros((0, 2), np.int64)
+    a = np.repeat(np.arange(len(F)), n)
+    b = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + a + 1
+    a, b = order[a], order[b]
+    keep = (lo[a, 1] <= hi[b, 1]) & (lo[b, 1] <= hi[a, 1])
+    keep &= ~(F[a][:, :, None] == F[b][:, None, :]).any(axis=(1, 2))  # no shared vertex
+    a, b = a[keep], b[keep]
 
-    def cross(a, b):
-        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    def cross(u, v):
+        return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
 
-    for s in range(0, len(F), block):
-        i = np.arange(s, min(s + block, len(F)))
-        # candidates: overlapping bounding boxes, j > i, no shared vertex
-        ov = np.all((lo[i, None] <= hi[None]) & (lo[None] <= hi[i, None]), axis=-1)
-        ov &= np.arange(len(F))[None] > i[:, None]
-        ov &= ~(F[i, None, :, None] == F[None, :, None, :]).any(axis=(-1, -2))
-        a, b = np.nonzero(ov)
-        if not a.size:
-            continue
-        a = i[a]
-        p, r = P[a], Q[a] - P[a]
-        q, t = P[b], Q[b] - P[b]
-        den = cross(r, t)
-        ok = np.abs(den) > 1e-14 * (np.linalg.norm(r, axis=1) * np.linalg.norm(t, axis=1))
-        u = np.where(ok, cross(q - p, t) / np.where(ok, den, 1), -1)
-        v = np.where(ok, cross(q - p, r) / np.where(ok, den, 1), -1)
-        hit = ok & (u > 1e-12) & (u < 1 - 1e-12) & (v > 1e-12) & (v < 1 - 1e-12)
-        out.append(np.column_stack([a[hit], b[hit]]))
-    return np.concatenate(out) if out else np.zeros((0, 2), np.int64)
+    p, r, q, t = P[a], Q[a] - P[a], P[b], Q[b] - P[b]
+    den = cross(r, t)
+    ok = np.abs(den) > 1e-14 * np.linalg.norm(r, axis=1) * np.linalg.norm(t, axis=1)
+    safe = np.where(ok, den, 1.0)
+    u, v = cross(q - p, t) / safe, cross(q - p, r) / safe
+    hit = ok & (u > 1e-12) & (u < 1 - 1e-12) & (v > 1e-12) & (v < 1 - 1e-12)
+    return np.column_stack([a[hit], b[hit]]).astype(np.int64)
 
 
-def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, mesh: Mesh | None,
-                   *, inverted_frac: float = 0.1, scale_range=(0.5, 2.0),
+def _edges(cells: np.ndarray) -> np.ndarray:
+    """(k, 2) unique vertex pairs of the elements or faces ``cells`` (m, c)."""
+    c = cells.shape[1]
+    e = np.concatenate([cells[:, [a, b]] for a in range(c) for b in range(a + 1, c)])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndarray,
+                   mesh: Mesh | None, *, inverted_frac: float = 0.1, scale_range=(0.5, 2.0),
                    torn_ratio: float = 3.0, torn_frac: float = 0.1) -> list[str]:
-    """Signs that a pose file does not belong to the rest shape: each rest point's distance to
-    its nearest rest neighbour, in the pose, is more than ``torn_ratio`` times longer or
-    shorter for more than ``torn_frac`` of the points, unevenly (another vertex order), or
-    alike for all and at median outside ``scale_range`` of the rest value (another unit or
-    scale); with ``mesh`` (poses of
-    every vertex) also more than ``inverted_frac`` of the elements inverted. A few inverted
-    elements are left to the design run (skinned keyframes have them at tight joints)."""
-    from scipy.spatial import cKDTree
-
+    """Signs that a pose file does not belong to the rest shape, from the length ratios of
+    the rest shape's ``edges`` (its element or surface edges, so that points across a narrow
+    gap are not compared): more than ``torn_frac`` of them more than ``torn_ratio`` times
+    longer or shorter, unevenly (another vertex order), or all alike and at median outside
+    ``scale_range`` (another unit or scale); with ``mesh`` (poses of every vertex) also more
+    than ``inverted_frac`` of the elements inverted. A few inverted elements are left to the
+    design run (skinned keyframes have them at tight joints)."""
     out = []
-    if rest.shape[0] >= 2:
-        d0, j = cKDTree(rest).query(rest, k=2)
-        d0, j = d0[:, 1], j[:, 1]
+    if edges.size:
+        d0 = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
         ok = d0 > 0
-        ratio = np.linalg.norm(pose[ok] - pose[j[ok]], axis=1) / d0[ok]
+        ratio = np.linalg.norm(pose[edges[ok, 0]] - pose[edges[ok, 1]], axis=1) / d0[ok]
         if ratio.size:
             med = float(np.median(ratio))
             torn = float(np.mean((ratio > torn_ratio) | (ratio < 1.0 / torn_ratio)))
             q25, q75 = np.percentile(ratio, [25, 75])
-            uniform = q75 <= 2.0 * q25  # a scale moves every neighbour pair alike
-            if torn > torn_frac and not uniform:
-                out.append(f"pose {name}: {100 * torn:.0f} % of the points are more than "
-                           f"{torn_ratio:g}x nearer to or farther from their rest neighbours: "
-                           "is the vertex order the rest mesh's?")
-            elif not scale_range[0] <= med <= scale_range[1]:
-                out.append(f"pose {name}: its points are {med:.3g}x as far apart as the rest "
-                           "shape's (median over nearest neighbours): another unit or scale "
-                           "than the rest mesh?")
+            uniform = q75 <= 1.5 * q25  # a scale changes every edge alike
+            if uniform and not scale_range[0] <= med <= scale_range[1]:
+                out.append(f"pose {name}: its edges are {med:.3g}x as long as the rest "
+                           "shape's (median): another unit or scale than the rest mesh?")
+            elif torn > torn_frac:
+                out.append(f"pose {name}: {100 * torn:.0f} % of the rest shape's edges are "
+                           f"more than {torn_ratio:g}x longer or shorter in it: is the vertex "
+                           "order the rest mesh's?")
     if mesh is not None and not out:
         x = pose[mesh.cells]
         e = x[:, 1:] - x[:, :1]
@@ -741,7 +753,7 @@ def _outside_ring(ring: dict, X: np.ndarray) -> np.ndarray:
         n = np.asarray(n, dtype=float) / np.linalg.norm(n)
         r = r - np.outer(r @ n, n)
     gap = np.linalg.norm(r, axis=1) - ring["radius"]
-    return gap[gap >= 0]
+    return gap[gap > 1e-9 * ring["radius"]]
 
 
 def _ring(spec, mesh: Mesh | None, problems: list[str]) -> dict | None:
@@ -758,7 +770,9 @@ def _ring(spec, mesh: Mesh | None, problems: list[str]) -> dict | None:
     if not _is_number(r) or not r > 0:
         problems.append(f"[actuators.ring].radius must be a positive number, got {r!r}")
         ok = False
-    if d == 3 and (not isinstance(n, list) or len(n) != 3 or not any(n)):
+    if d == 3 and (not isinstance(n, list) or len(n) != 3 or not all(_is_number(v) for v in n)
+                   or not np.all(np.isfinite(np.asarray(n, dtype=float)))
+                   or not np.any(np.asarray(n, dtype=float))):
         problems.append("[actuators.ring].normal (3 numbers, the ring plane's normal) is "
                         "needed in 3D")
         ok = False
@@ -881,12 +895,12 @@ def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
                     f"{int((gap > tol).sum())} surface vertices lie up to {gap.max():.3g} "
                     f"outside it (tolerance {tol:.3g}); delete {cache.name} to tetrahedralize "
                     "the surface again")
-            return mesh, E, V
+            return mesh, E, V, F
         now = tet_cache_record(path, meshing)
         if stored == now:
             mesh = read_mesh(cache)
             found.append(f"tetrahedra read from cache {cache.name}")
-            return mesh, _embed(V, mesh), V
+            return mesh, _embed(V, mesh), V, F
         changed = [k for k in [*now, *sorted(set(stored) - set(now))]
                    if stored.get(k) != now.get(k)]  # the surface first, as in the record
         why = ", ".join({"surface": "the surface file name",
@@ -900,7 +914,7 @@ def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
                  + (f" (replacing a cache made before a change of {why})" if why else ""))
     if why:
         log.info("%s: %s changed since the cache was made: tetrahedralized again", cache, why)
-    return mesh, _embed(V, mesh), V
+    return mesh, _embed(V, mesh), V, F
 
 
 def _surface_to_tet_vertices(surface_idx: np.ndarray, surface_pts: np.ndarray,

@@ -561,7 +561,13 @@ class _Cluster:
         self._old_level = dlog.level
         if self.log_level is not None:
             dlog.setLevel(self.log_level)
+        try:
+            return self._start(Client, LocalCluster)
+        except BaseException:
+            self.__exit__(None, None, None)  # the level restored, a half-made cluster closed
+            raise
 
+    def _start(self, Client, LocalCluster):
         if self.scheduler is None:
             self.cluster = LocalCluster(n_workers=self.n_workers, threads_per_worker=1,
                                         processes=True, dashboard_address=None,

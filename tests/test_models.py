@@ -110,6 +110,23 @@ _BAD_POSES = [
 ]
 
 
+def test_pose_check_compares_mesh_edges_not_points_across_a_gap():
+    """Two prongs 0.2 apart (closer than the edge length 1) spread to 10 apart: each point's
+    nearest rest point is across the gap, but no edge of the rest shape changes length, so
+    the pose is not taken for another vertex order; a shuffled pose is."""
+    from characterdesign.io import _pose_problems
+
+    x = np.arange(10.0)
+    rest = np.vstack([np.column_stack([x, np.zeros(10)]), np.column_stack([x, np.full(10, 0.2)])])
+    edges = np.array([(k, k + 1) for k in range(9)] + [(k, k + 1) for k in range(10, 19)])
+    spread = rest.copy()
+    spread[10:, 1] = 10.0
+    assert _pose_problems("spread", rest, spread, edges, None) == []
+    shuffled = spread[np.random.default_rng(0).permutation(20)]
+    assert "vertex order" in _pose_problems("shuffled", rest, shuffled, edges, None)[0]
+    assert "another unit" in _pose_problems("cm", rest, 0.1 * spread, edges, None)[0]
+
+
 @pytest.mark.parametrize("breakage, message", _BAD_POSES)
 def test_bad_poses_and_layouts_are_named_by_validate(bar, breakage, message):
     breakage(bar)

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from characterdesign.hardware.bus import DynamixelBus, GoalGuard, bus_for_rig
+from characterdesign.hardware.bus import DryRunBus, DynamixelBus, GoalGuard, bus_for_rig
 from characterdesign.hardware.cli import build_parser, run
 from characterdesign.hardware.controller import (PlaybackOptions, ServoSession, calibrate, eeprom_settings, play,
                                                  plan_playback, run_playback)
@@ -668,3 +668,45 @@ def test_cli_messages_for_a_port_that_does_not_open_and_a_design_of_other_size(t
                         [(n, [v / 25.4 for v in L], T) for n, L, T in POSES], unit="in")
     d = load_string_design(inch)
     assert d.rest_length_mm == pytest.approx(REST, rel=1e-12)
+
+
+class _TorqueStuckBus(DryRunBus):
+    """Every servo answers, but torque_enable reads back 1: torque off is never confirmed."""
+
+    def _read_raw(self, sid, reg):
+        v, c, e = super()._read_raw(sid, reg)
+        return (1, c, e) if reg.name == "torque_enable" else (v, c, e)
+
+
+class _DeadBus(DryRunBus):
+    """Nothing answers (a wrong port or baud rate)."""
+
+    def _read_raw(self, sid, reg):
+        return 0, -3001, 0
+
+    def _write_raw(self, sid, reg, v):
+        return -3001, 0
+
+    def _ping_raw(self, sid):
+        return 0, -3001, 0
+
+
+@pytest.mark.parametrize("cls, says, not_says", [
+    (_TorqueStuckBus, "Switch the servo power off now", "no servo answered"),
+    (_DeadBus, "no servo answered", "Switch the servo power off now"),
+])
+def test_cli_tells_servos_left_on_from_servos_that_never_answered(tmp_path, rig, monkeypatch, cls,
+                                                                  says, not_says):
+    import characterdesign.hardware.cli as hcli
+    from characterdesign.hardware.bus import GoalGuard
+
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(rig_to_toml(rig))
+    folder = write_design(tmp_path / "result", REST, POSES)
+    monkeypatch.setattr(hcli, "_bus", lambda r, args: cls(
+        r.servo.table, GoalGuard.from_rig(r), {s.servo_id: s.zero_offset for s in r.strings},
+        model_number=r.servo.table.model_number))
+    args = build_parser().parse_args(["servo", "play", str(folder), "--rig", str(rig_file)])
+    err = io.StringIO()
+    assert run(args, stdout=io.StringIO(), stderr=err) == 1
+    assert says in err.getvalue() and not_says not in err.getvalue(), err.getvalue()

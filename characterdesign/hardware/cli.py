@@ -94,7 +94,7 @@ def _power_warning(out: TextIO, unconfirmed) -> None:
 
 def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO | None = None) -> int:
     """Execute a parsed ``servo`` command; returns the exit code."""
-    from .errors import DesignRefused, PlaybackInterrupted, ServoCommError, ServoError
+    from .errors import DesignRefused, PlaybackInterrupted, ServoError
 
     out = stdout or sys.stdout
     err = stderr or sys.stderr
@@ -118,8 +118,9 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
             return 1
         return 2
     except ServoError as exc:
-        if (isinstance(exc, ServoCommError) and exc.before_torque_on and exc.torque_unconfirmed
-                and set(exc.torque_unconfirmed) >= set(_rig_ids(args))):
+        ids = _rig_ids(args)
+        if (exc.no_answer and exc.before_torque_on and exc.torque_unconfirmed and ids
+                and set(exc.torque_unconfirmed) >= set(ids)):
             # Nothing answered at the session's start: most likely the wrong port, baud
             # rate or IDs, not servos left holding.
             _err(err, f"{exc}\nno servo answered: check --port, the baud rate and the servo "
@@ -145,14 +146,14 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
         return 130
 
 
-def _rig_ids(args: argparse.Namespace) -> tuple[int, ...]:
-    """The rig's servo IDs (empty if the rig file cannot be read again)."""
+def _rig_ids(args: argparse.Namespace) -> tuple[int, ...] | None:
+    """The rig's servo IDs (None if the rig file cannot be read again)."""
     try:
         from .rig import load_rig
 
         return tuple(load_rig(args.rig).servo_ids)
     except Exception:  # noqa: BLE001 - only for choosing a message
-        return ()
+        return None
 
 
 def _load(args: argparse.Namespace):

@@ -189,8 +189,10 @@ def _check_servos(bus: ServoBus, rig: Rig) -> None:
         try:
             model = bus.ping(s.servo_id, allow_alert=True)  # a latched error is reported below
         except ServoCommError as exc:
-            raise ServoCommError(f"{rig.label(k)} does not answer on {bus.port_name} ({exc}); check ID, baud rate "
-                                 "and wiring with `servo scan`", servo_id=s.servo_id, result=exc.result) from None
+            err = ServoCommError(f"{rig.label(k)} does not answer on {bus.port_name} ({exc}); check ID, baud rate "
+                                 "and wiring with `servo scan`", servo_id=s.servo_id, result=exc.result)
+            err.no_answer = True  # a ping, not a servo that answered and stays on
+            raise err from None
         if expected is not None and model != expected:
             raise ServoStateError(f"{rig.label(k)}: model number {model}, the rig's table "
                                   f"{rig.servo.table.name!r} expects {expected}", s.servo_id)

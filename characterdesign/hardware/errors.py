@@ -34,6 +34,8 @@ class ServoError(Exception):
     :class:`~.controller.ServoSession`); False: the error came before any session (a port
     that did not open, a scan), and this command switched no torque on."""
 
+    no_answer: bool = False
+    """Whether the error is a servo that did not answer its ping (at a session's start)."""
     before_torque_on: bool = False
     """Whether the error came while a session was starting (checks, configuration), before it
     switched any torque on."""

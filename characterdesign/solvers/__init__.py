@@ -2,6 +2,7 @@
 augmented Lagrangian method and a reduced-space L-BFGS-B baseline, all returning a
 :class:`~.result.SolveResult`."""
 
+import math
 import numbers
 
 import numpy as np
@@ -31,7 +32,7 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
             del kwargs[key]
     tol = kwargs.get("tol")
     if tol is not None and not (isinstance(tol, numbers.Real) and not isinstance(tol, bool)
-                                and np.isfinite(tol) and tol > 0):
+                                and math.isfinite(float(tol)) and tol > 0):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
     n = problem.n_variables
     z0 = kwargs.get("z0")
