@@ -162,7 +162,8 @@ def _cmd_design(args) -> int:
         r = st.result
         how = (" (restored from checkpoint)" if st.restored
                else f"; build {st.build_seconds:.2f} s")
-        say(f"[{st.name}] {r.summary()}{how}, stage {st.seconds:.1f} s")
+        (say if r.success else print)(f"[{st.name}] {r.summary()}{how}, stage "
+                                      f"{st.seconds:.1f} s")  # -q too, if it failed
         if st.name == "locations":
             status = getattr(st.details, "status", "")
             if status and status != "converged":  # e.g. which round was kept, and why
@@ -180,7 +181,8 @@ def _cmd_design(args) -> int:
         say(f"{pose:<14}{cells}")
     for st in run.stages:
         rs = st.resim
-        say(f"re-simulation [{st.name}]: max distance to the optimizer's poses "
+        (say if rs["ok"] else print)(
+            f"re-simulation [{st.name}]: max distance to the optimizer's poses "
             f"{rs['max_distance']:.3g} {model.unit} ({rs['relative']:.2e} of size)"
             f"{'' if rs['ok'] else ' FAILED'}")
     print(f"total {run.seconds:.1f} s; results written to {out}/")
@@ -289,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 VERBOSE_HELP = "more log output (-v: every step's log, -vv: debug)"
 QUIET_HELP = ("less output: warnings only in the log (design: no progress lines or summary, "
-              "the last line only)")
+              "only a failed stage's or re-simulation's line and the last line)")
 
 
 def _verbosity_flags(parser: argparse.ArgumentParser) -> None:
