@@ -429,20 +429,19 @@ class SlidingStrings(_RingStrings, Term):
         is tied to the character; ``rest_length`` = ||a - W(l) X||) and whose pose values are
         each pose's ``attachment``."""
         loc, anc, ten = self.values_of(values, n_poses, mesh.dim)
-        rest, att0 = [], []
+        att0 = self.rest_attachments(mesh, loc)
+        rest = np.linalg.norm(anc - att0, axis=1).tolist()
         poses = [{"name": None, "length": [], "tension_N": [], "attachment": []}
                  for _ in range(n_poses)]
         for j in range(self.n_strings):
             idx, w = kernel_weights(mesh, loc[j], self.pins.h)
-            p0 = w @ mesh.vertices[idx]
-            att0.append(p0.tolist())
-            rest.append(float(np.linalg.norm(anc[j] - p0)))
             for i in range(n_poses):
                 p = w @ x[i][idx]
                 poses[i]["length"].append(float(np.linalg.norm(anc[j] - p)))
                 poses[i]["tension_N"].append(float(ten[i, j]))
                 poses[i]["attachment"].append(p.tolist())
-        return {"locations": loc.tolist(), "rest_attachment": att0, "anchors": anc.tolist(),
+        return {"locations": loc.tolist(), "rest_attachment": att0.tolist(),
+                "anchors": anc.tolist(),
                 "rest_length": rest,
                 "ring": {"centre": self.centre.tolist(), "radius": self.radius,
                          "normal": None if self.plane_normal is None

@@ -118,9 +118,7 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
             return 1
         return 2
     except ServoError as exc:
-        ids = _rig_ids(args)
-        if (exc.no_answer and exc.before_torque_on and exc.torque_unconfirmed and ids
-                and set(exc.torque_unconfirmed) >= set(ids)):
+        if exc.no_answer and exc.before_torque_on and exc.none_confirmed:
             # Nothing answered at the session's start: most likely the wrong port, baud
             # rate or IDs, not servos left holding.
             _err(err, f"{exc}\nno servo answered: check --port, the baud rate and the servo "
@@ -144,16 +142,6 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
     except KeyboardInterrupt:
         print("interrupted", file=err)
         return 130
-
-
-def _rig_ids(args: argparse.Namespace) -> tuple[int, ...] | None:
-    """The rig's servo IDs (None if the rig file cannot be read again)."""
-    try:
-        from .rig import load_rig
-
-        return tuple(load_rig(args.rig).servo_ids)
-    except Exception:  # noqa: BLE001 - only for choosing a message
-        return None
 
 
 def _load(args: argparse.Namespace):

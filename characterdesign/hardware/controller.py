@@ -234,11 +234,7 @@ class ServoSession:
         except BaseException as exc:
             with defer_signals():
                 self._shutdown()
-                self._mark(exc)
-                try:
-                    exc.before_torque_on = True  # this session switched no torque on
-                except AttributeError:  # pragma: no cover
-                    pass
+                self._mark(exc, before_torque_on=True)  # this session switched no torque on
             raise
         return self
 
@@ -252,18 +248,19 @@ class ServoSession:
             if exc is not None:
                 self._mark(exc)
 
-    def _mark(self, exc: BaseException) -> None:
-        """Record on a propagating exception that torque off was sent to every servo, and
-        which servos may still have torque."""
+    def _mark(self, exc: BaseException, before_torque_on: bool = False) -> None:
+        """Record on a propagating exception that torque off was sent to every servo, which
+        servos may still have torque (and whether that is all of them), and whether the
+        session had switched any torque on."""
+        marks = {"torque_off_sent": True, "before_torque_on": before_torque_on,
+                 "none_confirmed": set(self.unconfirmed) >= set(self.rig.servo_ids)}
+        if self.unconfirmed:
+            marks["torque_unconfirmed"] = tuple(self.unconfirmed)
         try:
-            exc.torque_off_sent = True
+            for name, value in marks.items():
+                setattr(exc, name, value)
         except AttributeError:  # pragma: no cover - an exception type without a __dict__
             pass
-        if self.unconfirmed:
-            try:
-                exc.torque_unconfirmed = tuple(self.unconfirmed)
-            except AttributeError:  # pragma: no cover - an exception type without a __dict__
-                pass
 
     def _shutdown(self) -> None:
         with defer_signals():

@@ -36,6 +36,8 @@ class ServoError(Exception):
 
     no_answer: bool = False
     """Whether the error is a servo that did not answer its ping (at a session's start)."""
+    none_confirmed: bool = False
+    """Whether no servo at all confirmed torque off (set with ``torque_unconfirmed``)."""
     before_torque_on: bool = False
     """Whether the error came while a session was starting (checks, configuration), before it
     switched any torque on."""
