@@ -297,9 +297,9 @@ def bench_models(model_dirs, solvers=BENCH_SOLVERS, stage: str = "actuation", *,
 
     Returns
     -------
-    pandas.DataFrame with the columns of ``COLUMNS``; ``df.attrs["histories"]`` maps
-    (model, solver) to the per-iteration history and ``df.attrs["settings"]`` holds the
-    tolerances and time limit.
+    pandas.DataFrame with the columns of ``COLUMNS``; ``df.attrs["histories"][model][solver]``
+    is the per-iteration history and ``df.attrs["settings"]`` holds the tolerances and time
+    limit (string keys only, so the frame's ``to_parquet`` can store them).
     """
     import pandas as pd
 
@@ -318,7 +318,7 @@ def bench_models(model_dirs, solvers=BENCH_SOLVERS, stage: str = "actuation", *,
         r, h = bench_problem(sp_, solvers, tol=tol, constr_tol=ctol, time_limit=time_limit,
                              progress=progress)
         rows += r
-        histories.update({(sp_.model.name, s): v for s, v in h.items()})
+        histories.setdefault(sp_.model.name, {}).update(h)
     df = pd.DataFrame(rows, columns=COLUMNS)
     df.attrs["histories"] = histories
     df.attrs["settings"] = {"tol": tol, "constr_tol": ctol, "time_limit": time_limit,
@@ -350,8 +350,10 @@ def read_bench(out, stem: str = "bench"):
     if hp.exists():
         data = json.loads(hp.read_text())
         df.attrs["settings"] = data.get("settings", {})
-        df.attrs["histories"] = {(r["model"], r["solver"]): r["history"]
-                                 for r in data["runs"]}
+        hist = {}
+        for r in data["runs"]:
+            hist.setdefault(r["model"], {})[r["solver"]] = r["history"]
+        df.attrs["histories"] = hist
     return df
 
 
@@ -390,7 +392,8 @@ def write_bench(df, out, *, stem: str = "bench", title: str = "Solver comparison
         paths["histories"] = out / f"{stem}_histories.json"
         text_file(paths["histories"], json.dumps(
             {"settings": st, "runs": [{"model": m, "solver": s, "history": h}
-                                      for (m, s), h in hist.items()]}, default=float))
+                                      for m, per in hist.items() for s, h in per.items()]},
+            default=float))
 
     def num(key):  # a setting as text ('?' when a re-read run file lacks it)
         v = st.get(key)
@@ -415,7 +418,7 @@ def write_bench(df, out, *, stem: str = "bench", title: str = "Solver comparison
                 lines.append(f"![{model}]({png.name})")
             continue
         lines.append(f"![{model}]({png.name})")
-        plot_convergence({s: hist.get((model, s), []) for s in sub["solver"]}, png,
+        plot_convergence({s: hist.get(model, {}).get(s, []) for s in sub["solver"]}, png,
                          title=f"{model}: {int(sub['elements'].iloc[0])} elements, "
                                f"{int(sub['variables'].iloc[0])} variables",
                          tol=st.get("tol"), constr_tol=st.get("constr_tol"),

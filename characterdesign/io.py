@@ -895,6 +895,21 @@ def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
                     f"{int((gap > tol).sum())} surface vertices lie up to {gap.max():.3g} "
                     f"outside it (tolerance {tol:.3g}); delete {cache.name} to tetrahedralize "
                     "the surface again")
+            # ... and no more than the surface: each of its boundary vertices on the surface
+            # (a surface shrunk or cut since passes the test above).
+            import igl
+
+            b = mesh.boundary_vertices
+            d2 = igl.point_mesh_squared_distance(
+                np.ascontiguousarray(mesh.vertices[b], dtype=float),
+                np.ascontiguousarray(V, dtype=float), np.ascontiguousarray(F, dtype=np.int64))[0]
+            off = np.sqrt(np.asarray(d2, dtype=float))
+            if off.max() > tol:
+                raise ValueError(
+                    f"the cached tet mesh {cache.name} (no record) does not fit the surface: "
+                    f"{int((off > tol).sum())} of its boundary vertices lie up to "
+                    f"{off.max():.3g} off the surface (tolerance {tol:.3g}); delete "
+                    f"{cache.name} to tetrahedralize the surface again")
             return mesh, E, V, F
         now = tet_cache_record(path, meshing)
         if stored == now:

@@ -184,8 +184,15 @@ def test_bench_models_table_and_files(tmp_path):
     md = (out / "bench.md").read_text()
     assert "| tiny | 40 |" in md and "lbfgsb" in md and "bench_tiny.png" in md
     assert any("lbfgsb" in m for m in msgs)
-    hist = df.attrs["histories"][("tiny", "ipopt")]
+    hist = df.attrs["histories"]["tiny"]["ipopt"]
     assert hist and all("time" in h for h in hist)
+    # The frame, histories and settings included, goes to parquet (tuple keys did not).
+    pd = pytest.importorskip("pandas")
+    pytest.importorskip("pyarrow")
+    df.to_parquet(tmp_path / "bench.parquet")
+    back = pd.read_parquet(tmp_path / "bench.parquet")
+    assert list(back["solver"]) == list(df["solver"])
+    assert len(back.attrs["histories"]["tiny"]["ipopt"]) == len(hist)
 
 
 def test_bench_time_limit_and_time_to_tolerance():
@@ -247,4 +254,4 @@ def test_solver_comparison_study_coarse(tmp_path):
     (out / "solver_comparison.md").unlink()
     df2 = runpy.run_path(str(script))["main"](["--report-only", "--out", str(out)])
     assert (out / "solver_comparison.md").read_text() == md
-    assert df2.attrs["histories"][("tiny", "ipopt")]
+    assert df2.attrs["histories"]["tiny"]["ipopt"]

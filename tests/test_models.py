@@ -396,6 +396,21 @@ def test_alm_converges_from_the_feasible_start_at_its_default_tolerance():
     assert r.objective == pytest.approx(run.result.objective, rel=1e-6)
 
 
+def test_alm_converges_where_its_round_off_floor_is_above_the_tolerance():
+    """questionmark2d's clamps: ALM reaches the optimum at mu 1e5, where lambda - mu g's
+    round-off (~1.5e-7) is above the capped tolerance; it ran all 60 outer steps and ended NOT
+    CONVERGED there. The least-squares multipliers meet the tolerance."""
+    from characterdesign import solve
+
+    run = design_model(load_model(MODELS / "questionmark2d"), solver="ipopt",
+                       stages=["actuation"])
+    r = solve(run.problem, "alm")
+    assert r.success, r.status
+    assert "least-squares multipliers" in r.status
+    assert r.objective == pytest.approx(run.result.objective, rel=1e-5)
+    assert r.max_residual < 1e-8
+
+
 def test_simulate_command_holds_pins_at_targets(capsys, monkeypatch):
     import characterdesign.forward as fwd
 
@@ -533,14 +548,22 @@ def test_tet_cache_is_made_again_when_its_surface_or_settings_change(tmp_path):
     record.unlink()
     rep = validate_model(d)
     assert any("has no record rest_tets.vtu.json" in f for f in rep.found), rep.found
+    def scale_x(f):
+        for name in ("rest.obj", "pose1.obj", "pose2.obj"):
+            p = d / name
+            p.write_text("\n".join(
+                " ".join(["v", f"{f * float(ln.split()[1]):.17g}", *ln.split()[2:]])
+                if ln.startswith("v ") else ln for ln in p.read_text().splitlines()) + "\n")
+
     # ... unless it does not hold the surface (here stretched 1.5x in x since it was made).
-    for name in ("rest.obj", "pose1.obj", "pose2.obj"):
-        p = d / name
-        p.write_text("\n".join(
-            " ".join(["v", f"{1.5 * float(ln.split()[1]):.17g}", *ln.split()[2:]])
-            if ln.startswith("v ") else ln for ln in p.read_text().splitlines()) + "\n")
+    scale_x(1.5)
     rep = validate_model(d)
     assert any("does not fit the surface" in p for p in rep.problems), rep.problems
+    # ... or holds more than the surface (shrunk to 0.8x in x: the surface lies inside it).
+    scale_x(0.8 / 1.5)
+    rep = validate_model(d)
+    assert any("does not fit the surface" in p and "boundary vertices lie up to" in p
+               for p in rep.problems), rep.problems
 
 
 def test_surface_model_3d_embedded_targets(tmp_path):

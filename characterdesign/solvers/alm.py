@@ -41,6 +41,25 @@ def _sym_from_upper(H: sp.spmatrix) -> sp.csc_matrix:
     return (H + H.T - sp.diags(H.diagonal())).tocsc()
 
 
+def _projected_gradient(z, grad, lb, ub) -> float:
+    return float(np.max(np.abs(np.clip(z - grad, lb, ub) - z))) if z.size else 0.0
+
+
+def _least_squares_multipliers(gf, J, z, lb, ub):
+    """The multipliers that best fit grad f = J^T lambda on the variables off their bounds
+    (normal equations J_F J_F^T lambda = J_F grad_F; None if that matrix cannot be
+    factorized)."""
+    free = np.flatnonzero((z > lb + 1e-12) & (z < ub - 1e-12))
+    A = sp.csr_matrix(J)[:, free]
+    try:
+        solve, _, _ = factor_positive_definite((A @ A.T).tocsc(), max_tries=3,
+                                               initial_shift=1e-12)
+    except np.linalg.LinAlgError:
+        return None
+    lam = solve(A @ gf[free])
+    return lam if np.all(np.isfinite(lam)) else None
+
+
 def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: float = 1e-9,
               constr_tol: float | None = None, mu0: float = 10.0, mu_factor: float = 10.0,
               mu_max: float = 1e6, decrease: float = 0.25, max_outer: int = 60,
@@ -55,7 +74,9 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     z0, warm_start : initial point (scaled) or a previous result (point and multipliers).
     tol : tolerance on the projected gradient of the Lagrangian (scaled NLP); raised to the
         round-off floor mu ||J||_1 1e-14 when that is larger, but at most to 100 tol
-        (reported in the status).
+        (reported in the status). A feasible point above that is also tested with the
+        least-squares multipliers of the variables off their bounds, which carry no
+        mu-amplified round-off; the status says which test was met.
     constr_tol : tolerance on max |g| (scaled); default ``tol``.
     mu0, mu_factor, mu_max : penalty weight schedule.
     decrease : the multipliers are updated when max |g| fell below ``decrease`` times its
@@ -176,8 +197,22 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         floor = mu * jnorm * G_ROUNDOFF
         if cviol <= ctol and pgL <= max(tol, min(floor, 100.0 * tol)):
             lam = lam - mu * g
-            status, success = f"converged (stationarity {pgL:.2e}, floor {floor:.2e})", True
+            status, success = f"stationarity {pgL:.2e}, floor {floor:.2e}", True
             break
+        if cviol <= ctol and floor > tol:
+            # Feasible, but lambda - mu g carries g's round-off times mu. The least-squares
+            # multipliers of the free variables do not: questionmark2d's clamps ended at
+            # mu 1e5 with |pg| 1.2-2.4e-7 (floor 1.5e-7, cap 1e-7) for 47 outer steps.
+            lam_ls = _least_squares_multipliers(gf, J, z, lb, ub)
+            if lam_ls is not None:
+                pg_ls = _projected_gradient(z, gf - J.T @ lam_ls, lb, ub)
+                if pg_ls <= tol:
+                    lam = lam_ls
+                    status, success = (f"stationarity {pg_ls:.2e} with least-squares "
+                                       f"multipliers; {pgL:.2e} with lambda - mu g, floor "
+                                       f"{floor:.2e}"), True
+                    pgL = pg_ls
+                    break
         if total_it >= max_iter:
             status = "maximum Newton iterations reached"
             break
