@@ -30,9 +30,10 @@ and the run is reported from the history recorded until then.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import logging
 import math
+import numbers
+import sys
 import time
 from pathlib import Path
 
@@ -276,6 +277,23 @@ def bench_problem(sp_: StageProblem, solvers=BENCH_SOLVERS, *, tol: float = 1e-8
     return rows, histories
 
 
+def check_settings(tol, constr_tol=None, time_limit=None) -> None:
+    """Raise ValueError unless tol (and constr_tol) are finite numbers > 0 and time_limit is
+    None or a number > 0: a bad setting would make every run an error row."""
+    for name, v in (("tol", tol), ("constr_tol", constr_tol), ("time_limit", time_limit)):
+        if v is None and name != "tol":
+            continue
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (
+                math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+
+def errored(df) -> list[str]:
+    """'model / solver: status' of the runs that raised instead of returning a result."""
+    return [f"{r['model']} / {r['solver']}: {r['status']}" for r in df.to_dict("records")
+            if str(r["status"]).startswith("error:")]
+
+
 def bench_models(model_dirs, solvers=BENCH_SOLVERS, stage: str = "actuation", *,
                  tol: float = 1e-8, constr_tol: float | None = None,
                  time_limit: float | None = 600.0, out=None, stem: str = "bench",
@@ -306,6 +324,7 @@ def bench_models(model_dirs, solvers=BENCH_SOLVERS, stage: str = "actuation", *,
     unknown = [s for s in solvers if s not in BENCH_SOLVERS]
     if unknown:
         raise ValueError(f"unknown solvers {unknown}; use some of {', '.join(BENCH_SOLVERS)}")
+    check_settings(tol, constr_tol, time_limit)
     ctol = tol if constr_tol is None else constr_tol
     rows, histories = [], {}
     for d in model_dirs:
@@ -477,7 +496,8 @@ def plot_convergence(histories: dict, path, *, title: str = "", tol=None,
                 axes[row, col].axhline(ref, color="k", ls=":", lw=0.8)
     axes[2, 0].set_xlabel("iteration")
     axes[2, 1].set_xlabel("time [s]")
-    axes[0, 0].legend()
+    if any(histories.values()):
+        axes[0, 0].legend()
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -529,4 +549,9 @@ def _cmd_bench(args) -> int:
     print()
     print(markdown_table(df))
     print(f"\nwritten to {args.out}/ (bench.md, bench.csv, bench_<model>.png)")
+    bad = errored(df)
+    if bad:
+        print("error: some runs raised instead of returning a result:\n  "
+              + "\n  ".join(bad), file=sys.stderr)
+        return 1
     return 0

@@ -19,11 +19,13 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
 
-from characterdesign.bench import BENCH_SOLVERS, bench_models, read_bench, write_bench
+from characterdesign.bench import (BENCH_SOLVERS, bench_models, check_settings, errored,
+                                   read_bench, write_bench)
 from characterdesign.mesh_io import _atomic_text
 
 HERE = Path(__file__).resolve().parent
@@ -138,6 +140,10 @@ def main(argv=None):
                     help="rewrite the report (and plots) from the CSV and histories of the "
                          "last run, without solving")
     args = ap.parse_args(argv)
+    try:
+        check_settings(args.tol, args.constr_tol, args.time_limit)
+    except ValueError as exc:
+        ap.error(str(exc))
     out = Path(args.out)
     run_file = out / "solver_comparison_run.json"
     if args.report_only:
@@ -198,4 +204,8 @@ def _cpus() -> int:
 
 
 if __name__ == "__main__":
-    main()
+    bad = errored(main())
+    if bad:
+        print("error: some runs raised instead of returning a result:\n  " + "\n  ".join(bad),
+              file=sys.stderr)
+        sys.exit(1)

@@ -232,6 +232,24 @@ def test_bench_cli(tmp_path, capsys):
     assert "| tiny |" in text and "lbfgsb" in text
     assert (out / "bench.md").exists() and (out / "bench.csv").exists()
     assert main(["-q", "bench", str(d), "--solvers", "newton"]) == 2
+    # Settings that would make every run an error are refused before anything runs.
+    for bad in (["--tol", "-1"], ["--constr-tol", "nan"], ["--time-limit", "0"]):
+        assert main(["-q", "bench", str(d), "--out", str(tmp_path / "x"), *bad]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_bench_cli_exits_1_when_a_run_raised(tmp_path, capsys, monkeypatch):
+    import characterdesign.bench as bench
+    from characterdesign.cli import main
+
+    def broken(P, solver, *a):
+        raise RuntimeError("no such luck")
+
+    monkeypatch.setattr(bench, "_run_solver", broken)
+    d = _tiny_model(tmp_path / "tiny")
+    assert main(["-q", "bench", str(d), "--solvers", "ipopt", "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "tiny / ipopt: error: no such luck" in err
 
 
 def test_solver_comparison_study_coarse(tmp_path):

@@ -231,6 +231,11 @@ def test_solve_checks_its_arguments_and_records_each_iterate_once(soft, stiff):
         solve(P, "ipopt", tol=0.0)
     with pytest.raises(ValueError, match="unknown solver"):
         solve(P, "IPOPT")
+    for bad in (-1, 2.7, "5", True):
+        with pytest.raises(ValueError, match="max_iter must be an integer >= 0"):
+            solve(P, "alm", max_iter=bad)
+    with pytest.raises(ValueError, match="constr_tol must be a positive number"):
+        solve(P, "ipopt", constr_tol=-1e-6)
     r = solve(P, "alm", tol=None, max_iter=None)
     assert r.success, r.status
     its = [h["iteration"] for h in r.history]
@@ -239,6 +244,28 @@ def test_solve_checks_its_arguments_and_records_each_iterate_once(soft, stiff):
                             ClampActuators([left])], n_poses=2)
     with pytest.raises(ValueError, match="warm_start is a solution of a problem with"):
         solve(Q, "ipopt", warm_start=r)
+    with pytest.raises(ValueError, match="give z0 or warm_start, not both"):
+        solve(P, "ipopt", warm_start=r, z0=P.z0)
+    # Every solver takes constr_tol: IPOPT's loose constraint tolerance ends it earlier.
+    tight, loose = (solve(P, "ipopt-gn", tol=1e-9, constr_tol=c) for c in (1e-12, 1e-2))
+    assert tight.max_residual <= 1e-12 and loose.iterations <= tight.iterations
+
+
+def test_ipopt_gn_exact_max_iter_bounds_its_solves_together(soft, stiff):
+    """max_iter limits the Gauss-Newton and the exact-Hessian solve together, as it limits
+    every other solver (each solve used to get max_iter: 4 allowed, 10 done)."""
+    from characterdesign.solvers import solve
+
+    fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
+    B = fem.mesh.boundary_vertices
+    P = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins[:1]),
+                            ClampActuators([left])], n_poses=2)
+    kw = {"switch_min_iterations": 2, "switch_residual": 10.0}  # switches at iteration 2
+    free = solve(P, "ipopt-gn-exact", **kw)
+    assert free.success and free.iterations > 4, (free.iterations, free.status)
+    r = solve(P, "ipopt-gn-exact", max_iter=4, **kw)
+    assert r.iterations == 4 and not r.success, (r.iterations, r.status)
+    assert [h["iteration"] for h in r.history] == list(range(5))
 
 
 def test_unconverged_solve_is_marked(soft, stiff):

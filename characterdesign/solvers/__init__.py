@@ -22,20 +22,31 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     ``"ipopt-gn-exact"`` (Gauss-Newton until near equilibrium, then exact), ``"alm"`` or
     ``"lbfgsb"`` (reduced space: forward solves, adjoint gradients, L-BFGS-B).
 
-    ``tol=None`` and ``max_iter=None`` mean the solver's default (for every solver). A start
-    point ``z0`` or a ``warm_start`` result must have the problem's number of variables, and
-    ``tol`` must be positive (ValueError otherwise, before the solver starts)."""
+    Every solver takes ``tol`` (stationarity; constraints too unless ``constr_tol``),
+    ``constr_tol`` (max scaled |g|), ``max_iter`` (iterations in total), ``z0`` and
+    ``warm_start``; ``None`` means the solver's default. A start point ``z0`` or a
+    ``warm_start`` result (not both) must have the problem's number of variables, the
+    tolerances must be positive numbers and ``max_iter`` an integer >= 0 (ValueError
+    otherwise, before the solver starts)."""
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
-    for key in ("tol", "max_iter"):
+    for key in ("tol", "max_iter", "constr_tol"):
         if key in kwargs and kwargs[key] is None:
             del kwargs[key]
-    tol = kwargs.get("tol")
-    if tol is not None and not (isinstance(tol, numbers.Real) and not isinstance(tol, bool)
-                                and math.isfinite(float(tol)) and tol > 0):
-        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    for key in ("tol", "constr_tol"):
+        v = kwargs.get(key)
+        if v is not None and not (isinstance(v, numbers.Real) and not isinstance(v, bool)
+                                  and math.isfinite(float(v)) and v > 0):
+            raise ValueError(f"{key} must be a positive number, got {v!r}")
+    it = kwargs.get("max_iter")
+    if it is not None and (isinstance(it, bool) or not isinstance(it, numbers.Integral)
+                           or it < 0):
+        raise ValueError(f"max_iter must be an integer >= 0, got {it!r}")
     n = problem.n_variables
     z0 = kwargs.get("z0")
+    if z0 is not None and kwargs.get("warm_start") is not None:
+        raise ValueError("give z0 or warm_start, not both (a warm start starts at its own "
+                         "point)")
     if z0 is not None and np.asarray(z0).size != n:
         raise ValueError(f"z0 has {np.asarray(z0).size} values; this problem has {n} "
                          "variables")

@@ -72,11 +72,11 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     ----------
     problem : DesignProblem
     z0, warm_start : initial point (scaled) or a previous result (point and multipliers).
-    tol : tolerance on the projected gradient of the Lagrangian (scaled NLP); raised to the
-        round-off floor mu ||J||_1 1e-14 when that is larger, but at most to 100 tol
-        (reported in the status). A feasible point above that is also tested with the
-        least-squares multipliers of the variables off their bounds, which carry no
-        mu-amplified round-off; the status says which test was met.
+    tol : tolerance on the projected gradient of the Lagrangian (scaled NLP), met with the
+        multiplier estimate lambda - mu g or, at a feasible point, with the least-squares
+        multipliers of the variables off their bounds (which carry no mu-amplified
+        round-off; the status says which, and the round-off floor mu ||J||_1 1e-14 of the
+        first). Success means this test and ``constr_tol`` were met, as for IPOPT.
     constr_tol : tolerance on max |g| (scaled); default ``tol``.
     mu0, mu_factor, mu_max : penalty weight schedule.
     decrease : the multipliers are updated when max |g| fell below ``decrease`` times its
@@ -195,14 +195,15 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         # O(1) scaled element forces). A tolerance below it cannot be met by any iteration.
         jnorm = float(abs(J).sum(axis=0).max()) if J.nnz else 0.0
         floor = mu * jnorm * G_ROUNDOFF
-        if cviol <= ctol and pgL <= max(tol, min(floor, 100.0 * tol)):
+        if cviol <= ctol and pgL <= tol:
             lam = lam - mu * g
-            status, success = f"stationarity {pgL:.2e}, floor {floor:.2e}", True
+            status, success = f"stationarity {pgL:.2e}", True
             break
-        if cviol <= ctol and floor > tol:
-            # Feasible, but lambda - mu g carries g's round-off times mu. The least-squares
-            # multipliers of the free variables do not: questionmark2d's clamps ended at
-            # mu 1e5 with |pg| 1.2-2.4e-7 (floor 1.5e-7, cap 1e-7) for 47 outer steps.
+        if cviol <= ctol:
+            # Feasible, but lambda - mu g carries g's round-off times mu (floor: mu ||J||_1
+            # 1e-14). The least-squares multipliers of the free variables do not:
+            # questionmark2d's clamps ended at mu 1e5 with |pg| 1.2-2.4e-7 (floor 1.5e-7) for
+            # 47 outer steps.
             lam_ls = _least_squares_multipliers(gf, J, z, lb, ub)
             if lam_ls is not None:
                 pg_ls = _projected_gradient(z, gf - J.T @ lam_ls, lb, ub)

@@ -127,7 +127,7 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
                 warm_start=None, tol: float | None = None, max_iter: int | None = None,
                 options: dict | None = None, shift_always: bool = False,
                 stop_diverged: tuple[int, float] | None = None,
-                _stop_below=None) -> SolveResult:
+                constr_tol: float | None = None, _stop_below=None) -> SolveResult:
     """Solve ``problem`` with IPOPT.
 
     Parameters
@@ -139,6 +139,8 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     warm_start : a previous SolveResult of a problem with the same variables: its point and
         multipliers are used with IPOPT's warm-start options.
     tol : overall tolerance on the scaled NLP (stationarity and constraint violation).
+    constr_tol : tolerance on the constraint violation alone (IPOPT's ``constr_viol_tol``;
+        default ``tol``), as for the other solvers.
     max_iter : iteration limit.
     options : further IPOPT options (override the defaults).
     shift_always : factorize only shifted KKT matrices (W + delta I, delta > 0: IPOPT's
@@ -167,6 +169,8 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     ipopt = dict(IPOPT_DEFAULTS)
     if tol is not None:
         ipopt.update(tol=tol, constr_viol_tol=tol, dual_inf_tol=tol)
+    if constr_tol is not None:
+        ipopt["constr_viol_tol"] = constr_tol
     if max_iter is not None:
         ipopt["max_iter"] = int(max_iter)
     args = {"lbx": problem.lbz, "ubx": problem.ubz, "lbg": 0.0, "ubg": 0.0}
@@ -333,6 +337,7 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
                          tol: float | None = None, max_iter: int | None = None,
                          options: dict | None = None, shift_always: bool = False,
                          stop_diverged: tuple[int, float] | None = None,
+                         constr_tol: float | None = None,
                          switch_residual: float = SWITCH_RESIDUAL,
                          switch_min_iterations: int = SWITCH_MIN_ITERATIONS) -> SolveResult:
     """IPOPT with the Gauss-Newton Hessian until near equilibrium, then the exact Hessian.
@@ -343,7 +348,9 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     at the first iterate, from ``switch_min_iterations`` on, whose max scaled residual is below
     ``switch_residual`` (or converges before: then that is the result); the exact-Hessian
     solve is warm-started there. If it does not converge, Gauss-Newton resumes from the switch
-    point. Each solve gets ``max_iter``, ``options``, ``shift_always`` and ``stop_diverged``
+    point. ``max_iter`` (default: IPOPT's, 500) is the iteration limit of the solves
+    together: each later one gets what is left (none left: the result so far, not a
+    success). Each solve gets ``options``, ``shift_always`` and ``stop_diverged``
     (see :func:`solve_ipopt`; a Gauss-Newton solve it stops is the result); a
     ``max_wall_time`` in ``options`` holds for the solves together (each later one gets what
     is left of it, and a solve it cuts is the result, with IPOPT's status);
@@ -352,15 +359,31 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     """
     name = "ipopt-gn-exact"
     kw = {"tol": tol, "max_iter": max_iter, "options": options, "shift_always": shift_always,
-          "stop_diverged": stop_diverged}
+          "stop_diverged": stop_diverged, "constr_tol": constr_tol}
     budget = (options or {}).get("max_wall_time")
     t_start = time.perf_counter()
 
-    def rest_of_budget() -> dict:
+    total_iter = int(IPOPT_DEFAULTS["max_iter"] if max_iter is None else max_iter)
+    if "max_iter" in (options or {}):
+        total_iter = int(options["max_iter"])
+
+    def rest_of_budget(done: list) -> dict | None:
+        left_it = total_iter - sum(r.iterations for r in done)
+        if left_it <= 0:
+            return None
+        out = {**kw, "max_iter": left_it}
+        if options and "max_iter" in options:
+            out["options"] = {k: v for k, v in options.items() if k != "max_iter"}
         if budget is None:
-            return kw
+            return out
         left = float(budget) - (time.perf_counter() - t_start)
-        return {**kw, "options": {**options, "max_wall_time": max(left, 1e-3)}}
+        return {**out, "options": {**out.get("options", options), "max_wall_time": max(left, 1e-3)}}
+
+    def out_of_iterations(parts: list) -> SolveResult:
+        last = dataclasses.replace(parts[-1], success=False,
+                                   status="Maximum_Iterations_Exceeded")
+        log.warning("ipopt-gn-exact: its %d iterations are used up", total_iter)
+        return _joined(name, parts, last)
 
     gn = solve_ipopt(problem, hessian="gauss-newton", z0=z0, warm_start=warm_start,
                      _stop_below=(int(switch_min_iterations), float(switch_residual)), **kw)
@@ -368,10 +391,16 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
         return _joined(name, [gn], gn)
     log.info("ipopt-gn-exact: switching to the exact Hessian after %d Gauss-Newton iterations "
              "(max residual %.2e)", gn.iterations, gn.max_residual)
-    ex = solve_ipopt(problem, hessian="exact", warm_start=gn, **rest_of_budget())
+    left = rest_of_budget([gn])
+    if left is None:
+        return out_of_iterations([gn])
+    ex = solve_ipopt(problem, hessian="exact", warm_start=gn, **left)
     if ex.success or "WallTime" in ex.status:
         return _joined(name, [gn, ex], ex)
     log.warning("ipopt-gn-exact: the exact-Hessian solve did not converge (%s); Gauss-Newton "
                 "resumes from the switch point", ex.status)
-    rest = solve_ipopt(problem, hessian="gauss-newton", warm_start=gn, **rest_of_budget())
+    left = rest_of_budget([gn, ex])
+    if left is None:
+        return out_of_iterations([gn, ex])
+    rest = solve_ipopt(problem, hessian="gauss-newton", warm_start=gn, **left)
     return _joined(name, [gn, ex, rest], rest)
