@@ -7,8 +7,11 @@ writes what a printer or a cutter needs:
     ``<soft>.stl`` and ``<stiff>.stl``: one closed, edge-manifold, outward-oriented surface per
     material in a common frame (the interface between the materials is in both, with opposite
     orientation), as ASCII STL with 17 significant digits, so coordinates survive exactly
-    (binary STL is float32); ``design.3mf``: both shells as named objects, each carrying one of
-    two named base materials, with the 3MF unit set to the model unit; ``actuators.csv``.
+    (binary STL is float32); ``design.3mf``: one object "design" whose triangles are both
+    shells', each carrying one of two named base materials, with the 3MF unit set to the
+    model unit, and a ``Metadata/Slic3r_PE_model.config`` that makes the shells two parts of
+    that object for PrusaSlicer (extruder 1: soft, 2: stiff; with one object per material it
+    arranged the two apart and printed them with one extruder); ``actuators.csv``.
 2D (triangles)
     ``<stiff>_regions.svg`` and ``<stiff>_regions.dxf``: the stiff regions as closed polygons
     (outer loops counter-clockwise, holes clockwise, in model coordinates), the outline of the
@@ -64,6 +67,7 @@ __all__ = [
     "material_shells",
     "read_3mf_materials",
     "read_3mf_objects",
+    "read_3mf_parts",
     "read_dxf_polylines",
     "region_polygons",
 ]
@@ -154,7 +158,7 @@ def _binary_layout(mesh: Mesh, rho) -> np.ndarray:
         raise ExportError(
             f"the layout is not binary: {bad.size} of {mesh.n_cells} elements have a value other "
             f"than 0 or 1 ({nan} NaN; elements {_fmt(bad)}; values "
-            f"{', '.join(f'{v:.3g}' for v in r[bad[:5]].astype(float))}). Snap the layout "
+            f"{', '.join(repr(float(v)) for v in r[bad[:5]])}). Snap the layout "
             "(stage 3's snap and re-optimize) before exporting; export does not round."
         )
     return r.astype(np.int8)
@@ -673,8 +677,38 @@ def _stl_text(name: str, V: np.ndarray, F: np.ndarray) -> str:
     return buf.getvalue()
 
 
-def _build_3mf(shells, names, unit: str, size: float):
-    """A lib3mf writer holding both shells with their base materials, and a unit note or None."""
+# PrusaSlicer (and the slicers derived from it) ignore 3MF base materials and make one object
+# per 3MF object: two objects, one per material, were arranged apart and printed with one
+# extruder. Its own config file names the parts of one object (triangle ranges) and their
+# extruders: with it, PrusaSlicer 2.5 loads one object whose parts it prints with extruders 1
+# (soft) and 2 (stiff).
+_PRUSA_CONFIG = "/Metadata/Slic3r_PE_model.config"
+_PRUSA_REL = "http://schemas.slic3r.org/3mf/2017/06/config"
+
+
+def _prusa_config(object_id: int, name: str, parts) -> str:
+    """Slic3r_PE_model.config: ``parts`` = [(material name, first, last triangle, extruder)]."""
+    from xml.sax.saxutils import quoteattr
+
+    vols = "".join(
+        f'  <volume firstid="{a}" lastid="{b}">\n'
+        f'   <metadata type="volume" key="name" value={quoteattr(nm)}/>\n'
+        '   <metadata type="volume" key="volume_type" value="ModelPart"/>\n'
+        f'   <metadata type="volume" key="extruder" value="{ex}"/>\n'
+        "  </volume>\n" for nm, a, b, ex in parts)
+    return ('<?xml version="1.0" encoding="UTF-8"?>\n<config>\n'
+            f' <object id="{object_id}" instances_count="1">\n'
+            f'  <metadata type="object" key="name" value={quoteattr(name)}/>\n'
+            f"{vols} </object>\n</config>\n")
+
+
+def _build_3mf(shells, names, unit: str, size: float, object_name: str = "design"):
+    """A lib3mf writer holding one object with a part per material, and a unit note or None.
+
+    The object's triangles are the shells' (each shell with its own vertices, so the object is
+    manifold; the shared interface is in it twice, opposite), each with its material from one
+    base-material group; ``Metadata/Slic3r_PE_model.config`` names the parts for PrusaSlicer
+    (extruder 1 = ``names[0]``, 2 = ``names[1]``)."""
     import lib3mf
 
     unit3mf, scale, *_ = _UNITS[unit]
@@ -686,29 +720,38 @@ def _build_3mf(shells, names, unit: str, size: float):
     meta = model.GetMetaDataGroup()
     meta.AddMetaData("", "Application", "characterdesign", "string", True)
     meta.AddMetaData("", "Description",
-                     f"two-material layout: {names[0]} and {names[1]}, one object each", "string",
-                     True)
+                     f"two-material layout: one object, one part per material ({names[0]}: "
+                     f"extruder 1, {names[1]}: extruder 2)", "string", True)
+    pos, tris, props, parts = [], [], [], []
     for k, shell in enumerate(shells):
         if shell is None:
             continue
         V, F = shell
-        obj = model.AddMeshObject()
-        obj.SetName(names[k])
-        pos = []
+        off, first = len(pos), len(tris)
         for v in (V * scale).tolist():
             p = lib3mf.Position()
             p.Coordinates = tuple(v)
             pos.append(p)
-        tris = []
-        for f in F.tolist():
+        for f in (F + off).tolist():
             t = lib3mf.Triangle()
             t.Indices = tuple(f)
             tris.append(t)
-        obj.SetGeometry(pos, tris)
-        obj.SetObjectLevelProperty(group.GetResourceID(), pids[k])
-        if not obj.IsManifoldAndOriented():
-            raise ExportError(f"lib3mf finds the {names[k]} shell not manifold and oriented")
-        model.AddBuildItem(obj, wrapper.GetIdentityTransform())
+            tp = lib3mf.TriangleProperties()
+            tp.ResourceID = group.GetResourceID()
+            tp.PropertyIDs = (pids[k],) * 3
+            props.append(tp)
+        parts.append((names[k], first, len(tris) - 1, k + 1))
+    obj = model.AddMeshObject()
+    obj.SetName(object_name)
+    obj.SetGeometry(pos, tris)
+    obj.SetAllTriangleProperties(props)
+    obj.SetObjectLevelProperty(group.GetResourceID(), pids[parts[0][3] - 1])
+    if not obj.IsManifoldAndOriented():
+        raise ExportError("lib3mf finds the design's object not manifold and oriented")
+    model.AddBuildItem(obj, wrapper.GetIdentityTransform())
+    att = model.AddAttachment(_PRUSA_CONFIG, _PRUSA_REL)
+    att.ReadFromBuffer(bytearray(_prusa_config(obj.GetResourceID(), object_name,
+                                               parts).encode()))
     writer = model.QueryWriter("3mf")
     # lib3mf stores float32 and writes 6 decimals by default (1e-7 becomes 0): ask for enough
     # decimals to keep float32 resolution at the model's size.
@@ -746,7 +789,9 @@ def _svg_text(mesh: Mesh, stiff, outline, pins, radius, unit, names) -> str:
         f'viewBox="{_num(x0)} {_num(y0)} {_num(w)} {_num(h)}">',
         f"  <desc>characterdesign layout: {escape(names[1])} regions, outline and pin holes. "
         f"1 user unit = 1 {unit}; SVG y = -model y (drawn y-up).</desc>",
-        f'  <g id="stiff" data-material={quoteattr(names[1])} fill="#0072b2" stroke="none">',
+        # Filled for the eye, stroked with a hairline for cutters (which cut strokes).
+        f'  <g id="stiff" data-material={quoteattr(names[1])} fill="#0072b2" '
+        f'stroke="#0072b2" stroke-width="{sw}">',
     ]
     out += [f'    <path id="stiff-{i}" fill-rule="evenodd" d="{_svg_path(p)}"/>'
             for i, p in enumerate(stiff)]
@@ -999,7 +1044,20 @@ def read_3mf_objects(path) -> list[tuple[str, str | None, np.ndarray, np.ndarray
     return _read_3mf(path)[1]
 
 
-def _read_3mf(path):
+def read_3mf_parts(path) -> list[tuple[str, str | None, np.ndarray, np.ndarray]]:
+    """The parts of a 3MF file's mesh objects by triangle material: ``[(object name,
+    material name or None, V (n, 3), F (k, 3))]``, one entry per object and material (the
+    object's vertices that its triangles use, renumbered), in triangle order."""
+    parts = []
+    for name, _, V, F, mats in _read_3mf(path, triangles=True)[1]:
+        for mat in dict.fromkeys(mats):
+            sel = F[np.array([m == mat for m in mats], dtype=bool)]
+            used, inv = np.unique(sel, return_inverse=True)
+            parts.append((name, mat, V[used], inv.reshape(-1, 3)))
+    return parts
+
+
+def _read_3mf(path, triangles: bool = False):
     import lib3mf
 
     p = Path(path)
@@ -1026,8 +1084,13 @@ def _read_3mf(path):
         rid, pid, has = obj.GetObjectLevelProperty()
         V = np.array([list(v.Coordinates) for v in obj.GetVertices()], dtype=np.float64)
         F = np.array([list(t.Indices) for t in obj.GetTriangleIndices()], dtype=np.int64)
-        objects.append((obj.GetName(), lookup.get((rid, pid)) if has else None,
-                        V.reshape(-1, 3), F.reshape(-1, 3)))
+        item = (obj.GetName(), lookup.get((rid, pid)) if has else None, V.reshape(-1, 3),
+                F.reshape(-1, 3))
+        if triangles:  # each triangle's material (its first corner's), else the object's
+            mats = [lookup.get((t.ResourceID, t.PropertyIDs[0]), item[1])
+                    if t.ResourceID else item[1] for t in obj.GetAllTriangleProperties()]
+            item = (*item, mats)
+        objects.append(item)
     return names, objects
 
 

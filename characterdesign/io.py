@@ -33,6 +33,8 @@ A model folder holds::
     edge_length_fac = 0.05            # also epsilon (1e-3), coarsen (false) and
     cache = "rest_tets.vtu"           # max_volume_error (0.03: the tets' volume vs the
                                       # surface's, see meshing.tetrahedralize_surface)
+    [fabrication]                     # optional, 2D
+    pin_hole_diameter = 1.6           # [unit]; default 2 % of the size
 
 Target poses have the same vertex count and order as the rest mesh (for a surface rest shape:
 as the rest surface; the surface vertices are then embedded barycentrically in the tet mesh
@@ -70,7 +72,7 @@ __all__ = ["Model", "ModelError", "load_model", "validate_model", "ValidationRep
 
 ACTUATOR_KINDS = ("pin", "string", "clamp")
 TOP_KEYS = {"name", "unit", "rest", "poses", "thickness", "materials", "actuators", "solver",
-            "meshing", "stages", "description", "stage1", "stage2", "stage3"}
+            "meshing", "stages", "description", "stage1", "stage2", "stage3", "fabrication"}
 # The keys of the tables that are not stage tables (those are checked against their config
 # dataclasses); a misspelt key would otherwise be ignored (e.g. fixed_box: no base held).
 TABLE_KEYS = {
@@ -79,6 +81,7 @@ TABLE_KEYS = {
     "actuators.ring": {"centre", "radius", "normal"},
     "solver": {"name", "tol", "start", "homotopy_steps"},
     "meshing": {"edge_length_fac", "epsilon", "coarsen", "cache", "max_volume_error"},
+    "fabrication": {"pin_hole_diameter"},
 }
 
 
@@ -444,6 +447,17 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             thickness = float(thickness)
     elif "thickness" in cfg and mesh is not None:
         problems.append("model.toml: thickness applies to 2D models only")
+    fab = cfg.get("fabrication", {})
+    if not isinstance(fab, dict):
+        problems.append(f"model.toml: fabrication must be a table, got {fab!r}")
+    elif "pin_hole_diameter" in fab:
+        dia = fab["pin_hole_diameter"]
+        if not _is_number(dia) or dia <= 0:
+            problems.append("[fabrication]: pin_hole_diameter must be a positive number "
+                            f"[{cfg.get('unit', 'unit')}], got {dia!r}")
+        elif mesh is not None and mesh.dim == 3:
+            problems.append("[fabrication]: pin_hole_diameter applies to 2D models only "
+                            "(3D exports have no pin holes)")
     # ---------------- actuators
     act = cfg.get("actuators")
     kind, verts, count, groups, fixed, ring = None, None, None, [], [], None

@@ -938,7 +938,14 @@ def design_dict(run: DesignRun) -> dict:
             rec["stage3"] = _stage3_dict(st.details)
         stages.append(rec)
     out = {"schema": "characterdesign.design/1", "model": m.name, "unit": m.unit,
-           "size": m.size, "elements": m.mesh.n_cells, "poses": list(m.pose_names),
+           "size": m.size, "dim": m.mesh.dim,
+           # 2D: the plate's thickness (the depth to cut or cast) [unit]; 3D: None.
+           "thickness": m.thickness if m.mesh.dim == 2 else None,
+           # Coordinates are the model's (3D: z up as in the rest mesh); rho 0 = soft.
+           "materials": {role: {"name": mat.name, "mu_Pa": mat.mu, "kappa_Pa": mat.kappa,
+                                "source": mat.source}
+                         for role, mat in (("soft", m.soft), ("stiff", m.stiff))},
+           "elements": m.mesh.n_cells, "poses": list(m.pose_names),
            "overrides": dict(m.overrides),
            "stages": stages, "wall_seconds": run.seconds}
     final_strings = stages[-1]["actuators"].get("strings")
@@ -1028,6 +1035,8 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
         rep = export_fabrication(m.mesh, run.final.details.rho, out / "fabrication", unit=m.unit,
                                  actuator_points=actuator_points(run.terms, m.mesh),
                                  material_names=(m.soft.name, m.stiff.name),
+                                 pin_hole_diameter=(m.config.get("fabrication") or {}).get(
+                                     "pin_hole_diameter"),
                                  # 2D: keep the optimized layout (loops split at pinch
                                  # vertices); 3D: manifold shells need relabelling.
                                  fix_labels=m.mesh.dim == 3)

@@ -16,6 +16,7 @@ from characterdesign.export import (
     material_shells,
     read_3mf_materials,
     read_3mf_objects,
+    read_3mf_parts,
     read_dxf_polylines,
 )
 from characterdesign.mesh_io import read_mesh, read_surface
@@ -126,16 +127,23 @@ def test_3d_shells_stl_3mf_vtu(tmp_path):
         assert np.all(normal_x > 0) if name == names[1] else np.all(normal_x < 0)
     assert faces[names[0]] == faces[names[1]] and len(faces[names[0]]) == 8
 
-    # 3MF: two named base materials, one object per material, in centimetres
+    # 3MF: two named base materials, one object with a part per material, in centimetres
     assert read_3mf_materials(rep.files["design.3mf"]) == list(names)
-    objs = read_3mf_objects(rep.files["design.3mf"])
-    assert [(o[0], o[1]) for o in objs] == [(n, n) for n in names]
-    for (name, _, V, F), v in zip(objs, vols):
+    assert [o[0] for o in read_3mf_objects(rep.files["design.3mf"])] == ["design"]
+    parts = read_3mf_parts(rep.files["design.3mf"])
+    assert [(o[0], o[1]) for o in parts] == [("design", n) for n in names]
+    for (_, _, V, F), v in zip(parts, vols):
         assert closed_manifold_problems(V, F) == []
         assert signed_volume(V, F) == pytest.approx(v, rel=1e-6)  # 3MF stores float32
     with zipfile.ZipFile(rep.files["design.3mf"]) as z:
         model_xml = z.read("3D/3dmodel.model").decode()
+        config = z.read("Metadata/Slic3r_PE_model.config").decode()
     assert 'unit="centimeter"' in model_xml
+    # PrusaSlicer's parts: the triangle ranges of the two materials, extruders 1 and 2
+    n0 = len(parts[0][3])
+    assert f'firstid="0" lastid="{n0 - 1}"' in config
+    assert f'firstid="{n0}" lastid="{n0 + len(parts[1][3]) - 1}"' in config
+    assert config.count('key="extruder" value="1"') == 1 and 'value="TangoBlack"' in config
 
     back = read_mesh(rep.files["layout.vtu"])
     assert np.array_equal(back.cells, mesh.cells)
@@ -202,7 +210,7 @@ def test_3d_empty_material_has_no_shell(tmp_path):
     assert any("'stiff' has no elements" in w for w in rep.warnings)
     assert any("actuator points 1 lie outside the character, by up to 5 mm" in w
                for w in rep.warnings)  # the box ends at x = 4
-    assert [o[0] for o in read_3mf_objects(rep.files["design.3mf"])] == ["soft"]
+    assert [o[1] for o in read_3mf_parts(rep.files["design.3mf"])] == ["soft"]
     assert read_3mf_materials(rep.files["design.3mf"]) == ["soft", "stiff"]
 
 
@@ -287,6 +295,10 @@ def test_non_binary_layout_is_refused_and_nothing_written(tmp_path):
     rho[3] = np.nan
     with pytest.raises(ExportError, match=r"not binary: 3 of 16 elements .*1 NaN"):
         export_fabrication(mesh, rho, tmp_path)
+    near = np.zeros(mesh.n_cells)
+    near[2] = 0.9999999
+    with pytest.raises(ExportError, match=r"values 0\.9999999\)"):  # not '1'
+        export_fabrication(mesh, near, tmp_path)
     with pytest.raises(ExportError, match="one value per element"):
         export_fabrication(mesh, np.zeros(mesh.n_cells - 1), tmp_path / "sub")
     mesh3 = box3d(2, 1, 1)

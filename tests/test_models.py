@@ -160,6 +160,10 @@ def test_bad_poses_and_layouts_are_named_by_validate(bar, breakage, message):
     (lambda d: _edit(d, 'vertices = [564, 277, 339, 48]', 'vertices = [564, 277, 339, true]'),
      "list of vertex indices"),
     (lambda d: _edit(d, 'thickness = 5.0', 'thickness = true'), "thickness must be"),
+    (lambda d: _edit(d, 'thickness = 5.0', 'thickness = 5.0\n[fabrication]\npin_hole_diameter = 0'),
+     "pin_hole_diameter must be a positive number [mm]"),
+    (lambda d: _edit(d, 'thickness = 5.0', 'thickness = 5.0\n[fabrication]\npin_hole = 2'),
+     "[fabrication]: unknown keys ['pin_hole']"),
     (lambda d: _edit(d, 'kind = "pin"', 'kind = "pin"\nfixed_boxes = []'),
      "[actuators].fixed_boxes must be a non-empty list"),
     (lambda d: _edit(d, 'kind = "pin"', 'kind = "pin"\nfixed_boxes = [[0, 0, "a", 7]]'),
@@ -258,6 +262,11 @@ def test_design_bar2d_end_to_end(tmp_path):
     size = d["size"]
     for e in stage["errors"]:
         assert e["mean"] < 0.01 * size and e["max"] < 0.03 * size
+    # What a fabricator needs beside the files: which material is which, the plate depth.
+    model = load_model(BAR)
+    assert d["dim"] == 2 and d["thickness"] == model.thickness
+    assert d["materials"]["soft"]["name"] == model.soft.name
+    assert d["materials"]["stiff"]["mu_Pa"] == model.stiff.mu
     assert (out / "poses.vtu").is_file()
     for name in ("render_rest.png", "render_pose1.png", "render_pose3.png"):
         assert (out / name).stat().st_size > 5000  # a picture, not an empty frame

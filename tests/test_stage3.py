@@ -145,7 +145,8 @@ def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
         tmp_path / "palmy", coarse=True)
     # The bundled model's k_smooth (0.3) is tuned for its 2,728 triangles; on these 268 it
     # gives a layout of lower E_d but slightly larger errors (worst max 1.778 -> 1.806 mm).
-    model = load_model(tmp_path / "palmy", overrides={"stage3.k_smooth": 0.01})
+    model = load_model(tmp_path / "palmy", overrides={"stage3.k_smooth": 0.01,
+                                                      "fabrication.pin_hole_diameter": 3.0})
     run = design_model(model, stages=["actuation", "locations", "materials"])
     st3 = run.final.details
     prev = run.stages[-2]
@@ -154,6 +155,12 @@ def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
     assert st3.result.success and set(np.unique(st3.rho)) <= {0.0, 1.0}
     assert max(e["max"] for e in run.final.errors) <= max(e["max"] for e in prev.errors)
     assert run.final.resim["ok"]
+    # The model's pin-hole diameter reaches the mould drawing.
+    from characterdesign.pipeline import write_results
+
+    out = write_results(run, tmp_path / "res", render=False)
+    svg = next((out / "fabrication").glob("*_regions.svg")).read_text()
+    assert svg.count("<circle") == svg.count('r="1.5"') >= 3  # palmy2d: 3-5 pins
 
 
 def _material_terms(rng, interpolation="geometric"):
