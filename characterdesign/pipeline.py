@@ -915,11 +915,7 @@ def design_dict(run: DesignRun) -> dict:
         rec = {"name": st.name,
                "actuators": _actuators_dict(m, st.terms, r.values, r.x),
                "errors": st.errors,
-               "solver": {"name": r.solver, "status": r.status, "success": r.success,
-                          "iterations": r.iterations, "factorizations": r.factorizations,
-                          "seconds": r.seconds, "objective": r.objective,
-                          "distance": r.distance,
-                          "max_residual": r.max_residual, "build_seconds": st.build_seconds},
+               "solver": {**r.to_dict(), "build_seconds": st.build_seconds},
                "resimulation": st.resim,
                "wall_seconds": st.seconds, "restored": bool(st.restored)}
         if st.name == "initial_actuation":

@@ -43,10 +43,15 @@ def lagrangian_hessian_taylor_rates(P, rng, *, z_noise=1e-4, step=1e-3, sigma=0.
     """Taylor remainders of the Lagrangian gradient of a DesignProblem along a random
     direction (variables fixed by equal bounds are not perturbed): their halving rates, which
     are ~2 when ``hess_lag`` is the exact Hessian of sigma f + lam . g (sigma, IPOPT's
-    objective factor, not 1, so that a Hessian that drops it is caught)."""
+    objective factor, not 1, so that a Hessian that drops it is caught).
+
+    The halvings run from ``step`` and again from ``step`` / 1000: at large steps the
+    O(h^2) remainder hides a small wrong Hessian term (its O(h) error shows only at small
+    steps; a dropped multiplier mask gave rates 2.07 / 2.02 / 1.94 at 1e-2 and 1.00 at 1e-6).
+    Returns both runs' rates."""
     z = P.z0 + z_noise * rng.standard_normal(P.n_variables)
-    dz = step * rng.standard_normal(P.n_variables)
-    dz[P.lbz == P.ubz] = 0.0
+    dz0 = rng.standard_normal(P.n_variables)
+    dz0[P.lbz == P.ubz] = 0.0
     lam = rng.standard_normal(P.n_constraints)
 
     def grad_L(zz):
@@ -57,8 +62,13 @@ def lagrangian_hessian_taylor_rates(P, rng, *, z_noise=1e-4, step=1e-3, sigma=0.
     H = P.functions["hess_lag"](z, sigma, lam).sparse()
     H = H + H.T - np.diag(H.diagonal())
     g0 = grad_L(z)
-    r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz))) for h in 2.0 ** -np.arange(4)]
-    return np.log2(np.array(r[:-1]) / np.array(r[1:]))
+    rates = []
+    for base in (step, step * 1e-3):
+        dz = base * dz0
+        r = [np.max(np.abs(grad_L(z + h * dz) - g0 - h * (H @ dz)))
+             for h in 2.0 ** -np.arange(4)]
+        rates.append(np.log2(np.array(r[:-1]) / np.array(r[1:])))
+    return np.concatenate(rates)
 
 
 def write_pinned_bar_model(d, toml: str, *, nx: int = 8, pin_points=([0, 4], [40, 4]),

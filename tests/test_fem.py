@@ -149,6 +149,28 @@ def test_material_interpolation_is_eq15(fem2d, rng):
     assert all(gk > 0 for gk in gain)  # each stiffened element adds energy
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_geometric_interpolation_ends_at_the_base_materials(dim, soft, stiff, rng):
+    """Stage 3's default interpolation (eq. 15 with w = (c^rho - 1)/(c - 1)): rho = 0 is the
+    soft material, rho = 1 the stiff one, and with every parameter of the stiff material c
+    times the soft one's (here c = 4), rho = 1/2 is the soft energy times sqrt(c)."""
+    from characterdesign.fem import interpolation_weight
+
+    mesh = grid2d(6, 2) if dim == 2 else box3d(3, 1, 1)
+    kw = {"unit": "mm", **({"thickness": 5.0} if dim == 2 else {})}
+    geo = FemModel(mesh, soft, stiff, interpolation="geometric", **kw)
+    lin = FemModel(mesh, soft, stiff, **kw)
+    x = mesh.vertices + 0.05 * rng.standard_normal(mesh.vertices.shape)
+    assert interpolation_weight(0.0, soft, stiff, "geometric") == 0.0
+    assert interpolation_weight(1.0, soft, stiff, "geometric") == pytest.approx(1.0, abs=1e-15)
+    e_soft, e_stiff = lin.energy(x, 0.0), lin.energy(x, 1.0)
+    assert e_stiff == pytest.approx(4.0 * e_soft, rel=1e-12)
+    assert geo.energy(x, 0.0) == pytest.approx(e_soft, rel=1e-12)
+    assert geo.energy(x, 1.0) == pytest.approx(e_stiff, rel=1e-12)
+    assert geo.energy(x, 0.5) == pytest.approx(2.0 * e_soft, rel=1e-12)
+    np.testing.assert_allclose(geo.grad(x, 1.0), lin.grad(x, 1.0), rtol=1e-10, atol=1e-14)
+
+
 @pytest.mark.parametrize("which", ["fem2d", "fem3d"])
 def test_inverted_element_gives_no_finite_energy(which, request):
     fem = request.getfixturevalue(which)
@@ -260,6 +282,25 @@ def test_pose_weights_are_checked():
     for bad in ([1.0, 2.0, 99.0], [-1.0, 1.0], [1.0], [np.nan, 1.0]):
         with pytest.raises(ProblemError, match="pose_weights"):
             TargetDistance(T, np.arange(3), pose_weights=bad)
+
+
+def test_table1_errors_and_weighted_distance_by_hand(fem2d):
+    """Table 1's metric on known offsets (3, 4 and 5 mm: max 5, mean 4, not the RMS), and
+    eq. 3's E_d with pose weights [1, 2]: 1/2 (|d_0|^2 + 2 |d_1|^2), as the built problem
+    evaluates it."""
+    from characterdesign.actuators import PinActuators, TargetDistance
+    from characterdesign.problem import build_problem
+
+    X = fem2d.mesh.vertices
+    pts = np.array([0, 5, 9])
+    off = np.array([[3.0, 0.0], [0.0, 4.0], [3.0, 4.0]])
+    T = np.stack([X[pts] + off, X[pts] - 0.5 * off])
+    td = TargetDistance(T, pts, pose_weights=[1.0, 2.0])
+    x = np.stack([X, X])
+    np.testing.assert_allclose(td.pose_errors(x), [[5.0, 4.0], [2.5, 2.0]], rtol=1e-12)
+    P = build_problem(fem2d, [td, PinActuators(pts)], n_poses=2, x_init=x)
+    d0, d1 = (off**2).sum(), (0.25 * off**2).sum()
+    assert P.distance_objective(P.pack(x)) == pytest.approx(0.5 * (d0 + 2.0 * d1), rel=1e-12)
 
 
 def test_compiled_gradient_kernel_is_differentiable_and_solves_the_same(soft, stiff, rng,

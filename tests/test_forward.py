@@ -24,6 +24,9 @@ def test_large_bend_reaches_equilibrium(soft):
     f[right, 1] = 0.3 * fem.force_scale / right.size
     r = simulate(fem, Loading(forces=f, prescribed_vertices=left, prescribed_positions=V[left]))
     assert r.residual <= r.tolerance
+    # The documented default: 1e-9 of the force scale (soft material only), not the
+    # tolerance the solver reports for itself.
+    assert r.tolerance == pytest.approx(1e-9 * fem.force_scale, rel=1e-12)
     assert np.min(fem.jdet(r.x)) > 0
     tip = r.x[right].mean(axis=0)
     assert tip[1] > 20.0  # a large deflection of a 60 mm bar

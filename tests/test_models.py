@@ -416,6 +416,7 @@ def test_alm_converges_where_its_round_off_floor_is_above_the_tolerance():
     r = solve(run.problem, "alm")
     assert r.success, r.status
     assert "least-squares multipliers" in r.status
+    assert r.history[-1]["stationarity"] <= 1e-9 and r.history[-1]["residual"] <= 1e-9
     assert r.objective == pytest.approx(run.result.objective, rel=1e-5)
     assert r.max_residual < 1e-8
 

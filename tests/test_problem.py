@@ -72,14 +72,16 @@ def test_taylor_jacobian_and_hessian(soft, stiff, with_rho, rng):
         return sigma * np.asarray(gf_).ravel() + J_.sparse().T @ lam
 
     gL = grad_L(z)
-    r_g, r_f, r_h = [], [], []
-    for h in 2.0 ** -np.arange(4):
-        r_g.append(np.max(np.abs(P.constraints(z + h * dz) - g0 - h * (J @ dz))))
-        r_f.append(abs(P.objective(z + h * dz) - float(f0) - h * float(np.asarray(gf).ravel() @ dz)))
-        r_h.append(np.max(np.abs(grad_L(z + h * dz) - gL - h * (H @ dz))))
-    for r in (r_g, r_f, r_h):
-        rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
-        assert np.all(rates > 1.8), rates
+    for scale in (1.0, 1e-3):  # small steps too: there a wrong O(h) term shows (conftest)
+        r_g, r_f, r_h = [], [], []
+        for h in scale * 2.0 ** -np.arange(4):
+            r_g.append(np.max(np.abs(P.constraints(z + h * dz) - g0 - h * (J @ dz))))
+            r_f.append(abs(P.objective(z + h * dz) - float(f0)
+                           - h * float(np.asarray(gf).ravel() @ dz)))
+            r_h.append(np.max(np.abs(grad_L(z + h * dz) - gL - h * (H @ dz))))
+        for r in (r_g, r_f, r_h):
+            rates = np.log2(np.array(r[:-1]) / np.array(r[1:]))
+            assert np.all(rates > 1.8), (scale, rates)
 
 
 def test_gauss_newton_hessian_is_objective_curvature_only(soft, stiff, rng):
@@ -240,6 +242,13 @@ def test_solve_checks_its_arguments_and_records_each_iterate_once(soft, stiff):
     assert r.success, r.status
     its = [h["iteration"] for h in r.history]
     assert its == list(range(r.iterations + 1)), its
+    import json
+
+    for res in (r, solve(P, "ipopt")):  # the documented history keys; JSON-ready
+        assert all({"iteration", "time", "objective", "residual", "stationarity"} <= set(h)
+                   for h in res.history)
+        d = json.loads(json.dumps(res.to_dict(history=True), allow_nan=False))
+        assert d["iterations"] == res.iterations and len(d["history"]) == len(res.history)
     Q = build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pins),
                             ClampActuators([left])], n_poses=2)
     with pytest.raises(ValueError, match="warm_start is a solution of a problem with"):

@@ -56,6 +56,38 @@ def test_kernel_distribution_sums_to_the_force(rng):
     assert w[near[0]] == pytest.approx(w[near[1]], rel=1e-12) and w[near].min() == w.max()
 
 
+def test_the_problems_sliding_force_is_eq10s_kernel_distribution(rng):
+    """The force the built problem applies for a sliding pin (its 'slide' contribution, a
+    function of the location and the force) is eq. 10's: q times kernel_weights at that
+    location, on the same vertices, the weights summing to 1 (the numeric kernel_weights alone
+    was tested before, not the symbolic one the NLP uses)."""
+    from characterdesign.problem import BuildContext
+
+    mesh = grid2d(20, 3, 40.0, 6.0)
+    fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)
+    locs = np.array([[12.3, 6.0], [40.0, 2.7]])
+    pins = SlidingPins(locs, np.zeros((1, 2, 2)))
+    ctx = BuildContext(fem, 1, mesh.vertices[None])
+    for blk in pins.blocks(ctx):
+        ctx._add_block(blk)
+    slides = [c for c in pins.contributions(ctx) if c.kind == "force"]
+    assert len(slides) == 2
+    for c in slides:
+        j = int(c.label.split()[2].split("[")[0])
+        for loc in (locs[j], locs[j] + [0.4, -0.3]):  # at and off the rest location
+            q = rng.standard_normal(2)
+            F = np.asarray(c.function(np.concatenate([loc, q]))).reshape(-1, 2)
+            verts = c.rows.reshape(-1, 2)[:, 0] // 2
+            idx, w = kernel_weights(mesh, loc)
+            want = np.zeros((verts.size, 2))
+            pos = {v: k for k, v in enumerate(verts)}
+            assert set(idx) <= set(pos)
+            for v, wk in zip(idx, w):
+                want[pos[v]] = wk * q
+            np.testing.assert_allclose(F, want, rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(F.sum(axis=0), q, rtol=1e-12)
+
+
 def _planted(point):
     mesh = grid2d(20, 3, 40.0, 6.0)
     fem = FemModel(mesh, get_material("silicone"), unit="mm", thickness=5.0)

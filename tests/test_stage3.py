@@ -188,6 +188,41 @@ def test_material_terms_derivatives(interpolation, rng):
 
 
 
+def test_material_regularizers_by_hand():
+    """Eq. 16-18 on a 6 x 2 grid (24 triangles): a constant layout is smooth (R_smooth 0);
+    one stiff element j gives R_smooth = L^2 k / m (1 + sum over its facet neighbours i of
+    1 / deg(i)^2), each neighbour's mean taken over its own neighbours; R_soft and R_mat
+    count rho^2 and rho (1 - rho)."""
+    from characterdesign.problem import BuildContext
+
+    soft = get_material("silicone")
+    fem = FemModel(grid2d(6, 2), soft, Material("stiff", mu=4 * soft.mu, kappa=4 * soft.kappa),
+                   unit="mm", thickness=5.0)
+    mesh = fem.mesh
+    ctx = BuildContext(fem, 1, mesh.vertices[None])
+    for blk in MaterialWeights(0.5).blocks(ctx):
+        ctx._add_block(blk)
+    m, L2 = mesh.n_cells, mesh.bbox_size ** 2
+
+    def value(term, rho):
+        (c,) = term.contributions(ctx)
+        return float(c.function(rho))
+
+    A = mesh.adjacency.tocsr()
+    deg = np.diff(A.indptr)
+    for j in (0, m // 2):  # a corner element and an inner one
+        rho = np.zeros(m)
+        rho[j] = 1.0
+        nbrs = A.indices[A.indptr[j]:A.indptr[j + 1]]
+        want = 1.0 + sum(1.0 / deg[i] ** 2 for i in nbrs)
+        assert value(SmoothMaterial(0.7), rho) == pytest.approx(L2 * 0.7 / m * want, rel=1e-12)
+    assert value(SmoothMaterial(0.7), np.full(m, 0.3)) == pytest.approx(0.0, abs=1e-12)
+    rho = np.linspace(0.0, 1.0, m)
+    assert value(SoftMaterial(0.2), rho) == pytest.approx(L2 * 0.2 / m * (rho**2).sum())
+    assert value(BinaryPenalty(3.0), rho) == pytest.approx(
+        L2 * 3.0 / m * (rho * (1 - rho)).sum())
+
+
 def test_smoothness_hessian_given_equals_casadis(rng, monkeypatch):
     """R_smooth gives its constant Hessian (2 M^T M, scaled) instead of letting casadi
     differentiate it: the built problems agree with the differentiated one at a random point

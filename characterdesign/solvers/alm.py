@@ -238,6 +238,8 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         history.append({"iteration": total_it, "outer": outer, "objective": f,
                         "residual": float(np.max(np.abs(g))) if g.size else 0.0,
                         "stationarity": pg_end, "mu": mu, "time": time.perf_counter() - t0})
+    elif success and history:  # converged at the recorded point: its stationarity is the met one
+        history[-1]["stationarity"] = pgL
     secs = time.perf_counter() - t0
     res = SolveResult(
         solver="alm" if hessian == "exact" else "alm-gn", z=z, values=problem.unpack(z),

@@ -28,7 +28,10 @@ class SolveResult:
     iterations : solver iterations (ALM: total inner Newton iterations).
     factorizations : KKT / Newton-matrix factorizations where known, else None.
     seconds : wall time of the solve.
-    history : per-iteration records (dicts with at least ``objective`` and ``residual``).
+    history : one record per iterate (the start included), every solver's with ``iteration``,
+        ``time`` [s since the solve started], ``objective``, ``residual`` (max scaled |g|)
+        and ``stationarity`` (scaled); IPOPT's also ``regularization``, ALM's ``outer`` and
+        ``mu``.
     multipliers : (n_constraints,) constraint multipliers in IPOPT's convention
         (L = f + lam . g), for warm starts.
     """
@@ -52,6 +55,20 @@ class SolveResult:
     def x(self) -> np.ndarray:
         """(n_poses, n, d) equilibrium positions [model unit]."""
         return self.values["x"]
+
+    def to_dict(self, *, history: bool = False) -> dict:
+        """The scalar fields as JSON-ready Python values (``name`` for ``solver``), with
+        ``history`` on request; the arrays (z, values, multipliers) are left out."""
+        d = {"name": self.solver, "status": self.status, "success": bool(self.success),
+             "iterations": int(self.iterations),
+             "factorizations": None if self.factorizations is None else int(self.factorizations),
+             "seconds": float(self.seconds), "objective": float(self.objective),
+             "distance": float(self.distance), "max_residual": float(self.max_residual)}
+        if history:
+            d["history"] = [{k: (float(v) if isinstance(v, (float, np.floating)) else
+                                 int(v) if isinstance(v, (int, np.integer)) else v)
+                             for k, v in h.items()} for h in self.history]
+        return d
 
     def summary(self) -> str:
         ok = "converged" if self.success else "NOT CONVERGED"
