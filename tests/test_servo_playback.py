@@ -375,6 +375,42 @@ def test_calibrate_takes_present_positions_as_zero(tmp_path, rig):
         emu.stop()
 
 
+def test_calibration_records_the_design_and_play_refuses_another(tmp_path, rig):
+    """`servo calibrate RESULT_DIR` records the design's rest lengths in the calibrated rig;
+    a design whose rest lengths differ (strings tied for another design: every length would be
+    off by the difference) is then refused before anything moves, the recorded one plays."""
+    emu = start_emulator(rig, positions=(1500, 2200, 1900, 2600, 2048))
+    try:
+        folder = write_design(tmp_path / "result", REST, POSES)
+        rig_file = tmp_path / "rig.toml"
+        rig_file.write_text(rig_to_toml(rig))
+        cal = tmp_path / "calibrated.toml"
+        args = build_parser().parse_args(["servo", "calibrate", str(folder), "--rig", str(rig_file), "--port",
+                                          emu.port, "--yes", "--output", str(cal)])
+        assert run(args, stdout=io.StringIO(), stderr=io.StringIO()) == 0
+        assert [s.calibrated_rest_length_mm for s in load_rig(cal).strings] == REST
+    finally:
+        emu.stop()
+    other = write_design(tmp_path / "other", [r + 0.5 for r in REST], POSES)
+    for design, code in ((folder, 0), (other, 1)):
+        out, err = io.StringIO(), io.StringIO()
+        args = build_parser().parse_args(["servo", "play", str(design), "--rig", str(cal), "--port",
+                                          str(tmp_path / "no-such-device"), "--dry-run", "--seconds-per-pose", "0.3"])
+        assert run(args, stdout=out, stderr=err) == code, err.getvalue()
+    assert "calibrated for rest length 100.000 mm, this design's is 100.500 mm" in err.getvalue()
+    # Calibrating without a design records nothing (and says so): nothing is checked.
+    emu = start_emulator(rig)
+    try:
+        out = io.StringIO()
+        args = build_parser().parse_args(["servo", "calibrate", "--rig", str(cal), "--port", emu.port, "--yes",
+                                          "--output", str(tmp_path / "plain.toml")])
+        assert run(args, stdout=out, stderr=io.StringIO()) == 0
+        assert "records no design" in out.getvalue()
+        assert all(s.calibrated_rest_length_mm is None for s in load_rig(tmp_path / "plain.toml").strings)
+    finally:
+        emu.stop()
+
+
 def test_cli_scan_reports_missing_servo(tmp_path, rig):
     emu = start_emulator(make_rig(n=4))  # servo 5 is not on the bus
     try:

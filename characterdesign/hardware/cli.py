@@ -12,6 +12,7 @@ when interrupted (130 for Ctrl-C, 143 for SIGTERM).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import pathlib
 import sys
@@ -52,7 +53,9 @@ def add_servo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
 
     p = sub.add_parser("calibrate", help="take the present positions (character at rest) as zero; write limits")
     p.add_argument("result_dir", nargs="?", default=None, metavar="RESULT_DIR",
-                   help="optional: check the design in RESULT_DIR against the calibrated rig")
+                   help="optional, recommended: the design the strings are tied for; checked against the rig, "
+                        "and its rest lengths recorded in the calibrated rig (`servo play` then refuses a design "
+                        "with other rest lengths)")
     common(p)
     p.add_argument("--output", default=None,
                    help="calibrated rig file to write (default: <rig>_calibrated.toml beside the rig)")
@@ -255,6 +258,15 @@ def _calibrate(args, out: TextIO) -> int:
     from .rig import rig_to_toml
 
     rig = _load(args)
+    rest = None
+    if args.result_dir is not None:  # the design the strings are tied for: checked, recorded
+        from .design import load_string_design
+        from .mapping import validate_design
+
+        design = load_string_design(args.result_dir)
+        validate_design(design, dataclasses.replace(rig, strings=tuple(
+            dataclasses.replace(s, calibrated_rest_length_mm=None) for s in rig.strings)))
+        rest = list(design.rest_length_mm)
     if not args.yes and not args.dry_run:
         print("Calibration: switch on the servo power, put the character in its REST pose with every string just "
               "taut (torque stays off; turn the spools by hand), then press Enter (Ctrl-C to abort).", file=out)
@@ -264,7 +276,10 @@ def _calibrate(args, out: TextIO) -> int:
             print("no confirmation on stdin; use --yes to calibrate without asking", file=out)
             return 2
     bus = _bus(rig, args)
-    new_rig, notes = calibrate(bus, rig)
+    new_rig, notes = calibrate(bus, rig, rest)
+    if rest is None:
+        notes.append("no RESULT_DIR given: the calibrated rig records no design, so `servo play` cannot check "
+                     "that a design's rest lengths are the ones the strings were tied for")
     for line in notes:
         print(line, file=out)
     output = pathlib.Path(args.output) if args.output else \

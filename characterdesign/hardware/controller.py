@@ -671,17 +671,19 @@ def scan(bus: ServoBus, rig: Rig, broadcast: bool = True) -> list[ScanEntry]:
     return entries
 
 
-def calibrate(bus: ServoBus, rig: Rig) -> tuple[Rig, list[str]]:
+def calibrate(bus: ServoBus, rig: Rig, rest_length_mm=None) -> tuple[Rig, list[str]]:
     """Take the present positions (character at rest, torque off) as the new zero offsets.
 
-    Writes the EEPROM limits for the new zeros and verifies them. Returns the calibrated rig
-    and notes for the user. Nothing moves: torque stays off.
+    ``rest_length_mm``: the rest lengths of the design the strings are tied for (one per
+    string), recorded in the calibrated rig so that playing another design is refused; None:
+    no record. Writes the EEPROM limits for the new zeros and verifies them. Returns the
+    calibrated rig and notes for the user. Nothing moves: torque stays off.
     """
     notes: list[str] = []
     with signal_guard(), ServoSession(bus, rig, configure=False) as session:
         state = bus.read_state(rig.servo_ids)
         zeros = {sid: state[sid].position for sid in rig.servo_ids}
-        new_rig = with_zero_offsets(rig, zeros)
+        new_rig = with_zero_offsets(rig, zeros, rest_length_mm)
         table = rig.servo.table
         for k, s in enumerate(new_rig.strings):
             old = rig.strings[k].zero_offset

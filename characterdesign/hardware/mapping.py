@@ -22,6 +22,9 @@ __all__ = ["check_design", "goal_ticks", "lengths_from_ticks", "validate_design"
 TENSION_TOLERANCE_N = 1e-6
 """Tensions down to minus this are treated as zero (solver round-off) [N]."""
 TRAVEL_TOLERANCE_MM = 1e-9
+# How far a design's rest length may be from the one the rig was calibrated for [mm]: the
+# strings are tied for one design; another one's lengths would all be off by the difference.
+CALIBRATION_TOLERANCE_MM = 0.1
 
 
 def goal_ticks(rig: Rig, rest_length_mm: Sequence[float], length_mm: np.ndarray) -> np.ndarray:
@@ -61,7 +64,9 @@ def lengths_from_ticks(rig: Rig, rest_length_mm: Sequence[float], ticks: Sequenc
 def check_design(design: StringDesign, rig: Rig) -> list[str]:
     """Every way the design's poses break the rig's limits, one message each.
 
-    Checks, per pose and string: the winding is inside ``travel_mm``, the goal is inside the
+    Checks, per string, that the design's rest length is the one the rig was calibrated for
+    (if ``calibrated_rest_length_mm`` records it), and per pose and string: the winding is
+    inside ``travel_mm``, the goal is inside the
     tick limits, the tension is not negative, not above ``max_tension_n``, and the motor current
     it needs (``T r / k_t``) is below the servo current limit. Returns an empty list if the
     design can be played.
@@ -71,6 +76,12 @@ def check_design(design: StringDesign, rig: Rig) -> list[str]:
                 f"{len(rig.strings)} [[strings]] entries"]
     out: list[str] = []
     rest = design.rest_length_mm
+    for k, s in enumerate(rig.strings):
+        cal = s.calibrated_rest_length_mm
+        if cal is not None and abs(rest[k] - cal) > CALIBRATION_TOLERANCE_MM:
+            out.append(f"{rig.label(k)}: the rig was calibrated for rest length {cal:.3f} mm, "
+                       f"this design's is {rest[k]:.3f} mm: the strings are tied for another "
+                       "design; tie them for this one and run `servo calibrate` with it")
     for pose in design.poses:
         ticks = goal_ticks(rig, rest, np.asarray(pose.length_mm))
         for k, s in enumerate(rig.strings):

@@ -21,7 +21,7 @@ import dataclasses
 import math
 import pathlib
 import tomllib
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 __all__ = [
     "CONTROL_TABLES",
@@ -333,8 +333,18 @@ class StringServo:
     """Motor torque per ampere at the output shaft [N m/A] (XM430-W350: about 1.78)."""
     name: str = ""
     """Label used in messages and logs (default: ``string<k>``)."""
+    calibrated_rest_length_mm: float | None = None
+    """Rest length [mm] of the design the rig was calibrated for (``servo calibrate
+    RESULT_DIR`` records it): ``zero_offset`` is this string at that length. A design with
+    another rest length is refused (the strings are tied for another design). None: calibrated
+    without a design, not checked."""
 
     def __post_init__(self) -> None:
+        if self.calibrated_rest_length_mm is not None and (
+                not _is_number(self.calibrated_rest_length_mm)
+                or self.calibrated_rest_length_mm <= 0):
+            raise ValueError(f"calibrated_rest_length_mm = {self.calibrated_rest_length_mm!r}: "
+                             "must be > 0 [mm]")
         if not _is_int(self.servo_id) or not 0 <= self.servo_id <= 252:
             raise ValueError(f"servo_id = {self.servo_id!r}: must be an integer in 0..252")
         if not _is_number(self.spool_radius_mm) or self.spool_radius_mm <= 0:
@@ -468,7 +478,7 @@ _TOP_KEYS = {"name", "description", "bus", "servo", "motion", "strings"}
 _SERVO_KEYS = {"table", "table_overrides", "operating_mode", "current_limit_ma", "velocity_limit_rpm",
                "shutdown", "return_delay_us", "torque_constant_nm_per_a"}
 _STRING_KEYS = {"servo_id", "name", "spool_radius_mm", "zero_offset", "direction", "travel_mm",
-                "max_tension_n", "torque_constant_nm_per_a"}
+                "max_tension_n", "torque_constant_nm_per_a", "calibrated_rest_length_mm"}
 
 
 def _check_keys(section: str, data: Mapping[str, Any], allowed: set[str]) -> None:
@@ -577,11 +587,18 @@ def load_rig(path: str | pathlib.Path) -> Rig:
     return rig_from_dict(data, source=str(path))
 
 
-def with_zero_offsets(rig: Rig, zero_offsets: Mapping[int, int]) -> Rig:
-    """A copy of ``rig`` with new ``zero_offset`` values, keyed by servo ID (validated again)."""
+def with_zero_offsets(rig: Rig, zero_offsets: Mapping[int, int],
+                      rest_length_mm: Sequence[float] | None = None) -> Rig:
+    """A copy of ``rig`` with new ``zero_offset`` values, keyed by servo ID (validated again),
+    and the rest lengths of the design they were taken for (one per string; None: no design,
+    the record is cleared)."""
+    if rest_length_mm is not None and len(rest_length_mm) != len(rig.strings):
+        raise ValueError(f"{len(rest_length_mm)} rest lengths for {len(rig.strings)} strings")
     strings = tuple(
-        dataclasses.replace(s, zero_offset=int(zero_offsets.get(s.servo_id, s.zero_offset)))
-        for s in rig.strings)
+        dataclasses.replace(s, zero_offset=int(zero_offsets.get(s.servo_id, s.zero_offset)),
+                            calibrated_rest_length_mm=None if rest_length_mm is None
+                            else float(rest_length_mm[k]))
+        for k, s in enumerate(rig.strings))
     return dataclasses.replace(rig, strings=strings)
 
 
@@ -635,5 +652,6 @@ def rig_to_toml(rig: Rig, header: str = "") -> str:
         lines.append("")
         lines.append("[[strings]]")
         for f in dataclasses.fields(StringServo):
-            lines.append(f"{f.name} = {_toml_value(getattr(s, f.name))}")
+            if getattr(s, f.name) is not None:  # TOML has no null: an unset record is left out
+                lines.append(f"{f.name} = {_toml_value(getattr(s, f.name))}")
     return "\n".join(lines) + "\n"
