@@ -251,6 +251,7 @@ def bench_problem(sp_: StageProblem, solvers=BENCH_SOLVERS, *, tol: float = 1e-8
         try:
             z, ok, status, its, secs, hist = _run_solver(P, solver, tol, ctol, time_limit)
         except Exception as exc:  # a solver that cannot run on this problem is a result too
+            # (an error row; the CLIs then exit 1)
             log.warning("%s on %s failed: %s", solver, m.name, exc)
             z, ok, status, its, secs, hist = P.z0, False, f"error: {exc}", 0, math.nan, []
         it_tol, t_tol = time_to_tolerance(hist, tol, ctol)
@@ -279,13 +280,16 @@ def bench_problem(sp_: StageProblem, solvers=BENCH_SOLVERS, *, tol: float = 1e-8
 
 def check_settings(tol, constr_tol=None, time_limit=None) -> None:
     """Raise ValueError unless tol (and constr_tol) are finite numbers > 0 and time_limit is
-    None or a number > 0: a bad setting would make every run an error row."""
+    None, inf (both: no limit) or a number > 0: a bad setting would make every run an error
+    row."""
     for name, v in (("tol", tol), ("constr_tol", constr_tol), ("time_limit", time_limit)):
         if v is None and name != "tol":
             continue
         if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (
-                math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+                (math.isfinite(v) or (name == "time_limit" and v == math.inf)) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0"
+                             + (" or inf (no limit)" if name == "time_limit" else "")
+                             + f", got {v!r}")
 
 
 def errored(df) -> list[str]:
@@ -325,6 +329,8 @@ def bench_models(model_dirs, solvers=BENCH_SOLVERS, stage: str = "actuation", *,
     if unknown:
         raise ValueError(f"unknown solvers {unknown}; use some of {', '.join(BENCH_SOLVERS)}")
     check_settings(tol, constr_tol, time_limit)
+    if time_limit == math.inf:
+        time_limit = None
     ctol = tol if constr_tol is None else constr_tol
     rows, histories = [], {}
     for d in model_dirs:
@@ -518,7 +524,7 @@ def add_bench_parser(sub) -> None:
     b.add_argument("--out", default="bench", help="folder for bench.md, bench.csv and the "
                                                   "convergence plots (default: ./bench)")
     b.add_argument("--time-limit", type=float, default=600.0,
-                   help="wall-time budget per solver run [s] (default 600)")
+                   help="wall-time budget per solver run [s] (default 600; inf: none)")
     b.add_argument("--tol", type=float, default=1e-8,
                    help="common tolerance on the stationarity (scaled NLP, default 1e-8)")
     b.add_argument("--constr-tol", type=float, default=None,

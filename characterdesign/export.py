@@ -750,7 +750,7 @@ def _build_3mf(shells, names, unit: str, size: float, object_name: str = "design
         raise ExportError("lib3mf finds the design's object not manifold and oriented")
     model.AddBuildItem(obj, wrapper.GetIdentityTransform())
     att = model.AddAttachment(_PRUSA_CONFIG, _PRUSA_REL)
-    att.ReadFromBuffer(bytearray(_prusa_config(obj.GetResourceID(), object_name,
+    att.ReadFromBuffer(bytearray(_prusa_config(obj.GetModelResourceID(), object_name,
                                                parts).encode()))
     writer = model.QueryWriter("3mf")
     # lib3mf stores float32 and writes 6 decimals by default (1e-7 becomes 0): ask for enough
@@ -859,8 +859,8 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
     actuator_points : (k, d) array, optional
         Rest positions of the actuators [unit]: ``actuators.csv``, and pin holes in 2D.
     material_names : (str, str)
-        Names of the soft and the stiff material: STL/3MF object names, 3MF base materials,
-        file names (``<soft>.stl``, ``<stiff>.stl``, ``<stiff>_regions.svg|dxf``).
+        Names of the soft and the stiff material: STL solid names, 3MF base materials and part
+        names (in PrusaSlicer's config), file names (``<soft>.stl``, ``<stiff>.stl``, ``<stiff>_regions.svg|dxf``).
     pin_hole_diameter : float, optional
         Pin hole diameter [unit] in 2D; default 0.02 x ``mesh.bbox_size``. Ignored in 3D.
     fix_labels : bool
@@ -1039,7 +1039,9 @@ def read_3mf_materials(path) -> list[str]:
 def read_3mf_objects(path) -> list[tuple[str, str | None, np.ndarray, np.ndarray]]:
     """Mesh objects of a 3MF file: ``[(name, material name or None, V (n, 3), F (k, 3))]``.
 
-    Coordinates are in the file's unit (3MF stores float32).
+    The material is the object-level one: the default of triangles that carry none
+    (:func:`read_3mf_parts` splits an object by its triangles' materials, as in
+    ``design.3mf``). Coordinates are in the file's unit (3MF stores float32).
     """
     return _read_3mf(path)[1]
 

@@ -406,9 +406,10 @@ def test_alm_converges_from_the_feasible_start_at_its_default_tolerance():
 
 
 def test_alm_converges_where_its_round_off_floor_is_above_the_tolerance():
-    """questionmark2d's clamps: ALM reaches the optimum at mu 1e5, where lambda - mu g's
-    round-off (~1.5e-7) is above the capped tolerance; it ran all 60 outer steps and ended NOT
-    CONVERGED there. The least-squares multipliers meet the tolerance."""
+    """questionmark2d's clamps: ALM reached the optimum at mu 1e5 by outer step 13, where
+    lambda - mu g's round-off (|pg| 1.2-2.4e-7) is above the tolerance (1e-9; 1e-7 with the
+    old 100x allowance); it ran the other 47 of its 60 outer steps (230 iterations) and ended
+    NOT CONVERGED there. The least-squares multipliers meet the tolerance."""
     from characterdesign import solve
 
     run = design_model(load_model(MODELS / "questionmark2d"), solver="ipopt",

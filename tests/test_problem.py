@@ -255,9 +255,11 @@ def test_solve_checks_its_arguments_and_records_each_iterate_once(soft, stiff):
         solve(Q, "ipopt", warm_start=r)
     with pytest.raises(ValueError, match="give z0 or warm_start, not both"):
         solve(P, "ipopt", warm_start=r, z0=P.z0)
-    # Every solver takes constr_tol: IPOPT's loose constraint tolerance ends it earlier.
-    tight, loose = (solve(P, "ipopt-gn", tol=1e-9, constr_tol=c) for c in (1e-12, 1e-2))
-    assert tight.max_residual <= 1e-12 and loose.iterations <= tight.iterations
+    # Every solver takes constr_tol; IPOPT's can only tighten its overall tol (which bounds
+    # the constraint violation too): at tol 1e-3 it ends at residual ~6e-8 without, below
+    # 1e-12 with constr_tol 1e-12.
+    plain, tight = (solve(P, "ipopt-gn", tol=1e-3, constr_tol=c) for c in (None, 1e-12))
+    assert tight.max_residual < 1e-12 < plain.max_residual
 
 
 def test_ipopt_gn_exact_max_iter_bounds_its_solves_together(soft, stiff):
@@ -274,6 +276,8 @@ def test_ipopt_gn_exact_max_iter_bounds_its_solves_together(soft, stiff):
     assert free.success and free.iterations > 4, (free.iterations, free.status)
     r = solve(P, "ipopt-gn-exact", max_iter=4, **kw)
     assert r.iterations == 4 and not r.success, (r.iterations, r.status)
+    # The exact solve got the 2 iterations left and failed: the result is the switch point.
+    assert "the result is the switch point" in r.status and r.max_residual < 10.0
     assert [h["iteration"] for h in r.history] == list(range(5))
 
 

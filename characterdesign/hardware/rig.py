@@ -344,7 +344,7 @@ class StringServo:
                 not _is_number(self.calibrated_rest_length_mm)
                 or self.calibrated_rest_length_mm <= 0):
             raise ValueError(f"calibrated_rest_length_mm = {self.calibrated_rest_length_mm!r}: "
-                             "must be > 0 [mm]")
+                             "must be a finite number > 0 [mm]")
         if not _is_int(self.servo_id) or not 0 <= self.servo_id <= 252:
             raise ValueError(f"servo_id = {self.servo_id!r}: must be an integer in 0..252")
         if not _is_number(self.spool_radius_mm) or self.spool_radius_mm <= 0:

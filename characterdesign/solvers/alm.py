@@ -75,8 +75,8 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     tol : tolerance on the projected gradient of the Lagrangian (scaled NLP), met with the
         multiplier estimate lambda - mu g or, at a feasible point, with the least-squares
         multipliers of the variables off their bounds (which carry no mu-amplified
-        round-off; the status says which, and the round-off floor mu ||J||_1 1e-14 of the
-        first). Success means this test and ``constr_tol`` were met, as for IPOPT.
+        round-off; the status then names them and gives the first estimate's value and its
+        round-off floor mu ||J||_1 1e-14). Success means this test and ``constr_tol`` were met, as for IPOPT.
     constr_tol : tolerance on max |g| (scaled); default ``tol``.
     mu0, mu_factor, mu_max : penalty weight schedule.
     decrease : the multipliers are updated when max |g| fell below ``decrease`` times its
@@ -88,7 +88,8 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         same records as ``SolveResult.history``), so a caller that interrupts the solve keeps
         them. Each record: iteration, outer, time [s since start], objective, residual
         (max |g|), stationarity (projected gradient of Lambda, i.e. of the Lagrangian with the
-        multiplier estimate lambda - mu g), mu.
+        multiplier estimate lambda - mu g; in the last record of a solve that converged with
+        the least-squares multipliers, with those), mu.
     """
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")

@@ -140,7 +140,8 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         multipliers are used with IPOPT's warm-start options.
     tol : overall tolerance on the scaled NLP (stationarity and constraint violation).
     constr_tol : tolerance on the constraint violation alone (IPOPT's ``constr_viol_tol``;
-        default ``tol``), as for the other solvers.
+        default ``tol``). IPOPT's overall ``tol`` bounds the violation too, so this can only
+        tighten the test, not loosen it (unlike ALM's and L-BFGS-B's).
     max_iter : iteration limit.
     options : further IPOPT options (override the defaults).
     shift_always : factorize only shifted KKT matrices (W + delta I, delta > 0: IPOPT's
@@ -350,7 +351,8 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     solve is warm-started there. If it does not converge, Gauss-Newton resumes from the switch
     point. ``max_iter`` (default: IPOPT's, 500) is the iteration limit of the solves
     together: each later one gets what is left (none left: the result so far, not a
-    success). Each solve gets ``options``, ``shift_always`` and ``stop_diverged``
+    success; after a failed exact solve, at the switch point). Each solve gets ``options``,
+    ``shift_always`` and ``stop_diverged``
     (see :func:`solve_ipopt`; a Gauss-Newton solve it stops is the result); a
     ``max_wall_time`` in ``options`` holds for the solves together (each later one gets what
     is left of it, and a solve it cuts is the result, with IPOPT's status);
@@ -379,10 +381,12 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
         left = float(budget) - (time.perf_counter() - t_start)
         return {**out, "options": {**out.get("options", options), "max_wall_time": max(left, 1e-3)}}
 
-    def out_of_iterations(parts: list) -> SolveResult:
-        last = dataclasses.replace(parts[-1], success=False,
-                                   status="Maximum_Iterations_Exceeded")
-        log.warning("ipopt-gn-exact: its %d iterations are used up", total_iter)
+    def out_of_iterations(parts: list, note: str = "") -> SolveResult:
+        # The Gauss-Newton switch point is the result when the exact solve failed (the point
+        # Gauss-Newton would have resumed from), else the last solve's point.
+        last = dataclasses.replace(parts[0] if note else parts[-1], success=False,
+                                   status="Maximum_Iterations_Exceeded" + note)
+        log.warning("ipopt-gn-exact: its %d iterations are used up%s", total_iter, note)
         return _joined(name, parts, last)
 
     gn = solve_ipopt(problem, hessian="gauss-newton", z0=z0, warm_start=warm_start,
@@ -397,10 +401,11 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     ex = solve_ipopt(problem, hessian="exact", warm_start=gn, **left)
     if ex.success or "WallTime" in ex.status:
         return _joined(name, [gn, ex], ex)
-    log.warning("ipopt-gn-exact: the exact-Hessian solve did not converge (%s); Gauss-Newton "
-                "resumes from the switch point", ex.status)
     left = rest_of_budget([gn, ex])
     if left is None:
-        return out_of_iterations([gn, ex])
+        return out_of_iterations([gn, ex], f" (the exact-Hessian solve did not converge: "
+                                           f"{ex.status}; the result is the switch point)")
+    log.warning("ipopt-gn-exact: the exact-Hessian solve did not converge (%s); Gauss-Newton "
+                "resumes from the switch point", ex.status)
     rest = solve_ipopt(problem, hessian="gauss-newton", warm_start=gn, **left)
     return _joined(name, [gn, ex, rest], rest)

@@ -672,7 +672,7 @@ def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
     secs = time.perf_counter() - t0
     success = ev.stationarity <= tol and ev.residual <= ctol
     if success:
-        status = f"converged (stationarity {ev.stationarity:.2e}, residual {ev.residual:.2e})"
+        status = f"stationarity {ev.stationarity:.2e}, residual {ev.residual:.2e}"
     elif stop["reason"] == "time limit reached":
         status = f"time limit {time_limit:g} s reached (stationarity {ev.stationarity:.2e})"
     else:
