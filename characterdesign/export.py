@@ -32,9 +32,10 @@ Manifold shells
     warns.
 
 Every file is computed and checked before the first one is written, so a refused export
-writes nothing. Each file is written atomically (a temporary file in the same folder, then
-:func:`os.replace`): a write that fails leaves neither a partial nor a temporary file (files
-of the same export written before it stay).
+writes nothing. The files are written into a hidden staging folder inside the output folder
+first and moved into place (:func:`os.replace`) only when every one was written: a write that
+fails (a full disk) leaves the folder as it was, with neither a partial, a temporary nor a
+mix of this and an earlier export's files.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ import csv
 import io
 import logging
 import math
+import os
+import shutil
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from itertools import combinations
@@ -1013,12 +1017,22 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
                 warnings.append(f"{stale} is left from an earlier export and does not belong "
                                 "to this layout")
 
-    # ---- write
+    # ---- write: all into a staging folder, then moved into place together
     out.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(dir=out, prefix=".export-"))
     files: dict[str, Path] = {}
-    for name, job in jobs:
-        files[name] = job(out / name)
-        log.info("wrote %s", files[name])
+    try:
+        for name, job in jobs:
+            job(staging / name)
+        for name, _ in jobs:
+            dest = out / name
+            if dest.exists():  # keep the mode of the file replaced, as _atomic_write does
+                os.chmod(staging / name, dest.stat().st_mode & 0o7777)
+            os.replace(staging / name, dest)
+            files[name] = dest
+            log.info("wrote %s", dest)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
     for w in warnings:
         log.warning("%s", w)
     lab_ro = labels.copy()

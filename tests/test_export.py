@@ -319,11 +319,15 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
             fh.write("0\nSECTION\n")  # a partial file, then a crash
         raise OSError("disk full")
 
+    svg_before = first.files["stiff_regions.svg"].read_bytes()
     monkeypatch.setattr(ezdxf.document.Drawing, "saveas", broken_saveas)
     with pytest.raises(OSError, match="disk full"):
         export_fabrication(mesh, 1 - rho, tmp_path)
     assert first.files["stiff_regions.dxf"].read_bytes() == before  # old file intact
+    # ... and so is the SVG written before the DXF failed: no mix of two layouts
+    assert first.files["stiff_regions.svg"].read_bytes() == svg_before
     assert no_temp_files(tmp_path) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(first.files)
 
 
 def test_2d_points_outside_are_named_with_their_distance(tmp_path):
