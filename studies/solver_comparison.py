@@ -43,7 +43,8 @@ the same tolerances. **Time to tol** is the wall time, from the solver's start (
 IPOPT's `nlpsol` creation included), of the first iterate in the solver's own history with
 max |g| <= constr_tol and stationarity <= tol on the scaled NLP. Stationarity is the max-norm
 of the projected Lagrangian gradient with the solver's multiplier estimate (IPOPT: its dual
-infeasibility; ALM: lambda - mu g; L-BFGS-B: the adjoint multipliers). The column
+infeasibility; ALM: lambda - mu g, and at its last, converged iterate the least-squares
+multipliers when those met its tolerance; L-BFGS-B: the adjoint multipliers). The column
 *stationarity (adjoint)* recomputes it at every solver's final point with one common estimate,
 the adjoint multipliers. *success* is each solver's own verdict; *objective* is the scaled NLP
 objective (E_d / L^2), *E_d* eq. 3 in model units^2.
@@ -52,6 +53,8 @@ Solvers:
 - `ipopt`: IPOPT 3.14 (MUMPS), exact Lagrangian Hessian.
 - `ipopt-gn`: IPOPT, Gauss-Newton Hessian (objective curvature only); IPOPT still tests the
   exact first-order conditions.
+- `ipopt-gn-exact`: IPOPT with the Gauss-Newton Hessian until the max scaled residual is
+  small, then the exact Hessian warm-started there (Gauss-Newton again if that fails).
 - `alm`: the paper's augmented Lagrangian method (section 4.2), projected Newton inner solves.
 - `lbfgsb`: reduced space. The positions are eliminated by a forward Newton solve of all
   constraint rows for the current design (clamp rows included), warm-started with a tangent
