@@ -14,7 +14,8 @@ writes what a printer or a cutter needs:
     arranged the two apart and printed them with one extruder); ``actuators.csv``.
 2D (triangles)
     ``<stiff>_regions.svg`` and ``<stiff>_regions.dxf``: the stiff regions as closed polygons
-    (outer loops counter-clockwise, holes clockwise, in model coordinates), the outline of the
+    (outer loops counter-clockwise, holes clockwise, in model coordinates; the SVG stores
+    y as -model y so that it draws y up), the outline of the
     whole character, and pin holes at the actuator points; ``actuators.csv``.
 Always
     ``layout.vtu``: the rest mesh with cell data ``material`` (0 soft, 1 stiff) as fabricated.

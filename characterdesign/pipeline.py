@@ -243,7 +243,10 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
             if dist <= match_tol * model.size:
                 break
         per_pose.append(rec)
-    worst = max((p["distance"] for p in per_pose), default=0.0)
+    # A pose that failed has no distance: then neither has the design (Python's max skips a
+    # NaN that is not first, and reported a finite worst beside a failed pose).
+    worst = (float("nan") if not all(p["converged"] for p in per_pose)
+             else max((p["distance"] for p in per_pose), default=0.0))
     rel = worst / model.size if np.isfinite(worst) else float("nan")
     return {"poses": per_pose, "max_distance": worst, "relative": rel,
             "tolerance": match_tol,

@@ -422,6 +422,30 @@ def test_alm_converges_where_its_round_off_floor_is_above_the_tolerance():
     assert r.max_residual < 1e-8
 
 
+def test_a_failed_resimulation_pose_leaves_no_finite_worst_distance(monkeypatch):
+    """bar2d's second pose fails to re-simulate: max_distance and relative are NaN (null in
+    design.json), not the worst of the other poses (Python's max skipped the NaN)."""
+    import characterdesign.pipeline as pl
+    from characterdesign.forward import ForwardSolveError
+
+    run = design_model(load_model(BAR))
+    calls = []
+    inner = pl.simulate
+
+    def flaky(fem, loading, rho=None, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise ForwardSolveError("planted failure", iterations=3, residual=1.0,
+                                    load_fraction=0.5)
+        return inner(fem, loading, rho, **kw)
+
+    monkeypatch.setattr(pl, "simulate", flaky)
+    st = run.stages[-1]
+    r = pl.resimulate(run.fem, run.model, st.problem, st.result, st.terms)
+    assert [p["converged"] for p in r["poses"]] == [True, False, True]
+    assert np.isnan(r["max_distance"]) and np.isnan(r["relative"]) and not r["ok"]
+
+
 def test_simulate_command_holds_pins_at_targets(capsys, monkeypatch):
     import characterdesign.forward as fwd
 
