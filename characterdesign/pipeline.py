@@ -379,6 +379,16 @@ def stage_config(model: Model, table: str, cls, **fixed):
         raise ValueError(f"[{table}]: unknown keys {sorted(unknown)}; allowed: {sorted(allowed)}")
     if "eps_schedule" in cfg:
         cfg["eps_schedule"] = tuple(cfg["eps_schedule"])
+    # Integer settings: a whole-number float (4.0, as a sweep's range gives) is that integer;
+    # 2.5 is refused here, not by a TypeError deep in the stage.
+    ints = {f.name for f in dataclasses.fields(cls)
+            if str(f.type).replace(" ", "") in ("int", "int|None", "Optional[int]")}
+    for k in ints & set(cfg):
+        v = cfg[k]
+        if isinstance(v, float) and v.is_integer():
+            cfg[k] = int(v)
+        elif v is not None and (isinstance(v, bool) or not isinstance(v, int)):
+            raise ValueError(f"[{table}].{k} must be an integer, got {v!r}")
     cfg.update(fixed)
     return cls(**cfg)
 

@@ -107,6 +107,8 @@ class Stage1Config:
             raise ValueError("max_solves and max_candidates must be >= 1")
         if not 0 < self.active_threshold < 1:
             raise ValueError(f"active_threshold must lie in (0, 1), got {self.active_threshold}")
+        if not (isinstance(self.alpha, (int, float)) and self.alpha > 2):
+            raise ValueError(f"alpha must be > 2 (eq. 6-7), got {self.alpha!r}")
         if not self.eps_schedule or any(not e > 0 for e in self.eps_schedule):
             raise ValueError("eps_schedule must be a non-empty sequence of positive numbers")
         if not (np.isfinite(self.prune_factor) and self.prune_factor >= 0):

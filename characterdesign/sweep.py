@@ -65,9 +65,10 @@ __all__ = ["parse_value", "parse_grid", "grid_product", "check_override_keys", "
            "run_key", "with_override_files", "run_sweep", "read_sweep", "rebuild_table",
            "plot_sweep", "add_sweep_parsers", "STATUSES"]
 
-STATUSES = ("ok", "not_converged", "failed")
-"""Run statuses: every stage converged and re-simulated to the optimizer's poses; finished but
-some stage did not; an exception stopped the run (its message is in ``error``)."""
+STATUSES = ("ok", "out_of_range", "not_converged", "failed")
+"""Run statuses: every stage converged and re-simulated to the optimizer's poses; the same,
+but stage 1 ended outside [actuators].count (``in_range`` False); finished but some stage did
+not converge or re-simulate; an exception stopped the run (its message is in ``error``)."""
 
 SUMMARY_SCHEMA = "characterdesign.sweep-run/1"
 TABLE = "runs.parquet"
@@ -83,7 +84,7 @@ _STAGE_TABLES = {"stage1": ("Stage1Config", {"count", "candidates"}),
 
 # Columns first in the table, after the override columns.
 _LEAD = ["key", "status", "error"]
-_MAIN = ["n_actuators", "max_error", "mean_error", "iterations", "seconds"]
+_MAIN = ["n_actuators", "max_error", "mean_error", "distance", "iterations", "seconds"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -203,6 +204,30 @@ def grid_product(grids) -> list[dict]:
         return [{}]
     keys = [k for k, _ in g]
     return [dict(zip(keys, combo)) for combo in product(*(v for _, v in g))]
+
+
+def _check_runs(model_dir, base, stages, overrides: list[dict]) -> None:
+    """Validate each run's model.toml (with its overrides) and the stage list before the
+    cluster starts: a value no run can use (a non-integer count, alpha <= 2, an unknown key of
+    [solver]) would otherwise become failed rows one by one. Raises ModelError naming them."""
+    from .io import ModelError, validate_model
+    from .pipeline import UnsupportedModelError, model_stages
+
+    problems = []
+    if stages is not None:
+        try:
+            model_stages(base, stages)
+        except UnsupportedModelError as exc:
+            problems.append(str(exc))
+    for ov in overrides:
+        rep = validate_model(model_dir, ov)
+        problems += [f"{_fmt_overrides(ov)}: {p}" for p in rep.problems]
+    if problems:
+        raise ModelError(model_dir, problems + ["nothing was run"])
+
+
+def _fmt_overrides(ov: dict) -> str:
+    return " ".join(f"{k}={v!r}" for k, v in ov.items()) or "(no overrides)"
 
 
 def check_override_keys(keys: Iterable[str], model_dir=None) -> None:
@@ -368,6 +393,8 @@ def _summary_of(run) -> tuple[dict, dict]:
         total_it += it
         row[f"max_error[{s}]"] = max(e["max"] for e in st.errors)
         row[f"mean_error[{s}]"] = float(np.mean([e["mean"] for e in st.errors]))
+        row[f"distance[{s}]"] = float(st.result.distance)  # E_d (eq. 3) [unit^2]
+        row[f"resim_max_distance[{s}]"] = float(st.resim["max_distance"])  # NaN: a pose failed
         row[f"n_actuators[{s}]"] = _actuator_count(rec["actuators"])
         row[f"iterations[{s}]"] = it
         row[f"seconds[{s}]"] = float(st.seconds)
@@ -387,6 +414,12 @@ def _summary_of(run) -> tuple[dict, dict]:
     row["n_actuators"] = _actuator_count(final["actuators"])
     row["max_error"] = max(e["max"] for e in run.errors)
     row["mean_error"] = float(np.mean([e["mean"] for e in run.errors]))
+    row["distance"] = float(run.result.distance)
+    for e in run.errors:  # Table 1 per pose, of the final stage
+        row[f"pose_max_error[{e['pose']}]"] = float(e["max"])
+        row[f"pose_mean_error[{e['pose']}]"] = float(e["mean"])
+    s1 = next((rec["stage1"] for rec in d["stages"] if "stage1" in rec), None)
+    row["in_range"] = None if s1 is None else bool(s1["in_range"])
     row["iterations"] = total_it
     row["solver"] = final["solver"]["name"]
     row["design_seconds"] = float(run.seconds)
@@ -431,7 +464,8 @@ def _run_one(spec: dict) -> dict:
         run = design_model(model, stages=spec["config"]["stages"])
         row, arrays = _summary_of(run)
         rec["metrics"].update(row)
-        rec["status"] = "ok" if run.ok else "not_converged"
+        rec["status"] = ("not_converged" if not run.ok else
+                         "out_of_range" if row.get("in_range") is False else "ok")
         _atomic_stream(runs / f"{spec['key']}.npz", lambda fh: np.savez_compressed(fh, **arrays))
     except Exception as exc:  # a failed run is a result: recorded, the sweep goes on
         rec["error"] = f"{type(exc).__name__}: {exc}"
@@ -594,7 +628,8 @@ class _Cluster:
 
 def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_workers: int = 2,
               stages=None, progress=None, retry_failed: bool = False,
-              table_interval: float = 1.0, dask_log_level: int | None = logging.WARNING):
+              table_interval: float = 1.0, dask_log_level: int | None = logging.WARNING,
+              check_runs: bool = True):
     """Design a model for every point of a grid of model.toml overrides, on Dask.
 
     Parameters
@@ -614,6 +649,10 @@ def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_work
         (always at the end).
     dask_log_level : level of the ``distributed`` logger while the local cluster runs (its
         import sets INFO, with its own handler: each worker's start and stop); None leaves it.
+    check_runs : validate every run to do (its model.toml with the overrides, as
+        ``characterdesign validate --set`` does, and the stages) before the cluster starts,
+        and refuse the sweep if one is invalid; False skips that (each run's mesh is read
+        once more; an invalid run then fails and is recorded as ``"failed"``).
 
     Returns
     -------
@@ -624,7 +663,8 @@ def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_work
     Raises
     ------
     ModelError
-        The model folder is invalid, or an override key is unknown (before any run starts).
+        The model folder is invalid, an override key is unknown, or (``check_runs``) a run's
+        configuration is invalid: before any run starts, naming each.
     ValueError
         A malformed grid.
     """
@@ -647,19 +687,26 @@ def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_work
         key = run_key(with_override_files(model_dir, digest, ov), ov, stages, __version__)
         specs.setdefault(key, {"key": key, "overrides": ov, "config": config,
                                "model_dir": str(model_dir), "out_dir": str(out)})
+    recs = _read_summaries(out)
+    others = sorted({r.get("config", {}).get("model") or "?" for r in recs.values()
+                     if r.get("config", {}).get("model_hash") != digest})
+    if others:
+        log.warning("%s also holds runs of another model or model version (%s): its table "
+                    "lists them too", out, ", ".join(others))
+    todo = [k for k in specs
+            if k not in recs or (retry_failed and recs[k]["status"] == "failed")]
+    if check_runs:
+        _check_runs(model_dir, base, stages, [specs[k]["overrides"] for k in todo])
     (out / RUNS).mkdir(parents=True, exist_ok=True)
     _write_json(out / MANIFEST, {**config,
                                  "grids": {k: [_jsonable(v) for v in vals] for k, vals in g},
                                  "keys": list(specs)})
-    recs = _read_summaries(out)
-    todo = [k for k in specs
-            if k not in recs or (retry_failed and recs[k]["status"] == "failed")]
     log.info("sweep of %s: %d runs, %d finished before, %d to run", base.name, len(specs),
              len(specs) - len(todo), len(todo))
     if todo:
         with _Cluster(scheduler, n_workers, dask_log_level) as client:
             _compute(client, [specs[k] for k in todo], out, recs, progress, table_interval)
-    df = _write_table(out, recs.values())
+    df = _write_table(out, {**_read_summaries(out), **recs}.values())
     mine = df.set_index("key").loc[[k for k in specs if k in recs]].reset_index()
     mine.attrs = dict(df.attrs)
     return mine
@@ -699,7 +746,8 @@ def _compute(client, specs: list[dict], out: Path, recs: dict, progress,
         if pending:
             log.warning("sweep stopped: cancelling %d runs; rerun to resume", len(pending))
             client.cancel(pending)
-        _write_table(out, recs.values())
+        # Every summary in the folder (another sweep into it may have added some meanwhile).
+        _write_table(out, {**_read_summaries(out), **recs}.values())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -754,6 +802,11 @@ def plot_sweep(table, out_png, *, x: str | None = None, y: str = "max_error",
             raise ValueError(f"no column {c!r} in the runs table; columns: {list(df.columns)}")
     if group is None:
         group = next((c for c in varied if c != x), None)
+    missing = df[x].isna()
+    if missing.any():  # runs of another sweep in the folder, without this override
+        log.warning("%d runs have no %s (another sweep's, in the same folder): not drawn",
+                    int(missing.sum()), x)
+        df = df[~missing]
     done = df[df["status"] != "failed"]
     failed = df[df["status"] == "failed"]
     xs_all = df[x].dropna().tolist()

@@ -250,13 +250,28 @@ def test_progress_exception_stops_the_sweep_and_a_rerun_resumes(tiny, tmp_path, 
 
 @pytest.fixture(scope="module")
 def failing_sweep(tiny, scheduler, tmp_path_factory):
-    """k_init in {1e-3, -1, 1e-1}: the negative weight is refused (Stage1Config's check, when
-    the model is read)."""
+    """k_init in {1e-3, -1, 1e-1}, without the check before the cluster starts: the negative
+    weight is refused when the run reads the model (Stage1Config's check), a failed run."""
     out = tmp_path_factory.mktemp("failing") / "sweep"
     rows = []
     table = run_sweep(tiny, {"stage1.k_init": [1e-3, -1.0, 1e-1]}, out, scheduler=scheduler,
-                      progress=lambda done, total, row: rows.append((done, total, row)))
+                      progress=lambda done, total, row: rows.append((done, total, row)),
+                      check_runs=False)
     return out, table, rows
+
+
+def test_invalid_runs_are_refused_before_the_cluster_starts(tiny, tmp_path):
+    """By default every run's configuration is validated first: a negative weight and a
+    non-integer count are named, nothing runs, no folder is made."""
+    out = tmp_path / "sweep"
+    with pytest.raises(ModelError) as err:
+        run_sweep(tiny, {"stage1.k_init": [1e-3, -1.0], "stage1.max_solves": [2, 2.5]}, out)
+    text = str(err.value)
+    assert "stage1.k_init=-1.0 stage1.max_solves=2: [stage1]: k_init must be > 0" in text
+    assert "stage1.k_init=0.001 stage1.max_solves=2.5: [stage1].max_solves must be an integer" \
+        in text and "nothing was run" in text
+    assert "stage1.k_init=0.001 stage1.max_solves=2:" not in text  # the valid one
+    assert not out.exists()
 
 
 def test_failed_run_is_recorded_and_the_others_complete(failing_sweep, tiny, scheduler):
@@ -287,8 +302,12 @@ def test_failed_run_is_recorded_and_the_others_complete(failing_sweep, tiny, sch
     run_sweep(tiny, {"stage1.k_init": [1e-3, -1.0, 1e-1]}, out, scheduler=scheduler,
               progress=lambda *a: again.append(a))
     assert again == []
+    with pytest.raises(ModelError, match="k_init must be > 0"):  # checked before it reruns
+        run_sweep(tiny, {"stage1.k_init": [1e-3, -1.0, 1e-1]}, out, scheduler=scheduler,
+                  retry_failed=True)
     run_sweep(tiny, {"stage1.k_init": [1e-3, -1.0, 1e-1]}, out, scheduler=scheduler,
-              retry_failed=True, progress=lambda d, t, row: again.append(row["key"]))
+              retry_failed=True, progress=lambda d, t, row: again.append(row["key"]),
+              check_runs=False)
     assert again == [bad["key"]]
 
 
@@ -299,7 +318,9 @@ def test_table_reads_back_with_pandas_and_plots(failing_sweep, tiny, scheduler, 
                                                         "stage1.k_init"]
     for c, kind in [("stage1.k_init", "f"), ("max_error", "f"), ("mean_error", "f"),
                     ("n_actuators", "f"), ("iterations", "f"), ("seconds", "f"),
-                    ("max_error[initial_actuation]", "f")]:
+                    ("max_error[initial_actuation]", "f"), ("distance", "f"),
+                    ("distance[initial_actuation]", "f"), ("pose_max_error[pose2]", "f"),
+                    ("pose_mean_error[pose1]", "f")]:
         assert disk[c].dtype.kind == kind, (c, disk[c].dtype)
     assert set(disk["status"]) == {"ok", "failed"} and disk["key"].is_unique
     assert disk.attrs["overrides"] == ["stage1.k_init"]
@@ -318,5 +339,5 @@ def test_table_reads_back_with_pandas_and_plots(failing_sweep, tiny, scheduler, 
                "--scheduler", scheduler])
     text = capsys.readouterr().out
     assert rc == 1 and "[1/" not in text
-    assert "3 runs: 2 ok, 0 not_converged, 1 failed" in text and "k_init must be > 0" in text
+    assert "3 runs: 2 ok, 0 out_of_range, 0 not_converged, 1 failed" in text and "k_init must be > 0" in text
     assert main(["sweep", str(tiny), "--grid", "stage1.k_init", "--out", str(out)]) == 2
