@@ -323,9 +323,22 @@ def run_key(model_digest: str, overrides: Mapping, stages=None, version: str | N
     """The key of one run: 16 hex digits of SHA-256 over its full config."""
     if version is None:
         from . import __version__ as version
-    cfg = {"model": model_digest, "overrides": {k: _jsonable(v) for k, v in overrides.items()},
+    cfg = {"model": model_digest,
+           "overrides": {k: _key_value(_jsonable(v)) for k, v in overrides.items()},
            "stages": list(stages) if stages is not None else None, "version": version}
     return hashlib.sha256(_canonical(cfg).encode()).hexdigest()[:16]
+
+
+def _key_value(v):
+    """A value as the key sees it: a whole-number float is that integer (``k=1,10`` and
+    ``k=1e0:1e1:2:log`` are the same runs; the model reads them the same)."""
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    if isinstance(v, list):
+        return [_key_value(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _key_value(x) for k, x in v.items()}
+    return v
 
 
 def _jsonable(v):
@@ -958,6 +971,9 @@ def _cmd_sweep(args) -> int:
                           else logging.WARNING)
     except (ModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the sweep folder cannot be made or written
+        print(f"error: sweep folder {args.out}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted; finished runs are kept: run the same command again to resume",

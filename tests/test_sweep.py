@@ -127,6 +127,9 @@ def test_grid_product_and_run_keys(tiny, tmp_path):
     alt.write_text(alt.read_text().replace("v ", "v  ", 1))
     assert model_hash(other) == h2  # model.toml does not name it
     assert run_key(with_override_files(other, h2, ov), ov) != k1
+    # 1 and 1.0 are the same setting (a list of ints and a range of floats): the same run
+    assert run_key(h2, {"stage3.k_smooth": 1}) == run_key(h2, {"stage3.k_smooth": 1.0})
+    assert run_key(h2, {"stage3.k_smooth": 1}) != run_key(h2, {"stage3.k_smooth": 1.5})
 
 
 # ------------------------------------------------------------------------------- overrides
