@@ -76,7 +76,8 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         multiplier estimate lambda - mu g or, at a feasible point, with the least-squares
         multipliers of the variables off their bounds (which carry no mu-amplified
         round-off; the status then names them and gives the first estimate's value and its
-        round-off floor mu ||J||_1 1e-14). Success means this test and ``constr_tol`` were met, as for IPOPT.
+        round-off floor mu ||J||_1 1e-14). Success means this test and ``constr_tol`` were
+        met, as for IPOPT.
     constr_tol : tolerance on max |g| (scaled); default ``tol``.
     mu0, mu_factor, mu_max : penalty weight schedule.
     decrease : the multipliers are updated when max |g| fell below ``decrease`` times its
@@ -190,7 +191,7 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
                 break
         cviol = float(np.max(np.abs(g))) if g.size else 0.0
         grad_L = gf - J.T @ (lam - mu * g)
-        pgL = float(np.max(np.abs(np.clip(z - grad_L, lb, ub) - z))) if z.size else 0.0
+        pgL = _projected_gradient(z, grad_L, lb, ub)
         log.debug("ALM outer %d: mu %.3g, |g| %.3e, |pg| %.3e, f %.6g", outer, mu, cviol, pgL, f)
         # Round-off floor of the projected gradient: mu J^T g with g known to ~1e-14 (a sum of
         # O(1) scaled element forces). A tolerance below it cannot be met by any iteration.
@@ -235,7 +236,7 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     if z is not z_recorded:  # the final point (the last Newton step ended the inner loop)
         lam_est = lam if success else lam - mu * g
         grad_L = gf - J.T @ lam_est
-        pg_end = float(np.max(np.abs(np.clip(z - grad_L, lb, ub) - z))) if z.size else 0.0
+        pg_end = _projected_gradient(z, grad_L, lb, ub)
         history.append({"iteration": total_it, "outer": outer, "objective": f,
                         "residual": float(np.max(np.abs(g))) if g.size else 0.0,
                         "stationarity": pg_end, "mu": mu, "time": time.perf_counter() - t0})

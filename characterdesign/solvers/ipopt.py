@@ -369,22 +369,20 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     if "max_iter" in (options or {}):
         total_iter = int(options["max_iter"])
 
+    later_options = {k: v for k, v in (options or {}).items() if k != "max_iter"}
+
     def rest_of_budget(done: list) -> dict | None:
+        """A later solve's arguments: the iterations (and wall time) left; None: none left."""
         left_it = total_iter - sum(r.iterations for r in done)
         if left_it <= 0:
             return None
-        out = {**kw, "max_iter": left_it}
-        if options and "max_iter" in options:
-            out["options"] = {k: v for k, v in options.items() if k != "max_iter"}
-        if budget is None:
-            return out
-        left = float(budget) - (time.perf_counter() - t_start)
-        return {**out, "options": {**out.get("options", options), "max_wall_time": max(left, 1e-3)}}
+        opts = dict(later_options)
+        if budget is not None:
+            opts["max_wall_time"] = max(float(budget) - (time.perf_counter() - t_start), 1e-3)
+        return {**kw, "max_iter": left_it, "options": opts or None}
 
-    def out_of_iterations(parts: list, note: str = "") -> SolveResult:
-        # The Gauss-Newton switch point is the result when the exact solve failed (the point
-        # Gauss-Newton would have resumed from), else the last solve's point.
-        last = dataclasses.replace(parts[0] if note else parts[-1], success=False,
+    def out_of_iterations(parts: list, point: SolveResult, note: str = "") -> SolveResult:
+        last = dataclasses.replace(point, success=False,
                                    status="Maximum_Iterations_Exceeded" + note)
         log.warning("ipopt-gn-exact: its %d iterations are used up%s", total_iter, note)
         return _joined(name, parts, last)
@@ -397,14 +395,15 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
              "(max residual %.2e)", gn.iterations, gn.max_residual)
     left = rest_of_budget([gn])
     if left is None:
-        return out_of_iterations([gn])
+        return out_of_iterations([gn], gn)
     ex = solve_ipopt(problem, hessian="exact", warm_start=gn, **left)
     if ex.success or "WallTime" in ex.status:
         return _joined(name, [gn, ex], ex)
     left = rest_of_budget([gn, ex])
     if left is None:
-        return out_of_iterations([gn, ex], f" (the exact-Hessian solve did not converge: "
-                                           f"{ex.status}; the result is the switch point)")
+        # the result is the point Gauss-Newton would have resumed from
+        return out_of_iterations([gn, ex], gn, f" (the exact-Hessian solve did not converge: "
+                                               f"{ex.status}; the result is the switch point)")
     log.warning("ipopt-gn-exact: the exact-Hessian solve did not converge (%s); Gauss-Newton "
                 "resumes from the switch point", ex.status)
     rest = solve_ipopt(problem, hessian="gauss-newton", warm_start=gn, **left)
