@@ -865,7 +865,8 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
         Rest positions of the actuators [unit]: ``actuators.csv``, and pin holes in 2D.
     material_names : (str, str)
         Names of the soft and the stiff material: STL solid names, 3MF base materials and part
-        names (in PrusaSlicer's config), file names (``<soft>.stl``, ``<stiff>.stl``, ``<stiff>_regions.svg|dxf``).
+        names (in PrusaSlicer's config), file names (``<soft>.stl``, ``<stiff>.stl``,
+        ``<stiff>_regions.svg|dxf``).
     pin_hole_diameter : float, optional
         Pin hole diameter [unit] in 2D; default 0.02 x ``mesh.bbox_size``. Ignored in 3D.
     fix_labels : bool
@@ -1067,8 +1068,9 @@ def read_3mf_parts(path) -> list[tuple[str, str | None, np.ndarray, np.ndarray]]
     object's vertices that its triangles use, renumbered), in triangle order."""
     parts = []
     for name, _, V, F, mats in _read_3mf(path, triangles=True)[1]:
-        for mat in dict.fromkeys(mats):
-            sel = F[np.array([m == mat for m in mats], dtype=bool)]
+        mats = np.array(mats, dtype=object)
+        for mat in dict.fromkeys(mats.tolist()):
+            sel = F[mats == mat]
             used, inv = np.unique(sel, return_inverse=True)
             parts.append((name, mat, V[used], inv.reshape(-1, 3)))
     return parts

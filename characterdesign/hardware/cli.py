@@ -12,7 +12,6 @@ when interrupted (130 for Ctrl-C, 143 for SIGTERM).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import pathlib
 import sys
@@ -262,10 +261,10 @@ def _calibrate(args, out: TextIO) -> int:
     if args.result_dir is not None:  # the design the strings are tied for: checked, recorded
         from .design import load_string_design
         from .mapping import validate_design
+        from .rig import with_zero_offsets
 
         design = load_string_design(args.result_dir)
-        validate_design(design, dataclasses.replace(rig, strings=tuple(
-            dataclasses.replace(s, calibrated_rest_length_mm=None) for s in rig.strings)))
+        validate_design(design, with_zero_offsets(rig, {}))  # an earlier record cleared
         rest = list(design.rest_length_mm)
     if not args.yes and not args.dry_run:
         print("Calibration: switch on the servo power, put the character in its REST pose with every string just "
