@@ -153,7 +153,7 @@ class PinActuators(Term):
         hold the body at ``x`` (layout ``rho``, default soft) through the pins (for pins at
         vertices, the internal force there). Over 2,000 pins: W grad W(x) (no solve)."""
         W = self.weight_matrix(fem.mesh.n_vertices)
-        rhs = W @ fem.grad(x, rho).reshape(-1, fem.dim)
+        rhs = W @ (fem.grad(x, rho) - fem.body_force(rho)).reshape(-1, fem.dim)
         if W.shape[0] > 2000:
             return rhs
         return np.linalg.lstsq((W @ W.T).toarray(), rhs, rcond=None)[0]

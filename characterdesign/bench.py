@@ -145,7 +145,7 @@ def stage_problem(model, stage: str = "actuation", *, progress=None,
         model = load_model(model)
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
-                   thickness=model.thickness)
+                   thickness=model.thickness, gravity=model.gravity)
     x0 = _initial_positions(model, fem)
     base = [ClampActuators(model.fixed_groups, fixed=True)] if model.fixed_groups else []
     dist = TargetDistance(model.targets, model.tracked)

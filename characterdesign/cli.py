@@ -105,7 +105,8 @@ def _load(args):
 
 
 def _cmd_design(args) -> int:
-    from .pipeline import UnsupportedModelError, design_model, write_results
+    from .pipeline import (ResultsFolderError, UnsupportedModelError, check_results_folder,
+                           design_model, write_results)
 
     model = _load(args)
     if model is None:
@@ -136,11 +137,15 @@ def _cmd_design(args) -> int:
     except (UnsupportedModelError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:  # the results folder must be writable before anything is computed
+    try:  # the results folder must be writable, and ours to fill, before anything is computed
+        check_results_folder(out)
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".write-test-{os.getpid()}"
         probe.touch()
         probe.unlink()
+    except ResultsFolderError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"error: results folder {out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
@@ -156,7 +161,13 @@ def _cmd_design(args) -> int:
         print(f"\ninterrupted; finished stages are checkpointed in {out}/checkpoints/ and a "
               "rerun of the same command resumes after them", file=sys.stderr)
         return 130
-    write_results(run, out)
+    try:
+        write_results(run, out)
+    except KeyboardInterrupt:  # design.json goes last: the folder has none of this run
+        print(f"\ninterrupted while writing the results; the stages are checkpointed in "
+              f"{out}/checkpoints/ and a rerun of the same command writes the results folder "
+              "without recomputing them", file=sys.stderr)
+        return 130
     say()
     for st in run.stages:
         r = st.result
@@ -189,8 +200,55 @@ def _cmd_design(args) -> int:
     return 0 if run.ok else 1
 
 
+def _simulate_design(model, result_dir) -> int:
+    """``simulate --design``: the final stage of a finished design, forward-simulated under
+    this model's settings (e.g. ``--set gravity.acceleration=...``), against its targets."""
+    import numpy as np
+
+    from .fem import FemModel
+    from .pipeline import final_checkpoint, pose_errors, resimulate
+
+    try:
+        rec = final_checkpoint(result_dir, model.name)
+    except (OSError, ValueError) as exc:
+        print(f"error: --design {result_dir}: {exc}", file=sys.stderr)
+        return 2
+    want = (model.n_poses, model.mesh.n_vertices, model.mesh.dim)
+    if rec.result.x.shape != want:
+        print(f"error: --design {result_dir}: its design has poses of shape "
+              f"{rec.result.x.shape}, this model {want}: another model's results?",
+              file=sys.stderr)
+        return 2
+    fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
+                   thickness=model.thickness, gravity=model.gravity)
+    xs: list = []
+    rs = resimulate(fem, model, None, rec.result, rec.terms, rho=rec.rho, positions=xs)
+    physics = ("gravity " + str(model.gravity.tolist()) + " m/s^2" if model.gravity is not None
+               else "no gravity")
+    print(f"{model.name}: the {rec.name} design of {result_dir}, forward-simulated with "
+          f"{physics}")
+    print(f"{'pose':<14}{'designed':>24}{'simulated':>24}   max/mean error [{model.unit}]"
+          f"; moved [{model.unit}]")
+    # Errors of every pose at once (each against its own target); a failed pose's slot holds
+    # the design's positions and is not printed.
+    errs = pose_errors(model, np.asarray([rec.result.x[i] if x is None else x
+                                          for i, x in enumerate(xs)]))
+    status = 0
+    for i, pose in enumerate(model.pose_names):
+        e0, e1 = rec.errors[i], errs[i]
+        if xs[i] is None:
+            print(f"{pose:<14}{e0['max']:>12.4g}/{e0['mean']:<11.4g}{'FAILED':>24}   "
+                  f"{rs['poses'][i].get('error', '')}")
+            status = 1
+            continue
+        print(f"{pose:<14}{e0['max']:>12.4g}/{e0['mean']:<11.4g}{e1['max']:>12.4g}/"
+              f"{e1['mean']:<11.4g}   {rs['poses'][i]['distance']:.4g}")
+    return status
+
+
 def _cmd_simulate(args) -> int:
-    """Forward simulation of a model with its target poses' pins/clamps held in place."""
+    """Forward simulation of a model with its target poses' pins/clamps held in place, or
+    (``--design RESULT_DIR``) of a finished design under the model's settings."""
     import numpy as np
 
     from .fem import FemModel
@@ -199,6 +257,8 @@ def _cmd_simulate(args) -> int:
     model = _load(args)
     if model is None:
         return 2
+    if args.design is not None:
+        return _simulate_design(model, args.design)
     if model.full_targets is None:
         print("error: simulate needs poses given for every rest vertex", file=sys.stderr)
         return 2
@@ -219,7 +279,7 @@ def _cmd_simulate(args) -> int:
     base = (np.setdiff1d(np.concatenate(model.fixed_groups), held) if model.fixed_groups
             else np.zeros(0, np.int64))
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
-                   thickness=model.thickness)
+                   thickness=model.thickness, gravity=model.gravity)
     status = 0
     for i, name in enumerate(model.pose_names):
         try:
@@ -260,16 +320,24 @@ def build_parser() -> argparse.ArgumentParser:
                         "solver keys, else the model's [solver].name, else ipopt-gn; strings "
                         "use their string_solver keys, stage 3 [stage3].solver; both default "
                         "ipopt)")
-    d.add_argument("--stages", help="comma-separated stages, e.g. actuation,materials "
-                                    "(default: the model's 'stages', else actuation)")
+    d.add_argument("--stages", help="comma-separated stages, of actuation (stage 1, or the "
+                                    "user's layout), locations, materials; e.g. "
+                                    "actuation,materials (default: the model's 'stages', "
+                                    "else actuation)")
     d.add_argument("--set", action="append", metavar="KEY=VALUE", help=set_help)
     d.add_argument("--restart", action="store_true",
                    help="recompute every stage instead of resuming from the checkpoints in "
                         "the results folder")
     d.set_defaults(func=_cmd_design)
     s = sub.add_parser("simulate", help="forward-simulate a model with its actuated vertices "
-                                        "held at the target positions")
+                                        "held at the target positions, or a finished design "
+                                        "(--design) under the model's settings")
     s.add_argument("model_dir")
+    s.add_argument("--design", metavar="RESULT_DIR", default=None,
+                   help="a results folder of `design` on this model: its final stage's "
+                        "actuation forward-simulated with this model's settings (e.g. --set "
+                        "gravity.acceleration=[0.0,-9.81] for a weightless design's sag), "
+                        "its Table-1 errors beside the design's")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help=set_help)
     s.set_defaults(func=_cmd_simulate)
     try:

@@ -309,11 +309,18 @@ class FemModel:
         machine (False), or by mesh size and ``CHARACTERDESIGN_COMPILE`` (None, the default:
         compiled from :data:`characterdesign.codegen.MIN_CELLS` elements). Same expressions
         either way; see :mod:`characterdesign.codegen`.
+    gravity : (d,) gravitational acceleration [m/s^2] in the model's frame, or None (the
+        default, as the paper: no body force). Each element's weight, its rest volume (2D:
+        area x thickness) times its density ((1 - rho) soft + rho stiff: the materials'
+        ``density``, required then), is split equally among its vertices:
+        :meth:`body_force`. The elastic functions (``energy``, ``grad``, ``stiffness``) do not
+        include it; the design problem's equilibrium rows and the forward solver add it.
     """
 
     def __init__(self, mesh: Mesh, soft: Material, stiff: Material | None = None, *,
                  unit: str = "mm", thickness: float | None = None, parallel: int = 1,
-                 interpolation: str = "linear", compiled: bool | None = None) -> None:
+                 interpolation: str = "linear", compiled: bool | None = None,
+                 gravity=None) -> None:
         from .codegen import wants_compiled
 
         if unit not in UNIT_TO_METRE:
@@ -374,6 +381,22 @@ class FemModel:
         b = np.repeat(np.arange(nloc), nloc)
         self.k_rows = self.elem_dofs[:, a].ravel()
         self.k_cols = self.elem_dofs[:, b].ravel()
+        self.gravity = None
+        if gravity is not None:
+            g = np.asarray(gravity, dtype=float)
+            if g.shape != (d,) or not np.all(np.isfinite(g)):
+                raise ValueError(f"gravity must be {d} finite numbers [m/s^2], got {gravity!r}")
+            missing = [mat.name for mat in (self.soft, self.stiff) if mat.density is None]
+            if missing:
+                raise ValueError(f"gravity needs the materials' density (kg/m^3); "
+                                 f"{', '.join(sorted(set(missing)))} has none")
+            self.gravity = g
+            vol_m3 = vol * s**3  # element volumes [m^3]
+            # Nodal weight per element and coordinate [N], element-local vertex-major (m, nloc).
+            share = np.tile(g, d + 1)[None, :] / (d + 1)
+            self._weight_soft = (vol_m3 * self.soft.density)[:, None] * share
+            self._weight_diff = (vol_m3 * (self.stiff.density - self.soft.density))[:, None] \
+                * share
 
     def with_interpolation(self, interpolation: str) -> "FemModel":
         """The same model with another material interpolation (self if unchanged)."""
@@ -381,7 +404,38 @@ class FemModel:
             return self
         return FemModel(self.mesh, self.soft, self.stiff, unit=self.unit,
                         thickness=self.thickness, parallel=self.parallel,
-                        interpolation=interpolation, compiled=self.compiled)
+                        interpolation=interpolation, compiled=self.compiled,
+                        gravity=self.gravity)
+
+    # ------------------------------------------------------------------ gravity
+    def body_force(self, rho=None) -> np.ndarray:
+        """(n_dof,) nodal weights [N] of the layout ``rho`` (default soft); zeros without
+        gravity. Sums to the total mass times g."""
+        if self.gravity is None:
+            return np.zeros(self.n_dof)
+        r = self.rho_or_soft(rho)
+        w = self._weight_soft + r[:, None] * self._weight_diff
+        return np.bincount(self.elem_dofs.ravel(), weights=w.ravel(), minlength=self.n_dof)
+
+    def body_force_expr(self, rho) -> ca.MX | ca.DM | None:
+        """:meth:`body_force` of a symbolic (or constant) ``rho`` (m,), (n_dof,) [N]; None
+        without gravity."""
+        if self.gravity is None:
+            return None
+        base = ca.DM(self.body_force(np.zeros(self.mesh.n_cells)))
+        if not np.any(self._weight_diff):
+            return base
+        return base + ca.mtimes(self._scatter_vec, ca.vec(
+            ca.DM(self._weight_diff.T) * ca.repmat(ca.reshape(rho, 1, self.mesh.n_cells),
+                                                   self.nloc, 1)))
+
+    def body_force_rho_values(self) -> np.ndarray | None:
+        """(m * nloc,) d body_force / d rho_e, matching :meth:`grad_rho_values`' entries
+        (row ``elem_dofs[e, a]``, column e); None without gravity or when the two densities
+        are equal."""
+        if self.gravity is None or not np.any(self._weight_diff):
+            return None
+        return self._weight_diff.ravel()
 
     # ------------------------------------------------------------------ symbolic pieces
     def _map(self, f: ca.Function) -> ca.Function:

@@ -2,14 +2,15 @@
 
 Every actuator the package models has a potential, so equilibrium minimizes
 
-    Pi(x) = W(x) - sum_pins q . x_w + sum_strings k ||a - x_w||,   x_w = sum_k w_k x_k,
+    Pi(x) = W(x) - sum_pins q . x_w - f_g . x + sum_strings k ||a - x_w||,   x_w = sum_k w_k x_k,
 
-over the free vertices, with clamped vertices prescribed. The solver is Newton's method on Pi
-with a diagonal shift whenever the Newton step is not a descent direction, a backtracking
-(Armijo) line search that rejects inverted elements, and adaptive load stepping: if a full step
-fails, the load (and the prescribed motion) is applied in smaller increments. A solve that does
-not converge raises :class:`ForwardSolveError` with its iteration count and residual; a wrong
-state is never returned silently.
+over the free vertices, with clamped vertices prescribed (f_g: the FemModel's nodal weights
+under gravity, zero without; applied along the load path with the other loads). The solver
+is Newton's method on Pi with a diagonal shift whenever the Newton step is not a descent
+direction, a backtracking (Armijo) line search that rejects inverted elements, and adaptive
+load stepping: if a full step fails, the load (and the prescribed motion) is applied in
+smaller increments. A solve that does not converge raises :class:`ForwardSolveError` with its
+iteration count and residual; a wrong state is never returned silently.
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ class _Potential:
             raise ValueError(f"forces must have shape {(n, d)}, got {f.shape}")
         if not np.all(np.isfinite(f)):
             raise ValueError("forces contain non-finite values")
-        self.f = f.ravel()
+        self.f = f.ravel() + fem.body_force(rho)  # gravity (if the FemModel has it) is a load
         self.strings = list(loading.strings)
         self.anchor = None
         if loading.rigid_reference is not None:

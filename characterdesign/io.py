@@ -72,7 +72,8 @@ __all__ = ["Model", "ModelError", "load_model", "validate_model", "ValidationRep
 
 ACTUATOR_KINDS = ("pin", "string", "clamp")
 TOP_KEYS = {"name", "unit", "rest", "poses", "thickness", "materials", "actuators", "solver",
-            "meshing", "stages", "description", "stage1", "stage2", "stage3", "fabrication"}
+            "meshing", "stages", "description", "stage1", "stage2", "stage3", "fabrication",
+            "gravity"}
 # The keys of the tables that are not stage tables (those are checked against their config
 # dataclasses); a misspelt key would otherwise be ignored (e.g. fixed_box: no base held).
 TABLE_KEYS = {
@@ -82,6 +83,7 @@ TABLE_KEYS = {
     "solver": {"name", "tol", "start", "homotopy_steps"},
     "meshing": {"edge_length_fac", "epsilon", "coarsen", "cache", "max_volume_error"},
     "fabrication": {"pin_hole_diameter"},
+    "gravity": {"acceleration"},
 }
 
 
@@ -114,8 +116,12 @@ class Model:
     clamp_groups : list of vertex groups (clamps).
     fixed_groups : vertex groups held at rest (``[actuators].fixed_boxes``, e.g. a base).
     ring : string support ring ``{"centre", "radius", "normal"}`` (strings).
+    gravity : (d,) gravitational acceleration [m/s^2] (``[gravity].acceleration``), or None
+        (the default: no gravity, as in the paper).
     solver : solver settings from the file.
     config : the raw TOML table (with the overrides applied).
+    full_targets : (n_poses, n, d) every vertex's target position [unit] when the pose files
+        hold the whole mesh (the solves start from them), None for a surface model's poses.
     overrides : the dotted keys set on it when loading (``load_model(overrides=...)``, the
         CLI's ``--set``), as TOML values (tuples and numpy values converted); empty
         if none.
@@ -137,6 +143,7 @@ class Model:
     clamp_groups: list = field(default_factory=list)
     fixed_groups: list = field(default_factory=list)
     ring: dict | None = None
+    gravity: np.ndarray | None = None
     solver: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     full_targets: np.ndarray | None = None
@@ -293,6 +300,9 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
     d = Path(model_dir)
     found: list[str] = []
     toml = d / "model.toml"
+    if d.is_file():
+        return None, found, [f"{d} is a file; give the model folder (the one that holds "
+                             "model.toml)" + (f": {d.parent}" if d.name == "model.toml" else "")]
     if not d.is_dir():
         return None, found, [f"model folder {d} does not exist"]
     if not toml.is_file():
@@ -311,8 +321,11 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         if sub and isinstance(t, dict):
             t = t.get(sub)
         if isinstance(t, dict) and set(t) - keys:
+            top = sorted((set(t) - keys) & TOP_KEYS)
             problems.append(f"[{table}]: unknown keys {sorted(set(t) - keys)}; allowed: "
-                            f"{sorted(keys)}")
+                            f"{sorted(keys)}"
+                            + (f" ({', '.join(top)}: a top-level key; move it above the first "
+                               "[table] of model.toml)" if top else ""))
     name = cfg.get("name", d.name)
     unit = cfg.get("unit")
     if unit is None:
@@ -356,7 +369,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         if mesh is not None:
             kind = "triangles" if mesh.dim == 2 else "tetrahedra"
             found.append(f"rest mesh {rest}: {mesh.n_vertices} vertices, {mesh.n_cells} {kind}, "
-                         f"size {mesh.bbox_size:.4g} {unit}")
+                         f"size {mesh.bbox_size:.4g}" + (f" {unit}" if unit else ""))
             if tracked is None:
                 tracked = mesh.boundary_vertices.copy()
     # ---------------- poses
@@ -399,8 +412,12 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             if pose_edges is None:
                 pose_edges = _edges(surface_faces if surface_rest else mesh.cells)
             rest_pts = surface_pts if surface_rest else mesh.vertices
-            problems.extend(_pose_problems(p, rest_pts, pts, pose_edges,
-                                           None if surface_rest else mesh))
+            bad_pose = _pose_problems(p, rest_pts, pts, pose_edges,
+                                      None if surface_rest else mesh)
+            problems.extend(bad_pose)
+            if not bad_pose:
+                found.extend(_pose_notes(p, rest_pts, pts, pose_edges,
+                                         None if surface_rest else mesh))
             if surface_rest:
                 targets.append(pts)
             else:
@@ -445,8 +462,18 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             thickness = None
         else:
             thickness = float(thickness)
+            if thickness > mesh.bbox_size:
+                found.append(f"note: the plate is thicker ({thickness:g} {unit}) than the "
+                             f"character is large ({mesh.bbox_size:.4g} {unit}): is the mesh "
+                             "in another unit, or the thickness?")
     elif "thickness" in cfg and mesh is not None:
         problems.append("model.toml: thickness applies to 2D models only")
+    if mesh is not None and unit in UNIT_TO_METRE:
+        size_m = mesh.bbox_size * UNIT_TO_METRE[unit]
+        if not 1e-3 <= size_m <= 10.0:
+            found.append(f"note: the character is {size_m:.3g} m large (size "
+                         f"{mesh.bbox_size:.4g} {unit}): is unit = \"{unit}\" the mesh "
+                         "files' unit? Forces scale with it")
     fab = cfg.get("fabrication", {})
     if not isinstance(fab, dict):
         problems.append(f"model.toml: fabrication must be a table, got {fab!r}")
@@ -458,6 +485,39 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         elif mesh is not None and mesh.dim == 3:
             problems.append("[fabrication]: pin_hole_diameter applies to 2D models only "
                             "(3D exports have no pin holes)")
+    # ---------------- gravity (off unless given, as in the paper)
+    gravity = None
+    grav = cfg.get("gravity")
+    if grav is not None:
+        acc = grav.get("acceleration") if isinstance(grav, dict) else None
+        dim = mesh.dim if mesh is not None else None
+        if not isinstance(grav, dict) or acc is None:
+            problems.append("model.toml: [gravity] needs acceleration = [gx, gy(, gz)] in m/s^2 "
+                            "(e.g. [0.0, -9.81]: -y is down)")
+        elif (not isinstance(acc, list) or not all(_is_number(v) for v in acc)
+              or (dim is not None and len(acc) != dim)):
+            problems.append(f"[gravity]: acceleration must be {dim or 'dim'} finite numbers "
+                            f"[m/s^2], got {acc!r}")
+        else:
+            gravity = np.asarray(acc, dtype=float)
+            lacking = [f"{role} ({mat.name})" for role, mat in (("soft", soft), ("stiff", stiff))
+                       if mat is not None and mat.density is None]
+            if lacking:
+                problems.append(f"[gravity]: the materials need a density: {', '.join(lacking)} "
+                                "has none (add density = ... in kg/m^3 to its table)")
+            else:
+                g_abs = float(np.linalg.norm(gravity))
+                found.append(f"gravity {gravity.tolist()} m/s^2 (the character's own weight "
+                             "is a load)" if g_abs > 0 else
+                             "gravity [0, ...] m/s^2: no weight (remove [gravity] to say so)")
+                if g_abs > 0 and not 0.1 <= g_abs <= 100.0:
+                    found.append(f"note: [gravity].acceleration is {g_abs:.4g} m/s^2 "
+                                 f"({g_abs / 9.81:.4g} g): is it in m/s^2 (not the model's "
+                                 "unit per s^2)?")
+                for role, mat in (("soft", soft), ("stiff", stiff)):
+                    if mat is not None and mat.density < 100.0:
+                        found.append(f"note: {role} material {mat.name}: density {mat.density:g} "
+                                     "kg/m^3 is below any solid's: g/cm^3 written for kg/m^3?")
     # ---------------- actuators
     act = cfg.get("actuators")
     kind, verts, count, groups, fixed, ring = None, None, None, [], [], None
@@ -624,7 +684,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         directory=d, name=str(name), unit=unit, mesh=mesh, targets=np.asarray(targets),
         tracked=tracked, pose_names=tuple(names), soft=soft, stiff=stiff, thickness=thickness,
         actuator_kind=kind, actuator_vertices=verts, actuator_count=count, clamp_groups=groups,
-        fixed_groups=fixed, ring=ring,
+        fixed_groups=fixed, ring=ring, gravity=gravity,
         solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None,
         overrides={k: _toml_value(v) for k, v in (overrides or {}).items()})
     problems.extend(_stage_table_problems(cfg, kind, count, name))
@@ -719,6 +779,20 @@ def _edges(cells: np.ndarray) -> np.ndarray:
     return np.unique(np.sort(e, axis=1), axis=0)
 
 
+def _edge_ratios(rest: np.ndarray, pose: np.ndarray, edges: np.ndarray):
+    """(indices of the edges of nonzero rest length, their pose / rest length ratios)."""
+    d0 = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
+    ok = np.flatnonzero(d0 > 0)
+    return ok, np.linalg.norm(pose[edges[ok, 0]] - pose[edges[ok, 1]], axis=1) / d0[ok]
+
+
+def _inverted(pose: np.ndarray, mesh: Mesh) -> np.ndarray:
+    """Indices of the elements of ``mesh`` whose signed volume at ``pose`` is <= 0."""
+    e = pose[mesh.cells][:, 1:] - pose[mesh.cells][:, :1]
+    vol = np.linalg.det(e) if mesh.dim == 3 else e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0]
+    return np.flatnonzero(vol <= 0)
+
+
 def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndarray,
                    mesh: Mesh | None, *, inverted_frac: float = 0.1, scale_range=(0.5, 2.0),
                    torn_ratio: float = 3.0, torn_frac: float = 0.1) -> list[str]:
@@ -731,9 +805,7 @@ def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndar
     design run (skinned keyframes have them at tight joints)."""
     out = []
     if edges.size:
-        d0 = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
-        ok = d0 > 0
-        ratio = np.linalg.norm(pose[edges[ok, 0]] - pose[edges[ok, 1]], axis=1) / d0[ok]
+        _, ratio = _edge_ratios(rest, pose, edges)
         if ratio.size:
             med = float(np.median(ratio))
             torn = float(np.mean((ratio > torn_ratio) | (ratio < 1.0 / torn_ratio)))
@@ -747,13 +819,31 @@ def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndar
                            f"more than {torn_ratio:g}x longer or shorter in it: is the vertex "
                            "order the rest mesh's?")
     if mesh is not None and not out:
-        x = pose[mesh.cells]
-        e = x[:, 1:] - x[:, :1]
-        vol = np.linalg.det(e) if mesh.dim == 3 else e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0]
-        bad = np.flatnonzero(vol <= 0)
+        bad = _inverted(pose, mesh)
         if bad.size > inverted_frac * mesh.n_cells:
             out.append(f"pose {name}: {bad.size} of {mesh.n_cells} elements are inverted "
                        f"(e.g. {bad[:5].tolist()}): is the vertex order the rest mesh's?")
+    return out
+
+
+def _pose_notes(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndarray,
+                mesh: Mesh | None, *, torn_ratio: float = 3.0) -> list[str]:
+    """What :func:`_pose_problems` lets pass but a user should see: the rest shape's edges
+    more than ``torn_ratio`` times longer or shorter in the pose, and inverted elements (two
+    swapped vertices, or a tight joint of a skinned keyframe)."""
+    out = []
+    if edges.size:
+        ok, ratio = _edge_ratios(rest, pose, edges)
+        far = ok[(ratio > torn_ratio) | (ratio < 1.0 / torn_ratio)]
+        if far.size:
+            out.append(f"note: pose {name}: {far.size} of {len(edges)} edges are more than "
+                       f"{torn_ratio:g}x longer or shorter than at rest, e.g. vertex pairs "
+                       f"{edges[far[:3]].tolist()} (swapped vertices?)")
+    if mesh is not None:
+        bad = _inverted(pose, mesh)
+        if bad.size:
+            out.append(f"note: pose {name}: {bad.size} of {mesh.n_cells} elements inverted "
+                       f"(e.g. {bad[:5].tolist()})")
     return out
 
 
@@ -970,7 +1060,10 @@ def load_model(model_dir, overrides: Mapping | None = None) -> Model:
     model_dir : the folder holding model.toml.
     overrides : optional dotted keys set on the parsed model.toml before validation, e.g.
         ``{"stage1.k_init": 1e-2, "stage3.k_smooth": 0.1, "solver.name": "ipopt"}``; the
-        file is not changed. ``Model.config`` holds the result.
+        file is not changed. ``Model.config`` holds the result. A key is set as a whole: a
+        table value (``{"stage3": {"k_smooth": 0.1}}``) replaces that table, and the file's
+        other settings in it are gone (on wormeye2d its ``freeze_tol`` and
+        ``shift_always``); set single settings by their dotted keys.
 
     Raises
     ------

@@ -40,12 +40,16 @@ class Material:
         volume preservation.
     source : str
         Where the values come from.
+    density : float or None
+        Mass density [kg/m^3], used only by a model with gravity (``[gravity]``); None:
+        unknown.
     """
 
     name: str
     mu: float
     kappa: float
     source: str = ""
+    density: float | None = None
 
     def __post_init__(self) -> None:
         for field in ("mu", "kappa"):
@@ -57,6 +61,13 @@ class Material:
                 )
         object.__setattr__(self, "mu", float(self.mu))
         object.__setattr__(self, "kappa", float(self.kappa))
+        if self.density is not None:
+            v = self.density
+            if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                    or v <= 0):
+                raise ValueError(f"material {self.name!r}: density must be None or a positive "
+                                 f"finite number in kg/m^3, got {v!r}")
+            object.__setattr__(self, "density", float(v))
 
     @property
     def shear_modulus(self) -> float:
@@ -69,15 +80,22 @@ class Material:
         g, k = self.shear_modulus, self.kappa
         return 9.0 * k * g / (3.0 * k + g)
 
+    @property
+    def poisson_ratio(self) -> float:
+        """Small-strain Poisson's ratio (3K - 2G) / (2 (3K + G)) (3D)."""
+        g, k = self.shear_modulus, self.kappa
+        return (3.0 * k - 2.0 * g) / (2.0 * (3.0 * k + g))
+
     @classmethod
     def from_engineering(
-        cls, name: str, youngs_modulus: float, poisson_ratio: float, source: str
+        cls, name: str, youngs_modulus: float, poisson_ratio: float, source: str,
+        density: float | None = None
     ) -> "Material":
         """Material from E [Pa] and Poisson's ratio: mu = G / 2, kappa = K."""
         e, nu = youngs_modulus, poisson_ratio
         g = e / (2.0 * (1.0 + nu))
         k = e / (3.0 * (1.0 - 2.0 * nu))
-        return cls(name=name, mu=g / 2.0, kappa=k, source=source)
+        return cls(name=name, mu=g / 2.0, kappa=k, source=source, density=density)
 
 
 def _gent_shore_a_to_e(shore_a: float) -> float:
@@ -91,20 +109,22 @@ MATERIALS: dict[str, Material] = {
     # MPa / 1.75 = 0.087 MPa. Poisson's ratio 0.49 assumed (nearly incompressible rubber).
     "silicone": Material.from_engineering(
         "silicone", 2 * 0.0869e6 * (1 + 0.49), 0.49,
-        "Smooth-On Dragon Skin 10 technical bulletin (100% modulus 0.152 MPa); nu = 0.49 assumed",
+        "Smooth-On Dragon Skin 10 technical bulletin (100% modulus 0.152 MPa, specific gravity "
+        "1.07); nu = 0.49 assumed", density=1070.0,
     ),
     # Stratasys TangoBlack+ (FLX980): datasheet Shore A 26-28; E from Gent's Shore A relation at
     # Shore A 27 (~1.0 MPa); nu = 0.49 assumed.
     "tangoblack": Material.from_engineering(
         "tangoblack", _gent_shore_a_to_e(27.0), 0.49,
-        "Stratasys TangoBlack+ datasheet (Shore A 26-28) with Gent's Shore-modulus relation; "
-        "nu = 0.49 assumed",
+        "Stratasys TangoBlack+ datasheet (Shore A 26-28, polymerized density 1.12-1.13 "
+        "g/cm^3) with Gent's Shore-modulus relation; nu = 0.49 assumed", density=1125.0,
     ),
     # Stratasys VeroClear (RGD810): datasheet tensile modulus 2000-3000 MPa; midpoint 2.5 GPa;
     # nu = 0.4 typical of acrylic photopolymers.
     "veroclear": Material.from_engineering(
         "veroclear", 2.5e9, 0.4,
-        "Stratasys VeroClear datasheet (tensile modulus 2000-3000 MPa, midpoint); nu = 0.4 assumed",
+        "Stratasys VeroClear datasheet (tensile modulus 2000-3000 MPa, midpoint; polymerized "
+        "density 1.18-1.19 g/cm^3); nu = 0.4 assumed", density=1185.0,
     ),
 }
 
@@ -138,19 +158,19 @@ def material_from_spec(spec: Any, *, where: str = "material",
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
     if isinstance(spec, Mapping):
-        unknown = set(spec) - {"mu", "kappa", "name", "source"}
+        unknown = set(spec) - {"mu", "kappa", "name", "source", "density"}
         missing = {"mu", "kappa"} - set(spec)
         if unknown or missing:
             raise ValueError(
                 f"{where}: a custom material needs the keys mu and kappa (in Pa), and may have "
-                "name and source"
+                "name, source and density (kg/m^3)"
                 + (f"; missing {sorted(missing)}" if missing else "")
                 + (f"; unknown {sorted(unknown)}" if unknown else "")
             )
         try:
             return Material(
                 name=str(spec.get("name", default_name)), mu=spec["mu"], kappa=spec["kappa"],
-                source=str(spec.get("source", "user-defined")),
+                source=str(spec.get("source", "user-defined")), density=spec.get("density"),
             )
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None

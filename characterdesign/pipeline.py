@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import re
 import shutil
 import time
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["DesignRun", "StageRecord", "design_model", "stage_config", "stage_key",
            "save_checkpoint", "load_checkpoint", "pose_errors", "resimulate", "write_results",
+           "check_results_folder", "ResultsFolderError", "final_checkpoint",
            "actuator_points", "model_stages", "check_stage_tables", "SOLVERS", "solve"]
 
 class UnsupportedModelError(ValueError):
@@ -168,8 +170,9 @@ def clamp_flip_parity(fem: FemModel, x: np.ndarray, groups: list, rotations: lis
             for k in range(len(groups))]
 
 
-def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: SolveResult,
-               terms, *, match_tol: float = 1e-6) -> dict:
+def resimulate(fem: FemModel, model: Model, problem: DesignProblem | None,
+               result: SolveResult, terms, *, match_tol: float = 1e-6, rho=None,
+               positions: list | None = None) -> dict:
     """Forward-simulate the design under its actuation and compare with the optimizer's poses.
 
     Pins are re-simulated as a fabricated character is posed: the pin points are held at the
@@ -183,15 +186,22 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
     every forward solve converged and landed within ``match_tol`` x size of the optimizer's
     poses (otherwise the forward path found another equilibrium branch, or the design is not
     what the optimizer claims).
+
+    ``problem`` may be None (a stage restored from a checkpoint) with the layout given as
+    ``rho``; ``fem`` may then model other physics than the design's (``characterdesign
+    simulate --design``: e.g. gravity). ``positions``, a list, receives each pose's forward
+    equilibrium (n, d), or None where the solve failed.
     """
-    rho = problem.rho(result.z)
+    rho = problem.rho(result.z) if problem is not None else fem.rho_or_soft(rho)
+    n_poses = result.x.shape[0]
     X = model.mesh.vertices
     n, d = X.shape
     per_pose = []
     clamps = [t for t in terms if isinstance(t, ClampActuators)]
-    for i in range(problem.n_poses):
+    for i in range(n_poses):
         xi = result.x[i]
-        motions = [t.motions(result.values, problem.n_poses, fem.dim)[i] for t in clamps]
+        motions = [t.motions(result.values, n_poses, fem.dim)[i] for t in clamps]
+        best_x = None
 
         def loading_with(clamp_motions):
             verts, paths = [], []
@@ -210,7 +220,7 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
             strings = []
             for t in terms:
                 if isinstance(t, SlidingStrings):
-                    strings += t.string_loads(result.values, i, problem.n_poses, model.mesh)
+                    strings += t.string_loads(result.values, i, n_poses, model.mesh)
             held = np.concatenate(verts) if verts else np.zeros(0, np.int64)
             return Loading(
                 strings=strings, prescribed_vertices=held,
@@ -229,6 +239,7 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
                 fr = simulate(fem, loading_with(mos), rho)
                 dist = float(np.max(np.linalg.norm(fr.x - xi, axis=1)))
                 if rec is None or not rec["converged"] or dist < rec["distance"]:
+                    best_x = fr.x
                     rec = {"pose": model.pose_names[i], "distance": dist,
                            "iterations": fr.iterations, "load_steps": fr.load_steps,
                            "residual": fr.residual, "converged": True, "path_branch": branch,
@@ -243,6 +254,8 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem, result: Solv
             if dist <= match_tol * model.size:
                 break
         per_pose.append(rec)
+        if positions is not None:
+            positions.append(best_x)
     # A pose that failed has no distance: then neither has the design (Python's max skips a
     # NaN that is not first, and reported a finite worst beside a failed pose).
     worst = (float("nan") if not all(p["converged"] for p in per_pose)
@@ -411,6 +424,11 @@ def actuator_terms_with_solution(terms, values: dict, n_poses: int, dim: int) ->
     return out
 
 
+PHYSICS_2D = ("incompressible plane-stress Neo-Hookean plate (eq. 1 with the thickness "
+              "stretch 1 / det F): in-plane E = 6 mu_Pa, Poisson's ratio 0.5; kappa_Pa, "
+              "youngs_modulus_Pa and poisson_ratio (the material's 3D values) are not used")
+PHYSICS_3D = ("compressible Neo-Hookean solid (eq. 1: mu_Pa, kappa_Pa) on linear "
+              "tetrahedra")
 STAGE_TABLES = {"actuation": "stage1", "locations": "stage2", "materials": "stage3"}
 CHECKPOINT_DIR = "checkpoints"
 CHECKPOINT_SCHEMA = "characterdesign.checkpoint/1"
@@ -428,6 +446,17 @@ def _digest(h, obj) -> None:
         c = sp.csr_matrix(obj)
         for part in (c.indptr, c.indices, c.data, np.asarray(c.shape)):
             _digest(h, part)
+    elif isinstance(obj, (list, tuple)) and any(isinstance(v, (np.ndarray, list, tuple, dict))
+                                                or sp.issparse(v) for v in obj):
+        h.update(f"[{len(obj)}".encode())  # element by element: str() of an array elides
+        for v in obj:
+            _digest(h, v)
+    elif isinstance(obj, dict) and any(isinstance(v, np.ndarray) or sp.issparse(v)
+                                       for v in obj.values()):
+        h.update(f"{{{len(obj)}".encode())
+        for k in sorted(obj, key=str):
+            _digest(h, str(k))
+            _digest(h, obj[k])
     else:
         h.update(json.dumps(obj, sort_keys=True, default=str).encode())
 
@@ -435,7 +464,10 @@ def _digest(h, obj) -> None:
 def stage_key(model: Model, solver: str, options: dict, stages: list[str]) -> str:
     """The checkpoint key of the last of ``stages``: a hash of everything its result depends
     on (package version, mesh, targets, the model's settings without the tables of later
-    stages, solver and options, the stages run so far)."""
+    stages, solver and options, the stages run so far). The settings enter both as the TOML
+    table and as the resolved :class:`~characterdesign.io.Model` fields the stages use
+    (materials, thickness, actuators, clamps, fixed groups, ring, gravity, solver), so a model
+    changed in Python (``dataclasses.replace``) does not restore another model's checkpoint."""
     import hashlib
 
     from . import __version__
@@ -445,8 +477,13 @@ def stage_key(model: Model, solver: str, options: dict, stages: list[str]) -> st
            if k not in later and k not in ("stages", "name", "description")}
     h = hashlib.sha256()
     # The full poses too: the solves start from them (the interior vertices of the targets).
+    resolved = [model.unit, dataclasses.asdict(model.soft), dataclasses.asdict(model.stiff),
+                model.thickness, model.actuator_kind, model.actuator_vertices,
+                model.actuator_count, list(model.clamp_groups), list(model.fixed_groups),
+                model.ring, model.gravity, model.solver]
     for part in (__version__, model.mesh.vertices, model.mesh.cells, model.targets,
-                 model.full_targets, model.tracked, cfg, solver, options, list(stages)):
+                 model.full_targets, model.tracked, cfg, resolved, solver, options,
+                 list(stages)):
         _digest(h, part)
     return h.hexdigest()[:20]
 
@@ -502,6 +539,55 @@ def load_checkpoint(directory, index: int, name: str, key: str) -> StageRecord |
         log.warning("checkpoint %s does not hold a usable stage record (%s); recomputing "
                     "stage %s", path, exc, name)
         return None
+
+
+def final_checkpoint(directory, model_name: str | None = None) -> StageRecord:
+    """The final stage of the design a results folder's design.json describes, from its
+    ``checkpoints/`` (whatever inputs made it): for replaying a finished design under other
+    settings (``characterdesign simulate --design``). The checkpoint is the one of
+    design.json's last stage (an earlier run's checkpoint of a later stage may lie beside it),
+    and its Table-1 errors must be design.json's; with ``model_name``, so must its model.
+    Raises FileNotFoundError or ValueError naming the problem. Checkpoints are pickles: only load results folders you made
+    yourself."""
+    import pickle
+
+    out = Path(directory)
+    try:
+        design = json.loads((out / "design.json").read_text())
+        stages = design["stages"]
+        last = stages[-1]
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{out / 'design.json'} is missing (a finished results "
+                                "folder of `characterdesign design` has it)") from None
+    except (ValueError, KeyError, IndexError, TypeError) as exc:
+        raise ValueError(f"{out / 'design.json'} is not a design of this package ({exc})") \
+            from None
+    if model_name is not None and design.get("model") != model_name:
+        raise ValueError(f"its design is of model {design.get('model')!r}, not "
+                         f"{model_name!r}")
+    stage = {"initial_actuation": "actuation", "user_layout": "actuation"}.get(
+        last.get("name"), last.get("name"))
+    if stage not in STAGE_TABLES:
+        raise ValueError(f"{out / 'design.json'}: unknown final stage {last.get('name')!r}")
+    path = _checkpoint_path(out, len(stages) - 1, stage)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: the checkpoint of design.json's final "
+                                "stage")
+    try:
+        data = pickle.loads(path.read_bytes())
+        if not isinstance(data, dict) or data.get("schema") != CHECKPOINT_SCHEMA:
+            raise ValueError("unknown format")
+        rec = dataclasses.replace(data["record"], restored=True)
+    except Exception as exc:  # truncated, another version's, not a checkpoint
+        raise ValueError(f"checkpoint {path} is unreadable ({exc})") from None
+    mine = [(e["max"], e["mean"]) for e in rec.errors]
+    theirs = [(e["max"], e["mean"]) for e in last.get("errors", [])]
+    same = len(mine) == len(theirs) and np.allclose(
+        np.asarray(mine, float), np.asarray(theirs, float), rtol=1e-12, equal_nan=True)
+    if not same:
+        raise ValueError(f"checkpoint {path} is not the design design.json describes (its "
+                         "errors differ): a later run with other inputs?")
+    return rec
 
 
 def model_stages(model: Model, stages=None) -> list[str]:
@@ -601,6 +687,14 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     (``tol``, ``max_iter``, ... of :func:`characterdesign.solvers.solve`; ``[solver].tol``
     too) reach the user layout's solve only: stages 1-3 take their settings from their
     tables, and a warning names options that no stage of the run uses.
+
+    ``progress`` : None or a callable taking one line of text, called with each stage's and
+    sub-solve's progress (what the CLI prints: stage starts, k_sparse path points, stage-2
+    rounds, k_mat steps, restored checkpoints). ``parallel`` : worker threads of the FEM's
+    mapped element kernels (:class:`~characterdesign.fem.FemModel`'s ``parallel``; 1, the
+    default, was as fast on this project's 2-core machine). The checkpoint key covers the
+    resolved :class:`~characterdesign.io.Model` fields as well as its TOML table
+    (:func:`stage_key`), so a model changed with ``dataclasses.replace`` is recomputed.
     """
     from .solvers import PIPELINE_SOLVERS
 
@@ -628,13 +722,15 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
                     ", ".join(wanted))
     t0 = time.perf_counter()
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
-                   thickness=model.thickness, parallel=parallel)
+                   thickness=model.thickness, parallel=parallel, gravity=model.gravity)
     name = solver or model.solver.get("name", "ipopt-gn")
     opts = dict(solver_options)
     if "tol" in model.solver and "tol" not in opts:
         opts["tol"] = float(model.solver["tol"])
     base = [ClampActuators(model.fixed_groups, fixed=True)] if model.fixed_groups else []
     dist = TargetDistance(model.targets, model.tracked)
+    if model.gravity is not None and model.fixed_groups:
+        _sag_check(model, fem, progress)
     runners = {"actuation": _stage_actuation, "locations": _stage_locations,
                "materials": _stage_materials}
     records: list[StageRecord] = []
@@ -643,7 +739,12 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
         user_layout = stage == "actuation" and model.actuator_count is None
         key = stage_key(model, stage_solver, opts if user_layout else {}, wanted[:i + 1])
         if checkpoint_dir is not None and not restart:
+            had = _checkpoint_path(checkpoint_dir, i, stage).exists()
             rec = load_checkpoint(checkpoint_dir, i, stage, key)
+            if rec is None and had and progress is not None:  # the log says why (INFO)
+                progress(f"stage {stage}: the checkpoint in {checkpoint_dir} is of other "
+                         "inputs (model, settings, solver or package version) or unreadable; "
+                         "recomputing")
             if rec is not None:
                 msg = (f"stage {stage}: restored from the checkpoint "
                        f"({rec.name}, computed in {rec.seconds:.1f} s)")
@@ -660,6 +761,38 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
         records.append(rec)
     return DesignRun(model=model, fem=fem, stages=tuple(records),
                      seconds=time.perf_counter() - t0)
+
+
+SAG_WARNING = 0.1  # of the model size: a rest shape that sags more under its own weight
+
+
+def _sag_check(model: Model, fem: FemModel, progress) -> float:
+    """How far the soft rest shape, held by its fixed base only, sags under its own weight
+    (a forward solve): reported, and a warning above ``SAG_WARNING`` x size or when the solve
+    fails (a character that cannot carry its weight; there is no contact, so it may hang
+    through its own base). Returns the largest displacement [unit] (NaN if it failed)."""
+    from .forward import ForwardSolveError, Loading, simulate
+
+    X = model.mesh.vertices
+    held = np.unique(np.concatenate([np.asarray(g) for g in model.fixed_groups]))
+    try:
+        sag = float(np.max(np.linalg.norm(
+            simulate(fem, Loading(prescribed_vertices=held, prescribed_positions=X[held])).x
+            - X, axis=1)))
+    except ForwardSolveError as exc:  # warnings show through logging, not also as progress
+        log.warning(f"gravity: the all-soft rest shape held by its base found no equilibrium "
+                    f"under its own weight ({exc}); it may be too weak to carry itself")
+        return float("nan")
+    msg = (f"gravity: the all-soft rest shape held by its base moves by up to {sag:.3g} "
+           f"{model.unit} under its own weight ({sag / model.size:.2%} of the size)")
+    if sag > SAG_WARNING * model.size:
+        log.warning(msg + f"; more than {SAG_WARNING:.0%}: it may not carry its weight (no "
+                    "contact is modelled: it can hang through its own base)")
+    else:
+        log.info(msg)
+        if progress is not None:
+            progress(msg)
+    return sag
 
 
 def _stage_solver(model: Model, stage: str, solver: str | None, name: str) -> str:
@@ -952,8 +1085,18 @@ def design_dict(run: DesignRun) -> dict:
            "thickness": m.thickness if m.mesh.dim == 2 else None,
            # Coordinates are the model's (3D: z up as in the rest mesh); rho 0 = soft.
            "materials": {role: {"name": mat.name, "mu_Pa": mat.mu, "kappa_Pa": mat.kappa,
-                                "source": mat.source}
+                                "shear_modulus_Pa": mat.shear_modulus,
+                                "youngs_modulus_Pa": mat.youngs_modulus,
+                                "poisson_ratio": mat.poisson_ratio,
+                                "density_kg_m3": mat.density, "source": mat.source}
                          for role, mat in (("soft", m.soft), ("stiff", m.stiff))},
+           # What the simulation models (README, "Units and conventions"): static
+           # equilibrium, gravity only with [gravity].
+           "physics": {"equilibrium": "static",
+                       "gravity": (False if m.gravity is None
+                                   else {"acceleration_m_s2": m.gravity.tolist(),
+                                         "weight_N": _weight_dict(run)}),
+                       "constitutive": PHYSICS_2D if m.mesh.dim == 2 else PHYSICS_3D},
            "elements": m.mesh.n_cells, "poses": list(m.pose_names),
            "overrides": dict(m.overrides),
            "stages": stages, "wall_seconds": run.seconds}
@@ -994,22 +1137,82 @@ def actuator_points(terms, mesh) -> np.ndarray | None:
     return np.concatenate(pts) if pts else None
 
 
+RESULTS_MARKER = ".characterdesign-results"
+
+
+class ResultsFolderError(ValueError):
+    """A results folder holds files that this package would replace or remove, but did not
+    write (no earlier results in it)."""
+
+
+def _earlier_run_files(out: Path) -> list[Path]:
+    """The files of ``out`` that :func:`write_results` removes before it writes (a run need
+    not write them all: renders, the report, the sparsity plot)."""
+    return [out / "report.html", out / "sparsity_path.png", *sorted(out.glob("render_*.png"))]
+
+
+def _owned_files(out: Path) -> list[Path]:
+    """The files and folders in ``out`` that :func:`write_results` replaces or removes."""
+    return [p for p in [out / "design.json", out / "poses.vtu", out / "fabrication",
+                        *_earlier_run_files(out)] if p.exists()]
+
+
+def check_results_folder(out_dir) -> None:
+    """Raise :class:`ResultsFolderError` if ``out_dir`` holds any of the files
+    :func:`write_results` replaces or removes (``design.json``, ``poses.vtu``,
+    ``report.html``, ``sparsity_path.png``, ``render_*.png``, ``fabrication/``) while it is
+    not a results folder of this package (no ``.characterdesign-results`` marker, which
+    :func:`write_results` leaves, no ``design.json`` of this package, and no stage
+    checkpoints in ``checkpoints/``). A missing or empty folder, or one with other files
+    only, is fine; nothing is changed."""
+    out = Path(out_dir)
+    if not out.is_dir() or (out / RESULTS_MARKER).exists():
+        return
+    # This package's stage checkpoints: a run of an older version (no marker) whose write
+    # was cut after it had removed design.json.
+    ck = out / CHECKPOINT_DIR
+    name = re.compile(r"\d+-(" + "|".join(STAGE_TABLES) + r")\.pkl")
+    if ck.is_dir() and any(name.fullmatch(p.name) for p in ck.iterdir()):
+        return
+    try:
+        if json.loads((out / "design.json").read_text()).get("schema", "").startswith(
+                "characterdesign"):
+            return
+    except (OSError, ValueError, AttributeError):
+        pass
+    foreign = _owned_files(out)
+    if foreign:
+        raise ResultsFolderError(
+            f"results folder {out} holds {', '.join(p.name for p in foreign[:6])}"
+            + (" ..." if len(foreign) > 6 else "") + ", which this package would replace or "
+            "remove, but it holds no earlier results of this package (no "
+            f"{RESULTS_MARKER} marker, no design.json of this package); choose another "
+            "folder, or move those files away")
+
+
 def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     """Write the results folder, every file atomically: ``design.json``, ``poses.vtu`` (rest
     mesh with material and simulated/target displacements per pose), ``sparsity_path.png``
     after stage 1, ``fabrication/`` (export_fabrication) after stage 3, and with ``render``
-    off-screen renders (``render_*.png``) and ``report.html``."""
+    off-screen renders (``render_*.png``) and ``report.html``.
+
+    The files of an earlier run in the folder are replaced or removed, so that none stays
+    beside this run's design.json. A folder that holds such files without being a results
+    folder of this package is refused (:func:`check_results_folder`) before anything is
+    written; a results folder is marked with an empty ``.characterdesign-results``."""
     from .mesh_io import write_mesh_vtu
 
     out = Path(out_dir)
+    check_results_folder(out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / RESULTS_MARKER).touch()
     # design.json is written last: an older one goes first, so that a write cut short
     # (Ctrl-C while rendering) leaves no design.json of another run beside this run's files.
     (out / "design.json").unlink(missing_ok=True)
     # The other files this function writes, from an earlier run (another model or solver,
     # more poses, a render=False run after a rendered one): removed so that none stays beside
     # this run's design.json.
-    for old in [out / "report.html", out / "sparsity_path.png", *out.glob("render_*.png")]:
+    for old in _earlier_run_files(out):
         old.unlink(missing_ok=True)
     stale = out / "fabrication"  # an earlier run's: written anew after stage 3, else removed
     if run.final.name != "materials" and stale.is_dir():
@@ -1065,6 +1268,15 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
             images.append(out / "sparsity_path.png")
         write_report(run, out, images)
     _atomic_text(out / "design.json", design_json(d))
+    return out
+
+
+def _weight_dict(run) -> dict:
+    """The weight [N] of the final layout and of the all-soft one, under the model's
+    gravity (the vector sum of the nodal weights)."""
+    d = run.fem.dim
+    out = {"all_soft": run.fem.body_force(None).reshape(-1, d).sum(axis=0).tolist(),
+           "final_layout": run.fem.body_force(run.rho).reshape(-1, d).sum(axis=0).tolist()}
     return out
 
 

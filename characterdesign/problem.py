@@ -2,6 +2,8 @@
 
     min_{x^i, p}  sum_i E_d^i(x^i) + R(p)   s.t.  grad W(x^i, rho) - f_ext^i(x^i, p) = 0  for all i
 
+(with gravity, f_ext includes the FemModel's nodal weights, :meth:`FemModel.body_force`)
+
 Variables are the deformed positions of every pose, followed by design blocks contributed by
 :class:`Term` objects (pin forces, clamp motions, later actuator locations, string tensions and
 material weights). Every term contributes through one mechanism, :class:`Contribution`: a small
@@ -414,7 +416,12 @@ class DesignProblem:
 
     # ------------------------------------------------------------------ packing
     def unpack(self, z: np.ndarray) -> dict[str, np.ndarray]:
-        """Physical values from a scaled NLP vector: ``"x"`` (n_poses, n, d) and each block."""
+        """Physical values from a scaled NLP vector: ``"x"`` (n_poses, n, d) and each block
+        as a flat (size,) array, in the order its term declared it; the terms' docstrings
+        give that order (pin and clamp blocks are pose-major: ``values["pin_forces"]
+        .reshape(n_poses, n_pins, d)``, ``values["clamp_motion"].reshape(n_poses,
+        n_clamps, -1)``; ``ClampActuators.motions`` and the string terms' ``values_of``
+        shape theirs)."""
         zp = np.asarray(z, dtype=float).ravel() * self.var_scale
         n, d = self.fem.mesh.n_vertices, self.fem.dim
         out = {"x": zp[: self.n_poses * n * d].reshape(self.n_poses, n, d)}
@@ -514,7 +521,9 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     x_init : (n_poses, n, d) initial positions [model unit] (default: the rest shape).
     fixed_rho : (m,) material layout used when no term declares a ``rho`` block (default soft).
     block_init : optional {block name: physical values} overriding the terms' initial values
-        (e.g. the forces of a previous solve, ``SolveResult.values``); unknown names are ignored.
+        (e.g. the forces of a previous solve, ``SolveResult.values``); names this problem has
+        no block of are ignored (so the values of a problem with other terms can be passed),
+        and so is ``"x"``: the positions' start is ``x_init``.
     """
     t0 = time.perf_counter()
     mesh = fem.mesh
@@ -637,9 +646,12 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     hr, hc, hv, hw = [], [], [], []
     hr_gn, hc_gn, hv_gn, hw_gn = [], [], [], []
     lam_phys = lam * ca.DM(row_scale * eq_mask)  # multipliers of physical equilibrium rows
+    weight = fem.body_force_expr(rho_mx)  # gravity (FemModel's), None without
+    weight_rho = fem.body_force_rho_values() if has_rho else None
     for i in range(n_poses):
         xi = zphys[i * n_dof:(i + 1) * n_dof]
-        g_parts.append(fem.grad_expr(xi, rho_mx))
+        g_parts.append(fem.grad_expr(xi, rho_mx) if weight is None
+                       else fem.grad_expr(xi, rho_mx) - weight)
         jr.append(fem.k_rows + i * n_dof)
         jc.append(fem.k_cols + i * n_dof)
         jv.append(fem.stiffness_values(xi, rho_mx))
@@ -648,7 +660,8 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
             e_cols = np.repeat(np.arange(m), fem.nloc) + rho_off
             jr.append(e_rows)
             jc.append(e_cols)
-            jv.append(fem.grad_rho_values(xi, rho_mx))
+            jv.append(fem.grad_rho_values(xi, rho_mx) if weight_rho is None
+                      else fem.grad_rho_values(xi, rho_mx) - ca.DM(weight_rho))
         rows, cols, keep = fem.hess_lag_index(i * n_dof, rho_off)
         vals = fem.hess_lag_values(xi, rho_mx, lam_phys[i * n_dof:(i + 1) * n_dof])
         hr.append(rows[keep])

@@ -43,7 +43,7 @@ from .actuators import ClampActuators, PinActuators, TargetDistance
 from .fem import FemModel
 from .problem import build_problem
 from .regularizers import SparseForces
-from .solvers import solve
+from .solvers import PIPELINE_SOLVERS, SOLVERS, solve
 from .solvers.result import SolveResult
 
 log = logging.getLogger(__name__)
@@ -53,6 +53,40 @@ __all__ = ["Stage1Config", "Stage1Result", "PathPoint", "initial_actuation", "se
            "material_optimization", "material_islands", "Stage2Config", "Stage2Result",
            "actuator_locations", "kernel_weight_matrix", "string_locations", "ring_anchor",
            "candidate_string_start", "strings_at_points", "strings_from_pins"]
+
+
+def _check_field_types(cfg, solvers: dict) -> None:
+    """ValueError naming the field of a stage-config dataclass whose value has the wrong type
+    for its annotation (int, float, str, bool, each optionally ``| None``: a bool is not a
+    number, NaN is refused), or whose solver field is not one of ``solvers`` (field ->
+    allowed names). Run before the value checks, so that those see numbers."""
+    for f in dataclasses.fields(cfg):
+        kind = str(f.type).replace(" ", "")
+        optional = kind.endswith("|None")
+        kind = kind.removesuffix("|None")
+        v = getattr(cfg, f.name)
+        if v is None and optional:
+            continue
+        if kind == "int":
+            ok = isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_))
+            want = "an integer"
+        elif kind == "float":
+            ok = (isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+                  and not np.isnan(v))
+            want = "a number"
+        elif kind == "bool":
+            ok, want = isinstance(v, (bool, np.bool_)), "true or false"
+        elif kind == "str":
+            ok, want = isinstance(v, str), "a string"
+        else:
+            continue
+        if not ok:
+            raise ValueError(f"{type(cfg).__name__}.{f.name} must be {want}"
+                             + (" or None" if optional else "") + f", got {v!r}")
+    for name, allowed in solvers.items():
+        if getattr(cfg, name) not in allowed:
+            raise ValueError(f"{type(cfg).__name__}.{name} must be one of "
+                             f"{', '.join(allowed)}, got {getattr(cfg, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -97,6 +131,8 @@ class Stage1Config:
     string_solver: str = "ipopt"
 
     def __post_init__(self):
+        _check_field_types(self, {"solver": PIPELINE_SOLVERS,
+                                  "string_solver": PIPELINE_SOLVERS})
         c = tuple(int(v) for v in self.count)
         if len(c) != 2 or c[0] < 1 or c[0] > c[1]:
             raise ValueError(f"count must be (min, max) with 1 <= min <= max, got {self.count!r}")
@@ -400,12 +436,36 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
              f"E_d {deb.distance:.4g} ({'converged' if deb.success else deb.status})")
     if not deb.success:
         status += f"; the debias solve did not converge ({deb.status})"
+    crowded = _crowded_pairs(fem.mesh, sel)
+    if crowded:
+        note = (f"actuators {crowded} lie within the default kernel radius h of each other (they "
+                "act nearly as one point; another layout of this count may be better: try "
+                "another [stage1].k_sparse path or give [actuators].vertices)")
+        log.warning("stage 1: %s", note)
+        status += f"; {note}"
     path.sort(key=lambda p: p.k_sparse)
     return Stage1Result(
         vertices=sel, forces=forces,
         result=deb, path=path, candidates=cand, in_range=nmin <= found.n_active <= nmax,
         status=status, seconds=time.perf_counter() - t0, n_solves=n_solves, problem=prob,
         pins=pins_sel)
+
+
+def _crowded_pairs(mesh, vertices: np.ndarray, max_pairs: int = 5) -> str:
+    """The pairs of ``vertices`` closer than the kernel radius h (2.5 mean boundary edges) at
+    rest, as text ("" if none; at most ``max_pairs`` listed)."""
+    from .sliding import support_radius
+
+    v = np.asarray(vertices)
+    if v.size < 2:
+        return ""
+    P = mesh.vertices[v]
+    dist = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    i, j = np.nonzero(np.triu(dist < support_radius(mesh), k=1))
+    if not i.size:
+        return ""
+    pairs = ", ".join(f"{int(v[a])}-{int(v[b])}" for a, b in zip(i[:max_pairs], j[:max_pairs]))
+    return pairs + (f" and {i.size - max_pairs} more pairs" if i.size > max_pairs else "")
 
 
 def candidate_string_start(fem: FemModel, vertices: np.ndarray, x_init, ring: dict,
@@ -420,7 +480,8 @@ def candidate_string_start(fem: FemModel, vertices: np.ndarray, x_init, ring: di
     N = mesh.vertex_normals
     anchors = np.array([ring_anchor(X[v], N[v], ring["centre"], ring["radius"],
                                     ring.get("normal")) for v in vertices]).reshape(-1, d)
-    g = np.array([fem.grad(x0[i]).reshape(-1, d)[vertices] for i in range(n_poses)])
+    g = np.array([(fem.grad(x0[i]) - fem.body_force()).reshape(-1, d)[vertices]
+                  for i in range(n_poses)])
     return anchors, _pull_tensions(anchors, x0[:, vertices], g)
 
 
@@ -673,6 +734,7 @@ class Stage3Config:
     diverge_residual: float = 10.0
 
     def __post_init__(self):
+        _check_field_types(self, {"solver": SOLVERS})
         from .fem import INTERPOLATIONS
 
         if self.interpolation not in INTERPOLATIONS:
@@ -708,8 +770,10 @@ class Stage3Config:
                 and not isinstance(self.diverge_residual, bool)
                 and np.isfinite(self.diverge_residual) and self.diverge_residual > 0):
             raise ValueError(f"diverge_residual must be > 0, got {self.diverge_residual!r}")
-        if self.max_outer < 1 or self.island_size < 0:
-            raise ValueError("max_outer must be >= 1 and island_size >= 0")
+        if self.max_outer < 1:
+            raise ValueError(f"max_outer must be >= 1, got {self.max_outer!r}")
+        if self.island_size < 0:
+            raise ValueError(f"island_size must be >= 0, got {self.island_size!r}")
         if (isinstance(self.max_retries, bool) or not isinstance(self.max_retries, numbers.Integral)
                 or self.max_retries < 0):
             raise ValueError(f"max_retries must be an integer >= 0, got {self.max_retries!r}")
@@ -1223,6 +1287,8 @@ class Stage2Config:
     string_solver: str = "ipopt"
 
     def __post_init__(self):
+        _check_field_types(self, {"solver": PIPELINE_SOLVERS,
+                                  "string_solver": PIPELINE_SOLVERS})
         if self.k_imls < 0 or self.k_rep < 0:
             raise ValueError("k_imls and k_rep must be >= 0")
         if not (np.isfinite(self.move_factor) and self.move_factor > 0):
@@ -1301,6 +1367,7 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
     x = x_init
     rounds = []
     res = prob = None
+    cut = ""
     gate = _RoundGate(dist, start_distance, start_x)
     for rnd in range(config.max_rounds):
         term = SlidingPins(loc, q, h=h, move=config.move_factor * h, k_imls=config.k_imls,
@@ -1324,6 +1391,9 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
             break                                   # by the neighbourhood
         if _small_gain(rounds, config.min_decrease):
             break
+    else:
+        cut = _rounds_cut(rounds, config.max_rounds, "[stage2].max_rounds",
+                          config.move_factor * h)
     last = len(rounds) - 1
     accepted = gate.best is not None
     if accepted:
@@ -1341,6 +1411,9 @@ def actuator_locations(fem: FemModel, targets: np.ndarray, tracked, locations: n
     elif rnd != last:
         status += f"; {gate.why(rnd)}"
         log.info("stage 2: %s", gate.why(rnd))
+    if cut and accepted and rnd == last:  # still improving when cut (not: rounds got worse)
+        status += f"; {cut}"
+        log.warning("stage 2: %s", cut)
     pins = PinActuators(weights=kernel_weight_matrix(fem.mesh, loc, h), init=q, locations=loc)
     return Stage2Result(locations=loc, forces=q, result=res, problem=prob, rounds=rounds,
                         pins=pins, accepted=accepted, status=status,
@@ -1382,6 +1455,23 @@ class _RoundGate:
         if kept is None:
             return f"not counted: {reasons}" if reasons else "no round"
         return f"round {kept} kept" + (f" (not counted: {reasons})" if reasons else "")
+
+
+def _rounds_cut(rounds: list, max_rounds: int, key: str, move: float) -> str:
+    """The note when the sliding rounds ran out at ``max_rounds`` while the last round still
+    moved by at least half the per-round limit ``move`` and gained at least the stop rule's
+    share: the locations had not settled ("" when no round ran). The callers add it (and log
+    it as a warning) only when that last round is the one kept."""
+    if not rounds or max_rounds <= 0:
+        return ""
+    gain = ""
+    if len(rounds) >= 2:
+        a, b = rounds[-2]["objective"], rounds[-1]["objective"]
+        pct = 100 * (a - b) / max(abs(a), 1e-300)
+        gain = f", and its objective fell by {pct:.3g} %"
+    return (f"the sliding stopped at max_rounds ({max_rounds}) before the locations settled: "
+            f"the last round, the best, moved them by {rounds[-1]['max_move']:.3g} (limit "
+            f"{move:.3g} per round){gain}; raise {key} to let them settle")
 
 
 def _small_gain(rounds: list, min_decrease: float) -> bool:
@@ -1491,6 +1581,7 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
     tens = np.maximum(start.values["string_tensions"].reshape(n_poses, na), 0.0)
     loc, x, res = loc0.copy(), start.x, start
     start_state = (anchors, tens)
+    cut = ""
     start_ok = start.success or start.max_residual < 1e-6  # an equilibrium: a real design
     # Rounds count if they stay at or below the start in E_d and in every pose's error (if
     # the start is a real design; otherwise every round counts).
@@ -1517,6 +1608,9 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         loc, x = new, res.x
         if moved < 0.5 * config.move_factor * h or _small_gain(rounds[1:], config.min_decrease):
             break
+    else:
+        cut = _rounds_cut(rounds[1:], config.max_rounds, "[stage2].max_rounds",
+                          config.move_factor * h)
     last = len(rounds) - 2
     if gate.best is None:
         status = (f"sliding stayed above the strings at the stage-1 points (E_d "
@@ -1531,6 +1625,9 @@ def string_locations(fem: FemModel, targets: np.ndarray, tracked, locations: np.
         if rnd != last:
             status += f"; {gate.why(rnd)}"
             log.info("stage 2 (strings): %s", gate.why(rnd))
+    if cut and gate.best is not None and gate.best[0] == last:  # still improving when cut
+        status += f"; {cut}"
+        log.warning("stage 2 (strings): %s", cut)
     if given and res is start:
         # The given design as it is (its own kernel radius and weights); its problem rebuilt.
         final = start_term.with_values(start.values, n_poses, d)

@@ -552,6 +552,11 @@ def _table(recs: Iterable[dict]):
                 df[c] = df[c].map(lambda v: None if v is None or v != v else str(v))
             else:
                 df[c] = df[c].map(lambda v: None if isinstance(v, float) and v != v else v)
+    for c in df.columns:  # integers stay integers beside a failed run's missing value
+        vals = [row[c] for row in rows if row.get(c) is not None and row[c] == row[c]]
+        if vals and all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+                        for v in vals) and len(vals) < len(rows):
+            df[c] = df[c].astype("Int64")
     df = df.sort_values(okeys + ["key"] if okeys else ["key"], kind="stable",
                         ignore_index=True)
     df.attrs["overrides"] = okeys
@@ -952,7 +957,11 @@ def _cmd_sweep(args) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
+    quiet = getattr(args, "quiet", False)
+
     def show(done, total, row):
+        if quiet:  # -q: failures and the summary line only
+            return
         ov = " ".join(f"{k}={_fmt(row.get(k))}" for k, _ in grids)
         if row["status"] == "failed":
             what = f"FAILED: {row['error']}"
@@ -980,8 +989,9 @@ def _cmd_sweep(args) -> int:
               file=sys.stderr)
         return 130
     cols = ["key"] + [k for k, _ in grids] + ["status", *_MAIN]
-    print()
-    print(table[[c for c in cols if c in table]].to_string(index=False))
+    if not quiet:
+        print()
+        print(table[[c for c in cols if c in table]].to_string(index=False))
     for _, r in table[table["status"] == "failed"].iterrows():
         print(f"{r['key']}: {r['error']}")
     counts = table["status"].value_counts().to_dict()

@@ -163,12 +163,22 @@ def write_report(run, out_dir, images: list[Path]) -> Path:
     restored = [st.name for st in run.stages if st.restored]
     timing = f"stages {stage_s:.1f} s" + (f" ({', '.join(restored)} restored from checkpoints; "
                                           f"this run {run.seconds:.1f} s)" if restored else "")
+    if m.gravity is None:
+        physics = "static equilibrium, no gravity (as in the paper)"
+    else:
+        w = run.fem.body_force(run.rho).reshape(-1, run.fem.dim).sum(axis=0)
+        physics = (f"static equilibrium under gravity {m.gravity.tolist()} m/s^2 (weight "
+                   f"{np.linalg.norm(w):.4g} N)")
+    overridden = ("Settings overridden: " + ", ".join(f"{k} = {v!r}"
+                                                      for k, v in m.overrides.items())
+                  if m.overrides else "The model's own settings")
     imgs = "".join(f'<figure><img src="{esc(quote(p.name))}" width="600"><figcaption>'
                    f"{esc(p.stem)}</figcaption></figure>" for p in images)
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>{esc(m.name)}</title>
 <style>body{{font-family:sans-serif;margin:2em}}td,th{{border:1px solid #aaa;padding:4px 8px}}
 table{{border-collapse:collapse;margin-bottom:1.5em}}figure{{display:inline-block}}</style>
 </head><body><h1>{esc(m.name)}</h1><p>{esc(ok)}; {esc(timing)}.</p>
+<p>Physics: {esc(physics)}.</p><p>{esc(overridden)}.</p>
 <h2>Table 1: max / mean distance to the targets [{esc(m.unit)}]</h2>
 <table><tr><th>stage</th>{head}<th>size</th></tr>{''.join(rows)}</table>
 <h2>Table 2</h2><table><tr><th>elements</th><th>actuators</th><th>time [s]</th></tr>

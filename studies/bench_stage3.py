@@ -60,7 +60,7 @@ def bench_model(name: str, configs: list[dict], work: Path, progress=None) -> li
     run = design_model(model, stages=before, checkpoint_dir=work / name, progress=progress)
     prev = run.stages[-1]
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
-                   thickness=model.thickness)
+                   thickness=model.thickness, gravity=model.gravity)
     e0 = pose_errors(model, prev.result.x)
     rows = []
     for over in configs:

@@ -267,6 +267,11 @@ def test_design_bar2d_end_to_end(tmp_path):
     assert d["dim"] == 2 and d["thickness"] == model.thickness
     assert d["materials"]["soft"]["name"] == model.soft.name
     assert d["materials"]["stiff"]["mu_Pa"] == model.stiff.mu
+    soft = d["materials"]["soft"]  # silicone: E 0.259 MPa, nu 0.49 (materials.py's source)
+    assert soft["shear_modulus_Pa"] == 2 * soft["mu_Pa"]
+    assert soft["youngs_modulus_Pa"] == pytest.approx(2 * 0.0869e6 * 1.49, rel=1e-12)
+    assert soft["poisson_ratio"] == pytest.approx(0.49, rel=1e-12)
+    assert d["physics"]["gravity"] is False and "plane-stress" in d["physics"]["constitutive"]
     assert (out / "poses.vtu").is_file()
     for name in ("render_rest.png", "render_pose1.png", "render_pose3.png"):
         assert (out / name).stat().st_size > 5000  # a picture, not an empty frame
@@ -1064,3 +1069,47 @@ def test_cli_logging_leaves_a_configured_logging_alone(monkeypatch):
     before = pkg.level
     _setup_logging(1)
     assert root.handlers == [handler] and pkg.level == before
+
+
+def test_validate_notes_what_it_lets_pass(bar, capsys):
+    """A pose with two swapped vertex pairs passes (below the 10 % refusal) but is noted; a
+    mesh 1000x too small for its unit and a plate thicker than the character are noted; a
+    top-level key inside a table gets a hint; model.toml's own path names the folder."""
+    from characterdesign.mesh_io import read_mesh, write_obj
+
+    m = read_mesh(bar / "rest.obj")
+    pose = read_mesh(bar / "pose1.obj").vertices.copy()
+    pose[[10, 50]] = pose[[50, 10]]
+    pose[[60, 120]] = pose[[120, 60]]
+    write_obj(bar / "pose1.obj", np.c_[pose, np.zeros(len(pose))], m.cells)
+    rep = validate_model(bar)
+    assert rep.ok, rep.problems
+    notes = [f for f in rep.found if f.startswith("note: pose pose1.obj")]
+    assert any("edges are more than 3x longer or shorter" in n for n in notes), rep.found
+    assert not any(f.startswith("note: pose pose2") for f in rep.found)
+    _edit(bar, 'unit = "mm"', 'unit = "um"')
+    rep = validate_model(bar)
+    assert any("m large" in f and 'unit = "um"' in f for f in rep.found), rep.found
+    _edit(bar, "thickness = 5.0", "thickness = 100.0")
+    assert any("thicker" in f for f in validate_model(bar).found)
+    assert not any("m large" in f or "thicker" in f for f in validate_model(BAR).found)
+    _edit(bar, "[solver]\n", '[solver]\nstages = ["actuation"]\n')
+    rep = validate_model(bar)
+    assert any("stages: a top-level key; move it above the first [table]" in p
+               for p in rep.problems), rep.problems
+    assert main(["validate", str(BAR / "model.toml")]) == 2
+    assert f"give the model folder (the one that holds model.toml): {BAR}" in capsys.readouterr().out
+
+
+def test_ctrl_c_while_writing_results_is_reported_not_a_traceback(tmp_path, monkeypatch,
+                                                                  capsys):
+    import characterdesign.pipeline as pipeline_mod
+
+    def interrupted(run, out, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline_mod, "write_results", interrupted)
+    assert main(["-q", "design", str(BAR), "--out", str(tmp_path / "res")]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted while writing the results" in err and "without recomputing" in err
+    assert (tmp_path / "res" / "checkpoints" / "1-actuation.pkl").is_file()

@@ -1,5 +1,7 @@
 """The design problem (eq. 4): derivatives, planted recovery by both solvers, agreement."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -255,6 +257,17 @@ def test_solve_checks_its_arguments_and_records_each_iterate_once(soft, stiff):
         solve(Q, "ipopt", warm_start=r)
     with pytest.raises(ValueError, match="give z0 or warm_start, not both"):
         solve(P, "ipopt", warm_start=r, z0=P.z0)
+    nan_start = P.z0.copy()
+    nan_start[3] = np.nan
+    for name in ("ipopt", "alm", "lbfgsb"):  # IPOPT used to end Invalid_Number_Detected
+        with pytest.raises(ValueError, match=r"z0 has 1 non-finite values \(first at indices "
+                                             r"\[3\]\)"):
+            solve(P, name, z0=nan_start)
+    failed = dataclasses.replace(r, objective=float("nan"), max_residual=float("inf"),
+                                 history=[{**r.history[-1], "objective": float("nan")}])
+    d = json.loads(json.dumps(failed.to_dict(history=True), allow_nan=False))
+    assert d["objective"] is None and d["max_residual"] is None
+    assert d["history"][0]["objective"] is None
     # Every solver takes constr_tol; IPOPT's can only tighten its overall tol (which bounds
     # the constraint violation too): at tol 1e-3 it ends at residual ~6e-8 without, below
     # 1e-12 with constr_tol 1e-12.

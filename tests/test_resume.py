@@ -96,6 +96,7 @@ def test_interrupted_in_stage_2_resumes_at_stage_2(model_dir, reference, tmp_pat
     again = design_model(load_model(model_dir), checkpoint_dir=out)
     assert all(s.restored for s in again.stages)
     # Files of an earlier run with a material stage: not left to look like this run's.
+    (out / ".characterdesign-results").touch()  # as that run's write_results left it
     (out / "fabrication").mkdir()
     (out / "fabrication" / "soft.stl").write_text("solid soft\nendsolid soft\n")
     (out / "design.json").write_text('{"stages": "an older run"}')
@@ -104,6 +105,47 @@ def test_interrupted_in_stage_2_resumes_at_stage_2(model_dir, reference, tmp_pat
     d = json.loads((out / "design.json").read_text())
     assert [s["name"] for s in d["stages"]] == ["initial_actuation", "locations"]
     assert (out / "poses.vtu").is_file() and (out / "sparsity_path.png").is_file()
+
+
+def test_a_folder_of_other_files_is_not_cleaned_out(model_dir, tmp_path):
+    """write_results removes an earlier run's renders and fabrication folder, but a folder
+    that never held results (no marker, no design.json of this package) is refused before
+    anything is written or removed; the CLI refuses it before computing."""
+    from characterdesign.pipeline import ResultsFolderError
+
+    proj = tmp_path / "proj"
+    (proj / "fabrication").mkdir(parents=True)
+    (proj / "fabrication" / "my_cad.step").write_text("x")
+    (proj / "render_notes.png").write_text("mine")
+    (proj / "notes.txt").write_text("mine")
+    run = design_model(load_model(model_dir, overrides={"stages": ["actuation"],
+                                                        "stage1.max_candidates": 20}))
+    with pytest.raises(ResultsFolderError, match="render_notes.png"):
+        write_results(run, proj, render=False)
+    assert (proj / "fabrication" / "my_cad.step").read_text() == "x"
+    assert (proj / "render_notes.png").read_text() == "mine"
+    assert sorted(p.name for p in proj.iterdir()) == ["fabrication", "notes.txt",
+                                                      "render_notes.png"]
+    res = subprocess.run([sys.executable, "-m", "characterdesign.cli", "design",
+                          str(model_dir), "--out", str(proj)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "holds" in res.stderr and "render_notes.png" in res.stderr
+    assert not (proj / "checkpoints").exists()
+    # An older version's results folder whose write was cut after it removed design.json
+    # (no marker then): its stage checkpoints say whose it is.
+    older = tmp_path / "older"
+    (older / "checkpoints").mkdir(parents=True)
+    (older / "checkpoints" / "1-actuation.pkl").write_bytes(b"")
+    (older / "poses.vtu").write_text("old")
+    write_results(run, older, render=False)
+    assert (older / "design.json").is_file()
+    # Other files only: fine, and they stay.
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    write_results(run, other, render=False)
+    assert (other / "notes.txt").read_text() == "mine" and (other / "design.json").is_file()
+    assert (other / ".characterdesign-results").exists()
 
 
 def test_ctrl_c_inside_an_ipopt_solve_is_not_taken_for_a_result(model_dir, monkeypatch,
@@ -173,6 +215,32 @@ def test_checkpoint_key_covers_every_target_vertex(model_dir):
     assert stage_key(m, "ipopt-gn", {}, ["actuation"]) == key
     assert stage_key(dataclasses.replace(m, full_targets=moved), "ipopt-gn", {},
                      ["actuation"]) != key
+
+
+def test_checkpoint_key_covers_model_fields_changed_in_python(model_dir):
+    """A Model changed with dataclasses.replace (the TOML table untouched) gets another key:
+    a stiffer material, fewer user pins, another thickness, another fixed group, an array
+    element beyond what str() of an array shows."""
+    import dataclasses
+
+    from characterdesign.pipeline import stage_key
+
+    m = load_model(model_dir)
+    key = stage_key(m, "ipopt-gn", {}, ["actuation"])
+    verts = np.arange(2000) % m.mesh.n_vertices
+    big = np.arange(2000) % m.mesh.n_vertices
+    big[1000] = (big[1000] + 1) % m.mesh.n_vertices  # hidden in str()'s "..."
+    changed = [
+        dataclasses.replace(m, soft=dataclasses.replace(m.soft, mu=10 * m.soft.mu)),
+        dataclasses.replace(m, actuator_vertices=np.array([0, 1, 2])),
+        dataclasses.replace(m, thickness=2 * m.thickness),
+        dataclasses.replace(m, fixed_groups=[np.array([0, 1])]),
+    ]
+    keys = {stage_key(c, "ipopt-gn", {}, ["actuation"]) for c in changed}
+    assert key not in keys and len(keys) == len(changed)
+    a = stage_key(dataclasses.replace(m, fixed_groups=[verts]), "ipopt-gn", {}, ["actuation"])
+    b = stage_key(dataclasses.replace(m, fixed_groups=[big]), "ipopt-gn", {}, ["actuation"])
+    assert a != b
 
 
 def test_cli_killed_with_sigkill_resumes(model_dir, reference, tmp_path):

@@ -167,9 +167,38 @@ def test_check_design_names_string_pose_and_limit(tmp_path):
     assert info.value.violations == v and "nothing was moved" in str(info.value)
 
 
+def test_tension_above_the_rounded_goal_current_is_refused(tmp_path):
+    """The Goal Current register holds whole units (rounded down), so the servo cannot pull
+    quite max_tension_n: a tension between that cap and max_tension_n is refused, naming
+    both (a gravity design of the tower needed 1.955 N under a 2 N cap that wrote 1.915 N)."""
+    rig = make_rig()
+    s = rig.strings[1]
+    cap = rig.goal_current_units(1) * rig.servo.table.current_unit_ma / s.current_ma(1.0)
+    assert cap == pytest.approx(rig.tension_cap_n(1), rel=1e-15) and cap < s.max_tension_n
+    between = 0.5 * (cap + s.max_tension_n)
+    d = _design(tmp_path, [("ok", [100] * 5, [1, cap * 0.999, 1, 1, 1]),
+                           ("near", [100] * 5, [1, between, 1, 1, 1])])
+    v = check_design(d, rig)
+    assert len(v) == 1 and "pose 'near'" in v[0] and "goal current cap" in v[0], v
+    assert f"{cap:.3f} N" in v[0] and "rounded down" in v[0]
+
+
+def test_a_cap_of_an_exact_number_of_current_units_keeps_them(tmp_path):
+    """max_tension_n whose current is exactly 57 units at a 20 mm spool: 57 units are
+    written (int() of the rounded quotient gave 56), and a tension at that cap passes."""
+    rig = make_rig(radius=20.0, max_tension=13.64637)
+    s = rig.strings[0]
+    assert s.current_ma(s.max_tension_n) / rig.servo.table.current_unit_ma == pytest.approx(
+        57.0, abs=1e-6)
+    assert rig.goal_current_units(0) == 57
+    d = _design(tmp_path, [("p", [100] * 5, [13.5, 1, 1, 1, 1])])
+    assert check_design(d, rig) == []
+
+
 def test_pose_exactly_at_the_travel_limit_is_accepted(tmp_path):
     rig = make_rig()
-    d = _design(tmp_path, [("edge", [60, 110, 60, 110, 100], [20, 0, 0, 0, 0])])
+    # The tension at its cap: the Goal Current written, whole units.
+    d = _design(tmp_path, [("edge", [60, 110, 60, 110, 100], [rig.tension_cap_n(0), 0, 0, 0, 0])])
     assert check_design(d, rig) == []
     plan = plan_playback(d, rig, PlaybackOptions(seconds_per_pose=0.5, hold_s=0.1))
     for k in range(5):
@@ -268,20 +297,22 @@ def test_property_every_planned_goal_is_inside_the_limits(tmp_path_factory, rig,
     rest = data.draw(st.lists(st.floats(50.0, 200.0), min_size=n, max_size=n))
     n_poses = data.draw(st.integers(1, 3))
     inside = data.draw(st.booleans())  # half the designs are inside the limits by construction
+    # The tension cap is the Goal Current actually written: whole register units, rounded down.
+    caps = [min(s.max_tension_n, rig.tension_cap_n(k)) for k, s in enumerate(rig.strings)]
     poses = []
     for j in range(n_poses):
         if inside:
             winding = [data.draw(st.floats(*s.travel_mm)) for s in rig.strings]
-            tension = [data.draw(st.floats(0.0, s.max_tension_n)) for s in rig.strings]
+            tension = [data.draw(st.floats(0.0, cap)) for cap in caps]
         else:
             winding = data.draw(st.lists(st.floats(-15.0, 45.0), min_size=n, max_size=n))
             tension = data.draw(st.lists(st.floats(0.0, 35.0), min_size=n, max_size=n))
         poses.append((f"p{j}", [r - w for r, w in zip(rest, winding)], tension))
     folder = tmp_path_factory.mktemp("design")
     design = load_string_design(write_design(folder, rest, poses))
-    breaks = any(not (s.travel_mm[0] - 1e-9 <= r - L <= s.travel_mm[1] + 1e-9) or T > s.max_tension_n
+    breaks = any(not (s.travel_mm[0] - 1e-9 <= r - L <= s.travel_mm[1] + 1e-9) or T > cap
                  for _, lengths, tensions in poses
-                 for s, r, L, T in zip(rig.strings, rest, lengths, tensions))
+                 for s, cap, r, L, T in zip(rig.strings, caps, rest, lengths, tensions))
     options = PlaybackOptions(seconds_per_pose=0.3, hold_s=0.1, rate_hz=50)
     assert not (inside and breaks)
     event("refused" if breaks else "accepted")

@@ -225,3 +225,22 @@ def test_string_candidates_must_lie_on_the_boundary():
     B = mesh.boundary_vertices
     with pytest.raises(ProblemError, match="boundary vertices"):
         build_problem(fem, [TargetDistance(mesh.vertices[B][None], B), cs], n_poses=1)
+
+
+def test_crowded_actuators_are_named():
+    """Stage 1's note on actuators closer than the kernel radius h (a newcomer's strip got
+    three pins side by side at its tip, reported as a 3-pin design): the pairs are named;
+    spread pins give no note."""
+    from characterdesign.sliding import support_radius
+    from characterdesign.stages import _crowded_pairs
+
+    mesh = grid2d(20, 4, 100.0, 10.0)
+    B = mesh.boundary_vertices
+    X = mesh.vertices
+    h = support_radius(mesh)
+    tip = B[np.argsort(-X[B, 0])[:3]]  # three boundary vertices at x = 100
+    assert np.ptp(X[tip, 1]) < h
+    note = _crowded_pairs(mesh, tip)
+    assert note.count("-") == 3 and f"{tip[0]}-{tip[1]}" in note
+    spread = B[[np.argmin(X[B, 0]), np.argmax(X[B, 0])]]
+    assert _crowded_pairs(mesh, spread) == "" and _crowded_pairs(mesh, tip[:1]) == ""

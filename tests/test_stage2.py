@@ -165,6 +165,17 @@ def test_move_factor_bounds_each_rounds_move():
     assert len(st.rounds) >= 2
     assert max(r["max_move"] for r in st.rounds) <= 0.1 * h * np.sqrt(2) * (1 + 1e-9)
     assert np.linalg.norm(st.locations[0] - p) < 0.1 * mesh.boundary_edge_length
+    assert "max_rounds" not in st.status  # it settled before the limit
+    # Cut at 2 rounds while still sliding at the move limit: the status says so.
+    short = actuator_locations(fem, X[:, B], B, mesh.vertices[[start]],
+                               r1.values["pin_forces"].reshape(1, 1, 2),
+                               Stage2Config(move_factor=0.1, min_decrease=0.0, max_rounds=2),
+                               other_terms=[ClampActuators([left])], x_init=r1.x,
+                               start_distance=r1.distance)
+    assert len(short.rounds) == 2 and short.accepted
+    assert "stopped at max_rounds (2) before the locations settled" in short.status
+    assert f"limit {0.1 * h:.3g} per round" in short.status
+    assert "raise [stage2].max_rounds" in short.status
 
 
 def test_sliding_pin_terms_derivatives(rng):

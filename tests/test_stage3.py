@@ -2,6 +2,7 @@
 two-material layout; material regularizers and islands."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -596,6 +597,28 @@ def test_cut_step_is_snapped_and_competes(monkeypatch):
     assert st.result.success and st.result.distance <= st.start_distance
     assert _cut_by_time("time limit 5 s reached (stationarity 1.0e-03)")
     assert not _cut_by_time("Maximum_Iterations_Exceeded")
+
+
+def test_stage_configs_check_types_and_solver_names():
+    """The dataclasses themselves (not only model.toml's reader) name the field of a value of
+    the wrong type, NaN, or an unknown solver (these were accepted, or failed inside numpy)."""
+    from characterdesign.stages import Stage1Config, Stage2Config
+
+    bad = [(Stage3Config, {"solver": "nope"}, "Stage3Config.solver must be one of ipopt"),
+           (Stage2Config, {"solver": "x"}, "Stage2Config.solver must be one of"),
+           (Stage1Config, {"count": (1, 3), "string_solver": "foo"}, "string_solver"),
+           (Stage3Config, {"max_outer": 2.5}, "max_outer must be an integer, got 2.5"),
+           (Stage3Config, {"max_outer": True}, "max_outer must be an integer"),
+           (Stage2Config, {"eps_rep": float("nan")}, "eps_rep must be a number or None"),
+           (Stage3Config, {"k_smooth": "0.1"}, "k_smooth must be a number, got '0.1'"),
+           (Stage3Config, {"k_soft": None}, "k_soft must be a number, got None"),
+           (Stage2Config, {"k_imls": "x"}, "k_imls must be a number"),
+           (Stage3Config, {"island_size": -3}, "island_size must be >= 0"),
+           (Stage3Config, {"manifold": 1}, "manifold must be true or false")]
+    for cls, kw, msg in bad:
+        with pytest.raises(ValueError, match=re.escape(msg)):
+            cls(**kw)
+    assert Stage3Config(solver="lbfgsb", max_outer=np.int64(3), k_smooth=1).max_outer == 3
 
 
 def test_bad_stage3_settings():

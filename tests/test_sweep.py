@@ -320,11 +320,15 @@ def test_table_reads_back_with_pandas_and_plots(failing_sweep, tiny, scheduler, 
     assert len(disk) == 3 and list(disk.columns[:4]) == ["key", "status", "error",
                                                         "stage1.k_init"]
     for c, kind in [("stage1.k_init", "f"), ("max_error", "f"), ("mean_error", "f"),
-                    ("n_actuators", "f"), ("iterations", "f"), ("seconds", "f"),
+                    ("n_actuators", "i"), ("iterations", "i"), ("seconds", "f"),
                     ("max_error[initial_actuation]", "f"), ("distance", "f"),
                     ("distance[initial_actuation]", "f"), ("pose_max_error[pose2]", "f"),
                     ("pose_mean_error[pose1]", "f")]:
         assert disk[c].dtype.kind == kind, (c, disk[c].dtype)
+    # Counts stay integers beside the failed run's missing value (pandas' nullable Int64).
+    failed = disk["status"] == "failed"
+    assert disk.loc[failed, "n_actuators"].isna().all()
+    assert (disk.loc[~failed, "n_actuators"] >= 1).all()
     assert set(disk["status"]) == {"ok", "failed"} and disk["key"].is_unique
     assert disk.attrs["overrides"] == ["stage1.k_init"]
     (out / "runs.parquet").unlink()  # the table is derived data: rebuilt from runs/*.json
@@ -343,4 +347,10 @@ def test_table_reads_back_with_pandas_and_plots(failing_sweep, tiny, scheduler, 
     text = capsys.readouterr().out
     assert rc == 1 and "[1/" not in text
     assert "3 runs: 2 ok, 0 out_of_range, 0 not_converged, 1 failed" in text and "k_init must be > 0" in text
+    assert "max_error" in text  # the table
+    rc = main(["-q", "sweep", str(tiny), "--grid", "stage1.k_init=1e-3,-1,1e-1", "--out",
+               str(out), "--scheduler", scheduler])
+    quiet = capsys.readouterr().out
+    assert rc == 1 and "max_error" not in quiet and "k_init must be > 0" in quiet  # -q: no table
+    assert quiet.strip().splitlines()[-1].startswith("3 runs: 2 ok")
     assert main(["sweep", str(tiny), "--grid", "stage1.k_init", "--out", str(out)]) == 2

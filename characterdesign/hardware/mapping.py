@@ -104,6 +104,13 @@ def check_design(design: StringDesign, rig: Rig) -> list[str]:
                 out.append(f"{where}: tension {tension:.3f} N exceeds max_tension_n = {s.max_tension_n} N "
                            f"(needs {s.current_ma(tension):.0f} mA, goal current cap "
                            f"{s.current_ma(s.max_tension_n):.0f} mA)")
+            elif tension > rig.tension_cap_n(k) * (1 + 1e-12):  # a tie is no excess
+                units = rig.goal_current_units(k)
+                unit_ma = rig.servo.table.current_unit_ma
+                out.append(f"{where}: tension {tension:.3f} N exceeds the goal current cap "
+                           f"{rig.tension_cap_n(k):.3f} N ({units} units of {unit_ma:g} mA = "
+                           f"{units * unit_ma:.1f} mA: max_tension_n = {s.max_tension_n} N "
+                           "rounded down to whole units); raise max_tension_n")
             current = s.current_ma(max(tension, 0.0))
             if current > rig.servo.current_limit_ma:
                 out.append(f"{where}: tension {tension:.3f} N needs {current:.0f} mA, above "

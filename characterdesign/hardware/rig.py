@@ -467,8 +467,17 @@ class Rig:
     def goal_current_units(self, k: int) -> int:
         """Goal Current of string ``k``: the current of its ``max_tension_n`` [register units]."""
         s = self.strings[k]
-        units = int(s.current_ma(s.max_tension_n) / self.servo.table.current_unit_ma)
+        # Rounded down (the servo must not pull more), but not below an exact multiple by a
+        # rounding error: 13.64637 N needs exactly 57 units at 20 mm and gave 56.
+        units = int(s.current_ma(s.max_tension_n) / self.servo.table.current_unit_ma + 1e-9)
         return max(1, min(units, self.servo.current_limit_units))
+
+    def tension_cap_n(self, k: int) -> float:
+        """The tension [N] string ``k``'s servo can hold at its written Goal Current
+        (:meth:`goal_current_units`, whole units rounded down): at most about
+        ``max_tension_n``, and what a design is checked against."""
+        s = self.strings[k]
+        return self.goal_current_units(k) * self.servo.table.current_unit_ma / s.current_ma(1.0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -50,6 +50,11 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     if z0 is not None and np.asarray(z0).size != n:
         raise ValueError(f"z0 has {np.asarray(z0).size} values; this problem has {n} "
                          "variables")
+    if z0 is not None:
+        bad = np.flatnonzero(~np.isfinite(np.asarray(z0, dtype=float).ravel()))
+        if bad.size:
+            raise ValueError(f"z0 has {bad.size} non-finite values (first at indices "
+                             f"{bad[:5].tolist()})")
     warm = kwargs.get("warm_start")
     if warm is not None and getattr(warm, "z", None) is not None and warm.z.size != n:
         raise ValueError(f"warm_start is a solution of a problem with {warm.z.size} variables; "

@@ -57,15 +57,19 @@ class SolveResult:
         return self.values["x"]
 
     def to_dict(self, *, history: bool = False) -> dict:
-        """The scalar fields as JSON-ready Python values (``name`` for ``solver``), with
-        ``history`` on request; the arrays (z, values, multipliers) are left out."""
+        """The scalar fields as JSON-ready Python values (``name`` for ``solver``; a
+        non-finite number is None), with ``history`` on request; the arrays (z, values,
+        multipliers) are left out."""
+        def num(v):  # JSON has no NaN or infinity: null
+            return float(v) if np.isfinite(v) else None
+
         d = {"name": self.solver, "status": self.status, "success": bool(self.success),
              "iterations": int(self.iterations),
              "factorizations": None if self.factorizations is None else int(self.factorizations),
-             "seconds": float(self.seconds), "objective": float(self.objective),
-             "distance": float(self.distance), "max_residual": float(self.max_residual)}
+             "seconds": float(self.seconds), "objective": num(self.objective),
+             "distance": num(self.distance), "max_residual": num(self.max_residual)}
         if history:
-            d["history"] = [{k: (float(v) if isinstance(v, (float, np.floating)) else
+            d["history"] = [{k: (num(v) if isinstance(v, (float, np.floating)) else
                                  int(v) if isinstance(v, (int, np.integer)) else v)
                              for k, v in h.items()} for h in self.history]
         return d

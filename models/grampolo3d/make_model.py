@@ -85,7 +85,7 @@ poses = ["pose1.obj"]         # positions of the rest-surface vertices
 stages = ["actuation", "locations"]
 
 [materials]
-soft = "silicone"
+soft = "tangoblack"  # printed directly, as the paper's (section 5)
 stiff = "veroclear"
 
 [actuators]
