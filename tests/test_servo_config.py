@@ -60,8 +60,15 @@ def _rig_dict():
     (lambda d: d["strings"][2].__setitem__("travel_mm", [5.0, 50.0]), ["travel_mm", "rest pose"]),
     (lambda d: d["strings"][2].__setitem__("max_tension_n", 500.0), ["max_tension_n", "current_limit_ma"]),
     (lambda d: d["bus"].__setitem__("baud_rate", 12345), ["baud_rate", "12345"]),
-    (lambda d: d["bus"].__setitem__("baud_rate", 57600), ["baud_rate", "57600", "on the wire"]),
+    (lambda d: d["bus"].__setitem__("baud_rate", 19200), ["baud_rate", "19200", "X series"]),  # SDK yes, servo no
+    (lambda d: d["bus"].__setitem__("baud_rate", 4500000), ["baud_rate", "4500000"]),  # servo yes, SDK no
     (lambda d: d["servo"].__setitem__("operating_mode", 1), ["operating_mode", "current-based position"]),
+    (lambda d: d["servo"].__setitem__("operating_mode", 3), ["operating_mode = 3 (position)", "ignores Goal Current",
+                                                             "stall torque"]),
+    (lambda d: d["servo"].__setitem__("operating_mode", 4), ["operating_mode = 4 (extended position)",
+                                                             "ignores Goal Current"]),
+    (lambda d: d["motion"].__setitem__("max_tracking_error_mm", 0.0), ["max_tracking_error_mm", "> 0"]),
+    (lambda d: d["motion"].__setitem__("max_approach_mm", -1.0), ["max_approach_mm", "> 0"]),
     (lambda d: d["servo"].__setitem__("table", "AX-12"), ["table", "AX-12"]),
     (lambda d: d["servo"].__setitem__("table_overrides", {"goal_position": 5000}), ["goal_position", "5000"]),
     (lambda d: d["strings"][0].__setitem__("travel_mm", [-5.0, 500.0]), ["travel_mm", "full turn"]),
@@ -76,6 +83,52 @@ def test_rig_errors_name_the_field(edit, words):
     assert message.startswith("rig.toml: ")
     for w in words:
         assert w in message, message
+
+
+def test_frame_time_check_applies_to_playback_only(tmp_path):
+    """57600 baud is too slow for a 50 Hz frame of 5 servos, and so is the FTDI's default 16 ms
+    latency timer at 1 Mbps: such a rig still loads (scan and calibrate work with it), and
+    playback, dry run included, refuses it with the reason."""
+    design = _design(tmp_path, [("p", (99.0,) * 5, (0.5,) * 5)])
+    for key, value, words in (("baud_rate", 57600, ["57600", "on the wire", "more than 80% of the 20 ms period"]),
+                              ("latency_timer_ms", 16.0, ["2.1 ms on the wire", "16 ms of USB latency",
+                                                          "= 18.1 ms", "latency timer to 1 ms"])):
+        data = _rig_dict()
+        data["bus"][key] = value
+        rig = rig_from_dict(data, source="rig.toml")
+        with pytest.raises(ValueError) as info:
+            plan_playback(design, rig, PlaybackOptions())
+        assert str(info.value).startswith("bus.update_rate_hz = 50 does not fit the rig rig.toml")
+        for w in words:
+            assert w in str(info.value), str(info.value)
+        if key == "latency_timer_ms":  # 18.1 ms of a 50 ms period
+            assert plan_playback(design, rig, PlaybackOptions(rate_hz=20.0)).rate_hz == 20.0
+    shipped = load_rig(SHIPPED)  # 1 Mbps and 4 ms: 6.1 ms of 20
+    assert shipped.bus.frame_time_s(5) == pytest.approx(0.0021 + 0.004, abs=1e-4)
+    shipped.check_update_rate(50.0)
+
+
+def test_shutdown_without_overload_or_overheat_protection_warns(caplog):
+    data = _rig_dict()
+    rig_from_dict(data)
+    assert "shutdown" not in caplog.text
+    data["servo"]["shutdown"] = 0
+    rig_from_dict(data)
+    assert "shutdown = 0: torque stays on after overheating and overload errors" in caplog.text
+
+
+def test_calibrated_flag_roundtrips_and_is_set_by_calibration(tmp_path):
+    rig = load_rig(SHIPPED)
+    assert not rig.calibrated and not rig.is_calibrated  # placeholder zero offsets
+    cal = with_zero_offsets(rig, {1: 2000})
+    assert cal.calibrated and cal.is_calibrated
+    out = tmp_path / "rig.toml"
+    out.write_text(rig_to_toml(cal))
+    assert "calibrated = true" in out.read_text() and load_rig(out).calibrated
+    # a rig calibrated with a design before the flag existed: its record counts
+    old = dataclasses.replace(cal, calibrated=False, strings=tuple(
+        dataclasses.replace(s, calibrated_rest_length_mm=100.0) for s in cal.strings))
+    assert old.is_calibrated
 
 
 def test_table_overrides_apply():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -330,7 +331,7 @@ def test_property_played_designs_never_put_an_out_of_range_goal_on_the_wire(wire
         wire.poke(s.servo_id, "torque_enable", 0)
         wire.poke(s.servo_id, "present_position", s.zero_offset)
     wire.clear_logs()
-    options = PlaybackOptions(seconds_per_pose=0.1, hold_s=0.0, rate_hz=100, realtime=False)
+    options = PlaybackOptions(seconds_per_pose=0.1, hold_s=0.0, rate_hz=50, realtime=False)
     try:
         run_playback(design, rig, bus_for_rig(rig, port=wire.port), options)
         played = True
@@ -641,7 +642,8 @@ def test_second_ctrl_c_while_stopping_still_switches_torque_off(tmp_path, rig, e
 # --- checked before the servos move ------------------------------------------------------------------
 
 @pytest.mark.parametrize("rate, text", [(5.0, "watchdog_ms = 300.0: shorter than two update periods"),
-                                        (500.0, "on the wire, more than 80% of the 2 ms period")])
+                                        (500.0, "12 ms of USB latency (bus.latency_timer_ms) = 14.1 ms, "
+                                                 "more than 80% of the 2 ms period")])
 def test_rate_option_gets_the_rigs_watchdog_and_wire_time_checks(tmp_path, rig, emulator, rate, text):
     options = PlaybackOptions(seconds_per_pose=0.3, hold_s=0.2, rate_hz=rate)
     with pytest.raises(ValueError, match="rate_hz = ") as info:
@@ -746,3 +748,204 @@ def test_cli_tells_servos_left_on_from_servos_that_never_answered(tmp_path, rig,
     err = io.StringIO()
     assert run(args, stdout=io.StringIO(), stderr=err) == 1
     assert says in err.getvalue() and not_says not in err.getvalue(), err.getvalue()
+
+
+# --- late frames: the motion slows down, it never bursts to catch up --------------------------------
+
+def _ticks_per_s_bound(rig):
+    """The string speed bound in goal ticks per second (same spool radius on every string)."""
+    return rig.motion.max_speed_mm_s * rig.servo.table.ticks_per_mm(rig.strings[0].spool_radius_mm)
+
+
+def test_a_late_frame_delays_the_plan_instead_of_bursting(tmp_path, rig, caplog):
+    """The bus stalls 150 ms during frame 20 (a retried reply, a busy PC). The frames after it
+    must not go out back to back to catch up with the schedule (the goals would move many times
+    faster than max_speed_mm_s): the rest of the plan waits, so every goal step, over the time
+    since the previous goal, stays within the speed bound."""
+    now = [0.0]
+    sends = []
+
+    class StallingBus(DryRunBus):
+        def _sync_write_raw(self, reg, values):
+            sends.append((now[0], dict(values)))
+            if len(sends) == 20:
+                now[0] += 0.150
+            return super()._sync_write_raw(reg, values)
+
+    def sleep(dt):
+        now[0] += dt
+
+    bus = StallingBus(rig.servo.table, GoalGuard.from_rig(rig), {s.servo_id: s.zero_offset for s in rig.strings},
+                      model_number=rig.servo.table.model_number)
+    plan = plan_playback(_design(tmp_path), rig, FAST)
+    with ServoSession(bus, rig) as session:
+        session.arm(session.present_positions())
+        report = play(bus, rig, plan, clock=lambda: now[0], sleep=sleep)
+    assert report.frames_sent == report.frames_planned == len(sends)
+    bound = _ticks_per_s_bound(rig)
+    moving = 0
+    for (t0, g0), (t1, g1) in zip(sends, sends[1:]):
+        step = max(abs(g1[sid] - g0[sid]) for sid in rig.servo_ids)
+        moving += step > 0
+        assert t1 - t0 >= 1 / FAST.rate_hz - 1e-9
+        assert step <= bound * (t1 - t0) + 1, (t0, t1, step)  # + 1: two roundings
+    assert moving > 20
+    assert report.late_frames == 1 and report.total_late_ms == pytest.approx(130.0, abs=1.0)
+    assert sends[-1][0] == pytest.approx(plan.times[-1] + 0.130, abs=1e-6)  # the end is 130 ms later
+    assert "playback fell 130 ms behind its plan" in caplog.text
+
+
+def test_dropped_replies_do_not_speed_up_the_goals_on_the_wire(tmp_path, rig, emulator):
+    """The reviewer's case: 5 % of servo 2's replies lost, each costs a reply timeout (more than
+    a period). Measured on the emulator's clock, no goal moves faster than the bound."""
+    emulator.inject(kind="drop", servo_id=2, probability=0.05, instruction="sync read")
+    report = run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert report.frames_sent == report.frames_planned and report.retries >= 1
+    assert emulator.stats()["dropped"] >= 1 and report.total_late_ms > 20
+    bound = _ticks_per_s_bound(rig)
+    for sid in rig.servo_ids:
+        seq = [(e["t"], e["value"]) for e in emulator.goal_log() if e["id"] == sid and e["instruction"] == "sync write"]
+        for (t0, g0), (t1, g1) in zip(seq, seq[1:]):
+            # 5 ms for the pty and a loaded machine; a catch-up burst sends frames 0.3 ms apart
+            assert abs(g1 - g0) <= bound * (t1 - t0 + 0.005) + 1, (sid, t0, t1, g0, g1)
+
+
+# --- a servo that does not follow its goals -----------------------------------------------------------
+
+def test_a_servo_that_does_not_follow_stops_playback(tmp_path, rig, emulator, monkeypatch):
+    """Servo 3 crawls (Profile Velocity 1 = 0.229 rpm, as a servo stalled at its tension cap or
+    a snagged string): its goals are taken but it stays behind. Playback stops with torque off
+    and the CLI exits 1 naming the servo, instead of reporting success."""
+    from characterdesign.hardware import controller
+
+    real_play = controller.play
+
+    def crawl_then_play(bus, rig_, plan, *args, **kwargs):
+        emulator.poke(3, "profile_velocity", 1)
+        return real_play(bus, rig_, plan, *args, **kwargs)
+
+    monkeypatch.setattr(controller, "play", crawl_then_play)
+    log = tmp_path / "log.csv"
+    code, out, err = _cli_play(tmp_path, rig, emulator, "--log", str(log))
+    assert code == 1, err
+    assert re.search(r"error: string3 \(servo 3\) is 1\d\.\d mm from its goal \(present position \d+, goal \d+ ticks\)",
+                     err), err
+    assert "more than motion.max_tracking_error_mm = 10: it does not follow" in err
+    assert "torque was switched off on every servo" in err
+    assert all(s["torque_enable"] == 0 for s in emulator.state().values())
+    rows = _read_csv(log)
+    n_planned = len(plan_playback(_design(tmp_path), rig, PlaybackOptions(0.3, 0.2)).times)
+    assert 3 < len(rows) < n_planned
+    last = rows[-1]
+    assert abs(int(last["goal_3"]) - int(last["position_3"])) > 10 * rig.servo.table.ticks_per_mm(10.0)
+    assert all(abs(int(last[f"goal_{sid}"]) - int(last[f"position_{sid}"])) < 400 for sid in (1, 2, 4, 5))
+
+
+# --- the port vanishes during playback -----------------------------------------------------------------
+
+def test_losing_the_port_during_playback_ends_with_the_power_warning(tmp_path, rig, emulator, monkeypatch):
+    """The adapter disappears after 10 frames (here: the emulator's pseudo-terminal closes). No
+    traceback: a ServoCommError naming the port, the port closed, and the warning to switch the
+    power off as the last line (nothing could be confirmed)."""
+    from characterdesign.hardware import controller
+
+    real_play = controller.play
+    buses = []
+
+    def unplug_during_play(bus, rig_, plan, *args, **kwargs):
+        buses.append(bus)
+        frames = [0]
+
+        def sleep(dt):
+            frames[0] += 1
+            if frames[0] == 10:
+                emulator.stop()
+            time.sleep(dt)
+
+        return real_play(bus, rig_, plan, *args, sleep=sleep, **kwargs)
+
+    monkeypatch.setattr(controller, "play", unplug_during_play)
+    port = emulator.port
+    code, out, err = _cli_play(tmp_path, rig, emulator)
+    assert code == 1
+    assert "Traceback" not in err
+    assert f"error: port {port} failed" in err and "unplugged" in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines[-1].startswith("WARNING: torque off could NOT be confirmed on servo(s) 1, 2, 3, 4, 5")
+    assert lines[-1].endswith("Switch the servo power off now.")
+    assert buses[0]._port is None  # closed
+
+
+# --- calibration and the first move ------------------------------------------------------------------
+
+def test_play_refuses_a_rig_that_was_never_calibrated(tmp_path, emulator):
+    rig = make_rig(calibrated=False)
+    code, out, err = _cli_play(tmp_path, rig, emulator)
+    assert code == 2
+    assert "was never calibrated" in err and "characterdesign servo calibrate" in err and "--uncalibrated" in err
+    assert emulator.stats()["counts"] == {}  # the port was not even opened
+    code, out, err = _cli_play(tmp_path, rig, emulator, "--dry-run")  # a dry run says so, and runs
+    assert code == 0 and "note: rig" in out and "never calibrated" in out
+    code, out, err = _cli_play(tmp_path, rig, emulator, "--uncalibrated")
+    assert code == 0, err
+    assert emulator.stats()["goal_writes"] > 0
+
+
+def test_a_long_first_move_is_logged_and_refused_unless_confirmed(tmp_path, rig, caplog):
+    """Servo 2 starts 15 mm (978 ticks) of winding away from its zero: the approach to rest is
+    logged for every string and refused before torque is switched on; --allow-approach plays it."""
+    import logging
+
+    far = round(15.0 * rig.servo.table.ticks_per_mm(10.0))
+    zeros = [s.zero_offset for s in rig.strings]
+    positions = (zeros[0] + 30, zeros[1] - far) + tuple(zeros[2:])  # servo 2's direction is -1: +15 mm
+    emu = start_emulator(rig, positions=positions)
+    try:
+        caplog.set_level(logging.INFO, logger="characterdesign.hardware.controller")
+        with pytest.raises(ServoStateError) as info:
+            run_playback(_design(tmp_path), rig, _bus(rig, emu), FAST)
+        msg = str(info.value)
+        assert "longer than motion.max_approach_mm = 10: string2 (servo 2) 15.0 mm" in msg
+        assert "--allow-approach" in msg and "string1" not in msg
+        assert "string1 (servo 1): approach to rest 0.5 mm" in caplog.text
+        assert "string2 (servo 2): approach to rest 15.0 mm" in caplog.text
+        assert emu.goal_log() == [] and not any(t["value"] for t in emu.torque_log())
+        code, out, err = _cli_play(tmp_path, rig, emu)
+        assert code == 1 and "max_approach_mm" in err and emu.goal_log() == []
+        code, out, err = _cli_play(tmp_path, rig, emu, "--allow-approach")
+        assert code == 0, err
+        first = [e["value"] for e in emu.goal_log() if e["id"] == 2 and e["instruction"] == "sync write"]
+        assert first[0] == zeros[1] - far and first[-1] == zeros[1]  # from where it was, to rest
+    finally:
+        emu.stop()
+
+
+def test_a_missing_servo_at_start_says_no_torque_was_switched_on(tmp_path, rig):
+    emu = start_emulator(make_rig(n=4))  # servo 5 is not on the bus; 1-4 answer
+    try:
+        code, out, err = _cli_play(tmp_path, rig, emu)
+    finally:
+        emu.stop()
+    assert code == 1
+    assert "string5 (servo 5) does not answer" in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines[-1] == ("WARNING: torque off could NOT be confirmed on servo(s) 5. This command switched no torque "
+                         "on, but an earlier run may have left them holding their strings. Switch the servo power "
+                         "off now.")
+
+
+def test_scan_is_not_refused_by_the_playback_frame_check(tmp_path, rig, emulator):
+    """A rig at the factory 57600 baud with the FTDI's default 16 ms latency cannot play at
+    50 Hz, but scan (a few packets) works with it."""
+    import dataclasses
+
+    slow = dataclasses.replace(rig, bus=dataclasses.replace(rig.bus, baud_rate=57600, latency_timer_ms=16.0))
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(rig_to_toml(slow))
+    out = io.StringIO()
+    args = build_parser().parse_args(["servo", "scan", "--rig", str(rig_file), "--port", emulator.port,
+                                      "--no-broadcast"])
+    assert run(args, stdout=out, stderr=io.StringIO()) == 0, out.getvalue()
+    assert out.getvalue().count(" ok") == 5
+    code, _, err = _cli_play(tmp_path, slow, emulator)
+    assert code == 2 and "on the wire at bus.baud_rate = 57600" in err

@@ -17,9 +17,10 @@ from characterdesign.hardware.emulator import EmulatorConfig, EmulatorProcess
 from characterdesign.hardware.rig import (CONTROL_TABLES, BusConfig, MotionConfig, Rig, ServoConfig, StringServo)
 
 
-LATENCY_TIMER_MS = 50.0
-"""Generous reply timeouts (about 2 x 50 ms): on a loaded 2-core machine a woken emulator process
-may wait tens of ms for a CPU, which would look like a lost reply with the SDK's default 16 ms."""
+LATENCY_TIMER_MS = 12.0
+"""As generous reply timeouts as 50 Hz allows (about 2 x 12 + 2 ms): on a loaded 2-core machine a
+woken emulator process may wait ms for a CPU. Playback refuses a frame whose wire time plus this
+latency exceeds 80 % of the period (2.1 + 12 ms of 16 ms here)."""
 
 
 WATCHDOG_MS = 300.0
@@ -45,7 +46,7 @@ def write_design(folder: pathlib.Path, rest, poses, unit: str = "mm", with_strin
 def make_rig(n: int = 5, radius: float = 10.0, zero: int | tuple[int, ...] = 2048,
              directions: tuple[int, ...] = (1, -1, 1, -1, 1), travel=(-10.0, 40.0), max_tension: float = 20.0,
              speed: float = 200.0, accel: float = 5000.0, profile: str = "minjerk", watchdog_ms: float = WATCHDOG_MS,
-             retries: int = 2, latency_timer_ms: float = LATENCY_TIMER_MS) -> Rig:
+             retries: int = 2, latency_timer_ms: float = LATENCY_TIMER_MS, calibrated: bool = True) -> Rig:
     """A rig of ``n`` strings on servo IDs 1..n with fast motion bounds (tests stay short)."""
     zeros = zero if isinstance(zero, tuple) else tuple(zero for _ in range(n))
     strings = tuple(
@@ -58,7 +59,7 @@ def make_rig(n: int = 5, radius: float = 10.0, zero: int | tuple[int, ...] = 204
                servo=ServoConfig(table=CONTROL_TABLES["XM430-W350"], operating_mode=5, current_limit_ma=1000.0,
                                  velocity_limit_rpm=220.0),
                motion=MotionConfig(max_speed_mm_s=speed, max_accel_mm_s2=accel, profile=profile),
-               strings=strings, source="test-rig")
+               strings=strings, source="test-rig", calibrated=calibrated)
 
 
 def expected_ticks(rig: Rig, rest, lengths) -> list[int]:

@@ -19,10 +19,11 @@ Every transaction checks the communication result and the status packet's error 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
-from typing import Callable, Iterable, Mapping
+from typing import Callable, Iterable, Iterator, Mapping
 
 from . import protocol
 from .errors import ConfigMismatch, ServoAlarm, ServoCommError, ServoPacketError
@@ -31,6 +32,15 @@ from .rig import GOAL_REGISTERS, ControlTable, Register, Rig
 __all__ = ["COMM_SUCCESS", "DryRunBus", "DynamixelBus", "GoalGuard", "ServoBus", "ServoState", "bus_for_rig"]
 
 logger = logging.getLogger(__name__)
+
+try:
+    import termios
+
+    PORT_ERRORS: tuple[type[Exception], ...] = (OSError, termios.error)
+except ImportError:  # pragma: no cover - no termios on Windows
+    PORT_ERRORS = (OSError,)
+"""What a failing serial port raises inside dynamixel-sdk: OSError (pyserial's
+SerialException is one) and termios.error (a flush on a vanished device)."""
 
 COMM_SUCCESS = 0
 COMM_TEXT = {
@@ -416,6 +426,9 @@ class DynamixelBus(ServoBus):
         Sets ``dynamixel_sdk.port_handler.LATENCY_TIMER`` (process-wide) when the port opens;
         the SDK waits about twice this for a reply.
     Other parameters as :class:`ServoBus`.
+
+    A port that fails under a transaction (adapter unplugged, device gone) raises
+    :class:`~.errors.ServoCommError` naming the port, never the serial library's exception.
     """
 
     def __init__(self, port_name: str, baud_rate: int, table: ControlTable, guard: GoalGuard, retries: int = 2,
@@ -452,10 +465,25 @@ class DynamixelBus(ServoBus):
         logger.info("opened %s at %d baud", self.port_name, self.baud_rate)
 
     def close(self) -> None:
-        if self._port is not None and self._port.is_open:
-            self._port.closePort()
-            logger.info("closed %s", self.port_name)
-        self._port = None
+        port, self._port = self._port, None
+        if port is not None and port.is_open:
+            try:
+                port.closePort()
+                logger.info("closed %s", self.port_name)
+            except PORT_ERRORS as exc:
+                logger.warning("closing %s: %s", self.port_name, exc)
+
+    @contextlib.contextmanager
+    def _port_errors(self, servo_id: int | None = None) -> Iterator[None]:
+        """Turn a failure of the serial port under an SDK call into ServoCommError."""
+        try:
+            yield
+        except PORT_ERRORS as exc:
+            if self._port is not None:
+                self._port.is_using = False  # the SDK's transaction died holding it
+            who = f"{self.name(servo_id)}: " if servo_id is not None else ""
+            raise ServoCommError(f"{who}port {self.port_name} failed ({type(exc).__name__}: {exc}); the adapter "
+                                 "was unplugged or lost its USB connection", servo_id=servo_id) from exc
 
     def reset_after_interrupt(self) -> None:
         if self._port is not None and self._port.is_open:
@@ -472,7 +500,8 @@ class DynamixelBus(ServoBus):
     def _read_raw(self, servo_id: int, reg: Register) -> RawRead:
         self._require_open()
         fn = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[reg.size]
-        value, comm, error = fn(self._port, servo_id, reg.address)
+        with self._port_errors(servo_id):
+            value, comm, error = fn(self._port, servo_id, reg.address)
         if reg.signed and comm == COMM_SUCCESS:
             value = protocol.from_bytes(protocol.to_bytes(value, reg.size), True)
         return value, comm, error
@@ -480,16 +509,19 @@ class DynamixelBus(ServoBus):
     def _write_raw(self, servo_id: int, reg: Register, value: int) -> tuple[int, int]:
         self._require_open()
         data = list(protocol.to_bytes(value, reg.size))
-        return self._ph.writeTxRx(self._port, servo_id, reg.address, reg.size, data)
+        with self._port_errors(servo_id):
+            return self._ph.writeTxRx(self._port, servo_id, reg.address, reg.size, data)
 
     def _ping_raw(self, servo_id: int) -> RawRead:
         self._require_open()
-        return self._ph.ping(self._port, servo_id)
+        with self._port_errors(servo_id):
+            return self._ph.ping(self._port, servo_id)
 
     def _broadcast_write_raw(self, reg: Register, value: int) -> int:
         self._require_open()
         data = list(protocol.to_bytes(value, reg.size))
-        return self._ph.writeTxOnly(self._port, protocol.BROADCAST_ID, reg.address, reg.size, data)
+        with self._port_errors():
+            return self._ph.writeTxOnly(self._port, protocol.BROADCAST_ID, reg.address, reg.size, data)
 
     def _sync_write_raw(self, reg: Register, values: Mapping[int, int]) -> int:
         self._require_open()
@@ -500,7 +532,8 @@ class DynamixelBus(ServoBus):
         for sid, value in values.items():
             if not writer.addParam(sid, list(protocol.to_bytes(value, reg.size))):
                 raise ValueError(f"servo {sid}: could not add sync write parameter")
-        return writer.txPacket()
+        with self._port_errors():
+            return writer.txPacket()
 
     def _sync_read_raw(self, ids: tuple[int, ...], address: int, length: int) -> dict[int, tuple[bytes | None, int, int]]:
         self._require_open()
@@ -510,14 +543,16 @@ class DynamixelBus(ServoBus):
             for sid in ids:
                 reader.addParam(sid)
             self._readers[(ids, address, length)] = reader
-        comm = reader.txPacket()
+        with self._port_errors():
+            comm = reader.txPacket()
         if comm != COMM_SUCCESS:
             self._port.is_using = False
             return {sid: (None, comm, 0) for sid in ids}
         # GroupSyncRead.rxPacket drops the error byte, so receive each status packet here
         out: dict[int, tuple[bytes | None, int, int]] = {}
         for n, sid in enumerate(ids):
-            data, comm, error = self._ph.readRx(self._port, sid, length)
+            with self._port_errors(sid):
+                data, comm, error = self._ph.readRx(self._port, sid, length)
             if comm != COMM_SUCCESS:
                 for rest in ids[n:]:
                     out[rest] = (None, comm, 0)
@@ -527,7 +562,8 @@ class DynamixelBus(ServoBus):
 
     def broadcast_ping(self) -> dict[int, int]:
         self._require_open()
-        found, comm = self._ph.broadcastPing(self._port)
+        with self._port_errors():
+            found, comm = self._ph.broadcastPing(self._port)
         if comm not in (COMM_SUCCESS, -3001):
             logger.warning("broadcast ping: %s", comm_text(comm))
         return {int(k): int(v[0]) for k, v in found.items()}

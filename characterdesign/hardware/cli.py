@@ -4,9 +4,11 @@ The main CLI calls :func:`add_servo_parser` on its subparsers and :func:`run` wi
 arguments (the parser also sets ``func=run``). This module imports nothing heavy at import
 time: dynamixel-sdk is loaded only when a command talks to a real bus.
 
-Exit codes: 0 success, 1 refused design / servo or bus error / torque off not confirmed on
-some servo, 2 bad arguments or files (rig, design, ``--rate``, ``--log``), 128 + signal number
-when interrupted (130 for Ctrl-C, 143 for SIGTERM).
+Exit codes: 0 success, 1 refused design / servo or bus error (a servo that does not follow,
+a first move longer than the rig's ``max_approach_mm``, a lost port) / torque off not confirmed
+on some servo, 2 bad arguments or files (rig, design, ``--rate``, ``--log``, a rig never
+calibrated without ``--uncalibrated``), 128 + signal number when interrupted (130 for Ctrl-C,
+143 for SIGTERM).
 """
 
 from __future__ import annotations
@@ -71,6 +73,10 @@ def add_servo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     p.add_argument("--poses", default=None, help="comma-separated pose names to play, in order (default: all)")
     p.add_argument("--log", default=None,
                    help="CSV log path (default: RESULT_DIR/servo_playback.csv, or servo_dryrun.csv)")
+    p.add_argument("--uncalibrated", action="store_true",
+                   help="play a rig that `servo calibrate` never wrote (its zero_offset values are placeholders)")
+    p.add_argument("--allow-approach", action="store_true",
+                   help="start even if a string is more than the rig's motion.max_approach_mm from rest")
     return servo
 
 
@@ -88,10 +94,15 @@ def _err(out: TextIO, text: str) -> None:
     print(f"error: {text}", file=out)
 
 
-def _power_warning(out: TextIO, unconfirmed) -> None:
+def _power_warning(out: TextIO, unconfirmed, switched_on: bool = True) -> None:
     ids = ", ".join(str(i) for i in unconfirmed)
-    print(f"WARNING: torque off could NOT be confirmed on servo(s) {ids}: they may still hold or pull their "
-          "strings. Switch the servo power off now.", file=out)
+    if switched_on:
+        print(f"WARNING: torque off could NOT be confirmed on servo(s) {ids}: they may still hold or pull their "
+              "strings. Switch the servo power off now.", file=out)
+    else:
+        print(f"WARNING: torque off could NOT be confirmed on servo(s) {ids}. This command switched no torque "
+              "on, but an earlier run may have left them holding their strings. Switch the servo power off now.",
+              file=out)
 
 
 def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO | None = None) -> int:
@@ -128,7 +139,7 @@ def run(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO |
                       "powered and an earlier run left them holding, switch their power off.")
         elif exc.torque_unconfirmed:
             _err(err, str(exc))
-            _power_warning(err, exc.torque_unconfirmed)
+            _power_warning(err, exc.torque_unconfirmed, switched_on=not exc.before_torque_on)
         elif exc.torque_off_sent:
             _err(err, f"{exc}\ntorque was switched off on every servo that answered.")
         else:
@@ -300,9 +311,19 @@ def _play(args, out: TextIO, err: TextIO) -> int:
 
     rig = _load(args)
     design = load_string_design(args.result_dir)
+    if not rig.is_calibrated:
+        text = (f"rig {rig.source or rig.name} was never calibrated (no `calibrated = true`): its zero_offset values "
+                "are placeholders, so every goal, and the first move, could be far off. Put the character at rest "
+                f"and run `characterdesign servo calibrate {args.result_dir} --rig {args.rig} --port PORT`, then "
+                "play with the calibrated rig it writes; --uncalibrated plays this one anyway")
+        if not (args.dry_run or args.uncalibrated):
+            raise ValueError(text)
+        if args.dry_run and not args.uncalibrated:
+            print(f"note: {text}", file=out)
     poses = tuple(p.strip() for p in args.poses.split(",") if p.strip()) if args.poses else None
     options = PlaybackOptions(seconds_per_pose=args.seconds_per_pose, hold_s=args.hold, rate_hz=args.rate,
-                              profile=args.profile, poses=poses, realtime=not args.dry_run)
+                              profile=args.profile, poses=poses, realtime=not args.dry_run,
+                              allow_long_approach=args.allow_approach)
     log = pathlib.Path(args.log) if args.log else \
         pathlib.Path(args.result_dir) / ("servo_dryrun.csv" if args.dry_run else "servo_playback.csv")
     bus = _bus(rig, args)
@@ -326,7 +347,8 @@ def _play(args, out: TextIO, err: TextIO) -> int:
         torque = "torque off NOT confirmed" if report.torque_unconfirmed else "torque off"
         print(f"played {report.frames_sent}/{report.frames_planned} frames in {report.duration_s:.2f} s "
               f"({report.achieved_rate_hz:.1f} Hz achieved, max lateness {report.max_late_ms:.1f} ms, "
-              f"{report.late_frames} late frames, {report.retries} retries, {report.clamped_goals} clamped goals); "
+              f"{report.late_frames} late frames, {report.total_late_ms:.0f} ms behind the plan in all, "
+              f"{report.retries} retries, {report.clamped_goals} clamped goals); "
               f"log {report.log_path}; {torque}", file=out)
     if report.torque_unconfirmed:
         _power_warning(err, report.torque_unconfirmed)

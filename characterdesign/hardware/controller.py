@@ -7,14 +7,17 @@ Order of a playback (:func:`run_playback`):
 2. :class:`ServoSession` opens the bus, pings every servo, checks model and Hardware Error
    Status, switches torque off and writes the EEPROM limits (only those that differ), reading
    every value back;
-3. present positions are read and must lie inside the travel limits; the trajectory starts
-   there (an approach to rest, within the speed and acceleration bounds);
+3. present positions are read and must lie inside the travel limits, and within
+   ``max_approach_mm`` of rest unless that is confirmed; the trajectory starts there (an
+   approach to rest, within the speed and acceleration bounds, its length logged);
 4. Goal Current (tension cap), Profile Velocity and goal = present are written, the bus
    watchdog is armed and torque switched on;
 5. :func:`play` sends goals with Sync Write at a fixed rate, reads goal and present state with
    Sync Read, checks every reply, checks that every servo holds the goal just sent (a Sync
-   Write has no reply; a refused or lost goal is sent once more, then playback stops), and logs a
-   CSV row per frame;
+   Write has no reply; a refused or lost goal is sent once more, then playback stops) and
+   follows it (present position within ``max_tracking_error_mm``, or playback stops), and logs
+   a CSV row per frame; a late frame delays the rest of the plan, so the motion slows down and
+   never catches up faster than planned;
 6. whatever happens (end, exception, Ctrl-C, SIGTERM) torque is switched off on every servo
    and the watchdog disarmed; a second signal during that is ignored.
 """
@@ -140,9 +143,9 @@ def defer_signals() -> Iterator[list[int]]:
 def eeprom_settings(rig: Rig, k: int) -> dict[str, int]:
     """EEPROM values of string ``k``'s servo, in register units, in write order.
 
-    Position limits are written for operating mode 3; in modes 4 and 5 the servo ignores them
-    (the controller's clamping is what bounds the travel then), and values are clipped to
-    the register's 0..ticks_per_rev-1 range.
+    Position limits are written too, but in mode 5 the servo ignores them (the controller's
+    clamping is what bounds the travel), and values are clipped to the register's
+    0..ticks_per_rev-1 range.
     """
     table = rig.servo.table
     lo, hi = rig.tick_limits(k)
@@ -263,14 +266,16 @@ class ServoSession:
             pass
 
     def _shutdown(self) -> None:
+        """Torque off, watchdog disarmed, port closed; never raises (a dead port included)."""
         with defer_signals():
             self.unconfirmed = self.bus.torque_off(self.rig.servo_ids)
             if self.armed:
-                for sid in self.rig.servo_ids:
+                # a servo whose torque may still be on keeps its watchdog: it stops if nothing comes
+                for sid in (i for i in self.rig.servo_ids if i not in self.unconfirmed):
                     try:
                         self.bus.write(sid, "bus_watchdog", 0)
-                    except (ServoError, ValueError) as exc:
-                        logger.warning("could not disarm the watchdog: %s", exc)
+                    except Exception as exc:  # noqa: BLE001 - cleanup must go on, servo by servo
+                        logger.warning("%s: could not disarm the watchdog: %s", self.bus.name(sid), exc)
             self.armed = False
             try:
                 self.bus.close()
@@ -334,6 +339,9 @@ class PlaybackOptions:
     """Poses to play, in order; ``None`` plays all of them in the design's order."""
     realtime: bool = True
     """Pace frames at ``rate_hz`` (False: as fast as possible, for dry runs)."""
+    allow_long_approach: bool = False
+    """Start even if a string is more than the rig's ``motion.max_approach_mm`` from rest
+    (the first move, to rest, is then that long)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.seconds_per_pose) and self.seconds_per_pose > 0):
@@ -384,18 +392,21 @@ def plan_playback(design: StringDesign, rig: Rig, options: PlaybackOptions,
     DesignRefused
         If a pose breaks a travel, tension or current limit.
     ValueError
-        If ``options.rate_hz`` does not fit the rig (watchdog shorter than two periods, or a
-        frame's wire time above 80 % of the period), as for the rig's own ``update_rate_hz``.
+        If the rate (``options.rate_hz``, default the rig's ``update_rate_hz``) does not fit the
+        rig: watchdog shorter than two periods, or a frame's wire time plus USB latency above
+        80 % of the period (:meth:`~.rig.Rig.check_update_rate`).
     """
     validate_design(design, rig)
     profile = options.profile or rig.motion.profile
     rate = options.rate_hz or rig.bus.update_rate_hz
-    if rate != rig.bus.update_rate_hz:
-        try:  # the rig's checks of bus.update_rate_hz, run again at the rate actually used
+    try:  # the rig's checks of bus.update_rate_hz, at the rate actually used
+        if rate != rig.bus.update_rate_hz:
             dataclasses.replace(rig, bus=dataclasses.replace(rig.bus, update_rate_hz=rate))
-        except ValueError as exc:
-            raise ValueError(f"rate_hz = {rate:g} (--rate) does not fit the rig {rig.source or rig.name}: "
-                             f"{exc}") from None
+        rig.check_update_rate(rate)
+    except ValueError as exc:
+        what = f"rate_hz = {rate:g} (--rate)" if rate != rig.bus.update_rate_hz else \
+            f"bus.update_rate_hz = {rate:g}"
+        raise ValueError(f"{what} does not fit the rig {rig.source or rig.name}: {exc}") from None
     waypoints = waypoints_from_design(design, options.seconds_per_pose, options.hold_s, options.poses)
     start = tuple(start_mm) if start_mm is not None else design.rest_length_mm
     traj = plan_trajectory(start, waypoints, profile, rig.motion.max_speed_mm_s, rig.motion.max_accel_mm_s2)
@@ -426,6 +437,9 @@ class PlaybackReport:
     """Largest delay of a frame behind its schedule [ms]."""
     late_frames: int
     """Frames sent more than one period late."""
+    total_late_ms: float
+    """How far the playback fell behind its plan in all [ms]: each late frame delays the rest
+    of the plan (the motion slows down; it never catches up faster than planned)."""
     clamped_goals: int
     """Goals the guard had to clamp (0 for a checked plan)."""
     retries: int
@@ -457,10 +471,14 @@ def open_log(log_path: str | pathlib.Path) -> TextIO:
 def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Path | None = None,
          realtime: bool = True, clock: Callable[[], float] = time.perf_counter,
          sleep: Callable[[float], None] = time.sleep, log_file: TextIO | None = None) -> PlaybackReport:
-    """Send the plan's frames: Sync Write goals, Sync Read state, log, keep the rate.
+    """Send the plan's frames: Sync Write goals, Sync Read state, check, log, keep the rate.
 
-    The servos must be armed (see :class:`ServoSession`). Frames are not skipped when late;
-    lateness is measured and reported.
+    The servos must be armed (see :class:`ServoSession`). Frames are never skipped: a late
+    frame delays the rest of the plan by its lateness, so the next goal comes a full period
+    after it and the string speed stays within the plan's (the motion slows down, it never
+    catches up). The total delay is reported (and logged as a warning if it exceeds a period).
+    Every paced frame (``realtime``) checks that each servo follows: a present position more
+    than the rig's ``motion.max_tracking_error_mm`` from the goal stops playback.
 
     Parameters
     ----------
@@ -469,6 +487,13 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
     log_file : text file, optional
         The log already opened by the caller (who closes it), so that a bad path is found
         before the servos are armed.
+
+    Raises
+    ------
+    ServoStateError
+        If a servo does not hold the goal just sent, or does not follow it.
+    ServoError
+        On any other bus or servo failure.
     """
     ids = plan.servo_ids
     period = 1.0 / plan.rate_hz
@@ -491,19 +516,21 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
     sent = 0
     max_late = 0.0
     late = 0
+    behind = 0.0  # how far the plan has been pushed back by late frames [s]
     t_start = clock()
     try:
         for k in range(len(plan.times)):
-            due = t_start + plan.times[k]
+            due = t_start + behind + plan.times[k]
             if realtime:
                 now = clock()
                 if now < due:
                     sleep(due - now)
-            lateness = clock() - due
-            if realtime:
+                lateness = clock() - due
                 max_late = max(max_late, lateness)
                 if lateness > period:
                     late += 1
+                if lateness > 0:  # the rest of the plan waits: no burst of catch-up frames
+                    behind += lateness
             sent_goals = bus.send_goal_positions(dict(zip(ids, plan.ticks[k].tolist())))
             sent += 1
             state = bus.read_state(ids)
@@ -518,16 +545,35 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
                 writer.writerow(row)
                 if k % 25 == 0:
                     fh.flush()
+            if realtime:  # unpaced frames outrun any servo: nothing to check against
+                _check_tracking(bus, rig, sent_goals, state)
     finally:
         if own:
             fh.close()
         elif fh is not None:
             fh.flush()
+    if behind > period:
+        logger.warning("playback fell %.0f ms behind its plan in all (%d frame(s) more than one period late, "
+                       "worst %.0f ms); the motion was slowed down by as much, never sped up", behind * 1e3,
+                       late, max_late * 1e3)
     elapsed = clock() - t_start
     rate = (sent - 1) / elapsed if sent > 1 and elapsed > 0 else 0.0
-    return PlaybackReport(sent, len(plan.times), elapsed, rate, max_late * 1e3, late,
+    return PlaybackReport(sent, len(plan.times), elapsed, rate, max_late * 1e3, late, behind * 1e3,
                           bus.guard.clamped - clamped0, bus.retry_count - retries0,
                           str(log_path) if log_path is not None else None)
+
+
+def _check_tracking(bus: ServoBus, rig: Rig, goals: dict[int, int], state) -> None:
+    """Stop if a servo's present position is more than ``max_tracking_error_mm`` from its goal."""
+    limit = rig.motion.max_tracking_error_mm
+    for k, s in enumerate(rig.strings):
+        sid = s.servo_id
+        error_mm = abs(state[sid].position - goals[sid]) / rig.servo.table.ticks_per_mm(s.spool_radius_mm)
+        if error_mm > limit:
+            raise ServoStateError(
+                f"{rig.label(k)} is {error_mm:.1f} mm from its goal (present position {state[sid].position}, goal "
+                f"{goals[sid]} ticks), more than motion.max_tracking_error_mm = {limit:g}: it does not follow "
+                "(stalled at its tension cap, string snagged, or direction wrong); playback stopped", sid)
 
 
 def _resend_goals(bus: ServoBus, rig: Rig, goals: dict[int, int], ids: tuple[int, ...], state):
@@ -571,7 +617,9 @@ def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: Playbac
         On SIGINT/SIGTERM (as for ServoError).
 
     The report's ``torque_unconfirmed`` lists the servos whose torque could not be confirmed
-    off at the end.
+    off at the end. The first move, from where the servos are to rest, is logged per string
+    and refused (:class:`ServoStateError`, nothing moved) if longer than the rig's
+    ``motion.max_approach_mm``, unless ``options.allow_long_approach``.
     """
     with _muted("characterdesign.hardware.trajectory"):  # its notes come with the real plan
         plan_playback(design, rig, options)  # refuse before touching the bus
@@ -581,6 +629,7 @@ def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: Playbac
             with ServoSession(bus, rig) as session:
                 positions = session.present_positions()
                 start = lengths_from_ticks(rig, design.rest_length_mm, [positions[sid] for sid in rig.servo_ids])
+                _check_approach(rig, design.rest_length_mm, start, positions, options.allow_long_approach)
                 plan = plan_playback(design, rig, options, start_mm=start)
                 if on_plan is not None:
                     on_plan(plan)
@@ -592,6 +641,26 @@ def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: Playbac
     if session.unconfirmed:
         report = dataclasses.replace(report, torque_unconfirmed=tuple(session.unconfirmed))
     return report
+
+
+def _check_approach(rig: Rig, rest_mm: Sequence[float], start_mm: Sequence[float], positions: dict[int, int],
+                    allow: bool) -> None:
+    """Log the first move (present -> rest) per string; refuse one above ``max_approach_mm``."""
+    limit = rig.motion.max_approach_mm
+    too_far = []
+    for k, s in enumerate(rig.strings):
+        distance = abs(start_mm[k] - rest_mm[k])
+        logger.info("%s: approach to rest %.1f mm (present position %d, zero_offset %d ticks)", rig.label(k),
+                    distance, positions[s.servo_id], s.zero_offset)
+        if distance > limit:
+            too_far.append(f"{rig.label(k)} {distance:.1f} mm")
+    if too_far and not allow:
+        raise ServoStateError(
+            f"the first move, to rest, would be longer than motion.max_approach_mm = {limit:g}: "
+            f"{', '.join(too_far)}; the servos are far from their calibrated zero (check the calibration with "
+            "`servo scan` / `servo calibrate`), or confirm the move with --allow-approach; nothing was moved")
+    if too_far:
+        logger.warning("long approach to rest confirmed: %s", ", ".join(too_far))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -83,7 +83,8 @@ class ConfigMismatch(ServoError):
 
 
 class ServoStateError(ServoError):
-    """A servo is in a state that forbids starting (wrong model, hardware error, out of travel)."""
+    """A servo is in a state that forbids starting or going on (wrong model, hardware error, out
+    of travel, too far from rest, not holding or not following its goal)."""
 
 
 class DesignRefused(ValueError):

@@ -67,9 +67,10 @@ def check_design(design: StringDesign, rig: Rig) -> list[str]:
     Checks, per string, that the design's rest length is the one the rig was calibrated for
     (if ``calibrated_rest_length_mm`` records it), and per pose and string: the winding is
     inside ``travel_mm``, the goal is inside the
-    tick limits, the tension is not negative, not above ``max_tension_n``, and the motor current
-    it needs (``T r / k_t``) is below the servo current limit. Returns an empty list if the
-    design can be played.
+    tick limits, the tension is not negative, not above ``max_tension_n`` nor the Goal Current
+    cap it is rounded to (the rig allows only operating mode 5, where Goal Current caps the
+    tension), and the motor current it needs (``T r / k_t``) is below the servo current limit.
+    Returns an empty list if the design can be played.
     """
     if design.count != len(rig.strings):
         return [f"the design has {design.count} strings, the rig {rig.source or rig.name!r} has "

@@ -18,6 +18,7 @@ so at rest length every servo sits at its calibrated ``zero_offset``.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import pathlib
 import tomllib
@@ -39,12 +40,19 @@ __all__ = [
     "with_zero_offsets",
 ]
 
-STANDARD_BAUD_RATES = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 576000,
-                       921600, 1000000, 1152000, 2000000, 2500000, 3000000, 3500000, 4000000)
-"""Baud rates that dynamixel-sdk's PortHandler accepts."""
+logger = logging.getLogger(__name__)
+
+BAUD_RATES = (9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000)
+"""Baud rates of the X series (Baud Rate register 8 = 0..6) that dynamixel-sdk's PortHandler
+also accepts (the servos' 4.5 Mbps, value 7, it does not)."""
 
 OPERATING_MODES = {0: "current", 1: "velocity", 3: "position", 4: "extended position",
                    5: "current-based position", 16: "PWM"}
+
+SHUTDOWN_OVERHEAT = 0x04
+"""Shutdown (63) bit: torque off on overheating."""
+SHUTDOWN_OVERLOAD = 0x20
+"""Shutdown (63) bit: torque off on a persistent overload."""
 
 # register name -> (size in bytes, signed)
 REGISTER_SIZES: dict[str, tuple[int, bool]] = {
@@ -218,8 +226,9 @@ class BusConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.port, str) or not self.port:
             raise ValueError(f"port = {self.port!r}: must be a non-empty string")
-        if self.baud_rate not in STANDARD_BAUD_RATES:
-            raise ValueError(f"baud_rate = {self.baud_rate!r}: must be one of {STANDARD_BAUD_RATES}")
+        if self.baud_rate not in BAUD_RATES:
+            raise ValueError(f"baud_rate = {self.baud_rate!r}: must be one of {BAUD_RATES} (the X series' rates "
+                             "that dynamixel-sdk can open)")
         if self.protocol_version != 2.0:
             raise ValueError(f"protocol_version = {self.protocol_version!r}: only 2.0 is supported")
         if not _is_int(self.retries) or not 0 <= self.retries <= 10:
@@ -235,16 +244,20 @@ class BusConfig:
                 f"watchdog_ms = {self.watchdog_ms!r}: shorter than two update periods at "
                 f"update_rate_hz = {self.update_rate_hz}; the watchdog would trip during playback")
 
-
     def frame_wire_time_s(self, n_servos: int) -> float:
         """Time on the wire of one playback frame [s]: sync write of goals, sync read of state.
 
         10 bits per byte; sync write 14 + 5 n bytes, sync read 14 + n bytes, n status packets of
         31 bytes (goal position .. present position). USB latency and the servos' return delay
-        come on top.
+        come on top (see :meth:`frame_time_s`).
         """
         n_bytes = (14 + 5 * n_servos) + (14 + n_servos) + 31 * n_servos
         return 10.0 * n_bytes / self.baud_rate
+
+    def frame_time_s(self, n_servos: int) -> float:
+        """Worst-case time of one playback frame [s]: :meth:`frame_wire_time_s` plus the USB
+        latency timer (the adapter holds the last bytes of the sync read's replies that long)."""
+        return self.frame_wire_time_s(n_servos) + self.latency_timer_ms * 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,7 +267,8 @@ class ServoConfig:
     table: ControlTable = dataclasses.field(default_factory=lambda: CONTROL_TABLES["XM430-W350"])
     """Control table (addresses, units, expected model number)."""
     operating_mode: int = 5
-    """Operating Mode register (11): 5 = current-based position, so Goal Current caps tension."""
+    """Operating Mode register (11); only 5 (current-based position), where Goal Current caps
+    the tension. In 3 (position) and 4 (extended position) an XM430 ignores Goal Current."""
     current_limit_ma: float = 1000.0
     """Current Limit written to EEPROM (38) [mA]; Goal Current can never exceed it."""
     velocity_limit_rpm: float = 40.0
@@ -267,10 +281,12 @@ class ServoConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.table, ControlTable):
             raise TypeError(f"table = {self.table!r}: must be a ControlTable")
-        if self.operating_mode not in (3, 4, 5):
+        if self.operating_mode != 5:
+            name = OPERATING_MODES.get(self.operating_mode, "unknown") if _is_int(self.operating_mode) else "unknown"
             raise ValueError(
-                f"operating_mode = {self.operating_mode!r}: must be 3 (position), 4 (extended position) "
-                "or 5 (current-based position, recommended: Goal Current caps the string tension)")
+                f"operating_mode = {self.operating_mode!r} ({name}): must be 5 (current-based position), the only "
+                "mode in which Goal Current caps the string tension; in 3 (position) and 4 (extended position) "
+                "the servo ignores Goal Current, so a snag would get its full stall torque")
         if not _is_number(self.current_limit_ma) or self.current_limit_ma <= 0:
             raise ValueError(f"current_limit_ma = {self.current_limit_ma!r}: must be > 0")
         if self.current_limit_units > 0xFFFF:
@@ -281,6 +297,12 @@ class ServoConfig:
             raise ValueError(f"shutdown = {self.shutdown!r}: must be an integer bit mask in 0..255")
         if not _is_number(self.return_delay_us) or not 0 <= self.return_delay_us <= 508:
             raise ValueError(f"return_delay_us = {self.return_delay_us!r}: must be in [0, 508]")
+        missing = [name for bit, name in ((SHUTDOWN_OVERHEAT, "overheating"), (SHUTDOWN_OVERLOAD, "overload"))
+                   if not self.shutdown & bit]
+        if missing:
+            logger.warning("shutdown = %d: torque stays on after %s errors (protection off); the default 52 "
+                           "switches it off on overheating, electrical shock and overload", self.shutdown,
+                           " and ".join(missing))
 
     @property
     def current_limit_units(self) -> int:
@@ -303,6 +325,13 @@ class MotionConfig:
     """Largest string acceleration [mm/s^2] (not enforced by the ``linear`` profile)."""
     profile: str = "minjerk"
     """Interpolation between keyframes: ``linear``, ``trapezoid`` or ``minjerk``."""
+    max_tracking_error_mm: float = 10.0
+    """Largest distance between a string's goal and its present position during playback
+    [mm]; beyond it the servo is not following (stalled at its tension cap, snagged, wrong
+    direction) and playback stops."""
+    max_approach_mm: float = 10.0
+    """Largest move from where the servos are to the rest pose at the start of playback [mm];
+    a longer one (servos far from their calibrated zero) is refused unless confirmed."""
 
     def __post_init__(self) -> None:
         if not _is_number(self.max_speed_mm_s) or self.max_speed_mm_s <= 0:
@@ -311,6 +340,10 @@ class MotionConfig:
             raise ValueError(f"max_accel_mm_s2 = {self.max_accel_mm_s2!r}: must be > 0")
         if self.profile not in ("linear", "trapezoid", "minjerk"):
             raise ValueError(f"profile = {self.profile!r}: must be 'linear', 'trapezoid' or 'minjerk'")
+        for name in ("max_tracking_error_mm", "max_approach_mm"):
+            value = getattr(self, name)
+            if not _is_number(value) or value <= 0:
+                raise ValueError(f"{name} = {value!r}: must be > 0 [mm]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -388,6 +421,9 @@ class Rig:
     """One entry per design string, in the design's order."""
     source: str = ""
     """File the rig was read from (for messages)."""
+    calibrated: bool = False
+    """Whether ``servo calibrate`` took the zero offsets (it writes ``calibrated = true``);
+    ``servo play`` refuses a rig that was never calibrated unless told otherwise."""
 
     def __post_init__(self) -> None:
         if not self.strings:
@@ -396,14 +432,8 @@ class Rig:
         dupes = sorted({i for i in ids if ids.count(i) > 1})
         if dupes:
             raise ValueError(f"strings: servo_id {dupes} used more than once")
-        n = len(self.strings)
-        wire_s = self.bus.frame_wire_time_s(n)
-        if wire_s > 0.8 / self.bus.update_rate_hz:
-            raise ValueError(
-                f"bus.baud_rate = {self.bus.baud_rate}: one playback frame for {n} servos takes {wire_s * 1e3:.1f} ms "
-                f"on the wire, more than 80% of the {1e3 / self.bus.update_rate_hz:.0f} ms period at "
-                f"bus.update_rate_hz = {self.bus.update_rate_hz}; set the servos' baud rate higher (e.g. 1000000) "
-                "or lower update_rate_hz")
+        if not isinstance(self.calibrated, bool):
+            raise ValueError(f"calibrated = {self.calibrated!r}: must be true or false")
         table = self.servo.table
         for k, s in enumerate(self.strings):
             where = f"strings[{k}] (servo_id {s.servo_id})"
@@ -423,10 +453,6 @@ class Rig:
                     f"({table.ticks_per_rev}); the servo loses turns at power-up, so the zero would be ambiguous. "
                     "Use a larger spool or less travel")
             lo, hi = self.tick_limits(k)
-            if self.servo.operating_mode == 3 and (lo < 0 or hi > table.ticks_per_rev - 1):
-                raise ValueError(
-                    f"{where}: travel reaches ticks [{lo}, {hi}], outside 0..{table.ticks_per_rev - 1} which "
-                    "operating_mode = 3 allows; recalibrate zero_offset or use mode 5")
             if max(abs(lo), abs(hi)) > table.multi_turn_range:
                 raise ValueError(f"{where}: travel reaches ticks [{lo}, {hi}], outside the servo's range")
             max_rpm = self.motion.max_speed_mm_s / s.spool_radius_mm / (2 * math.pi) * 60.0
@@ -434,6 +460,30 @@ class Rig:
                 raise ValueError(
                     f"{where}: motion.max_speed_mm_s = {self.motion.max_speed_mm_s} needs {max_rpm:.1f} rpm, "
                     f"more than servo.velocity_limit_rpm = {self.servo.velocity_limit_rpm}")
+
+    @property
+    def is_calibrated(self) -> bool:
+        """Whether the zero offsets were calibrated: ``calibrated``, or a design's rest lengths
+        recorded by ``servo calibrate RESULT_DIR``."""
+        return self.calibrated or any(s.calibrated_rest_length_mm is not None for s in self.strings)
+
+    def check_update_rate(self, rate_hz: float) -> None:
+        """Raise ValueError if a playback frame does not fit the period at ``rate_hz`` [Hz].
+
+        One frame (sync write + sync read, :meth:`BusConfig.frame_time_s`: wire time plus the USB
+        latency timer) must take at most 80 % of the period. Only playback needs this; scan and
+        calibrate send a few packets and do not.
+        """
+        n = len(self.strings)
+        wire_s = self.bus.frame_wire_time_s(n)
+        frame_s = self.bus.frame_time_s(n)
+        if frame_s > 0.8 / rate_hz:
+            raise ValueError(
+                f"one playback frame for {n} servos takes {wire_s * 1e3:.1f} ms on the wire at bus.baud_rate = "
+                f"{self.bus.baud_rate} plus up to {self.bus.latency_timer_ms:g} ms of USB latency "
+                f"(bus.latency_timer_ms) = {frame_s * 1e3:.1f} ms, more than 80% of the {1e3 / rate_hz:.0f} ms period "
+                f"at {rate_hz:g} Hz; set the adapter's latency timer to 1 ms and bus.latency_timer_ms to match "
+                "(hardware/README.md, USB latency), raise the baud rate (e.g. 1000000), or lower the rate")
 
     @property
     def servo_ids(self) -> tuple[int, ...]:
@@ -483,7 +533,7 @@ class Rig:
 # ---------------------------------------------------------------------------------------------
 # TOML I/O
 
-_TOP_KEYS = {"name", "description", "bus", "servo", "motion", "strings"}
+_TOP_KEYS = {"name", "description", "calibrated", "bus", "servo", "motion", "strings"}
 _SERVO_KEYS = {"table", "table_overrides", "operating_mode", "current_limit_ma", "velocity_limit_rpm",
                "shutdown", "return_delay_us", "torque_constant_nm_per_a"}
 _STRING_KEYS = {"servo_id", "name", "spool_radius_mm", "zero_offset", "direction", "travel_mm",
@@ -568,7 +618,11 @@ def _rig_from_dict(data: Mapping[str, Any], source: str) -> Rig:
             raise ValueError(f"{section}: missing key(s) {missing}")
         kwargs.setdefault("name", f"string{k + 1}")
         strings.append(_build(StringServo, section, kwargs))
-    return Rig(name=name, bus=bus, servo=servo, motion=motion, strings=tuple(strings), source=source)
+    calibrated = data.get("calibrated", False)
+    if not isinstance(calibrated, bool):
+        raise ValueError(f"calibrated = {calibrated!r}: must be true or false")
+    return Rig(name=name, bus=bus, servo=servo, motion=motion, strings=tuple(strings), source=source,
+               calibrated=calibrated)
 
 
 def load_rig(path: str | pathlib.Path) -> Rig:
@@ -600,7 +654,7 @@ def with_zero_offsets(rig: Rig, zero_offsets: Mapping[int, int],
                       rest_length_mm: Sequence[float] | None = None) -> Rig:
     """A copy of ``rig`` with new ``zero_offset`` values, keyed by servo ID (validated again),
     and the rest lengths of the design they were taken for (one per string; None: no design,
-    the record is cleared)."""
+    the record is cleared); marked ``calibrated``."""
     if rest_length_mm is not None and len(rest_length_mm) != len(rig.strings):
         raise ValueError(f"{len(rest_length_mm)} rest lengths for {len(rig.strings)} strings")
     strings = tuple(
@@ -608,7 +662,7 @@ def with_zero_offsets(rig: Rig, zero_offsets: Mapping[int, int],
                             calibrated_rest_length_mm=None if rest_length_mm is None
                             else float(rest_length_mm[k]))
         for k, s in enumerate(rig.strings))
-    return dataclasses.replace(rig, strings=strings)
+    return dataclasses.replace(rig, strings=strings, calibrated=True)
 
 
 def _toml_value(value: Any) -> str:
@@ -629,6 +683,8 @@ def rig_to_toml(rig: Rig, header: str = "") -> str:
     """Serialize a rig back to TOML (``load_rig`` of the result gives an equal rig)."""
     lines = [f"# {line}" for line in header.splitlines()]
     lines.append(f"name = {_toml_value(rig.name)}")
+    if rig.calibrated:
+        lines.append("calibrated = true")
     lines.append("")
     lines.append("[bus]")
     for f in dataclasses.fields(BusConfig):
