@@ -23,8 +23,9 @@ the bench times this pin problem too (pins chosen by a pin stage 1): a relaxatio
 problem that the pipeline solves, not that problem itself.
 
 Time limits: IPOPT gets ``max_wall_time``, L-BFGS-B its ``time_limit``; the augmented
-Lagrangian solver has no time option, so its problem functions raise once the budget is spent
-and the run is reported from the history recorded until then.
+Lagrangian solver has no time option, so its per-iteration problem functions (gradient,
+Jacobian, Hessian) raise once the budget is spent and the run is reported from the history
+recorded until then; a run that converged before that is reported as converged.
 """
 
 from __future__ import annotations
@@ -182,9 +183,18 @@ class _OutOfTime(Exception):
     pass
 
 
+# The functions the augmented Lagrangian solver calls once per Newton step (evaluation at a
+# new iterate, Newton matrix): the deadline is checked there. Not "f" and "g": the line
+# search's merit calls them, but so do problem.objective and problem.max_residual, which the
+# solver calls for its result after it has converged; with them wrapped, a deadline that fell
+# between the last iterate and that call discarded a converged run as "time limit reached".
+DEADLINE_FUNCTIONS = ("grad_f", "jac_g", "hess_lag", "hess_lag_gn")
+
+
 def _with_deadline(problem, deadline: float, last: dict):
-    """A copy of ``problem`` whose solver-facing functions raise _OutOfTime after
-    ``deadline`` (perf_counter) and remember the last point given to ``jac_g``."""
+    """A copy of ``problem`` whose per-iteration functions (:data:`DEADLINE_FUNCTIONS`) raise
+    _OutOfTime after ``deadline`` (perf_counter) and remember the last point given to
+    ``jac_g``."""
     fns = dict(problem.functions)
 
     def wrap(key):
@@ -198,7 +208,7 @@ def _with_deadline(problem, deadline: float, last: dict):
             return fn(*args)
         return call
 
-    for key in ("f", "g", "grad_f", "jac_g", "hess_lag", "hess_lag_gn"):
+    for key in DEADLINE_FUNCTIONS:
         fns[key] = wrap(key)
     return dataclasses.replace(problem, functions=fns)
 
@@ -239,9 +249,14 @@ def _run_solver(problem, solver: str, tol: float, constr_tol: float, time_limit:
 def bench_problem(sp_: StageProblem, solvers=BENCH_SOLVERS, *, tol: float = 1e-8,
                   constr_tol: float | None = None, time_limit: float | None = 600.0,
                   progress=None) -> tuple[list[dict], dict]:
-    """Run every solver on one stage problem. Returns (table rows, {solver: history})."""
+    """Run every solver on one stage problem. Returns (table rows, {solver: history}).
+    Settings as for :func:`bench_models` (ValueError before any run if one is out of range:
+    a negative or NaN time limit cut every ALM run at its start)."""
     from .solvers.lbfgsb import adjoint_stationarity
 
+    check_settings(tol, constr_tol, time_limit)
+    if time_limit == math.inf:
+        time_limit = None
     ctol = tol if constr_tol is None else constr_tol
     P, m = sp_.problem, sp_.model
     rows, histories = [], {}

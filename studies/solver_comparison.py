@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import sys
 import time
@@ -85,11 +86,17 @@ def findings(df, tol: float, ctol: float) -> str:
         reached = sub[sub["reached_tol"]].sort_values("time_to_tol_s")
         if not len(reached):
             nobody.append(model)
-            lowest = sub.sort_values("max_residual").iloc[0]
-            lines.append(f"- **{model}** ({size}): no solver reached the common tolerance "
-                         f"within the time limit; the most feasible end point is "
-                         f"`{lowest['solver']}`'s (residual {lowest['max_residual']:.1e}, "
-                         f"objective {lowest['objective']:.4g}).")
+            lowest = most_feasible(sub)
+            text = (f"- **{model}** ({size}): no solver reached the common tolerance within "
+                    f"the time limit")
+            if lowest is None:
+                lines.append(text + "; no run iterated to a finite residual.")
+                continue
+            lines.append(text + f"; the most feasible end point of a run that iterated is "
+                                f"`{lowest['solver']}`'s (residual "
+                                f"{lowest['max_residual']:.1e}, objective "
+                                f"{lowest['objective']:.4g}, {lowest['iterations']} "
+                                f"iterations).")
             continue
         best = reached.iloc[0]
         (ipopt_first if str(best["solver"]).startswith("ipopt") else other_first).append(model)
@@ -123,6 +130,24 @@ def findings(df, tol: float, ctol: float) -> str:
                      f"on {', '.join(nobody)}.")
     lines.append(goal.strip())
     return "\n".join(lines)
+
+
+def most_feasible(sub):
+    """The row with the lowest final max residual among the runs that iterated (iterations
+    > 0, finite residual), or None. A run with 0 iterations ends at the start: L-BFGS-B's
+    forward-solved start is feasible to round-off, so "most feasible" named it (palmy3d,
+    residual 2.9e-14 at the start's objective 539.3, against ALM's 1.1e-5 at 0.038)."""
+    pool = sub[(sub["iterations"] > 0) & sub["max_residual"].map(_finite)]
+    if not len(pool):
+        return None
+    return pool.sort_values("max_residual", kind="stable").iloc[0]
+
+
+def _finite(v) -> bool:
+    try:
+        return math.isfinite(float(v))
+    except (TypeError, ValueError):
+        return False
 
 
 def _e(v) -> str:

@@ -27,7 +27,10 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     ``warm_start``; ``None`` means the solver's default. A start point ``z0`` or a
     ``warm_start`` result (not both) must have the problem's number of variables, the
     tolerances must be positive numbers and ``max_iter`` an integer >= 0 (ValueError
-    otherwise, before the solver starts)."""
+    otherwise, before the solver starts). The IPOPT variants raise ValueError for options
+    IPOPT refuses or that contradict ``tol``, ``constr_tol`` or ``max_iter``
+    (:func:`~.ipopt.solve_ipopt`), ALM and L-BFGS-B for their own settings out of range.
+    What ``iterations`` counts differs per solver (see :class:`~.result.SolveResult`)."""
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
     for key in ("tol", "max_iter", "constr_tol"):

@@ -21,6 +21,8 @@ tolerances, the same tolerances IPOPT gets, on the same scaled problem.
 from __future__ import annotations
 
 import logging
+import math
+import numbers
 import time
 
 import numpy as np
@@ -60,6 +62,21 @@ def _least_squares_multipliers(gf, J, z, lb, ub):
     return lam if np.all(np.isfinite(lam)) else None
 
 
+def _check_settings(*, mu0, mu_factor, mu_max, decrease) -> None:
+    """ValueError naming the first penalty setting out of its range."""
+    def real(v):
+        return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+    if not (real(mu0) and mu0 > 0):
+        raise ValueError(f"mu0 must be a finite number > 0, got {mu0!r}")
+    if not (real(mu_factor) and mu_factor >= 1):
+        raise ValueError(f"mu_factor must be a finite number >= 1, got {mu_factor!r}")
+    if not (real(mu_max) and mu_max >= mu0):
+        raise ValueError(f"mu_max must be a finite number >= mu0 ({mu0!r}), got {mu_max!r}")
+    if not (real(decrease) and 0 < decrease < 1):
+        raise ValueError(f"decrease must be a number in (0, 1), got {decrease!r}")
+
+
 def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: float = 1e-9,
               constr_tol: float | None = None, mu0: float = 10.0, mu_factor: float = 10.0,
               mu_max: float = 1e6, decrease: float = 0.25, max_outer: int = 60,
@@ -79,9 +96,11 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         round-off floor mu ||J||_1 1e-14). Success means this test and ``constr_tol`` were
         met, as for IPOPT.
     constr_tol : tolerance on max |g| (scaled); default ``tol``.
-    mu0, mu_factor, mu_max : penalty weight schedule.
+    mu0, mu_factor, mu_max : penalty weight schedule (0 < mu0 <= mu_max, finite;
+        mu_factor >= 1).
     decrease : the multipliers are updated when max |g| fell below ``decrease`` times its
         value at the last update ("sufficient decrease"); otherwise mu grows by mu_factor.
+        In (0, 1).
     max_outer, max_inner, max_iter : iteration limits (outer updates, Newton steps per inner
         minimization, Newton steps in total).
     hessian : ``"exact"`` or ``"gauss-newton"`` (drops sum_k (mu g_k - lambda_k) hess g_k).
@@ -91,9 +110,22 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
         (max |g|), stationarity (projected gradient of Lambda, i.e. of the Lagrangian with the
         multiplier estimate lambda - mu g; in the last record of a solve that converged with
         the least-squares multipliers, with those), mu.
+
+    Returns
+    -------
+    SolveResult
+        Named ``"alm"`` (``"alm-gn"`` with ``hessian="gauss-newton"``); ``iterations`` counts
+        the projected Newton steps of all inner minimizations together.
+
+    Raises
+    ------
+    ValueError
+        If a setting is out of its range (see above), before anything is evaluated, or if
+        the start has non-finite objective or constraints.
     """
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
+    _check_settings(mu0=mu0, mu_factor=mu_factor, mu_max=mu_max, decrease=decrease)
     ctol = tol if constr_tol is None else constr_tol
     fns = problem.functions
     lb, ub = problem.lbz, problem.ubz

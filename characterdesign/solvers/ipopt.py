@@ -6,10 +6,13 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import math
 import numbers
 import signal
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -143,7 +146,11 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         default ``tol``). IPOPT's overall ``tol`` bounds the violation too, so this can only
         tighten the test, not loosen it (unlike ALM's and L-BFGS-B's).
     max_iter : iteration limit.
-    options : further IPOPT options (override the defaults).
+    options : further IPOPT options (override the defaults and the warm-start settings). A
+        setting that an argument also gives must have the argument's value: ``tol`` and
+        ``options["tol"]``, ``constr_tol`` and ``options["constr_viol_tol"]``, ``max_iter``
+        and ``options["max_iter"]`` (ValueError otherwise). ``options`` may set
+        ``constr_viol_tol`` and ``dual_inf_tol`` next to ``tol``, as ``constr_tol`` does.
     shift_always : factorize only shifted KKT matrices (W + delta I, delta > 0: IPOPT's
         ``first_hessian_perturbation``, 1e-4, in the first shifted iteration of a solve, then
         the last iteration's shift times ``perturb_dec_fact``, 1/3 by default, raised when the
@@ -162,9 +169,27 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         on, went through IPOPT's restoration phase, and from iteration ~90 its iterations
         took 10-30 s each (Hessian shifts up to 10^3.4); it was still running after 11
         minutes.
+
+    Returns
+    -------
+    SolveResult
+        ``iterations`` counts IPOPT's iterations; ``history`` is empty if IPOPT stopped
+        before its first iterate (e.g. Invalid_Number_Detected at a start with an inverted
+        element), and then ``objective`` and ``max_residual`` are evaluated at the returned
+        point (``problem.objective``, ``problem.max_residual``; NaN where it has no finite
+        value), as they are whenever IPOPT's final objective is not finite.
+
+    Raises
+    ------
+    ValueError
+        If IPOPT refuses an option: an unknown name or an invalid value (when it is set) or
+        a setting it cannot use (status Invalid_Option, e.g. a ``linear_solver`` whose
+        library this IPOPT cannot load; the message gives IPOPT's reason), or an option that
+        conflicts with an argument (see ``options``).
     """
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
+    _check_option_conflicts(options, tol=tol, constr_tol=constr_tol, max_iter=max_iter)
     fns = problem.functions
     zs, f, g = fns["symbols"]
     ipopt = dict(IPOPT_DEFAULTS)
@@ -215,7 +240,7 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     clock = _IterationClock(n + int(shift_always), problem.n_constraints, t0, _stop_below,
                             stop_diverged)
     opts["iteration_callback"] = clock
-    solver = ca.nlpsol("design", "ipopt", {"x": zs, "f": f, "g": g}, opts)
+    solver = _nlpsol({"x": zs, "f": f, "g": g}, opts, options)
     with _interrupts_noted() as interrupted:
         sol = solver(**args)
     if interrupted:
@@ -227,6 +252,12 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
         raise KeyboardInterrupt("IPOPT solve interrupted")
     secs = time.perf_counter() - t0
     stats = solver.stats()
+    if str(stats.get("return_status")) == "Invalid_Option":
+        # IPOPT accepted the values when they were set but cannot use them (a linear solver
+        # whose library it cannot load, ...): nothing was solved, and its statistics are
+        # uninitialized (iter_count 560449664, objective NaN).
+        raise ValueError(f"IPOPT refused its options (Invalid_Option): "
+                         f"{_invalid_option_reason(ipopt)}; options given: {options or {}!r}")
     z_all = np.asarray(sol["x"]).ravel()
     z = z_all[:n]
     if shift_always and z_all[n] != 0.0:  # it appears nowhere: its steps must be 0
@@ -248,18 +279,107 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     status = str(stats.get("return_status"))
     if clock.diverged_at is not None and status == "User_Requested_Stop":
         status = DIVERGED_STATUS
+    objective = float(sol["f"])
+    if not history or not math.isfinite(objective):
+        # IPOPT stopped before its first iterate (its f is 0, not f(z0)) or has no finite
+        # objective: the objective of the point returned, as the other solvers report it
+        objective = _value_or_nan(problem.objective, z)
+    # IPOPT's iter_count is not set when it stops before its first iterate (garbage, e.g.
+    # 560449664): the history (iterations 0..k) bounds it.
+    iterations = int(stats.get("iter_count", len(history) - 1)) if history else 0
+    if not 0 <= iterations < len(history) + 1:
+        iterations = max(len(history) - 1, 0)
     res = SolveResult(
-        solver=name, z=z, values=problem.unpack(z), objective=float(sol["f"]),
+        solver=name, z=z, values=problem.unpack(z), objective=objective,
         distance=problem.distance_objective(z), max_residual=problem.max_residual(z),
         success=bool(stats.get("success", False)) and status != DIVERGED_STATUS,
         status=status,
-        iterations=int(stats.get("iter_count", len(history))), seconds=secs,
+        iterations=iterations, seconds=secs,
         factorizations=None, history=history,
         multipliers=np.asarray(sol["lam_g"]).ravel(),
         bound_multipliers=np.asarray(sol["lam_x"]).ravel()[:n])
     stopped = _stop_below is not None and res.status == "User_Requested_Stop"  # by design
     (log.info if res.success or stopped else log.warning)(res.summary())
     return res
+
+
+# The settings that both an argument of solve_ipopt and its ``options`` can give.
+_ARGUMENT_OPTIONS = (("tol", "tol"), ("constr_tol", "constr_viol_tol"),
+                     ("max_iter", "max_iter"))
+
+
+def _check_option_conflicts(options, **arguments) -> None:
+    """Raise ValueError if ``options`` gives a setting that an argument gives too, with
+    another value (``options`` used to win silently: tol=1e-3 with {"tol": 1e-12} ran at
+    1e-12)."""
+    if not options:
+        return
+    for arg, key in _ARGUMENT_OPTIONS:
+        given = arguments.get(arg)
+        if given is None or key not in options:
+            continue
+        value = options[key]
+        try:
+            same = float(value) == float(given)
+        except (TypeError, ValueError):
+            same = False
+        if not same:
+            raise ValueError(f"{arg}={given!r} and options[{key!r}]={value!r} give IPOPT's "
+                             f"{key!r} two values; give it once")
+
+
+def _value_or_nan(fn, z) -> float:
+    """``fn(z)`` as a float, NaN if it cannot be evaluated there."""
+    try:
+        return float(fn(z))
+    except Exception:  # noqa: BLE001  (e.g. casadi's evaluation error at an inverted element)
+        return float("nan")
+
+
+def _nlpsol(nlp: dict, opts: dict, options: dict | None):
+    """casadi's IPOPT nlpsol; an option IPOPT refuses when it is set (an unknown name, a
+    value out of range) is a ValueError naming it, not casadi's RuntimeError."""
+    try:
+        return ca.nlpsol("design", "ipopt", nlp, opts)
+    except RuntimeError as exc:
+        text = str(exc)
+        if "No such IPOPT option" in text:
+            reason = text.strip().splitlines()[-1].split(": ", 1)[-1]
+        elif "Invalid options were detected" in text:
+            reason = "an invalid value (IPOPT printed which, above)"
+        else:
+            raise
+        raise ValueError(f"IPOPT refused its options: {reason}; options given: "
+                         f"{options or {}!r}") from None
+
+
+def _probe(ipopt: dict, *, output_file: Path | None = None) -> None:
+    """A one-variable IPOPT solve (min x^2) with these IPOPT options, printing nothing."""
+    x = ca.MX.sym("x")
+    extra = {} if output_file is None else {"output_file": str(output_file),
+                                            "file_print_level": 5}
+    probe = ca.nlpsol("option_probe", "ipopt", {"x": x, "f": x * x},
+                      {"ipopt": {**ipopt, **extra, "print_level": 0},
+                       "print_time": False, "error_on_fail": False})
+    probe(x0=1.0)
+
+
+def _invalid_option_reason(ipopt: dict) -> str:
+    """Why IPOPT ended a solve with Invalid_Option: its own message, read from the output
+    file of a one-variable solve with the same IPOPT options (``print_level`` 0 shows
+    nothing), or a generic hint if that gives none."""
+    hint = ("an option IPOPT cannot use, e.g. a linear_solver whose library it cannot load "
+            f"(linear_solver {ipopt.get('linear_solver')!r})")
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "ipopt.out"
+            _probe(ipopt, output_file=out)
+            text = out.read_text() if out.is_file() else ""
+    except Exception:  # noqa: BLE001  (the probe is a courtesy; the error stands without it)
+        return hint
+    reasons = [ln.split(":", 1)[1].strip() for ln in text.splitlines()
+               if ln.strip().startswith("Exception message:")]
+    return "; ".join(reasons) if reasons else hint
 
 
 @contextlib.contextmanager
@@ -357,9 +477,11 @@ def solve_ipopt_gn_exact(problem, *, z0: np.ndarray | None = None, warm_start=No
     ``max_wall_time`` in ``options`` holds for the solves together (each later one gets what
     is left of it, and a solve it cuts is the result, with IPOPT's status);
     the result's iterations, seconds and history cover all of them (solver name
-    ``"ipopt-gn-exact"``; ``status`` is the last solve's).
+    ``"ipopt-gn-exact"``; ``status`` is the last solve's). Options IPOPT refuses, or that
+    conflict with an argument, raise ValueError as in :func:`solve_ipopt`.
     """
     name = "ipopt-gn-exact"
+    _check_option_conflicts(options, tol=tol, constr_tol=constr_tol, max_iter=max_iter)
     kw = {"tol": tol, "max_iter": max_iter, "options": options, "shift_always": shift_always,
           "stop_diverged": stop_diverged, "constr_tol": constr_tol}
     budget = (options or {}).get("max_wall_time")

@@ -40,6 +40,8 @@ and continuation can reach, the result says so (``success=False``).
 from __future__ import annotations
 
 import logging
+import math
+import numbers
 import time
 from dataclasses import dataclass
 
@@ -524,6 +526,24 @@ class ReducedSpace:
         return f, grad_y, lam, float(np.max(np.abs(pg))) if pg.size else 0.0
 
 
+def _check_settings(*, tol, constr_tol, forward_tol, max_iter, time_limit, memory) -> None:
+    """ValueError naming the first setting of :func:`solve_lbfgsb` out of its range."""
+    def real(v):
+        return isinstance(v, numbers.Real) and not isinstance(v, bool) and not math.isnan(v)
+
+    for name, v in (("tol", tol), ("constr_tol", constr_tol), ("forward_tol", forward_tol)):
+        if v is not None and not (real(v) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 0:
+        raise ValueError(f"max_iter must be an integer >= 0, got {max_iter!r}")
+    if time_limit is not None and not (real(time_limit) and time_limit > 0):
+        raise ValueError(f"time_limit must be a number of seconds > 0 (or None: no limit), "
+                         f"got {time_limit!r}")
+    if isinstance(memory, bool) or not isinstance(memory, numbers.Integral) or memory < 1:
+        raise ValueError(f"memory must be an integer >= 1 (L-BFGS-B's stored pairs), got "
+                         f"{memory!r}")
+
+
 def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
                  tol: float = 1e-9, constr_tol: float | None = None,
                  forward_tol: float | None = None, max_iter: int = 5000,
@@ -538,18 +558,30 @@ def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
     constr_tol : tolerance on max |g| (scaled); default ``tol``.
     forward_tol : forward-solve tolerance on max |G|; default ``1e-3 * constr_tol`` (at least
         1e-13, above round-off).
-    max_iter : L-BFGS-B iterations (function evaluations are capped at 4 x that).
-    time_limit : wall-time budget [s]; the best iterate so far is returned when it runs out.
-    memory : L-BFGS-B's number of stored correction pairs (``maxcor``).
+    max_iter : L-BFGS-B iterations (function evaluations are capped at 4 x that); 0: the
+        forward-solved start is returned (L-BFGS-B does not run).
+    time_limit : wall-time budget [s] (> 0; None or inf: none); the best iterate so far is
+        returned when it runs out.
+    memory : L-BFGS-B's number of stored correction pairs (``maxcor``, an integer >= 1).
+
+    Returns
+    -------
+    SolveResult
+        ``iterations`` counts L-BFGS-B's iterations (scipy's ``nit``; each takes one or more
+        forward solves of the state, in its line search); ``history`` has the start and
+        each iteration's design.
 
     Raises
     ------
     ValueError
-        If the problem cannot be put in reduced form (a force-held pose whose design variables
-        cannot balance it, or a row count that differs from the position count).
+        If a setting is out of its range (before anything is solved), or if the problem
+        cannot be put in reduced form (a force-held pose whose design variables cannot balance
+        it, or a row count that differs from the position count).
     """
     from scipy.optimize import minimize
 
+    _check_settings(tol=tol, constr_tol=constr_tol, forward_tol=forward_tol,
+                    max_iter=max_iter, time_limit=time_limit, memory=memory)
     ctol = tol if constr_tol is None else constr_tol
     # Forward solves well below the common tolerance: the adjoint gradient's error grows with
     # the state residual, and L-BFGS-B stalls on inexact gradients.
@@ -614,8 +646,10 @@ def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
         best["ev"] = ev
 
     stop = {"reason": None}
+    done = {"nit": 0}  # L-BFGS-B iterations (scipy's nit) if minimize does not return
 
     def callback(intermediate_result):
+        done["nit"] += 1
         y = np.asarray(intermediate_result.x, dtype=float)
         try:
             ev = evaluate(y)
@@ -651,6 +685,8 @@ def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
     msg = ""
     if ev0.stationarity <= tol and ev0.residual <= ctol:
         stop["reason"] = "converged"
+    elif max_iter == 0:  # scipy's maxiter=0 still takes a step
+        stop["reason"] = "max_iter 0"
     else:
         try:
             res = minimize(fun, rs.y0, jac=True, method="L-BFGS-B",
@@ -659,6 +695,7 @@ def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
                                     "maxcor": int(memory), "ftol": 0.0, "gtol": 0.1 * tol,
                                     "maxls": 30})
             msg = str(res.message)
+            done["nit"] = int(res.nit)
             if stop["reason"] is None:
                 try:
                     ev = evaluate(np.asarray(res.x, dtype=float))
@@ -673,6 +710,8 @@ def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
     success = ev.stationarity <= tol and ev.residual <= ctol
     if success:
         status = f"stationarity {ev.stationarity:.2e}, residual {ev.residual:.2e}"
+    elif stop["reason"] == "max_iter 0":
+        status = f"max_iter is 0: the start design (stationarity {ev.stationarity:.2e})"
     elif stop["reason"] == "time limit reached":
         status = f"time limit {time_limit:g} s reached (stationarity {ev.stationarity:.2e})"
     else:
@@ -683,7 +722,7 @@ def solve_lbfgsb(problem, *, z0: np.ndarray | None = None, warm_start=None,
     result = SolveResult(
         solver="lbfgsb", z=ev.z, values=problem.unpack(ev.z), objective=ev.f,
         distance=problem.distance_objective(ev.z), max_residual=problem.max_residual(ev.z),
-        success=success, status=status, iterations=len(history) - 1, seconds=secs,
+        success=success, status=status, iterations=done["nit"], seconds=secs,
         factorizations=rs.factorizations, history=history, multipliers=-ev.lam)
     (log.info if success else log.warning)(result.summary())
     return result

@@ -15,25 +15,38 @@ class SolveResult:
 
     Attributes
     ----------
-    solver : ``"ipopt"``, ``"ipopt-gn"``, ``"ipopt-gn-exact"``, ``"alm"``, ``"alm-gn"`` or
-        ``"lbfgsb"``.
+    solver : the result's name: ``"ipopt"``, ``"ipopt-gn"``, ``"ipopt-gn-exact"``,
+        ``"alm"``, ``"alm-gn"`` or ``"lbfgsb"``. ``"alm-gn"`` is not a name
+        :func:`~characterdesign.solvers.solve` takes: it is the result of
+        ``solve(problem, "alm", hessian="gauss-newton")``.
     z : (n_variables,) scaled NLP solution; ``values`` holds it unpacked in physical units
         (``"x"`` (n_poses, n, d) [model unit] and every variable block).
     objective : scaled NLP objective at ``z`` (E_d / L^2 plus regularizers).
     distance : eq. 3's E_d alone [model unit^2].
-    max_residual : largest scaled constraint residual (equilibrium rows relative to the force
-        scale, clamp rows relative to the model size).
+    max_residual : largest scaled constraint residual at ``z`` (equilibrium rows relative to
+        the force scale, clamp rows relative to the model size); NaN where the constraints
+        have no finite value (an inverted element).
     success : True if the solver met its tolerances.
     status : the solver's own status text.
-    iterations : solver iterations (ALM: total inner Newton iterations).
+    iterations : what each solver counts as an iteration: IPOPT's iterations (ipopt-gn-exact:
+        of its solves together); ALM's projected Newton steps of all inner minimizations
+        together (the outer multiplier updates are not counted); L-BFGS-B's iterations
+        (scipy's ``nit``), each with one or more forward solves of the state in its line
+        search. 0 if the solver stopped at the start.
     factorizations : KKT / Newton-matrix factorizations where known, else None.
     seconds : wall time of the solve.
     history : one record per iterate (the start included), every solver's with ``iteration``,
         ``time`` [s since the solve started], ``objective``, ``residual`` (max scaled |g|)
         and ``stationarity`` (scaled); IPOPT's also ``regularization``, ALM's ``outer`` and
-        ``mu``.
+        ``mu``, L-BFGS-B's ``evaluations``, ``newton`` and ``forward_failures``. Empty if
+        IPOPT stopped before its first iterate (e.g. Invalid_Number_Detected at a start
+        with an inverted element) or L-BFGS-B's first forward solve failed.
     multipliers : (n_constraints,) constraint multipliers in IPOPT's convention
         (L = f + lam . g), for warm starts.
+    bound_multipliers : (n_variables,) multipliers of the bounds lbz <= z <= ubz in IPOPT's
+        convention (its lam_x: grad f + J^T multipliers + bound_multipliers = 0 at a
+        solution; negative at an active lower bound, positive at an active upper one, 0 off
+        the bounds), for IPOPT's warm starts. IPOPT's results only (None for the others).
     """
 
     solver: str
