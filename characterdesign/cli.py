@@ -104,6 +104,12 @@ def _load(args):
         return None
 
 
+def _os_error(exc: OSError) -> str:
+    """An OSError as a user reads it: what failed, on which file."""
+    what = exc.strerror or str(exc)
+    return f"{what}: {exc.filename}" if exc.filename else what
+
+
 def _cmd_design(args) -> int:
     from .pipeline import (ResultsFolderError, UnsupportedModelError, check_results_folder,
                            design_model, write_results)
@@ -140,9 +146,12 @@ def _cmd_design(args) -> int:
     try:  # the results folder must be writable, and ours to fill, before anything is computed
         check_results_folder(out)
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write-test-{os.getpid()}"
-        probe.touch()
-        probe.unlink()
+        # The folder and the sub-folders an earlier run left (written into or replaced).
+        for folder in (out, out / "checkpoints", out / "fabrication"):
+            if folder.is_dir():
+                probe = folder / f".write-test-{os.getpid()}"
+                probe.touch()
+                probe.unlink()
     except ResultsFolderError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -161,6 +170,10 @@ def _cmd_design(args) -> int:
         print(f"\ninterrupted; finished stages are checkpointed in {out}/checkpoints/ and a "
               "rerun of the same command resumes after them", file=sys.stderr)
         return 130
+    except OSError as exc:  # a checkpoint could not be written (the folder changed since)
+        print(f"error: writing a checkpoint: {_os_error(exc)}; the stages finished before are "
+              f"checkpointed in {out}/checkpoints/", file=sys.stderr)
+        return 2
     try:
         write_results(run, out)
     except KeyboardInterrupt:  # design.json goes last: the folder has none of this run
@@ -168,6 +181,12 @@ def _cmd_design(args) -> int:
               f"{out}/checkpoints/ and a rerun of the same command writes the results folder "
               "without recomputing them", file=sys.stderr)
         return 130
+    except OSError as exc:
+        print(f"error: writing the results: {_os_error(exc)}; {out} has no design.json of "
+              f"this run. The stages are checkpointed in {out}/checkpoints/: rerun the same "
+              "command once the folder is writable, and it writes the results without "
+              "recomputing them", file=sys.stderr)
+        return 2
     say()
     for st in run.stages:
         r = st.result

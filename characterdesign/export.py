@@ -7,16 +7,20 @@ writes what a printer or a cutter needs:
     ``<soft>.stl`` and ``<stiff>.stl``: one closed, edge-manifold, outward-oriented surface per
     material in a common frame (the interface between the materials is in both, with opposite
     orientation), as ASCII STL with 17 significant digits, so coordinates survive exactly
-    (binary STL is float32); ``design.3mf``: one object "design" whose triangles are both
+    (binary STL is float32), in millimetres whatever the model unit (STL has no unit and
+    slicers read millimetres); ``design.3mf``: one object "design" whose triangles are both
     shells', each carrying one of two named base materials, with the 3MF unit set to the
     model unit, and a ``Metadata/Slic3r_PE_model.config`` that makes the shells two parts of
     that object for PrusaSlicer (extruder 1: soft, 2: stiff; with one object per material it
     arranged the two apart and printed them with one extruder); ``actuators.csv``.
 2D (triangles)
-    ``<stiff>_regions.svg`` and ``<stiff>_regions.dxf``: the stiff regions as closed polygons
-    (outer loops counter-clockwise, holes clockwise, in model coordinates; the SVG stores
-    y as -model y so that it draws y up), the outline of the
-    whole character, and pin holes at the actuator points; ``actuators.csv``.
+    ``outline.svg`` and ``outline.dxf``: the outline of the whole character and pin holes at
+    the actuator points (a mould's shape); ``<stiff>_regions.svg`` and ``<stiff>_regions.dxf``
+    (if any element is stiff): the stiff regions as closed polygons, with the outline and
+    the pin holes; polygons have outer loops counter-clockwise, holes clockwise, in model
+    coordinates (the SVG stores y as -model y so that it draws y up); ``actuators.csv``.
+``actuators.csv`` has the columns ``index``, ``x_<unit>``, ``y_<unit>`` (and ``z_<unit>``),
+in the model unit, e.g. ``x_mm``.
 Always
     ``layout.vtu``: the rest mesh with cell data ``material`` (0 soft, 1 stiff) as fabricated.
 
@@ -58,6 +62,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from .materials import MATERIAL_COLOURS
 from .mesh import LOCAL_FACETS, Mesh
 from .mesh_io import _atomic_write, write_mesh_vtu
 
@@ -90,10 +95,15 @@ _UNITS: dict[str, tuple[str, float, int, str, float]] = {
     "ft": ("Foot", 1.0, 2, "in", 12.0),
 }
 
+# Millimetres per model unit: STL files are written in millimetres (STL has no unit field).
+_MM_PER_UNIT = {"um": 1e-3, "mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0, "in": 25.4,
+                "ft": 304.8}
+
 # Relative tolerance of the volume bookkeeping (shell volumes against tet volumes).
 VOLUME_RTOL = 1e-9
 
-_COLORS = ((230, 159, 0), (0, 114, 178))  # soft, stiff (RGB; colour-blind safe)
+# soft, stiff (RGB): the renders' colours (materials.MATERIAL_COLOURS)
+_COLORS = tuple(tuple(int(c[k:k + 2], 16) for k in (1, 3, 5)) for c in MATERIAL_COLOURS)
 
 
 class ExportError(ValueError):
@@ -111,7 +121,8 @@ class ExportReport:
     dim : int
         2 or 3.
     unit : str
-        Length unit of every coordinate written (the model unit).
+        Length unit of every coordinate written (the model unit), except the STL files'
+        (millimetres, as slicers read STL).
     material_names : (str, str)
         Names of material 0 (soft) and material 1 (stiff).
     material : (m,) int8 array, read-only
@@ -777,7 +788,7 @@ def _svg_path(poly: tuple[np.ndarray, list[np.ndarray]]) -> str:
     return " ".join(parts)
 
 
-def _svg_text(mesh: Mesh, stiff, outline, pins, radius, unit, names) -> str:
+def _svg_text(mesh: Mesh, stiff, outline, pins, radius, unit, names, thickness=None) -> str:
     _, _, _, svg_unit, svg_scale = _UNITS[unit]
     lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
     if pins is not None and len(pins):
@@ -792,15 +803,21 @@ def _svg_text(mesh: Mesh, stiff, outline, pins, radius, unit, names) -> str:
         f'<svg xmlns="http://www.w3.org/2000/svg" version="1.1" '
         f'width="{w * svg_scale:.6g}{svg_unit}" height="{h * svg_scale:.6g}{svg_unit}" '
         f'viewBox="{_num(x0)} {_num(y0)} {_num(w)} {_num(h)}">',
-        f"  <desc>characterdesign layout: {escape(names[1])} regions, outline and pin holes. "
-        f"1 user unit = 1 {unit}; SVG y = -model y (drawn y-up).</desc>",
-        # Filled for the eye, stroked with a hairline for cutters (which cut strokes).
-        f'  <g id="stiff" data-material={quoteattr(names[1])} fill="#0072b2" '
-        f'stroke="#0072b2" stroke-width="{sw}">',
+        f"  <desc>characterdesign layout: "
+        f"{escape(names[1]) + ' regions, ' if stiff is not None else ''}outline and pin holes. "
+        f"1 user unit = 1 {unit}; SVG y = -model y (drawn y-up)"
+        + (f"; plate thickness {float(thickness):.12g} {unit}" if thickness is not None else "")
+        + ".</desc>",
     ]
-    out += [f'    <path id="stiff-{i}" fill-rule="evenodd" d="{_svg_path(p)}"/>'
-            for i, p in enumerate(stiff)]
-    out += ["  </g>", f'  <g id="outline" fill="none" stroke="#000000" stroke-width="{sw}">']
+    if stiff is not None:
+        # Filled for the eye, stroked with a hairline for cutters (which cut strokes).
+        out += [f'  <g id="stiff" data-material={quoteattr(names[1])} '
+                f'fill="{MATERIAL_COLOURS[1]}" stroke="{MATERIAL_COLOURS[1]}" '
+                f'stroke-width="{sw}">']
+        out += [f'    <path id="stiff-{i}" fill-rule="evenodd" d="{_svg_path(p)}"/>'
+                for i, p in enumerate(stiff)]
+        out += ["  </g>"]
+    out += [f'  <g id="outline" fill="none" stroke="#000000" stroke-width="{sw}">']
     out += [f'    <path id="outline-{i}" fill-rule="evenodd" d="{_svg_path(p)}"/>'
             for i, p in enumerate(outline)]
     out += ["  </g>", f'  <g id="pins" fill="none" stroke="#d55e00" stroke-width="{sw}">']
@@ -815,11 +832,12 @@ def _write_dxf(path: Path, stiff, outline, pins, radius, unit) -> Path:
     import ezdxf
 
     doc = ezdxf.new("R2010", units=_UNITS[unit][2])  # sets $INSUNITS and $MEASUREMENT
-    doc.layers.add("STIFF", color=5)
+    if stiff is not None:
+        doc.layers.add("STIFF", color=5)
     doc.layers.add("OUTLINE", color=7)
     doc.layers.add("PINS", color=1)
     msp = doc.modelspace()
-    for layer, polys in (("OUTLINE", outline), ("STIFF", stiff)):
+    for layer, polys in (("OUTLINE", outline), ("STIFF", stiff or [])):
         for outer, holes in polys:
             for loop in [outer, *holes]:
                 msp.add_lwpolyline(loop.tolist(), format="xy", close=True,
@@ -834,10 +852,10 @@ def _write_dxf(path: Path, stiff, outline, pins, radius, unit) -> Path:
     return _atomic_write(path, write, ".dxf")
 
 
-def _csv_text(points: np.ndarray) -> str:
+def _csv_text(points: np.ndarray, unit: str) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["index", "x", "y", "z"][: points.shape[1] + 1])
+    w.writerow(["index", *(f"{c}_{unit}" for c in "xyz"[: points.shape[1]])])
     for i, p in enumerate(points.tolist()):
         w.writerow([i, *(_num(c) for c in p)])
     return buf.getvalue()
@@ -848,7 +866,8 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
                        actuator_points: np.ndarray | None = None,
                        material_names: tuple[str, str] = ("soft", "stiff"),
                        pin_hole_diameter: float | None = None,
-                       fix_labels: bool = True) -> ExportReport:
+                       fix_labels: bool = True, single_material: bool = False,
+                       thickness: float | None = None) -> ExportReport:
     """Write the files to fabricate a two-material layout (see the module docstring).
 
     Parameters
@@ -860,7 +879,8 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
     out_dir : str or Path
         Folder for the files; created if missing.
     unit : str
-        Length unit of the mesh and of every file: one of ``um, mm, cm, dm, m, in, ft``.
+        Length unit of the mesh and of every file but the STL files (millimetres): one of
+        ``um, mm, cm, dm, m, in, ft``.
     actuator_points : (k, d) array, optional
         Rest positions of the actuators [unit]: ``actuators.csv``, and pin holes in 2D.
     material_names : (str, str)
@@ -872,6 +892,11 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
     fix_labels : bool
         Relabel elements that make a shell non-manifold (see the module docstring). If False, a
         3D export with such elements raises and a 2D export splits its loops at pinch vertices.
+    single_material : bool
+        The layout is one material by design (a design without a material stage): that the
+        other material has no elements is not a warning.
+    thickness : float, optional
+        2D: the plate thickness [unit], stated in the SVG drawings' description.
 
     Returns
     -------
@@ -898,12 +923,16 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
             )
     else:
         dia = 0.02 * mesh.bbox_size
+    if thickness is not None and not (math.isfinite(float(thickness)) and float(thickness) > 0):
+        raise ExportError(f"thickness must be positive and finite [unit], got {thickness!r}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ExportError(f"out_dir {out} exists and is not a folder")
 
     warnings: list[str] = []
-    if fix_labels:
+    if np.all(labels_in == labels_in[0]):  # one material: no interface to pinch
+        labels, relabelled = labels_in, np.zeros(0, dtype=np.int64)
+    elif fix_labels:
         labels, relabelled = manifold_layout(mesh, labels_in)
         if relabelled.size:
             warnings.append(
@@ -930,18 +959,22 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
     counts = {names[k]: int(np.count_nonzero(labels == k)) for k in (0, 1)}
     measures = {names[k]: float(vols[labels == k].sum()) for k in (0, 1)}
     for k in (0, 1):
-        if counts[names[k]] == 0:
+        if counts[names[k]] == 0 and not single_material:
             warnings.append(f"material {names[k]!r} has no elements: it has no "
                             f"{'shell' if mesh.dim == 3 else 'regions'}")
     if points is not None:
         outside = _points_outside(mesh, points)
         if outside.size:
             gap = _distance_to_boundary(mesh, np.asarray(points, dtype=float)[outside])
-            warnings.append(
-                f"actuator points {_fmt(outside)} lie outside the character, by up to "
-                f"{gap.max():.3g} {unit} ({100 * gap.max() / mesh.boundary_edge_length:.2g} % "
-                "of the mean boundary edge length: a kernel average W X of boundary vertices "
-                "lies past the facets where the outline is concave)")
+            msg = (f"actuator points {_fmt(outside)} lie outside the character, by up to "
+                   f"{gap.max():.3g} {unit} ({100 * gap.max() / mesh.boundary_edge_length:.2g} "
+                   "% of the mean boundary edge length: a kernel average W X of boundary "
+                   "vertices lies past the facets where the outline is concave)")
+            if mesh.dim == 2 and gap.max() <= 0.25 * dia:
+                # Within half a pin hole's radius: the hole still sits on the outline.
+                log.info("%s; within half the pin hole radius (%.3g %s)", msg, 0.5 * dia, unit)
+            else:
+                warnings.append(msg)
     if mesh.dim == 3 and pin_hole_diameter is not None:
         warnings.append("pin_hole_diameter is ignored in 3D")
 
@@ -973,10 +1006,14 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
             shell_vol.append(v)
         if abs(sum(shell_vol) - total) > VOLUME_RTOL * total:
             raise ExportError(f"shell volumes {shell_vol} do not add up to the mesh volume {total}")
+        mm = _MM_PER_UNIT[unit]
+        if mm != 1.0:
+            warnings.append(f"the STL files are in millimetres (STL has no unit; slicers read "
+                            f"mm): the model's {unit} coordinates x {mm:g}")
         for k, shell in enumerate(shells):
             if shell is None:
                 continue
-            text = _stl_text(names[k], *shell)
+            text = _stl_text(names[k], shell[0] * mm, shell[1])
             jobs.append((f"{names[k]}.stl",
                          lambda p, t=text: _write_text(p, t, ".stl")))
         writer, note = _build_3mf(shells, names, unit, mesh.bbox_size)
@@ -994,12 +1031,17 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
                 f"cover {measures[names[1]]:.12g}"
             )
         radius = 0.5 * dia
-        svg = _svg_text(mesh, stiff, outline, points, radius, unit, names)
-        jobs.append((f"{names[1]}_regions.svg", lambda p: _write_text(p, svg, ".svg")))
-        jobs.append((f"{names[1]}_regions.dxf",
-                     lambda p: _write_dxf(p, stiff, outline, points, radius, unit)))
+        svg_outline = _svg_text(mesh, None, outline, points, radius, unit, names, thickness)
+        jobs.append(("outline.svg", lambda p: _write_text(p, svg_outline, ".svg")))
+        jobs.append(("outline.dxf", lambda p: _write_dxf(p, None, outline, points, radius,
+                                                         unit)))
+        if stiff:
+            svg = _svg_text(mesh, stiff, outline, points, radius, unit, names, thickness)
+            jobs.append((f"{names[1]}_regions.svg", lambda p: _write_text(p, svg, ".svg")))
+            jobs.append((f"{names[1]}_regions.dxf",
+                         lambda p: _write_dxf(p, stiff, outline, points, radius, unit)))
     if points is not None:
-        text_csv = _csv_text(points)
+        text_csv = _csv_text(points, unit)
         jobs.append(("actuators.csv", lambda p: _write_text(p, text_csv, ".csv")))
     material = labels.astype(np.int32)
     flipped = np.zeros(mesh.n_cells, dtype=np.int8)
@@ -1014,7 +1056,8 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
         for stale in sorted(out.iterdir()):
             if (stale.is_file() and stale.name not in ours
                     and (stale.suffix in (".stl", ".3mf") or stale.name in (
-                        "actuators.csv", "layout.vtu") or stale.name.endswith(
+                        "actuators.csv", "layout.vtu", "outline.svg", "outline.dxf")
+                        or stale.name.endswith(
                         ("_regions.svg", "_regions.dxf")))):
                 warnings.append(f"{stale} is left from an earlier export and does not belong "
                                 "to this layout")

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 __all__ = [
+    "MATERIAL_COLOURS",
     "Material",
     "MATERIALS",
     "get_material",
@@ -23,6 +24,10 @@ __all__ = [
     "neohookean_3d",
     "neohookean_2d",
 ]
+
+# The colours of the soft and the stiff material everywhere the package draws or writes a
+# layout (renders, report, SVG, 3MF display colours), so that one material has one colour.
+MATERIAL_COLOURS = ("#4a7fd0", "#9a9a9a")  # soft blue, stiff grey
 
 
 @dataclass(frozen=True)

@@ -1193,7 +1193,8 @@ def check_results_folder(out_dir) -> None:
 def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     """Write the results folder, every file atomically: ``design.json``, ``poses.vtu`` (rest
     mesh with material and simulated/target displacements per pose), ``sparsity_path.png``
-    after stage 1, ``fabrication/`` (export_fabrication) after stage 3, and with ``render``
+    after stage 1, ``fabrication/`` (export_fabrication; all soft without a material stage),
+    and with ``render``
     off-screen renders (``render_*.png``) and ``report.html``.
 
     The files of an earlier run in the folder are replaced or removed, so that none stays
@@ -1214,11 +1215,6 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     # this run's design.json.
     for old in _earlier_run_files(out):
         old.unlink(missing_ok=True)
-    stale = out / "fabrication"  # an earlier run's: written anew after stage 3, else removed
-    if run.final.name != "materials" and stale.is_dir():
-        log.warning("%s is from an earlier run with a material stage; removed (this run has "
-                    "none)", stale)
-        shutil.rmtree(stale)
     m = run.model
     pdata = {}
     for i, name in enumerate(m.pose_names):
@@ -1238,35 +1234,40 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
         _atomic_write(out / "sparsity_path.png",
                       lambda tmp: plot_sparsity_path(m.mesh, run.stage1, tmp), ".png")
     d = design_dict(run)
-    if run.final.name == "materials":
-        from .export import export_fabrication
+    from .export import export_fabrication
 
-        if stale.is_dir():  # made anew: no file of an earlier layout (or material) stays
-            shutil.rmtree(stale)
-
-        rep = export_fabrication(m.mesh, run.final.details.rho, out / "fabrication", unit=m.unit,
-                                 actuator_points=actuator_points(run.terms, m.mesh),
-                                 material_names=(m.soft.name, m.stiff.name),
-                                 pin_hole_diameter=(m.config.get("fabrication") or {}).get(
-                                     "pin_hole_diameter"),
-                                 # 2D: keep the optimized layout (loops split at pinch
-                                 # vertices); 3D: manifold shells need relabelling.
-                                 fix_labels=m.mesh.dim == 3)
-        if rep.relabelled.size:
-            log.warning("fabrication export relabelled %d elements to get manifold shells; "
-                        "the fabricated layout differs from the optimized one there",
-                        rep.relabelled.size)
-        d["fabrication"] = {"files": {k: str(Path(v).relative_to(out))
-                                      for k, v in rep.files.items()},
-                            "relabelled_elements": rep.relabelled.tolist(),
-                            "warnings": list(rep.warnings)}
+    stale = out / "fabrication"  # made anew: no file of an earlier layout (or material) stays
+    if stale.is_dir():
+        shutil.rmtree(stale)
+    # Every design is fabricable: without a material stage it is all soft (one shell in 3D,
+    # the outline and pin holes in 2D).
+    rep = export_fabrication(m.mesh, run.rho, stale, unit=m.unit,
+                             actuator_points=actuator_points(run.terms, m.mesh),
+                             material_names=(m.soft.name, m.stiff.name),
+                             pin_hole_diameter=(m.config.get("fabrication") or {}).get(
+                                 "pin_hole_diameter"),
+                             # 2D: keep the optimized layout (loops split at pinch
+                             # vertices); 3D: manifold shells need relabelling.
+                             fix_labels=m.mesh.dim == 3,
+                             single_material=run.final.name != "materials",
+                             thickness=m.thickness if m.mesh.dim == 2 else None)
+    if rep.relabelled.size:
+        log.warning("fabrication export relabelled %d elements to get manifold shells; "
+                    "the fabricated layout differs from the optimized one there",
+                    rep.relabelled.size)
+    d["fabrication"] = {"files": {k: str(Path(v).relative_to(out))
+                                  for k, v in rep.files.items()},
+                        "relabelled_elements": rep.relabelled.tolist(),
+                        "warnings": list(rep.warnings),
+                        "element_counts": rep.element_counts,
+                        "volumes": rep.volumes}
     if render:
         from .viz import render_design, write_report
 
         images = render_design(run, out)
         if run.stage1 is not None:
             images.append(out / "sparsity_path.png")
-        write_report(run, out, images)
+        write_report(run, out, images, d["fabrication"])
     _atomic_text(out / "design.json", design_json(d))
     return out
 

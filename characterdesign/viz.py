@@ -15,11 +15,14 @@ from urllib.parse import quote
 
 import numpy as np
 
+from .materials import MATERIAL_COLOURS
+
 log = logging.getLogger(__name__)
 
 __all__ = ["actuator_summary", "render_design", "write_report"]
 
-SOFT, STIFF, TARGET = "#4a7fd0", "#9a9a9a", "#d04a4a"
+SOFT, STIFF = MATERIAL_COLOURS
+TARGET = "#d04a4a"
 
 
 def _grid(mesh, x=None):
@@ -144,9 +147,10 @@ def actuator_summary(terms, mesh) -> str:
     return ", ".join(parts) or "none"
 
 
-def write_report(run, out_dir, images: list[Path]) -> Path:
+def write_report(run, out_dir, images: list[Path], fabrication: dict | None = None) -> Path:
     """``report.html``: Table 1 (errors per stage and pose), Table 2 (elements, actuators,
-    time), and the renders."""
+    time), the fabrication files (``fabrication``: design.json's ``fabrication`` entry) and
+    the renders."""
     out = Path(out_dir)
     m = run.model
     esc = html.escape
@@ -172,6 +176,23 @@ def write_report(run, out_dir, images: list[Path]) -> Path:
     overridden = ("Settings overridden: " + ", ".join(f"{k} = {v!r}"
                                                       for k, v in m.overrides.items())
                   if m.overrides else "The model's own settings")
+    fab = ""
+    if fabrication is not None:
+        measure = "volume" if m.mesh.dim == 3 else "area"
+        power = 3 if m.mesh.dim == 3 else 2
+        mats = "".join(
+            f"<tr><td>{esc(name)}</td><td>{n}</td>"
+            f"<td>{fabrication['volumes'][name]:.4g}</td></tr>"
+            for name, n in fabrication["element_counts"].items())
+        files = "".join(f'<li><a href="{esc(quote(path))}">{esc(name)}</a></li>'
+                        for name, path in fabrication["files"].items())
+        warn = "".join(f"<li>{esc(w)}</li>" for w in fabrication["warnings"])
+        depth = (f" Plate thickness {m.thickness:g} {esc(m.unit)}." if m.mesh.dim == 2
+                 else "")
+        fab = (f"<h2>Fabrication</h2><p>Files in fabrication/ (model unit {esc(m.unit)}; "
+               f"STL in mm).{depth}</p><table><tr><th>material</th><th>elements</th>"
+               f"<th>{measure} [{esc(m.unit)}^{power}]</th></tr>{mats}</table><ul>{files}</ul>"
+               + (f"<p>Export warnings:</p><ul>{warn}</ul>" if warn else ""))
     imgs = "".join(f'<figure><img src="{esc(quote(p.name))}" width="600"><figcaption>'
                    f"{esc(p.stem)}</figcaption></figure>" for p in images)
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>{esc(m.name)}</title>
@@ -183,7 +204,7 @@ table{{border-collapse:collapse;margin-bottom:1.5em}}figure{{display:inline-bloc
 <table><tr><th>stage</th>{head}<th>size</th></tr>{''.join(rows)}</table>
 <h2>Table 2</h2><table><tr><th>elements</th><th>actuators</th><th>time [s]</th></tr>
 <tr><td>{m.mesh.n_cells}</td><td>{esc(acts)}</td>
-<td>{stage_s:.1f}</td></tr></table>{imgs}</body></html>"""
+<td>{stage_s:.1f}</td></tr></table>{fab}{imgs}</body></html>"""
     path = out / "report.html"
     tmp = path.with_name(".report.html.tmp")
     tmp.write_text(doc, encoding="utf-8")

@@ -102,12 +102,16 @@ def test_3d_shells_stl_3mf_vtu(tmp_path):
                              material_names=names)
     assert set(rep.files) == {"TangoBlack.stl", "VeroClear.stl", "design.3mf", "actuators.csv",
                               "layout.vtu"}
-    assert rep.relabelled.size == 0 and rep.warnings == ()
+    assert rep.relabelled.size == 0
+    # STL has no unit: the shells are written in millimetres, and the report says so
+    assert rep.warnings == ("the STL files are in millimetres (STL has no unit; slicers read "
+                            "mm): the model's cm coordinates x 10",)
     total = mesh.volumes.sum()
     vols = []
     for k, name in enumerate(names):
         V, F = read_surface(rep.files[f"{name}.stl"])
-        assert set(map(tuple, V)) <= set(map(tuple, mesh.vertices))  # exact coordinates
+        V = V / 10.0  # mm -> cm
+        assert np.abs(V[:, None, :] - mesh.vertices[None]).max(axis=2).min(axis=1).max() < 1e-15
         assert closed_manifold_problems(V, F) == []
         v = signed_volume(V, F)
         assert v > 0  # outward
@@ -121,6 +125,7 @@ def test_3d_shells_stl_3mf_vtu(tmp_path):
     faces = {}
     for name in names:
         V, F = read_surface(rep.files[f"{name}.stl"])
+        V = V / 10.0
         on = np.all(np.isclose(V[F][:, :, 0], 2.0), axis=1)
         faces[name] = {frozenset(map(tuple, V[f])) for f in F[on]}
         normal_x = np.cross(V[F[on, 1]] - V[F[on, 0]], V[F[on, 2]] - V[F[on, 0]])[:, 0]
@@ -151,7 +156,7 @@ def test_3d_shells_stl_3mf_vtu(tmp_path):
 
     assert np.array_equal(pv.read(rep.files["layout.vtu"]).cell_data["material"], rho)
     lines = rep.files["actuators.csv"].read_text().splitlines()
-    assert lines == ["index,x,y,z", "0,4.0,0.5,0.5", "1,0.0,0.5,0.5"]
+    assert lines == ["index,x_cm,y_cm,z_cm", "0,4.0,0.5,0.5", "1,0.0,0.5,0.5"]  # model unit
     assert no_temp_files(tmp_path) == []
 
 
@@ -230,9 +235,19 @@ def test_2d_polygons_svg_dxf(tmp_path, unit, insunits, svg_unit):
     mesh = grid2d(12, 12, 12.0, 12.0)
     rho = ring_with_island(mesh)
     pins = np.array([[1.0, 1.0], [11.0, 6.0]])
-    rep = export_fabrication(mesh, rho, tmp_path, unit=unit, actuator_points=pins)
-    assert set(rep.files) == {"stiff_regions.svg", "stiff_regions.dxf", "actuators.csv",
-                              "layout.vtu"}
+    rep = export_fabrication(mesh, rho, tmp_path, unit=unit, actuator_points=pins,
+                             thickness=3.5)
+    assert set(rep.files) == {"stiff_regions.svg", "stiff_regions.dxf", "outline.svg",
+                              "outline.dxf", "actuators.csv", "layout.vtu"}
+    # the mould's drawing: the outline and the pin holes, no stiff layer; its depth stated
+    assert read_dxf_polylines(rep.files["outline.dxf"], "STIFF") == []
+    assert [shoelace(p) for p in read_dxf_polylines(rep.files["outline.dxf"], "OUTLINE")] \
+        == pytest.approx([144.0], rel=1e-12)
+    assert len(ezdxf.readfile(rep.files["outline.dxf"]).modelspace().query("CIRCLE")) == 2
+    osvg = rep.files["outline.svg"].read_text()
+    assert 'id="stiff"' not in osvg and f"plate thickness 3.5 {unit}" in osvg
+    assert [shoelace(p) for _, p in svg_loops(rep.files["outline.svg"], "outline")] \
+        == pytest.approx([144.0], rel=1e-12)
     stiff_area = mesh.volumes[rho == 1].sum()
     assert rep.volumes["stiff"] == pytest.approx(stiff_area, rel=1e-12)
 
@@ -341,6 +356,13 @@ def test_2d_points_outside_are_named_with_their_distance(tmp_path):
     msg = [w for w in rep.warnings if "outside" in w]
     assert len(msg) == 1 and msg[0].startswith(
         "actuator points 0, 1 lie outside the character, by up to 0.5 mm"), msg
+    # within half the pin hole's radius of the outline (here 1.0 / 4): no warning
+    rep = export_fabrication(mesh, rho, tmp_path, pin_hole_diameter=1.0,
+                             actuator_points=[[4.0, 4.25], [1.0, 1.0]])
+    assert not [w for w in rep.warnings if "outside" in w], rep.warnings
+    rep = export_fabrication(mesh, rho, tmp_path, pin_hole_diameter=0.9,
+                             actuator_points=[[4.0, 4.25], [1.0, 1.0]])
+    assert [w for w in rep.warnings if "outside" in w]
 
 
 def test_fabrication_gets_the_pins_and_the_strings_attachment_points():

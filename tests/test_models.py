@@ -278,6 +278,14 @@ def test_design_bar2d_end_to_end(tmp_path):
     report = (out / "report.html").read_text(encoding="utf-8")
     assert "Table 1" in report and "pose3" in report and "render_rest.png" in report
     assert "<td>4 pins</td>" in report
+    # An all-soft design is fabricable too: the mould's outline with the 4 pin holes.
+    fab = d["fabrication"]
+    assert sorted(fab["files"]) == ["actuators.csv", "layout.vtu", "outline.dxf", "outline.svg"]
+    assert fab["warnings"] == [] and fab["element_counts"][model.stiff.name] == 0
+    assert fab["volumes"][model.soft.name] == pytest.approx(model.mesh.volumes.sum(), rel=1e-12)
+    svg = (out / fab["files"]["outline.svg"]).read_text()
+    assert svg.count("<circle") == 4 and f"plate thickness {model.thickness:g} mm" in svg
+    assert "<h2>Fabrication</h2>" in report and 'href="fabrication/outline.dxf"' in report
     assert not list(out.glob(".*tmp*"))
 
 
@@ -1113,3 +1121,27 @@ def test_ctrl_c_while_writing_results_is_reported_not_a_traceback(tmp_path, monk
     err = capsys.readouterr().err
     assert "interrupted while writing the results" in err and "without recomputing" in err
     assert (tmp_path / "res" / "checkpoints" / "1-actuation.pkl").is_file()
+
+
+def test_a_results_folder_that_cannot_be_written_is_an_error_not_a_traceback(
+        tmp_path, monkeypatch, capsys):
+    import characterdesign.pipeline as pipeline_mod
+
+    out = tmp_path / "res"
+    denied = out / "fabrication" / "soft.stl"
+
+    def unwritable(run, folder, **kw):
+        raise PermissionError(13, "Permission denied", str(denied))
+
+    real = pipeline_mod.write_results
+    monkeypatch.setattr(pipeline_mod, "write_results", unwritable)
+    assert main(["-q", "design", str(BAR), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"error: writing the results: Permission denied: {denied}" in err, err
+    assert "writes the results without recomputing" in err
+    assert not (out / "design.json").exists()
+    # once it can write, the same command writes the results from the checkpoint
+    monkeypatch.setattr(pipeline_mod, "write_results", real)
+    assert main(["design", str(BAR), "--out", str(out)]) == 0
+    assert "(restored from checkpoint)" in capsys.readouterr().out
+    assert (out / "design.json").is_file()
