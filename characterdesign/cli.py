@@ -170,9 +170,9 @@ def _cmd_design(args) -> int:
         print(f"\ninterrupted; finished stages are checkpointed in {out}/checkpoints/ and a "
               "rerun of the same command resumes after them", file=sys.stderr)
         return 130
-    except OSError as exc:  # a checkpoint could not be written (the folder changed since)
-        print(f"error: writing a checkpoint: {_os_error(exc)}; the stages finished before are "
-              f"checkpointed in {out}/checkpoints/", file=sys.stderr)
+    except OSError as exc:  # e.g. a checkpoint could not be written (the folder changed since)
+        print(f"error: {_os_error(exc)}; the stages finished before are checkpointed in "
+              f"{out}/checkpoints/", file=sys.stderr)
         return 2
     try:
         write_results(run, out)

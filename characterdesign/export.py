@@ -7,7 +7,8 @@ writes what a printer or a cutter needs:
     ``<soft>.stl`` and ``<stiff>.stl``: one closed, edge-manifold, outward-oriented surface per
     material in a common frame (the interface between the materials is in both, with opposite
     orientation), as ASCII STL with 17 significant digits, so coordinates survive exactly
-    (binary STL is float32), in millimetres whatever the model unit (STL has no unit and
+    (binary STL is float32; exactly the model's for a model in mm), in millimetres whatever
+    the model unit (STL has no unit and
     slicers read millimetres); ``design.3mf``: one object "design" whose triangles are both
     shells', each carrying one of two named base materials, with the 3MF unit set to the
     model unit, and a ``Metadata/Slic3r_PE_model.config`` that makes the shells two parts of
@@ -63,6 +64,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from .materials import MATERIAL_COLOURS
+from .units import UNIT_TO_METRE
 from .mesh import LOCAL_FACETS, Mesh
 from .mesh_io import _atomic_write, write_mesh_vtu
 
@@ -96,8 +98,7 @@ _UNITS: dict[str, tuple[str, float, int, str, float]] = {
 }
 
 # Millimetres per model unit: STL files are written in millimetres (STL has no unit field).
-_MM_PER_UNIT = {"um": 1e-3, "mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0, "in": 25.4,
-                "ft": 304.8}
+_MM_PER_UNIT = {**{u: round(1000.0 * m, 12) for u, m in UNIT_TO_METRE.items()}, "ft": 304.8}
 
 # Relative tolerance of the volume bookkeeping (shell volumes against tet volumes).
 VOLUME_RTOL = 1e-9
@@ -972,7 +973,7 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
                    "vertices lies past the facets where the outline is concave)")
             if mesh.dim == 2 and gap.max() <= 0.25 * dia:
                 # Within half a pin hole's radius: the hole still sits on the outline.
-                log.info("%s; within half the pin hole radius (%.3g %s)", msg, 0.5 * dia, unit)
+                log.info("%s; within half the pin hole radius (%.3g %s)", msg, 0.25 * dia, unit)
             else:
                 warnings.append(msg)
     if mesh.dim == 3 and pin_hole_diameter is not None:
@@ -1007,9 +1008,9 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
         if abs(sum(shell_vol) - total) > VOLUME_RTOL * total:
             raise ExportError(f"shell volumes {shell_vol} do not add up to the mesh volume {total}")
         mm = _MM_PER_UNIT[unit]
-        if mm != 1.0:
-            warnings.append(f"the STL files are in millimetres (STL has no unit; slicers read "
-                            f"mm): the model's {unit} coordinates x {mm:g}")
+        if mm != 1.0:  # as documented: a note, not a warning
+            log.info("the STL files are in millimetres (STL has no unit; slicers read mm): "
+                     "the model's %s coordinates x %g", unit, mm)
         for k, shell in enumerate(shells):
             if shell is None:
                 continue

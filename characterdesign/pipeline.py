@@ -1236,12 +1236,12 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
     d = design_dict(run)
     from .export import export_fabrication
 
-    stale = out / "fabrication"  # made anew: no file of an earlier layout (or material) stays
-    if stale.is_dir():
-        shutil.rmtree(stale)
+    fab_dir = out / "fabrication"  # made anew: no file of an earlier layout (or material) stays
+    if fab_dir.is_dir():
+        shutil.rmtree(fab_dir)
     # Every design is fabricable: without a material stage it is all soft (one shell in 3D,
     # the outline and pin holes in 2D).
-    rep = export_fabrication(m.mesh, run.rho, stale, unit=m.unit,
+    rep = export_fabrication(m.mesh, run.rho, fab_dir, unit=m.unit,
                              actuator_points=actuator_points(run.terms, m.mesh),
                              material_names=(m.soft.name, m.stiff.name),
                              pin_hole_diameter=(m.config.get("fabrication") or {}).get(

@@ -187,10 +187,11 @@ def write_report(run, out_dir, images: list[Path], fabrication: dict | None = No
         files = "".join(f'<li><a href="{esc(quote(path))}">{esc(name)}</a></li>'
                         for name, path in fabrication["files"].items())
         warn = "".join(f"<li>{esc(w)}</li>" for w in fabrication["warnings"])
-        depth = (f" Plate thickness {m.thickness:g} {esc(m.unit)}." if m.mesh.dim == 2
-                 else "")
-        fab = (f"<h2>Fabrication</h2><p>Files in fabrication/ (model unit {esc(m.unit)}; "
-               f"STL in mm).{depth}</p><table><tr><th>material</th><th>elements</th>"
+        depth = (f" Plate thickness {m.thickness:g} {esc(m.unit)}."
+                 if m.mesh.dim == 2 and m.thickness is not None else "")
+        stl = "; STL in mm" if m.mesh.dim == 3 else ""
+        fab = (f"<h2>Fabrication</h2><p>Files in fabrication/ (model unit {esc(m.unit)}"
+               f"{stl}).{depth}</p><table><tr><th>material</th><th>elements</th>"
                f"<th>{measure} [{esc(m.unit)}^{power}]</th></tr>{mats}</table><ul>{files}</ul>"
                + (f"<p>Export warnings:</p><ul>{warn}</ul>" if warn else ""))
     imgs = "".join(f'<figure><img src="{esc(quote(p.name))}" width="600"><figcaption>'

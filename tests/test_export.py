@@ -102,10 +102,8 @@ def test_3d_shells_stl_3mf_vtu(tmp_path):
                              material_names=names)
     assert set(rep.files) == {"TangoBlack.stl", "VeroClear.stl", "design.3mf", "actuators.csv",
                               "layout.vtu"}
-    assert rep.relabelled.size == 0
-    # STL has no unit: the shells are written in millimetres, and the report says so
-    assert rep.warnings == ("the STL files are in millimetres (STL has no unit; slicers read "
-                            "mm): the model's cm coordinates x 10",)
+    assert rep.relabelled.size == 0 and rep.warnings == ()
+    # STL has no unit: the shells are written in millimetres (the coordinates x 10)
     total = mesh.volumes.sum()
     vols = []
     for k, name in enumerate(names):

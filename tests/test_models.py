@@ -1145,3 +1145,26 @@ def test_a_results_folder_that_cannot_be_written_is_an_error_not_a_traceback(
     assert main(["design", str(BAR), "--out", str(out)]) == 0
     assert "(restored from checkpoint)" in capsys.readouterr().out
     assert (out / "design.json").is_file()
+
+
+def test_an_unwritable_sub_folder_is_found_before_anything_is_computed(tmp_path, monkeypatch,
+                                                                         capsys):
+    """An earlier run's fabrication/ that cannot be written: refused up front (exit 2), not
+    after the whole computation."""
+    import pathlib
+
+    out = tmp_path / "res"
+    (out / "fabrication").mkdir(parents=True)
+    (out / ".characterdesign-results").touch()
+    real_touch = pathlib.Path.touch
+
+    def touch(self, *a, **kw):
+        if self.parent.name == "fabrication":
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_touch(self, *a, **kw)
+
+    monkeypatch.setattr(pathlib.Path, "touch", touch)
+    assert main(["-q", "design", str(BAR), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"error: results folder {out}: Permission denied" in err, err
+    assert not (out / "checkpoints").exists()  # nothing computed

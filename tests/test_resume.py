@@ -105,7 +105,7 @@ def test_interrupted_in_stage_2_resumes_at_stage_2(model_dir, reference, tmp_pat
     fab = json.loads((out / "design.json").read_text())["fabrication"]
     assert sorted(p.name for p in (out / "fabrication").iterdir()) == sorted(
         Path(f).name for f in fab["files"].values())
-    assert "soft.stl" not in fab["files"] and fab["warnings"] == []
+    assert fab["warnings"] == []
     d = json.loads((out / "design.json").read_text())
     assert [s["name"] for s in d["stages"]] == ["initial_actuation", "locations"]
     assert (out / "poses.vtu").is_file() and (out / "sparsity_path.png").is_file()

@@ -795,13 +795,34 @@ def test_a_late_frame_delays_the_plan_instead_of_bursting(tmp_path, rig, caplog)
     assert "playback fell 130 ms behind its plan" in caplog.text
 
 
+def test_a_sleep_that_wakes_a_little_late_does_not_delay_the_plan(tmp_path, rig, caplog):
+    """time.sleep overshoots by a fraction of a millisecond on every frame: absorbed by the next
+    sleep, not added up into a drift (25 ms on a 4 s plan) and a "fell behind" warning."""
+    now = [0.0]
+
+    def sleep(dt):
+        now[0] += dt + 0.0005  # 0.5 ms late on every frame, 2.5 % of the 50 Hz period
+
+    bus = DryRunBus(rig.servo.table, GoalGuard.from_rig(rig),
+                    {s.servo_id: s.zero_offset for s in rig.strings},
+                    model_number=rig.servo.table.model_number)
+    plan = plan_playback(_design(tmp_path), rig, FAST)
+    with ServoSession(bus, rig) as session:
+        session.arm(session.present_positions())
+        report = play(bus, rig, plan, clock=lambda: now[0], sleep=sleep)
+    assert report.frames_sent == report.frames_planned and report.late_frames == 0
+    assert report.total_late_ms == 0.0 and "behind its plan" not in caplog.text
+    assert now[0] == pytest.approx(plan.times[-1] + 0.0005, abs=1e-9)  # no drift
+
+
 def test_dropped_replies_do_not_speed_up_the_goals_on_the_wire(tmp_path, rig, emulator):
-    """The reviewer's case: 5 % of servo 2's replies lost, each costs a reply timeout (more than
+    """5 % of servo 2's replies lost, each costs a reply timeout (more than
     a period). Measured on the emulator's clock, no goal moves faster than the bound."""
     emulator.inject(kind="drop", servo_id=2, probability=0.05, instruction="sync read")
     report = run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
     assert report.frames_sent == report.frames_planned and report.retries >= 1
-    assert emulator.stats()["dropped"] >= 1 and report.total_late_ms > 20
+    # each lost reply's timeout delayed the plan (by more than _STALL_FRACTION of a period)
+    assert emulator.stats()["dropped"] >= 1 and report.total_late_ms > 0.1 * 1e3 / FAST.rate_hz
     bound = _ticks_per_s_bound(rig)
     for sid in rig.servo_ids:
         seq = [(e["t"], e["value"]) for e in emulator.goal_log() if e["id"] == sid and e["instruction"] == "sync write"]

@@ -160,7 +160,7 @@ def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
     from characterdesign.pipeline import write_results
 
     out = write_results(run, tmp_path / "res", render=False)
-    svg = next((out / "fabrication").glob("*_regions.svg")).read_text()
+    svg = (out / "fabrication" / "outline.svg").read_text()  # whatever the layout
     assert svg.count("<circle") == svg.count('r="1.5"') >= 3  # palmy2d: 3-5 pins
 
 

@@ -247,9 +247,10 @@ class ServoSession:
                 logger.warning("stopping: %s", exc or exc_type.__name__)
             elif exc is not None:
                 logger.error("stopping after error: %s", exc)
+            armed = self.armed  # whether this session switched torque on
             self._shutdown()
             if exc is not None:
-                self._mark(exc)
+                self._mark(exc, before_torque_on=not armed)
 
     def _mark(self, exc: BaseException, before_torque_on: bool = False) -> None:
         """Record on a propagating exception that torque off was sent to every servo, which
@@ -468,6 +469,12 @@ def open_log(log_path: str | pathlib.Path) -> TextIO:
         raise ValueError(f"log {path}: cannot write it ({exc.strerror or exc}{where})") from None
 
 
+# A frame later than this fraction of the period delays the rest of the plan (lateness below
+# it, e.g. a sleep's overshoot of ~0.1 ms, would otherwise add up to a drift and a false
+# "behind" warning on every playback: 25 ms on a 4 s plan).
+_STALL_FRACTION = 0.1
+
+
 def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Path | None = None,
          realtime: bool = True, clock: Callable[[], float] = time.perf_counter,
          sleep: Callable[[float], None] = time.sleep, log_file: TextIO | None = None) -> PlaybackReport:
@@ -517,6 +524,7 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
     max_late = 0.0
     late = 0
     behind = 0.0  # how far the plan has been pushed back by late frames [s]
+    previous = None  # the goals of the frame before: the servos have had a period for them
     t_start = clock()
     try:
         for k in range(len(plan.times)):
@@ -529,7 +537,9 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
                 max_late = max(max_late, lateness)
                 if lateness > period:
                     late += 1
-                if lateness > 0:  # the rest of the plan waits: no burst of catch-up frames
+                if lateness > _STALL_FRACTION * period:
+                    # the rest of the plan waits: no burst of catch-up frames (a sleep's
+                    # usual overshoot, well below this, is absorbed by the next sleep)
                     behind += lateness
             sent_goals = bus.send_goal_positions(dict(zip(ids, plan.ticks[k].tolist())))
             sent += 1
@@ -545,8 +555,9 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
                 writer.writerow(row)
                 if k % 25 == 0:
                     fh.flush()
-            if realtime:  # unpaced frames outrun any servo: nothing to check against
-                _check_tracking(bus, rig, sent_goals, state)
+            if realtime and previous is not None:  # unpaced frames outrun any servo
+                _check_tracking(bus, rig, previous, state)
+            previous = sent_goals
     finally:
         if own:
             fh.close()
@@ -564,7 +575,8 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
 
 
 def _check_tracking(bus: ServoBus, rig: Rig, goals: dict[int, int], state) -> None:
-    """Stop if a servo's present position is more than ``max_tracking_error_mm`` from its goal."""
+    """Stop if a servo's present position is more than ``max_tracking_error_mm`` from its goal
+    of the frame before (the one it has had a period to reach)."""
     limit = rig.motion.max_tracking_error_mm
     for k, s in enumerate(rig.strings):
         sid = s.servo_id

@@ -287,7 +287,7 @@ def solve_ipopt(problem, *, hessian: str = "exact", z0: np.ndarray | None = None
     # IPOPT's iter_count is not set when it stops before its first iterate (garbage, e.g.
     # 560449664): the history (iterations 0..k) bounds it.
     iterations = int(stats.get("iter_count", len(history) - 1)) if history else 0
-    if not 0 <= iterations < len(history) + 1:
+    if not 0 <= iterations <= len(history) - 1:
         iterations = max(len(history) - 1, 0)
     res = SolveResult(
         solver=name, z=z, values=problem.unpack(z), objective=objective,
