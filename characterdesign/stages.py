@@ -619,7 +619,7 @@ class Stage3Config:
     max_seconds : wall-time budget of the continuation [s] (None: none), counted from the
         end of the homogeneous start's solve (which is never cut). The continuous solve always
         runs (with at least 1 s); a step still running when the budget ends is cut (IPOPT's
-        ``max_wall_time``, L-BFGS-B's ``time_limit``; ALM steps are not cut), no further step
+        ``max_wall_time``, ALM's and L-BFGS-B's ``time_limit``), no further step
         starts, and the cut step's layout is snapped and competes. The snapped layouts'
         re-optimizations share the budget too: each gets what is left of it, but at least
         ``SNAP_BUDGET_SHARE`` (10 %) of it, and counts only if it converges (unless nothing
@@ -861,7 +861,7 @@ def _at_iteration_limit(status: str) -> bool:
 
 def _cut_by_time(status: str) -> bool:
     """Whether a solve ended at its wall-time budget (IPOPT's Maximum_WallTime_Exceeded,
-    L-BFGS-B's "time limit ... reached")."""
+    ALM's and L-BFGS-B's "time limit ... reached")."""
     return "WallTime" in status or status.startswith("time limit")
 
 
@@ -1026,7 +1026,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             seconds = max(remaining(), SNAP_BUDGET_SHARE * config.max_seconds)
             if config.solver.startswith("ipopt"):
                 opts["max_wall_time"] = seconds
-            elif config.solver == "lbfgsb":
+            elif config.solver in ("lbfgsb", "alm"):
                 kw["time_limit"] = seconds
         if cap and config.snap_max_iter:  # None or 0: no cap
             if config.solver.startswith("ipopt"):
@@ -1064,7 +1064,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         else:
             if cap is not None:
                 kw["max_iter"] = int(cap)
-            if config.solver == "lbfgsb" and config.max_seconds is not None:
+            if config.solver in ("lbfgsb", "alm") and config.max_seconds is not None:
                 kw["time_limit"] = remaining()
         return kw
 

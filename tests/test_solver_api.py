@@ -298,3 +298,38 @@ def test_study_most_feasible_end_point_is_of_a_run_that_iterated():
     none = pd.DataFrame([_row("lbfgsb", 0, 2.9e-14, 539.3)])
     assert study["most_feasible"](none) is None
     assert "no run iterated to a finite residual" in study["findings"](none, 1e-8, 1e-8)
+
+
+# ------------------------------------------------------------------- a common time limit
+
+@pytest.mark.parametrize("name", ["ipopt", "ipopt-gn", "ipopt-gn-exact", "alm", "lbfgsb"])
+def test_every_solver_takes_a_time_limit(strip, name):
+    """solve(..., time_limit=) ends every solver (IPOPT's max_wall_time, ALM's and L-BFGS-B's
+    own), and a solve it ends is not a success; an infinite limit is none."""
+    P, _ = strip
+    full = solve(P, name)
+    assert full.success, full.status
+    cut = solve(P, name, time_limit=1e-6)
+    assert not cut.success and cut.iterations < full.iterations, (cut.status, cut.iterations)
+    assert any(w in cut.status.lower() for w in ("time", "wall")), cut.status
+    same = solve(P, name, time_limit=float("inf"))
+    assert same.success and same.iterations == full.iterations
+    assert np.array_equal(same.z, full.z)
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("nan"), True, "5"])
+def test_a_bad_time_limit_is_refused(strip, bad):
+    P, _ = strip
+    with pytest.raises(ValueError, match=r"time_limit must be a number of seconds > 0"):
+        solve(P, "alm", time_limit=bad)
+    with pytest.raises(ValueError, match=r"time_limit must be a number of seconds > 0"):
+        from characterdesign.solvers.alm import solve_alm
+
+        solve_alm(P, time_limit=bad)
+
+
+def test_time_limit_and_max_wall_time_must_agree(strip):
+    P, _ = strip
+    with pytest.raises(ValueError, match="give it once"):
+        solve(P, "ipopt", time_limit=5.0, options={"max_wall_time": 10.0})
+    assert solve(P, "ipopt", time_limit=5.0, options={"max_wall_time": 5.0}).success

@@ -458,6 +458,28 @@ def test_time_budget_ends_the_continuation(track_best):
         assert st.result.distance <= st.start_distance
 
 
+def test_the_time_budget_reaches_the_alm_solves(monkeypatch):
+    """``max_seconds`` bounds ALM's solves too (its ``time_limit``; it was ignored): the
+    continuous solve gets what is left of the budget (at least 1 s)."""
+    import characterdesign.stages as stages_mod
+
+    real = stages_mod.solve
+    limits = []
+
+    def spy(problem, solver, **kw):
+        if "rho" in problem.unpack(problem.z0):  # the continuation's solves
+            limits.append((solver, kw.get("time_limit")))
+        return real(problem, solver, **kw)
+
+    monkeypatch.setattr(stages_mod, "solve", spy)
+    fem, X, B, pins, clamp, homog = _planted()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp],
+                               Stage3Config(max_seconds=1e-6, solver="alm"), x_init=homog.x,
+                               start=homog)
+    assert limits and limits[0][0] == "alm" and limits[0][1] == pytest.approx(1.0, abs=0.05)
+    assert "time budget" in st.stopped, st.stopped
+
+
 @pytest.mark.parametrize("share", [None, 1.0])
 def test_snapped_re_solves_share_the_time_budget(monkeypatch, share):
     """With ``max_seconds`` each snapped layout's re-solve gets what is left of the budget, at

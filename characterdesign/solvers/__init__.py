@@ -23,8 +23,10 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     ``"lbfgsb"`` (reduced space: forward solves, adjoint gradients, L-BFGS-B).
 
     Every solver takes ``tol`` (stationarity; constraints too unless ``constr_tol``),
-    ``constr_tol`` (max scaled |g|), ``max_iter`` (iterations in total), ``z0`` and
-    ``warm_start``; ``None`` means the solver's default. A start point ``z0`` or a
+    ``constr_tol`` (max scaled |g|), ``max_iter`` (iterations in total), ``time_limit``
+    (wall-clock seconds: IPOPT's ``max_wall_time``, ALM's and L-BFGS-B's ``time_limit``; a
+    solve it ends is not a success), ``z0`` and ``warm_start``; ``None`` means the solver's
+    default (no time limit). A start point ``z0`` or a
     ``warm_start`` result (not both) must have the problem's number of variables, the
     tolerances must be positive numbers and ``max_iter`` an integer >= 0 (ValueError
     otherwise, before the solver starts). The IPOPT variants raise ValueError for options
@@ -33,9 +35,26 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     What ``iterations`` counts differs per solver (see :class:`~.result.SolveResult`)."""
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
-    for key in ("tol", "max_iter", "constr_tol"):
+    for key in ("tol", "max_iter", "constr_tol", "time_limit"):
         if key in kwargs and kwargs[key] is None:
             del kwargs[key]
+    if "time_limit" in kwargs:
+        tl = kwargs["time_limit"]
+        if (isinstance(tl, bool) or not isinstance(tl, numbers.Real) or math.isnan(tl)
+                or tl <= 0):
+            raise ValueError(f"time_limit must be a number of seconds > 0 (or None: no limit), "
+                             f"got {tl!r}")
+        if math.isinf(tl):
+            del kwargs["time_limit"]  # no limit
+        elif solver.startswith("ipopt"):
+            del kwargs["time_limit"]
+            opts = dict(kwargs.get("options") or {})
+            if "max_wall_time" in opts and float(opts["max_wall_time"]) != float(tl):
+                raise ValueError(f"time_limit={tl!r} and options['max_wall_time']="
+                                 f"{opts['max_wall_time']!r} give IPOPT's wall time two "
+                                 "values; give it once")
+            opts["max_wall_time"] = float(tl)
+            kwargs["options"] = opts
     for key in ("tol", "constr_tol"):
         v = kwargs.get(key)
         if v is not None and not (isinstance(v, numbers.Real) and not isinstance(v, bool)

@@ -82,7 +82,7 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
               mu_max: float = 1e6, decrease: float = 0.25, max_outer: int = 60,
               max_inner: int = 200,
               max_iter: int = 2000, hessian: str = "exact",
-              history: list | None = None) -> SolveResult:
+              history: list | None = None, time_limit: float | None = None) -> SolveResult:
     """Solve ``problem`` with the augmented Lagrangian method of section 4.2.
 
     Parameters
@@ -104,6 +104,9 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     max_outer, max_inner, max_iter : iteration limits (outer updates, Newton steps per inner
         minimization, Newton steps in total).
     hessian : ``"exact"`` or ``"gauss-newton"`` (drops sum_k (mu g_k - lambda_k) hess g_k).
+    time_limit : wall-clock seconds (None: no limit); checked before each Newton step, so a
+        solve ends at most one step after it (status "time limit reached", not a success
+        unless that point meets the tolerances).
     history : optional list that receives the per-iteration records as they are made (the
         same records as ``SolveResult.history``), so a caller that interrupts the solve keeps
         them. Each record: iteration, outer, time [s since start], objective, residual
@@ -126,6 +129,11 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
     _check_settings(mu0=mu0, mu_factor=mu_factor, mu_max=mu_max, decrease=decrease)
+    if time_limit is not None and not (isinstance(time_limit, (int, float))
+                                       and not isinstance(time_limit, bool) and time_limit > 0):
+        raise ValueError(f"time_limit must be a number of seconds > 0 (or None: no limit), "
+                         f"got {time_limit!r}")
+    timed_out = False
     ctol = tol if constr_tol is None else constr_tol
     fns = problem.functions
     lb, ub = problem.lbz, problem.ubz
@@ -182,6 +190,9 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
                                 "time": time.perf_counter() - t0})
                 z_recorded = z
             if pg_norm <= max(omega, tol) or total_it >= max_iter:
+                break
+            if time_limit is not None and time.perf_counter() - t0 >= time_limit:
+                timed_out = True
                 break
             total_it += 1
             at_lb = (z <= lb + 1e-12) & (grad > 0)
@@ -250,6 +261,9 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
                     break
         if total_it >= max_iter:
             status = "maximum Newton iterations reached"
+            break
+        if timed_out:
+            status = f"time limit reached ({time_limit:g} s)"
             break
         if status in ("line search failed", "Newton matrix could not be made positive definite"):
             if mu >= mu_max:
