@@ -23,8 +23,9 @@ the bench times this pin problem too (pins chosen by a pin stage 1): a relaxatio
 problem that the pipeline solves, not that problem itself.
 
 Time limits: IPOPT gets ``max_wall_time``, L-BFGS-B its ``time_limit``; the augmented
-Lagrangian solver has no time option, so its per-iteration problem functions (gradient,
-Jacobian, Hessian) raise once the budget is spent and the run is reported from the history
+Lagrangian solver's own ``time_limit`` is checked only between Newton steps, so the bench
+keeps a deadline instead: its per-iteration problem functions (gradient, Jacobian, Hessian)
+raise once the budget is spent, inside a step, and the run is reported from the history
 recorded until then; a run that converged before that is reported as converged.
 """
 

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
@@ -795,24 +796,62 @@ def test_a_late_frame_delays_the_plan_instead_of_bursting(tmp_path, rig, caplog)
     assert "playback fell 130 ms behind its plan" in caplog.text
 
 
-def test_a_sleep_that_wakes_a_little_late_does_not_delay_the_plan(tmp_path, rig, caplog):
-    """time.sleep overshoots by a fraction of a millisecond on every frame: absorbed by the next
-    sleep, not added up into a drift (25 ms on a 4 s plan) and a "fell behind" warning."""
-    now = [0.0]
+def _play_on_a_fake_clock(tmp_path, rig, now, sleep):
+    """Play the test design on a dry-run bus with the clock ``now[0]`` that ``sleep`` advances:
+    (plan, report, the clock at each Sync Write of goals)."""
+    sends = []
 
-    def sleep(dt):
-        now[0] += dt + 0.0005  # 0.5 ms late on every frame, 2.5 % of the 50 Hz period
+    class RecordingBus(DryRunBus):
+        def _sync_write_raw(self, reg, values):
+            sends.append(now[0])
+            return super()._sync_write_raw(reg, values)
 
-    bus = DryRunBus(rig.servo.table, GoalGuard.from_rig(rig),
-                    {s.servo_id: s.zero_offset for s in rig.strings},
-                    model_number=rig.servo.table.model_number)
+    bus = RecordingBus(rig.servo.table, GoalGuard.from_rig(rig),
+                       {s.servo_id: s.zero_offset for s in rig.strings},
+                       model_number=rig.servo.table.model_number)
     plan = plan_playback(_design(tmp_path), rig, FAST)
     with ServoSession(bus, rig) as session:
         session.arm(session.present_positions())
         report = play(bus, rig, plan, clock=lambda: now[0], sleep=sleep)
+    return plan, report, sends
+
+
+def test_a_sleep_that_wakes_a_little_late_does_not_delay_the_plan(tmp_path, rig, caplog):
+    """time.sleep overshoots by a fraction of a millisecond on every frame: absorbed by the next
+    sleep, not added up into a drift (25 ms on a 4 s plan) and a "fell behind" warning."""
+    from characterdesign.hardware.controller import _STALL_FRACTION
+
+    now = [0.0]
+
+    def sleep(dt):  # 0.5 ms late on every frame, 2.5 % of the 50 Hz period
+        now[0] += dt + 0.0005
+
+    plan, report, sends = _play_on_a_fake_clock(tmp_path, rig, now, sleep)
     assert report.frames_sent == report.frames_planned and report.late_frames == 0
     assert report.total_late_ms == 0.0 and "behind its plan" not in caplog.text
     assert now[0] == pytest.approx(plan.times[-1] + 0.0005, abs=1e-9)  # no drift
+    # and goals never come closer than (1 - _STALL_FRACTION) periods: the speed bound holds
+    period = 1 / FAST.rate_hz
+    assert min(np.diff(sends)) >= (1 - _STALL_FRACTION) * period - 1e-12
+
+
+def test_lateness_just_below_the_stall_threshold_keeps_goals_apart(tmp_path, rig):
+    """Every other frame wakes just under the threshold late: the frame after it keeps its
+    time, and no two goals are closer than (1 - _STALL_FRACTION) periods."""
+    from characterdesign.hardware.controller import _STALL_FRACTION
+
+    now, k = [0.0], [0]
+    period = 1 / FAST.rate_hz
+
+    def sleep(dt):
+        k[0] += 1
+        now[0] += dt + (0.99 * _STALL_FRACTION * period if k[0] % 2 else 0.0)
+
+    _, report, sends = _play_on_a_fake_clock(tmp_path, rig, now, sleep)
+    assert report.total_late_ms == 0.0
+    gaps = np.diff(sends)
+    assert gaps.min() >= (1 - _STALL_FRACTION) * period - 1e-12
+    assert gaps.min() < period - 1e-6  # the case happened: a shorter gap than a period
 
 
 def test_dropped_replies_do_not_speed_up_the_goals_on_the_wire(tmp_path, rig, emulator):

@@ -312,9 +312,10 @@ def test_every_solver_takes_a_time_limit(strip, name):
     cut = solve(P, name, time_limit=1e-6)
     assert not cut.success and cut.iterations < full.iterations, (cut.status, cut.iterations)
     assert any(w in cut.status.lower() for w in ("time", "wall")), cut.status
-    same = solve(P, name, time_limit=float("inf"))
-    assert same.success and same.iterations == full.iterations
-    assert np.array_equal(same.z, full.z)
+    for unlimited in (float("inf"), 1e9):  # inf: none; a limit never reached changes nothing
+        same = solve(P, name, time_limit=unlimited)
+        assert same.success and same.iterations == full.iterations
+        assert np.array_equal(same.z, full.z)
 
 
 @pytest.mark.parametrize("bad", [0, -1.0, float("nan"), True, "5"])

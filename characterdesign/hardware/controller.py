@@ -471,8 +471,10 @@ def open_log(log_path: str | pathlib.Path) -> TextIO:
 
 # A frame later than this fraction of the period delays the rest of the plan (lateness below
 # it, e.g. a sleep's overshoot of ~0.1 ms, would otherwise add up to a drift and a false
-# "behind" warning on every playback: 25 ms on a 4 s plan).
-_STALL_FRACTION = 0.1
+# "behind" warning on every playback: 25 ms on a 4 s plan). Below it the next frame keeps its
+# time, so two goals are at least (1 - _STALL_FRACTION) periods apart: the string speed stays
+# within 1 / (1 - _STALL_FRACTION) = 1.05 x the plan's.
+_STALL_FRACTION = 0.05
 
 
 def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Path | None = None,
@@ -480,12 +482,14 @@ def play(bus: ServoBus, rig: Rig, plan: PlaybackPlan, log_path: str | pathlib.Pa
          sleep: Callable[[float], None] = time.sleep, log_file: TextIO | None = None) -> PlaybackReport:
     """Send the plan's frames: Sync Write goals, Sync Read state, check, log, keep the rate.
 
-    The servos must be armed (see :class:`ServoSession`). Frames are never skipped: a late
-    frame delays the rest of the plan by its lateness, so the next goal comes a full period
-    after it and the string speed stays within the plan's (the motion slows down, it never
-    catches up). The total delay is reported (and logged as a warning if it exceeds a period).
-    Every paced frame (``realtime``) checks that each servo follows: a present position more
-    than the rig's ``motion.max_tracking_error_mm`` from the goal stops playback.
+    The servos must be armed (see :class:`ServoSession`). Frames are never skipped: a frame
+    later than 5 % of a period (``_STALL_FRACTION``) delays the rest of the plan by its
+    lateness, so the next goal comes a full period after it; a smaller delay is absorbed by
+    the next sleep. Two goals are thus at least 0.95 periods apart, and the string speed stays
+    within 1.05 x the plan's (the motion slows down, it never catches up). The total delay
+    is reported (and logged as a warning if it exceeds a period). Every paced frame
+    (``realtime``) checks that each servo follows: a present position more than the rig's
+    ``motion.max_tracking_error_mm`` from the goal of the frame before stops playback.
 
     Parameters
     ----------

@@ -25,8 +25,8 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
     Every solver takes ``tol`` (stationarity; constraints too unless ``constr_tol``),
     ``constr_tol`` (max scaled |g|), ``max_iter`` (iterations in total), ``time_limit``
     (wall-clock seconds: IPOPT's ``max_wall_time``, ALM's and L-BFGS-B's ``time_limit``; a
-    solve it ends is not a success), ``z0`` and ``warm_start``; ``None`` means the solver's
-    default (no time limit). A start point ``z0`` or a
+    solve it ends is not a success; ``inf``: this argument sets none), ``z0`` and
+    ``warm_start``; ``None`` means the solver's default (no time limit). A start point ``z0`` or a
     ``warm_start`` result (not both) must have the problem's number of variables, the
     tolerances must be positive numbers and ``max_iter`` an integer >= 0 (ValueError
     otherwise, before the solver starts). The IPOPT variants raise ValueError for options

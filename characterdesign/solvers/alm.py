@@ -129,8 +129,9 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
     _check_settings(mu0=mu0, mu_factor=mu_factor, mu_max=mu_max, decrease=decrease)
-    if time_limit is not None and not (isinstance(time_limit, (int, float))
-                                       and not isinstance(time_limit, bool) and time_limit > 0):
+    if time_limit is not None and not (isinstance(time_limit, numbers.Real)
+                                       and not isinstance(time_limit, bool)
+                                       and not math.isnan(time_limit) and time_limit > 0):
         raise ValueError(f"time_limit must be a number of seconds > 0 (or None: no limit), "
                          f"got {time_limit!r}")
     timed_out = False
