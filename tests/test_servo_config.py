@@ -69,6 +69,7 @@ def _rig_dict():
                                                              "ignores Goal Current"]),
     (lambda d: d["motion"].__setitem__("max_tracking_error_mm", 0.0), ["max_tracking_error_mm", "> 0"]),
     (lambda d: d["motion"].__setitem__("max_approach_mm", -1.0), ["max_approach_mm", "> 0"]),
+    (lambda d: d.__setitem__("calibrated", "yes"), ["calibrated", "true or false"]),
     (lambda d: d["servo"].__setitem__("table", "AX-12"), ["table", "AX-12"]),
     (lambda d: d["servo"].__setitem__("table_overrides", {"goal_position": 5000}), ["goal_position", "5000"]),
     (lambda d: d["strings"][0].__setitem__("travel_mm", [-5.0, 500.0]), ["travel_mm", "full turn"]),

@@ -618,11 +618,8 @@ def _rig_from_dict(data: Mapping[str, Any], source: str) -> Rig:
             raise ValueError(f"{section}: missing key(s) {missing}")
         kwargs.setdefault("name", f"string{k + 1}")
         strings.append(_build(StringServo, section, kwargs))
-    calibrated = data.get("calibrated", False)
-    if not isinstance(calibrated, bool):
-        raise ValueError(f"calibrated = {calibrated!r}: must be true or false")
     return Rig(name=name, bus=bus, servo=servo, motion=motion, strings=tuple(strings), source=source,
-               calibrated=calibrated)
+               calibrated=data.get("calibrated", False))  # checked by Rig
 
 
 def load_rig(path: str | pathlib.Path) -> Rig:

@@ -7,7 +7,7 @@ import numbers
 
 import numpy as np
 
-from .result import SolveResult
+from .result import SolveResult, check_time_limit
 
 __all__ = ["SOLVERS", "PIPELINE_SOLVERS", "SolveResult", "solve"]
 
@@ -40,10 +40,7 @@ def solve(problem, solver: str = "ipopt", **kwargs) -> SolveResult:
             del kwargs[key]
     if "time_limit" in kwargs:
         tl = kwargs["time_limit"]
-        if (isinstance(tl, bool) or not isinstance(tl, numbers.Real) or math.isnan(tl)
-                or tl <= 0):
-            raise ValueError(f"time_limit must be a number of seconds > 0 (or None: no limit), "
-                             f"got {tl!r}")
+        check_time_limit(tl)
         if math.isinf(tl):
             del kwargs["time_limit"]  # no limit
         elif solver.startswith("ipopt"):

@@ -29,7 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..linalg import factor_positive_definite
-from .result import SolveResult
+from .result import SolveResult, check_time_limit
 
 log = logging.getLogger(__name__)
 
@@ -129,11 +129,7 @@ def solve_alm(problem, *, z0: np.ndarray | None = None, warm_start=None, tol: fl
     if hessian not in ("exact", "gauss-newton"):
         raise ValueError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
     _check_settings(mu0=mu0, mu_factor=mu_factor, mu_max=mu_max, decrease=decrease)
-    if time_limit is not None and not (isinstance(time_limit, numbers.Real)
-                                       and not isinstance(time_limit, bool)
-                                       and not math.isnan(time_limit) and time_limit > 0):
-        raise ValueError(f"time_limit must be a number of seconds > 0 (or None: no limit), "
-                         f"got {time_limit!r}")
+    check_time_limit(time_limit)
     timed_out = False
     ctol = tol if constr_tol is None else constr_tol
     fns = problem.functions

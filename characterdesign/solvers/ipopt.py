@@ -353,17 +353,6 @@ def _nlpsol(nlp: dict, opts: dict, options: dict | None):
                          f"{options or {}!r}") from None
 
 
-def _probe(ipopt: dict, *, output_file: Path | None = None) -> None:
-    """A one-variable IPOPT solve (min x^2) with these IPOPT options, printing nothing."""
-    x = ca.MX.sym("x")
-    extra = {} if output_file is None else {"output_file": str(output_file),
-                                            "file_print_level": 5}
-    probe = ca.nlpsol("option_probe", "ipopt", {"x": x, "f": x * x},
-                      {"ipopt": {**ipopt, **extra, "print_level": 0},
-                       "print_time": False, "error_on_fail": False})
-    probe(x0=1.0)
-
-
 def _invalid_option_reason(ipopt: dict) -> str:
     """Why IPOPT ended a solve with Invalid_Option: its own message, read from the output
     file of a one-variable solve with the same IPOPT options (``print_level`` 0 shows
@@ -373,7 +362,11 @@ def _invalid_option_reason(ipopt: dict) -> str:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "ipopt.out"
-            _probe(ipopt, output_file=out)
+            x = ca.MX.sym("x")  # min x^2 with the same IPOPT options
+            ca.nlpsol("option_probe", "ipopt", {"x": x, "f": x * x},
+                      {"ipopt": {**ipopt, "output_file": str(out), "file_print_level": 5,
+                                 "print_level": 0},
+                       "print_time": False, "error_on_fail": False})(x0=1.0)
             text = out.read_text() if out.is_file() else ""
     except Exception:  # noqa: BLE001  (the probe is a courtesy; the error stands without it)
         return hint

@@ -50,7 +50,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .result import SolveResult
+from .result import SolveResult, check_time_limit
 
 log = logging.getLogger(__name__)
 
@@ -536,9 +536,7 @@ def _check_settings(*, tol, constr_tol, forward_tol, max_iter, time_limit, memor
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
     if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 0:
         raise ValueError(f"max_iter must be an integer >= 0, got {max_iter!r}")
-    if time_limit is not None and not (real(time_limit) and time_limit > 0):
-        raise ValueError(f"time_limit must be a number of seconds > 0 (or None: no limit), "
-                         f"got {time_limit!r}")
+    check_time_limit(time_limit)
     if isinstance(memory, bool) or not isinstance(memory, numbers.Integral) or memory < 1:
         raise ValueError(f"memory must be an integer >= 1 (L-BFGS-B's stored pairs), got "
                          f"{memory!r}")

@@ -2,11 +2,23 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["SolveResult"]
+__all__ = ["SolveResult", "check_time_limit"]
+
+
+def check_time_limit(time_limit) -> None:
+    """ValueError unless ``time_limit`` is None or a number of seconds > 0 (inf: no limit);
+    the one check of every solver's ``time_limit``."""
+    if time_limit is not None and (isinstance(time_limit, bool)
+                                   or not isinstance(time_limit, numbers.Real)
+                                   or math.isnan(time_limit) or time_limit <= 0):
+        raise ValueError(f"time_limit must be a number of seconds > 0 (or None: no limit), "
+                         f"got {time_limit!r}")
 
 
 @dataclass(frozen=True, eq=False)
