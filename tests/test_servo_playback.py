@@ -951,6 +951,49 @@ def test_play_refuses_a_rig_that_was_never_calibrated(tmp_path, emulator):
     assert emulator.stats()["goal_writes"] > 0
 
 
+def test_run_playback_refuses_a_never_calibrated_rig_unless_allowed(tmp_path, emulator):
+    """The Python API refuses it as the CLI does, before the port is opened."""
+    import dataclasses
+
+    rig = make_rig(calibrated=False)
+    with pytest.raises(ValueError, match="was never calibrated") as info:
+        run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert "allow_uncalibrated" in str(info.value)
+    assert emulator.stats()["counts"] == {}  # the port was not even opened
+    report = run_playback(_design(tmp_path), rig, _bus(rig, emulator),
+                          dataclasses.replace(FAST, allow_uncalibrated=True))
+    assert report.frames_sent == report.frames_planned > 0
+
+
+def test_a_profile_acceleration_left_by_another_program_is_reset(tmp_path, rig, emulator):
+    """Profile Acceleration 1 (214.6 rev/min^2) makes the emulated servo lag the streamed
+    goals (it ramps its speed as a real one does); arming writes 0 (no limit of the servo's
+    own), so the design plays and tracks."""
+    from characterdesign.hardware.emulator import ACCELERATION_UNIT_TICKS_S2
+
+    for sid in rig.servo_ids:
+        emulator.poke(sid, "profile_acceleration", 1)
+    report = run_playback(_design(tmp_path), rig, _bus(rig, emulator), FAST)
+    assert report.frames_sent == report.frames_planned
+    assert all(emulator.read(sid, "profile_acceleration") == 0 for sid in rig.servo_ids)
+    assert 240 < ACCELERATION_UNIT_TICKS_S2 < 250  # 214.577 rev/min^2 in ticks/s^2
+
+
+def test_the_emulated_servo_ramps_its_speed_by_profile_acceleration():
+    from characterdesign.hardware.emulator import ACCELERATION_UNIT_TICKS_S2, EmulatorConfig, _Servo
+
+    servo = _Servo(1, EmulatorConfig(servo_ids=(1,), positions=(0,)), 0)
+    servo.set("operating_mode", 5)
+    servo.set("profile_acceleration", 2)
+    servo.set("torque_enable", 1)
+    servo.set("goal_position", 100_000)
+    servo.step(0.1, 0.0, watchdog=False)
+    assert servo.vel == pytest.approx(2 * ACCELERATION_UNIT_TICKS_S2 * 0.1)
+    servo.set("profile_acceleration", 0)  # no limit: the first-order move (velocity-capped)
+    servo.step(0.1, 0.1, watchdog=False)
+    assert servo.vel > 10 * 2 * ACCELERATION_UNIT_TICKS_S2 * 0.1
+
+
 def test_a_long_first_move_is_logged_and_refused_unless_confirmed(tmp_path, rig, caplog):
     """Servo 2 starts 15 mm (978 ticks) of winding away from its zero: the approach to rest is
     logged for every string and refused before torque is switched on; --allow-approach plays it."""

@@ -306,24 +306,20 @@ def _calibrate(args, out: TextIO) -> int:
 
 
 def _play(args, out: TextIO, err: TextIO) -> int:
-    from .controller import PlaybackOptions, run_playback
+    from .controller import PlaybackOptions, run_playback, uncalibrated_message
     from .design import load_string_design
 
     rig = _load(args)
     design = load_string_design(args.result_dir)
-    if not rig.is_calibrated:
-        text = (f"rig {rig.source or rig.name} was never calibrated (no `calibrated = true`): its zero_offset values "
-                "are placeholders, so every goal, and the first move, could be far off. Put the character at rest "
-                f"and run `characterdesign servo calibrate {args.result_dir} --rig {args.rig} --port PORT`, then "
-                "play with the calibrated rig it writes; --uncalibrated plays this one anyway")
-        if not (args.dry_run or args.uncalibrated):
-            raise ValueError(text)
-        if args.dry_run and not args.uncalibrated:
-            print(f"note: {text}", file=out)
+    if not rig.is_calibrated and not args.uncalibrated:  # refused before anything is printed
+        if not args.dry_run:                              # (run_playback refuses it too)
+            raise ValueError(uncalibrated_message(rig, args.result_dir, args.rig))
+        print(f"note: {uncalibrated_message(rig, args.result_dir, args.rig)}", file=out)
     poses = tuple(p.strip() for p in args.poses.split(",") if p.strip()) if args.poses else None
     options = PlaybackOptions(seconds_per_pose=args.seconds_per_pose, hold_s=args.hold, rate_hz=args.rate,
                               profile=args.profile, poses=poses, realtime=not args.dry_run,
-                              allow_long_approach=args.allow_approach)
+                              allow_long_approach=args.allow_approach,
+                              allow_uncalibrated=args.uncalibrated or args.dry_run)
     log = pathlib.Path(args.log) if args.log else \
         pathlib.Path(args.result_dir) / ("servo_dryrun.csv" if args.dry_run else "servo_playback.csv")
     bus = _bus(rig, args)

@@ -10,7 +10,8 @@ Order of a playback (:func:`run_playback`):
 3. present positions are read and must lie inside the travel limits, and within
    ``max_approach_mm`` of rest unless that is confirmed; the trajectory starts there (an
    approach to rest, within the speed and acceleration bounds, its length logged);
-4. Goal Current (tension cap), Profile Velocity and goal = present are written, the bus
+4. Goal Current (tension cap), Profile Velocity, Profile Acceleration 0 (none: the plan
+   bounds the acceleration) and goal = present are written, the bus
    watchdog is armed and torque switched on;
 5. :func:`play` sends goals with Sync Write at a fixed rate, reads goal and present state with
    Sync Read, checks every reply, checks that every servo holds the goal just sent (a Sync
@@ -299,7 +300,8 @@ class ServoSession:
         return out
 
     def arm(self, positions: dict[int, int]) -> None:
-        """Clear the watchdog, tension cap, profile velocity, goal = present, watchdog, torque on (verified).
+        """Clear the watchdog, tension cap, profile velocity and acceleration, goal = present, watchdog, torque
+        on (verified).
 
         The watchdog is cleared first: while a watchdog error is latched (a previous controller
         died with the servos armed), the servos refuse every goal write.
@@ -311,6 +313,10 @@ class ServoSession:
         for k, s in enumerate(rig.strings):
             bus.set_goal_current(s.servo_id, rig.goal_current_units(k))
             bus.write_verified(s.servo_id, "profile_velocity", rig.servo.velocity_limit_units)
+            # 0 = no acceleration limit of the servo's own: the plan already bounds the
+            # acceleration, and a value left by another program would make the servo lag
+            # the streamed goals (then playback stops on the tracking check)
+            bus.write_verified(s.servo_id, "profile_acceleration", 0)
             bus.set_goal_position(s.servo_id, positions[s.servo_id])
         watchdog = int(math.ceil(rig.bus.watchdog_ms / rig.servo.table.watchdog_unit_ms))
         for s in rig.strings:
@@ -343,6 +349,9 @@ class PlaybackOptions:
     allow_long_approach: bool = False
     """Start even if a string is more than the rig's ``motion.max_approach_mm`` from rest
     (the first move, to rest, is then that long)."""
+    allow_uncalibrated: bool = False
+    """Play on a rig that was never calibrated (no ``calibrated = true``: its ``zero_offset``
+    values are placeholders, so every goal could be far off); refused otherwise."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.seconds_per_pose) and self.seconds_per_pose > 0):
@@ -614,6 +623,14 @@ def _resend_goals(bus: ServoBus, rig: Rig, goals: dict[int, int], ids: tuple[int
                           "playback stopped", sid)
 
 
+def uncalibrated_message(rig: Rig, result_dir: str = "RESULT_DIR", rig_path: str | None = None) -> str:
+    """Why a never-calibrated rig is not played, and how to calibrate it."""
+    return (f"rig {rig.source or rig.name} was never calibrated (no `calibrated = true`): its zero_offset values are "
+            "placeholders, so every goal, and the first move, could be far off. Put the character at rest and run "
+            f"`characterdesign servo calibrate {result_dir} --rig {rig_path or rig.source or 'RIG'} --port PORT`, then "
+            "play with the calibrated rig it writes (allow_uncalibrated / --uncalibrated plays this one anyway)")
+
+
 def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: PlaybackOptions,
                  log_path: str | pathlib.Path | None = None,
                  on_plan: Callable[[PlaybackPlan], None] | None = None) -> PlaybackReport:
@@ -624,8 +641,9 @@ def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: Playbac
     DesignRefused
         Before the port is opened, if the design breaks a limit.
     ValueError
-        Before the port is opened, if ``options.rate_hz`` does not fit the rig or the log
-        cannot be written.
+        Before the port is opened, if ``options.rate_hz`` does not fit the rig, the log
+        cannot be written, or the rig was never calibrated (unless
+        ``options.allow_uncalibrated``).
     ServoError
         On a bus or servo failure (torque has been switched off when it propagates, except on
         the servos in its ``torque_unconfirmed``).
@@ -637,6 +655,8 @@ def run_playback(design: StringDesign, rig: Rig, bus: ServoBus, options: Playbac
     and refused (:class:`ServoStateError`, nothing moved) if longer than the rig's
     ``motion.max_approach_mm``, unless ``options.allow_long_approach``.
     """
+    if not rig.is_calibrated and not options.allow_uncalibrated:
+        raise ValueError(uncalibrated_message(rig))
     with _muted("characterdesign.hardware.trajectory"):  # its notes come with the real plan
         plan_playback(design, rig, options)  # refuse before touching the bus
     log_file = open_log(log_path) if log_path is not None else None  # a bad path, before any torque

@@ -17,7 +17,9 @@ What it implements
   while Hardware Error Status (70) is non-zero; status return level (68);
 * a control table per servo (X-series addresses, checked independently of :mod:`.rig`) and
   simulated motion: with torque on, a velocity-limited first-order move toward Goal Position
-  (limit: Profile Velocity, or Velocity Limit if that is 0); Present Current follows the
+  (limit: Profile Velocity, or Velocity Limit if that is 0; its change per step limited by
+  Profile Acceleration (108) unless that is 0, as the servo's own profile does); Present
+  Current follows the
   position error plus a constant load (the string), capped by Goal Current (mode 5) or the
   Current Limit;
 * bus watchdog (98, units of 20 ms), monitored while torque is on: if no packet for a servo
@@ -66,6 +68,8 @@ logger = logging.getLogger(__name__)
 TABLE_SIZE = 256
 TICKS_PER_REV = 4096
 VELOCITY_UNIT_TICKS_S = 0.229 * TICKS_PER_REV / 60.0  # one velocity unit in ticks/s
+# one Profile Acceleration unit (214.577 rev/min^2) in ticks/s^2
+ACCELERATION_UNIT_TICKS_S2 = 214.577 * TICKS_PER_REV / 3600.0
 MULTI_TURN = 1_048_575
 MAX_CURRENT_LIMIT = 1193
 MAX_VELOCITY_LIMIT = 1023
@@ -313,6 +317,10 @@ class _Servo:
             vmax = max(limit_units, 1) * VELOCITY_UNIT_TICKS_S
             v = (goal - self.pos) / self.tau
             v = max(-vmax, min(vmax, v))
+            accel = self.get("profile_acceleration")  # 0: unlimited
+            if accel > 0:
+                dv = accel * ACCELERATION_UNIT_TICKS_S2 * dt
+                v = max(self.vel - dv, min(self.vel + dv, v))
             new = self.pos + v * dt
             # do not overshoot within a step
             if (goal - self.pos) * (goal - new) < 0:
