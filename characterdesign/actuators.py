@@ -359,21 +359,29 @@ class ClampActuators(Term):
             z = np.zeros(int(np.prod(shape)))
             return [Block(self.block, z.size, init=z, lb=z, ub=z, scale=scale)]
         if self.init is None:
-            init = np.zeros(shape)
-            for i in range(ctx.n_poses):
-                theta = unwrapped_element_angles(ctx.mesh, ctx.x_init[i]) if d == 2 else None
-                for k, g in enumerate(self.groups):
-                    r, t = fit_rigid(X[g], ctx.x_init[i][g], X[g].mean(axis=0))
-                    if theta is not None:
-                        # Pick the turn (angle + 2 pi k) that the material around the clamp
-                        # made, so a rigid path t -> R(t r) follows the pose (not its mirror).
-                        near = np.flatnonzero(np.isin(ctx.mesh.cells, g).any(axis=1))
-                        ref = float(np.mean(theta[near]))
-                        r = r + 2 * np.pi * np.round((ref - r) / (2 * np.pi))
-                    init[i, k] = np.concatenate([r, t])
+            init = self.fitted_motions(ctx.mesh, ctx.x_init)
         else:
             init = np.asarray(self.init, dtype=float)
         return [Block(self.block, init.size, init=init.ravel(), scale=scale)]
+
+    def fitted_motions(self, mesh, x: np.ndarray) -> np.ndarray:
+        """(n_poses, n_clamps, r + d) rigid motions fitted (least squares) to each group's
+        positions in ``x`` (n_poses, n, d), the block's default initialization. In 2D the
+        angle is the turn the material around the clamp made (angle + 2 pi k), so a rigid
+        path t -> R(t r) follows the pose, not its mirror."""
+        d = mesh.dim
+        X = mesh.vertices
+        out = np.zeros((x.shape[0], len(self.groups), self._nr(d) + d))
+        for i in range(x.shape[0]):
+            theta = unwrapped_element_angles(mesh, x[i]) if d == 2 else None
+            for k, g in enumerate(self.groups):
+                r, t = fit_rigid(X[g], x[i][g], X[g].mean(axis=0))
+                if theta is not None:
+                    near = np.flatnonzero(np.isin(mesh.cells, g).any(axis=1))
+                    ref = float(np.mean(theta[near]))
+                    r = r + 2 * np.pi * np.round((ref - r) / (2 * np.pi))
+                out[i, k] = np.concatenate([r, t])
+        return out
 
     def contributions(self, ctx: BuildContext) -> list[Contribution]:
         d, nr = ctx.dim, self._nr(ctx.dim)

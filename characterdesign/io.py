@@ -23,8 +23,9 @@ A model folder holds::
     [solver]                          # optional
     name = "ipopt"                    # ipopt | ipopt-gn | alm
     tol = 1e-9
-    start = "equilibrium"             # user pins: start at the equilibrium with the pins
-                                      # held at the targets (reactions as forces);
+    start = "equilibrium"             # user pins or clamps: start at the equilibrium with
+                                      # them held at the targets (pins: reactions as
+                                      # forces; clamps: at the rigid motions fitted there);
                                       # "targets": at the targets' elastic extension
     homotopy_steps = 1                # > 1: blended targets followed from rest
                                       # (default 1; pins with start = "targets": 4)
@@ -657,9 +658,6 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         st = solver["start"]
         if st not in ("targets", "equilibrium"):
             problems.append(f"[solver].start must be 'targets' or 'equilibrium', got {st!r}")
-        elif st == "equilibrium" and kind == "clamp":
-            problems.append("[solver].start = 'equilibrium' is for user pin layouts; clamps "
-                            "start at the targets")
     if isinstance(solver, dict) and "tol" in solver:
         tol = solver["tol"]
         if not _is_number(tol) or not tol > 0:

@@ -427,7 +427,8 @@ def actuator_terms_with_solution(terms, values: dict, n_poses: int, dim: int) ->
 PHYSICS_2D = ("incompressible plane-stress Neo-Hookean plate (eq. 1 with the thickness "
               "stretch 1 / det F): in-plane E = 6 mu_Pa, Poisson's ratio 0.5; kappa_Pa, "
               "youngs_modulus_Pa and poisson_ratio (the material's 3D values) are not used")
-PHYSICS_3D = ("compressible Neo-Hookean solid (eq. 1: mu_Pa, kappa_Pa) on linear "
+PHYSICS_3D = ("compressible Neo-Hookean solid, eq. 1 in its stress-free form "
+              "mu (J^-2/3 tr C - 3) + kappa / 2 (J - 1)^2 (mu_Pa, kappa_Pa), on linear "
               "tetrahedra")
 STAGE_TABLES = {"actuation": "stage1", "locations": "stage2", "materials": "stage3"}
 CHECKPOINT_DIR = "checkpoints"
@@ -827,14 +828,13 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
     # Clamps default to the direct solve: linear blends of positions under large end-cap
     # rotations are not poses of the bar (on a coarse question mark the t = 0.5 step did not
     # converge in 500 iterations).
-    start = model.solver.get("start", "targets" if model.actuator_kind == "clamp"
-                             else "equilibrium")
+    start = model.solver.get("start", "equilibrium")
     steps = int(model.solver.get("homotopy_steps",
                                  1 if model.actuator_kind == "clamp" or start == "equilibrium"
                                  else 4))
     if start == "equilibrium":
         def x_init():
-            return _pin_equilibrium_start(model, fem, [act, *base], progress)
+            return _equilibrium_start(model, fem, [act, *base], progress)
     else:
         def x_init():
             return _initial_positions(model, fem)
@@ -862,34 +862,50 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
                    resimulate(fem, model, problem, result, terms), terms, 0.0)
 
 
-def _pin_equilibrium_start(model: Model, fem: FemModel, actuators: list, progress=None):
-    """The user pin layout's start: per pose the equilibrium of the homogeneous (soft) body
-    nearest to the targets' elastic extension (:func:`_initial_positions`) with the pins held
-    where the extension has them, and as pin forces the reactions that hold them there
-    (:func:`characterdesign.stages.equilibrium_start`), so the solve starts feasible. The
-    re-simulation from rest checks that the design is on the branch connected to the rest
-    shape. A fixed base stays at rest, as the design problem holds it (the extension of
-    surface targets moves it). On grampolo3d: 52 IPOPT iterations (42.1 s) from here,
-    against 99 (81.0 s) from the extension, to the same E_d. Returns (positions, block
-    values)."""
+def _equilibrium_start(model: Model, fem: FemModel, actuators: list, progress=None):
+    """A user layout's start: per pose the equilibrium of the homogeneous (soft) body nearest
+    to the targets' elastic extension (:func:`_initial_positions`) with the actuators held
+    where the extension has them (:func:`characterdesign.stages.equilibrium_start`), so the
+    solve starts feasible; the re-simulation from rest checks that the design is on the
+    branch connected to the rest shape.
+
+    - Pins: held at the extension's positions, with the reactions that hold them there as pin
+      forces. On grampolo3d: 52 IPOPT iterations (42.1 s) from here, against 99 (81.0 s) from
+      the extension, to the same E_d.
+    - Clamps: each group at the rigid motion fitted to the extension's positions of it (the
+      block's default initialization), which the clamp rows then hold exactly; the targets'
+      own end caps need not be rigid. On questionmark3d: 33 ipopt-gn iterations (3.7 s with
+      the build) from here, against 81 (14.4 s) from the targets, to the same E_d.
+    - A fixed base stays at rest, as the design problem holds it (the extension of surface
+      targets moves it).
+
+    Returns (positions, block values)."""
     from .stages import equilibrium_start
 
     x0 = _initial_positions(model, fem)
-    # The design problem holds a fixed base at rest; the extension of surface targets moves
-    # it like its nearest targets (palmy3d: up to 0.52 mm, a start residual of 5.7e-3).
     X = model.mesh.vertices
+    vals = {}
     for t in actuators:
         if isinstance(t, ClampActuators) and t.fixed:
+            # palmy3d: the extension moved its base up to 0.52 mm (start residual 5.7e-3)
             for g in t.groups:
                 x0[:, g] = X[g]
+        elif isinstance(t, ClampActuators):
+            motions = t.fitted_motions(model.mesh, x0)
+            pv = np.concatenate(t.groups)
+            for i in range(model.n_poses):
+                x0[i, pv] = t.path(motions[i], X, fem.dim)(1.0)
+            vals[t.block] = motions.ravel()
     # A pose whose forward solve fails keeps x0 and these forces: the least-squares forces
     # at x0, the pins' default initialization.
-    vals = {t.block: np.stack([t.balancing_forces(fem, x0[i])
-                               for i in range(model.n_poses)]).ravel()
-            for t in actuators if isinstance(t, PinActuators)}
+    vals.update({t.block: np.stack([t.balancing_forces(fem, x0[i])
+                                    for i in range(model.n_poses)]).ravel()
+                 for t in actuators if isinstance(t, PinActuators)})
     x, vals, solved = equilibrium_start(fem, actuators, vals, x0, fem.rho_or_soft(None))
-    msg = (f"equilibrium start: {solved} of {model.n_poses} poses at equilibrium with the pins "
-           "held at the targets")
+    kind = "clamps" if any(isinstance(t, ClampActuators) and not t.fixed
+                           for t in actuators) else "pins"
+    msg = (f"equilibrium start: {solved} of {model.n_poses} poses at equilibrium with the "
+           f"{kind} held at the targets")
     (log.info if solved == model.n_poses else log.warning)(
         msg + ("" if solved == model.n_poses else "; the others start at the targets"))
     if progress is not None:
@@ -910,8 +926,8 @@ def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, sol
     design on the equilibrium branch that is connected to the rest shape, the one a fabricated
     character posed from rest (and the forward re-simulation) reaches. On palmy3d (7,782 tets,
     4 pins, 2 poses) the direct solve stopped at 500 IPOPT iterations (max error 10 % of the
-    size); 4 steps converged in 59 iterations (13 + 20 + 12 + 14), 50 s. User pins now
-    default to one direct solve from their equilibrium start (:func:`_pin_equilibrium_start`,
+    size); 4 steps converged in 59 iterations (13 + 20 + 12 + 14), 50 s. User pins and clamps
+    now default to one direct solve from their equilibrium start (:func:`_equilibrium_start`,
     ``[solver].start``): the equilibrium nearest the targets' extension, on every bundled
     model the branch connected to rest too (the re-simulation checks it; if it flags another
     branch, ``start = "targets"`` with ``homotopy_steps = 4`` follows the targets from rest).

@@ -202,6 +202,7 @@ table{{border-collapse:collapse;margin-bottom:1.5em}}figure{{display:inline-bloc
 </head><body><h1>{esc(m.name)}</h1><p>{esc(ok)}; {esc(timing)}.</p>
 <p>Physics: {esc(physics)}.</p><p>{esc(overridden)}.</p>
 <h2>Table 1: max / mean distance to the targets [{esc(m.unit)}]</h2>
+<p>Over the tracked points: the rest mesh's boundary vertices (eq. 3's set), or the points of a surface's targets; the paper's Table 1 says vertices.</p>
 <table><tr><th>stage</th>{head}<th>size</th></tr>{''.join(rows)}</table>
 <h2>Table 2</h2><table><tr><th>elements</th><th>actuators</th><th>time [s]</th></tr>
 <tr><td>{m.mesh.n_cells}</td><td>{esc(acts)}</td>

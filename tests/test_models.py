@@ -917,36 +917,44 @@ def test_user_pins_follow_the_targets_from_rest():
         load_model(MODELS / "bar2d", overrides={"solver.homotopy_steps": 0})
     with pytest.raises(ModelError, match=r"\[solver\].start must be"):
         load_model(MODELS / "bar2d", overrides={"solver.start": "rest"})
-    with pytest.raises(ModelError, match="for user pin layouts"):
-        load_model(MODELS / "questionmark2d", overrides={"solver.start": "equilibrium"})
 
 
-@pytest.mark.parametrize("name", ["bar2d", "palmy3d"])
-def test_pin_equilibrium_start_is_feasible(name, tmp_path):
-    """The default start of a user pin layout: per pose the soft body's equilibrium with the
-    pins held where the targets' extension has them, a fixed base at rest, and the reactions
-    as pin forces, so the design problem starts feasible. bar2d has full targets; coarse
-    palmy3d has surface targets, whose extension moves the base, and a fixed base."""
+@pytest.mark.parametrize("name", ["bar2d", "palmy3d", "questionmark2d"])
+def test_equilibrium_start_is_feasible(name, tmp_path):
+    """The default start of a user layout: per pose the soft body's equilibrium with the
+    actuators held where the targets' extension has them, a fixed base at rest, so the design
+    problem starts feasible. Pins get the reactions as forces; clamps the rigid motions fitted
+    to the targets' end caps (those are not rigid in questionmark2d's targets). bar2d has full
+    targets; coarse palmy3d has surface targets, whose extension moves the base, and a fixed
+    base."""
     from characterdesign.actuators import ClampActuators, PinActuators, TargetDistance
     from characterdesign.fem import FemModel
     from characterdesign.forward import Loading, simulate
-    from characterdesign.pipeline import _pin_equilibrium_start
+    from characterdesign.pipeline import _equilibrium_start, _initial_positions
     from characterdesign.problem import build_problem
 
-    model = load_model(MODELS / name if name == "bar2d" else _build_coarse(name, tmp_path / name))
+    model = load_model(MODELS / name if name != "palmy3d" else _build_coarse(name, tmp_path / name))
     fem = FemModel(model.mesh, model.soft, model.stiff, unit=model.unit,
                    thickness=model.thickness)
-    pins = PinActuators(model.actuator_vertices)
-    terms = [pins] + ([ClampActuators(model.fixed_groups, fixed=True)]
-                      if model.fixed_groups else [])
+    act = (ClampActuators(model.clamp_groups) if name == "questionmark2d"
+           else PinActuators(model.actuator_vertices))
+    terms = [act] + ([ClampActuators(model.fixed_groups, fixed=True)]
+                     if model.fixed_groups else [])
     assert (name == "palmy3d") == bool(model.fixed_groups)
-    x, vals = _pin_equilibrium_start(model, fem, terms)
+    x, vals = _equilibrium_start(model, fem, terms)
     X = model.mesh.vertices
     for g in model.fixed_groups:
         assert np.array_equal(x[:, g], np.broadcast_to(X[g], x[:, g].shape))
     prob = build_problem(fem, [TargetDistance(model.targets, model.tracked), *terms],
                          n_poses=model.n_poses, x_init=x, block_init=vals)
     assert prob.max_residual(prob.z0) < 1e-8
+    if name == "questionmark2d":
+        # The targets' start is not feasible: their caps are not a rigid motion.
+        x0 = _initial_positions(model, fem)
+        cold = build_problem(fem, [TargetDistance(model.targets, model.tracked), *terms],
+                             n_poses=model.n_poses, x_init=x0)
+        assert cold.max_residual(cold.z0) > 1e-3
+        return
     # Without the reactions (zero pin forces) the same positions are far from feasible.
     zero = build_problem(fem, [TargetDistance(model.targets, model.tracked), *terms],
                          n_poses=model.n_poses, x_init=x,

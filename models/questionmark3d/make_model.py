@@ -54,6 +54,13 @@ boxes = [[-1.0, -1.0, -1.0, 3.0, 7.0, 7.0], [77.0, -1.0, -1.0, 81.0, 7.0, 7.0]]
 
 [solver]
 name = "ipopt-gn"
+# The clamps' default start, their equilibrium with the caps at the motions fitted to the
+# targets, reaches the same user-layout optimum (E_d 200.63) in 32-33 instead of 81 IPOPT
+# iterations, but stage 3's continuation, sensitive to the start's last digits, then took
+# 377 instead of 335 iterations to a worse layout (E_d 29.46, max/mean 0.887/0.241 mm,
+# against 26.96, 0.829/0.231; version 0.3.19): the same time in all. The targets' start
+# keeps the tabulated path.
+start = "targets"
 
 [stage3]
 # Eq. 17's weight. Stage 3 relabels elements joined to their material only along an edge or
