@@ -216,6 +216,19 @@ def _cmd_design(args) -> int:
             f"{rs['max_distance']:.3g} {model.unit} ({rs['relative']:.2e} of size)"
             f"{'' if rs['ok'] else ' FAILED'}")
     print(f"total {run.seconds:.1f} s; results written to {out}/")
+    final = run.stages[-1]
+    if not run.ok and final.result.success and final.resim["ok"]:
+        # Exit status 1 although the design written is sound: say which stage failed.
+        resim = [st.name for st in run.stages[:-1] if not st.resim["ok"]]
+        solve = [st.name for st in run.stages[:-1] if not st.result.success]
+        why = " and ".join(
+            [f"{', '.join(resim)} failed {'its' if len(resim) == 1 else 'their'} "
+             "re-simulation"] * bool(resim)
+            + [f"{', '.join(solve)} did not converge"] * bool(solve))
+        n = len(set(resim) | set(solve))
+        print(f"exit status 1: the earlier stage{'s' if n > 1 else ''} {why}, but the final "
+              f"stage ({final.name}) converged and re-simulated fine: its design is the one "
+              "written")
     return 0 if run.ok else 1
 
 

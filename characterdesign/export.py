@@ -22,6 +22,10 @@ writes what a printer or a cutter needs:
     coordinates (the SVG stores y as -model y so that it draws y up); ``actuators.csv``.
 ``actuators.csv`` has the columns ``index``, ``x_<unit>``, ``y_<unit>`` (and ``z_<unit>``),
 in the model unit, e.g. ``x_mm``.
+With a fixed base (``fixed_vertices``: rest vertices held at rest, to be glued or clamped)
+    ``fixed_base.csv``: its vertices, columns ``vertex``, ``x_<unit>``, ... (rest positions);
+    the 2D drawings' descriptions say "fixed base: N vertices" (nothing is drawn: a cutter
+    would cut it).
 Always
     ``layout.vtu``: the rest mesh with cell data ``material`` (0 soft, 1 stiff) as fabricated.
 
@@ -137,6 +141,8 @@ class ExportReport:
     warnings : tuple of str
         Everything a user should know but that did not stop the export (an empty material, pins
         outside the character, pinch vertices kept in 2D, a unit 3MF lacks, ...).
+    fixed_vertices : (f,) int64 array, read-only
+        The fixed base's rest-mesh vertices (``fixed_base.csv``), sorted; empty without one.
     """
 
     files: dict[str, Path]
@@ -148,6 +154,7 @@ class ExportReport:
     volumes: dict[str, float]
     relabelled: np.ndarray
     warnings: tuple[str, ...] = field(default=())
+    fixed_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 # ====================================================================== input checks
@@ -789,7 +796,8 @@ def _svg_path(poly: tuple[np.ndarray, list[np.ndarray]]) -> str:
     return " ".join(parts)
 
 
-def _svg_text(mesh: Mesh, stiff, outline, pins, radius, unit, names, thickness=None) -> str:
+def _svg_text(mesh: Mesh, stiff, outline, pins, radius, unit, names, thickness=None,
+              n_fixed: int = 0) -> str:
     _, _, _, svg_unit, svg_scale = _UNITS[unit]
     lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
     if pins is not None and len(pins):
@@ -808,6 +816,8 @@ def _svg_text(mesh: Mesh, stiff, outline, pins, radius, unit, names, thickness=N
         f"{escape(names[1]) + ' regions, ' if stiff is not None else ''}outline and pin holes. "
         f"1 user unit = 1 {unit}; SVG y = -model y (drawn y-up)"
         + (f"; plate thickness {float(thickness):.12g} {unit}" if thickness is not None else "")
+        + (f"; fixed base: {n_fixed} vertices held at rest (fixed_base.csv): glue or clamp "
+           "the character there" if n_fixed else "")
         + ".</desc>",
     ]
     if stiff is not None:
@@ -853,13 +863,27 @@ def _write_dxf(path: Path, stiff, outline, pins, radius, unit) -> Path:
     return _atomic_write(path, write, ".dxf")
 
 
-def _csv_text(points: np.ndarray, unit: str) -> str:
+def _csv_text(points: np.ndarray, unit: str, index=None, first: str = "index") -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["index", *(f"{c}_{unit}" for c in "xyz"[: points.shape[1]])])
-    for i, p in enumerate(points.tolist()):
-        w.writerow([i, *(_num(c) for c in p)])
+    w.writerow([first, *(f"{c}_{unit}" for c in "xyz"[: points.shape[1]])])
+    for i, p in zip(range(len(points)) if index is None else index, points.tolist()):
+        w.writerow([int(i), *(_num(c) for c in p)])
     return buf.getvalue()
+
+
+def _check_fixed(mesh: Mesh, fixed) -> np.ndarray:
+    """Sorted unique vertex indices of a fixed base (empty for None)."""
+    if fixed is None:
+        return np.zeros(0, dtype=np.int64)
+    f = np.asarray(fixed)
+    if f.size and not np.issubdtype(f.dtype, np.integer):
+        raise ExportError(f"fixed_vertices must be vertex indices, got dtype {f.dtype}")
+    f = np.unique(f.astype(np.int64).ravel())
+    bad = f[(f < 0) | (f >= mesh.n_vertices)]
+    if bad.size:
+        raise ExportError(f"fixed_vertices {_fmt(bad)} are outside [0, {mesh.n_vertices - 1}]")
+    return f
 
 
 # ====================================================================== export
@@ -868,7 +892,8 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
                        material_names: tuple[str, str] = ("soft", "stiff"),
                        pin_hole_diameter: float | None = None,
                        fix_labels: bool = True, single_material: bool = False,
-                       thickness: float | None = None) -> ExportReport:
+                       thickness: float | None = None,
+                       fixed_vertices=None) -> ExportReport:
     """Write the files to fabricate a two-material layout (see the module docstring).
 
     Parameters
@@ -898,6 +923,9 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
         other material has no elements is not a warning.
     thickness : float, optional
         2D: the plate thickness [unit], stated in the SVG drawings' description.
+    fixed_vertices : (f,) int array, optional
+        Rest-mesh vertices of a fixed base (held at rest: glued or clamped when built):
+        ``fixed_base.csv``, and "fixed base: N vertices" in the SVG drawings' description.
 
     Returns
     -------
@@ -916,6 +944,7 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
         raise ExportError(f"unknown length unit {unit!r}; use one of {sorted(_UNITS)}")
     names = check_material_names(material_names)
     points = _check_points(mesh, actuator_points)
+    fixed = _check_fixed(mesh, fixed_vertices)
     if pin_hole_diameter is not None:
         dia = float(pin_hole_diameter)
         if not (math.isfinite(dia) and dia > 0):
@@ -1032,18 +1061,23 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
                 f"cover {measures[names[1]]:.12g}"
             )
         radius = 0.5 * dia
-        svg_outline = _svg_text(mesh, None, outline, points, radius, unit, names, thickness)
+        svg_outline = _svg_text(mesh, None, outline, points, radius, unit, names, thickness,
+                                fixed.size)
         jobs.append(("outline.svg", lambda p: _write_text(p, svg_outline, ".svg")))
         jobs.append(("outline.dxf", lambda p: _write_dxf(p, None, outline, points, radius,
                                                          unit)))
         if stiff:
-            svg = _svg_text(mesh, stiff, outline, points, radius, unit, names, thickness)
+            svg = _svg_text(mesh, stiff, outline, points, radius, unit, names, thickness,
+                            fixed.size)
             jobs.append((f"{names[1]}_regions.svg", lambda p: _write_text(p, svg, ".svg")))
             jobs.append((f"{names[1]}_regions.dxf",
                          lambda p: _write_dxf(p, stiff, outline, points, radius, unit)))
     if points is not None:
         text_csv = _csv_text(points, unit)
         jobs.append(("actuators.csv", lambda p: _write_text(p, text_csv, ".csv")))
+    if fixed.size:
+        fixed_csv = _csv_text(mesh.vertices[fixed], unit, fixed, "vertex")
+        jobs.append(("fixed_base.csv", lambda p: _write_text(p, fixed_csv, ".csv")))
     material = labels.astype(np.int32)
     flipped = np.zeros(mesh.n_cells, dtype=np.int8)
     flipped[relabelled] = 1
@@ -1057,7 +1091,8 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
         for stale in sorted(out.iterdir()):
             if (stale.is_file() and stale.name not in ours
                     and (stale.suffix in (".stl", ".3mf") or stale.name in (
-                        "actuators.csv", "layout.vtu", "outline.svg", "outline.dxf")
+                        "actuators.csv", "fixed_base.csv", "layout.vtu", "outline.svg",
+                        "outline.dxf")
                         or stale.name.endswith(
                         ("_regions.svg", "_regions.dxf")))):
                 warnings.append(f"{stale} is left from an earlier export and does not belong "
@@ -1085,9 +1120,10 @@ def export_fabrication(mesh: Mesh, rho: np.ndarray, out_dir, *, unit: str = "mm"
     lab_ro.setflags(write=False)
     rel_ro = relabelled.astype(np.int64)
     rel_ro.setflags(write=False)
+    fixed.setflags(write=False)
     return ExportReport(files=files, dim=mesh.dim, unit=unit, material_names=names,
                         material=lab_ro, element_counts=counts, volumes=measures,
-                        relabelled=rel_ro, warnings=tuple(warnings))
+                        relabelled=rel_ro, warnings=tuple(warnings), fixed_vertices=fixed)
 
 
 # ====================================================================== readers

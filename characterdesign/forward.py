@@ -407,7 +407,8 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
                    <= 1e-10 * mesh.bbox_size))
     t_done, dt = 0.0, 1.0
     total_it, steps, attempts = 0, 0, 0
-    res = np.inf
+    res = res_t = np.inf
+    t, last_ok = 0.0, None  # the last attempt's load fraction and whether it was accepted
     while t_done < 1.0:
         if attempts and static:
             raise ForwardSolveError(
@@ -416,10 +417,26 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
                 "does not change along the load path, so smaller load steps cannot help",
                 iterations=total_it, residual=res_t, load_fraction=0.0)
         if attempts >= max_load_steps or dt < 1e-6:
+            # Why it stopped and how the last attempt ended (the last accepted step's residual
+            # is below the tolerance by definition: not what failed).
+            why = (f"the load-step limit ({max_load_steps} attempts) was reached"
+                   if attempts >= max_load_steps else
+                   f"the load increment, halved to {dt:.3g}, fell below its minimum 1e-06")
+            if last_ok is None:
+                last = "no load step was attempted"
+            elif last_ok:
+                last = (f"the last attempt, to load fraction {t:.4g}, was accepted (residual "
+                        f"{res_t:.3g} N, tolerance {tol:.3g} N)")
+            elif not np.isfinite(res_t):
+                last = (f"the last attempt, to load fraction {t:.4g}, failed: its predicted "
+                        "state inverted an element")
+            else:
+                last = (f"the last attempt, to load fraction {t:.4g}, failed at residual "
+                        f"{res_t:.3g} N (tolerance {tol:.3g} N)")
             raise ForwardSolveError(
                 f"forward simulation failed at load fraction {t_done:.4g} after {total_it} Newton "
-                f"iterations (residual {res:.3g} N, tolerance {tol:.3g} N)",
-                iterations=total_it, residual=res, load_fraction=t_done)
+                f"iterations: {why}; {last}", iterations=total_it, residual=res_t,
+                load_fraction=t_done)
         attempts += 1
         t = min(1.0, t_done + dt)
         xt = x.copy()
@@ -431,6 +448,7 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
         if ok:
             xt, it, res_t, ok = _newton(pot, xt, free, t, tol, max_iter)
             total_it += it
+        last_ok = bool(ok)
         if ok:
             x, t_done, res = xt, t, res_t
             steps += 1

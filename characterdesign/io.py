@@ -351,7 +351,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         except FileNotFoundError:
             problems.append(f"rest mesh {path} does not exist")
         except ValueError as exc:  # MeshError, MeshFileError
-            problems.append(f"rest mesh {path}: {exc}")
+            problems.append(f"rest mesh {path}: {_without_path(exc, path)}")
         if surface_rest and any(p.startswith("[meshing]") for p in problems):
             problems.append(f"rest surface {path}: not tetrahedralized (fix [meshing] first)")
         elif surface_rest:
@@ -359,7 +359,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                 mesh, tracked, surface_pts, surface_faces = _tets_from_surface(
                     d, path, cfg.get("meshing", {}), found)
             except (ValueError, RuntimeError) as exc:
-                problems.append(f"rest surface {path}: {exc}")
+                problems.append(f"rest surface {path}: {_without_path(exc, path)}")
         if mesh is not None and mesh.dim == 2:
             hits = _crossing_boundary_edges(mesh)
             if hits.size:
@@ -387,23 +387,38 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                         "named by their file names without the extension; rename one")
     n_expected = None
     pose_edges = None  # the rest shape's edges, for the poses' plausibility check
+    # The rest shape's triangles, to tell a user that a pose file's own faces are ignored.
+    rest_faces = None
     if mesh is not None:
         n_expected = tracked.shape[0] if surface_rest else mesh.n_vertices
+        rest_faces = surface_faces if surface_rest else mesh.cells if mesh.dim == 2 else None
+    other_faces = []
     for p in poses:
         path = d / p
         names.append(Path(p).stem)
         try:
-            pts = read_points(path, dim=mesh.dim if mesh is not None else None)
+            # A 2D model's pose is read with its z (None: 2D only if every z is 0), so that
+            # one outside z = 0 is named as such below.
+            pts = read_points(path, dim=3 if mesh is not None and mesh.dim == 3 else None)
         except FileNotFoundError:
             problems.append(f"pose {path} does not exist")
             continue
         except ValueError as exc:
-            problems.append(f"pose {path}: unreadable ({exc})")
+            problems.append(f"pose {path}: unreadable ({_without_path(exc, path)})")
             continue
         if not np.all(np.isfinite(pts)):
             bad = np.flatnonzero(~np.isfinite(pts).all(axis=1))
             problems.append(f"pose {p}: non-finite coordinates at vertices {bad[:10].tolist()}")
             continue
+        if mesh is not None and mesh.dim == 2 and pts.shape[1] == 3:
+            off = np.flatnonzero(pts[:, 2] != 0)
+            problems.append(f"pose {p}: not in the plane z = 0 of the 2D rest mesh: vertex "
+                            f"{off[0]} has z = {pts[off[0], 2]:.4g} ({off.size} of "
+                            f"{len(pts)} vertices off it, max |z| "
+                            f"{np.abs(pts[:, 2]).max():.4g}); set z = 0")
+            continue
+        if rest_faces is not None and _faces_differ(path, rest_faces):
+            other_faces.append(p)
         if n_expected is not None and pts.shape[0] != n_expected:
             what = "rest surface" if surface_rest else "rest mesh"
             problems.append(f"pose {p}: {pts.shape[0]} vertices, but the {what} has "
@@ -414,16 +429,22 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                 pose_edges = _edges(surface_faces if surface_rest else mesh.cells)
             rest_pts = surface_pts if surface_rest else mesh.vertices
             bad_pose = _pose_problems(p, rest_pts, pts, pose_edges,
-                                      None if surface_rest else mesh)
+                                      None if surface_rest else mesh,
+                                      tracked=None if surface_rest else tracked)
             problems.extend(bad_pose)
             if not bad_pose:
                 found.extend(_pose_notes(p, rest_pts, pts, pose_edges,
-                                         None if surface_rest else mesh))
+                                         None if surface_rest else mesh,
+                                         faces=surface_faces if surface_rest else None))
             if surface_rest:
                 targets.append(pts)
             else:
                 full.append(pts)
                 targets.append(pts[tracked])
+    if other_faces:
+        found.append(f"note: pose files {other_faces} have other faces than the rest "
+                     f"{'surface' if surface_rest else 'mesh'}: faces in pose files are "
+                     "ignored; only vertex positions are read (in the rest mesh's order)")
     if targets and len(targets) == len(poses):
         found.append(f"{len(targets)} target poses")
     # ---------------- materials
@@ -575,8 +596,14 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             c = act["count"]
             if (not isinstance(c, list) or len(c) != 2 or not all(_is_int(i) for i in c)
                     or c[0] < 1 or c[0] > c[1]):
+                hint = ""
+                if _is_int(c) and c >= 1:
+                    hint = f": for exactly {c} actuators write count = [{c}, {c}]"
+                elif (isinstance(c, list) and len(c) == 2 and all(_is_int(i) for i in c)
+                      and 1 <= c[1] < c[0]):
+                    hint = f": min first, count = [{c[1]}, {c[0]}]"
                 problems.append(f"[actuators].count must be [min, max] with 1 <= min <= max, "
-                                f"got {c!r}")
+                                f"got {c!r}{hint}")
             else:
                 count = (int(c[0]), int(c[1]))
                 if mesh is not None:  # stage 1 picks among boundary vertices (at most
@@ -630,6 +657,8 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
             found.append(f"{verts.size} user-selected {kind} actuators")
         if count is not None:
             found.append(f"automatic {kind} actuator selection, {count[0]}-{count[1]} actuators")
+        if mesh is not None and kind in ACTUATOR_KINDS:
+            _piece_problems(mesh, kind, verts, count, groups, fixed, problems, found)
     solver = cfg.get("solver", {})
     if not isinstance(solver, dict):
         problems.append("model.toml: [solver] must be a table")
@@ -792,15 +821,23 @@ def _inverted(pose: np.ndarray, mesh: Mesh) -> np.ndarray:
 
 
 def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndarray,
-                   mesh: Mesh | None, *, inverted_frac: float = 0.1, scale_range=(0.5, 2.0),
+                   mesh: Mesh | None, *, tracked: np.ndarray | None = None,
+                   inverted_frac: float = 0.1, scale_range=(0.5, 2.0),
                    torn_ratio: float = 3.0, torn_frac: float = 0.1) -> list[str]:
     """Signs that a pose file does not belong to the rest shape, from the length ratios of
     the rest shape's ``edges`` (its element or surface edges, so that points across a narrow
     gap are not compared): more than ``torn_frac`` of them more than ``torn_ratio`` times
     longer or shorter, unevenly (another vertex order), or all alike and at median outside
     ``scale_range`` (another unit or scale); with ``mesh`` (poses of every vertex) also more
-    than ``inverted_frac`` of the elements inverted. A few inverted elements are left to the
-    design run (skinned keyframes have them at tight joints)."""
+    than ``inverted_frac`` of the elements inverted.
+
+    Otherwise, a few edges more than ``torn_ratio`` times longer, or (with ``mesh``) a few
+    inverted elements, are a problem too where they put a ``tracked`` vertex (default: every
+    vertex, as for a rest surface's own poses) out of place (:func:`_tracked_problems`): the
+    tracked points are the targets, and two swapped or misplaced ones make a target the
+    character cannot reach. At interior vertices only they are left to :func:`_pose_notes`
+    (interior positions only start the solves), as are edges more than ``torn_ratio``
+    times shorter (a tight rig joint)."""
     out = []
     if edges.size:
         _, ratio = _edge_ratios(rest, pose, edges)
@@ -821,28 +858,204 @@ def _pose_problems(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndar
         if bad.size > inverted_frac * mesh.n_cells:
             out.append(f"pose {name}: {bad.size} of {mesh.n_cells} elements are inverted "
                        f"(e.g. {bad[:5].tolist()}): is the vertex order the rest mesh's?")
+    if not out:
+        out.extend(_tracked_problems(name, rest, pose, edges, mesh, tracked, torn_ratio))
     return out
 
 
+def _tracked_problems(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndarray,
+                      mesh: Mesh | None, tracked: np.ndarray | None,
+                      torn_ratio: float) -> list[str]:
+    """:func:`_pose_problems`' check of the tracked vertices: one is out of place if at least
+    half of its edges are more than ``torn_ratio`` times longer than at rest (a swapped or
+    misplaced vertex has all of them), or (with ``mesh``) if it belongs to an inverted
+    element that no such vertex explains (two neighbours on the outline swapped, or a rig
+    folding the outline over). An interior vertex out of place stretches the edges to its
+    boundary neighbours too and inverts elements at them, but leaves most of their edges
+    alone: only noted."""
+    n = len(rest)
+    is_tr = np.ones(n, dtype=bool)
+    if tracked is not None:
+        is_tr = np.zeros(n, dtype=bool)
+        is_tr[np.asarray(tracked, dtype=np.int64)] = True
+    long = np.zeros(0, dtype=np.int64)
+    if edges.size:
+        ok, ratio = _edge_ratios(rest, pose, edges)
+        long = ok[ratio > torn_ratio]
+    degree = np.bincount(edges.ravel(), minlength=n)
+    hits = np.bincount(edges[long].ravel(), minlength=n)
+    moved = (hits > 0) & (2 * hits >= degree)  # (n,) vertices out of place, by their edges
+    culprits = np.flatnonzero(is_tr & moved)
+    inv = np.zeros(0, dtype=np.int64)
+    if mesh is not None:
+        inv = _inverted(pose, mesh)
+        unexplained = inv[~moved[mesh.cells[inv]].any(axis=1)]
+        at = np.unique(mesh.cells[unexplained])
+        culprits = np.union1d(culprits, at[is_tr[at]])
+    if not culprits.size:
+        return []
+    what = []
+    near = np.isin(edges[long], culprits).any(axis=1)
+    if near.any():
+        pairs = edges[long[near]]
+        k = pairs.shape[0]
+        what.append(f"{k} edge{'s' * (k != 1)} at them {'are' if k != 1 else 'is'} more than "
+                    f"{torn_ratio:g}x longer than at rest (e.g. vertex pairs "
+                    f"{pairs[:3].tolist()})")
+    if inv.size:
+        at = inv[np.isin(mesh.cells[inv], culprits).any(axis=1)]
+        if at.size:
+            what.append(f"{at.size} element{'s' * (at.size != 1)} at them "
+                        f"{'are' if at.size != 1 else 'is'} inverted (e.g. {at[:5].tolist()})")
+    kind = "surface" if tracked is None else "boundary"
+    more = f", ... ({culprits.size} in all)" if culprits.size > 10 else ""
+    return [f"pose {name}: {kind} vertices {culprits[:10].tolist()}{more}, which are "
+            f"targets, are out of place: {' and '.join(what)}: swapped or misplaced "
+            "vertices, or a rig folding the outline over? (interior vertices out of place "
+            "are only noted: they only start the solves)"]
+
+
+def _stretches(rest: np.ndarray, cells: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(m, k) principal stretches of the elements (:func:`characterdesign.rigs.
+    principal_stretches`, signed) or of a 3D surface's triangles (in their planes, unsigned)."""
+    from .rigs import principal_stretches
+
+    if cells.shape[1] == rest.shape[1] + 1:
+        return principal_stretches(rest, cells, pose)
+    dm = np.swapaxes(rest[cells[:, 1:]] - rest[cells[:, :1]], 1, 2)  # (m, 3, 2)
+    ds = np.swapaxes(pose[cells[:, 1:]] - pose[cells[:, :1]], 1, 2)
+    F = ds @ np.linalg.pinv(dm)  # (m, 3, 3), rank 2: the map of the triangle's plane
+    return np.linalg.svd(F, compute_uv=False)[:, :2]
+
+
 def _pose_notes(name: str, rest: np.ndarray, pose: np.ndarray, edges: np.ndarray,
-                mesh: Mesh | None, *, torn_ratio: float = 3.0) -> list[str]:
-    """What :func:`_pose_problems` lets pass but a user should see: the rest shape's edges
-    more than ``torn_ratio`` times longer or shorter in the pose, and inverted elements (two
-    swapped vertices, or a tight joint of a skinned keyframe)."""
+                mesh: Mesh | None, *, faces: np.ndarray | None = None,
+                torn_ratio: float = 3.0, stretch_range=(0.6, 1.6)) -> list[str]:
+    """What :func:`_pose_problems` lets pass but a user should see: the range of the
+    principal stretches of the elements (with ``mesh``) or of the surface ``faces``, noted
+    outside ``stretch_range`` (a rig joint collapsing), the rest shape's edges more than
+    ``torn_ratio`` times longer or shorter in the pose, and inverted elements (two swapped
+    interior vertices, or a tight joint of a skinned keyframe)."""
     out = []
+    cells = mesh.cells if mesh is not None else faces
+    if cells is not None and len(cells):
+        s = _stretches(rest, np.asarray(cells), pose)
+        lo, hi = float(s.min()), float(s.max())
+        line = (f"pose {name}: principal stretches {lo:.3g} to {hi:.3g}"
+                + (" (negative: inverted)" if lo < 0 else ""))
+        if lo < stretch_range[0] or hi > stretch_range[1]:
+            bad = np.flatnonzero((s.min(axis=1) < stretch_range[0])
+                                 | (s.max(axis=1) > stretch_range[1]))
+            what = "elements" if mesh is not None else "faces"
+            line = (f"note: {line}, outside [{stretch_range[0]:g}, {stretch_range[1]:g}] in "
+                    f"{bad.size} of {len(s)} {what} (e.g. {bad[:5].tolist()}): extreme local "
+                    "strain (a rig joint collapsing?); silicone targets should stay within it")
+        out.append(line)
     if edges.size:
         ok, ratio = _edge_ratios(rest, pose, edges)
         far = ok[(ratio > torn_ratio) | (ratio < 1.0 / torn_ratio)]
         if far.size:
             out.append(f"note: pose {name}: {far.size} of {len(edges)} edges are more than "
                        f"{torn_ratio:g}x longer or shorter than at rest, e.g. vertex pairs "
-                       f"{edges[far[:3]].tolist()} (swapped vertices?)")
+                       f"{edges[far[:3]].tolist()} (swapped vertices or extreme strain?)")
     if mesh is not None:
         bad = _inverted(pose, mesh)
         if bad.size:
             out.append(f"note: pose {name}: {bad.size} of {mesh.n_cells} elements inverted "
                        f"(e.g. {bad[:5].tolist()})")
     return out
+
+
+def _faces_differ(path: Path, faces: np.ndarray) -> bool:
+    """True if the triangle file ``path`` (OBJ, PLY, OFF) has faces and they are not the
+    triangles ``faces`` (in any order and rotation); False for a file of points only."""
+    from .mesh_io import read_surface
+
+    if path.suffix.lower() not in (".obj", ".ply", ".off"):
+        return False
+    try:
+        _, F = read_surface(path)
+    except (OSError, ValueError):  # no faces (points only), or unreadable: said elsewhere
+        return False
+    if F.shape != faces.shape:
+        return True
+    a = np.unique(np.sort(F, axis=1), axis=0)
+    b = np.unique(np.sort(np.asarray(faces), axis=1), axis=0)
+    return a.shape != b.shape or not np.array_equal(a, b)
+
+
+def _pieces(mesh: Mesh) -> np.ndarray:
+    """(m,) piece number of each element: elements connected through shared vertices."""
+    from scipy.sparse.csgraph import connected_components
+
+    c = mesh.cells
+    k = c.shape[1] - 1
+    rows = np.repeat(c[:, 0], k)
+    cols = c[:, 1:].ravel()
+    g = sp.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(mesh.n_vertices,) * 2)
+    _, labels = connected_components(g, directed=False)
+    # Numbered in the order of their first elements.
+    _, first, inv = np.unique(labels[c[:, 0]], return_index=True, return_inverse=True)
+    rank = np.empty(first.size, dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(first.size)
+    return rank[inv.ravel()]
+
+
+def _piece_problems(mesh: Mesh, kind: str, verts, count, groups: list, fixed: list,
+                    problems: list[str], found: list[str]) -> None:
+    """A rest mesh in several pieces: each needs an actuator, a clamp or a fixed base, or
+    it floats free (the design's re-simulation fails, or stage 1 spends actuators on it). A
+    problem for a user layout, a note for ``count`` (stage 1 chooses the actuators)."""
+    piece = _pieces(mesh)
+    n = int(piece.max()) + 1
+    if n == 1:
+        return
+    nv = mesh.n_vertices
+    vpiece = np.empty(nv, dtype=np.int64)
+    vpiece[mesh.cells.ravel()] = np.repeat(piece, mesh.cells.shape[1])
+
+    def held_by(arrays) -> set:
+        idx = [np.asarray(a, dtype=np.int64).ravel() for a in arrays if a is not None]
+        idx = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+        idx = idx[(idx >= 0) & (idx < nv)]
+        return set(vpiece[idx].tolist())
+
+    base = held_by(fixed)
+    actuated = held_by(([verts] if verts is not None else [])
+                       + (list(groups) if kind == "clamp" else []))
+
+    def describe(k: int) -> str:
+        v = np.unique(mesh.cells[piece == k])
+        centre = 0.5 * (mesh.vertices[v].min(axis=0) + mesh.vertices[v].max(axis=0))
+        return (f"piece {k + 1} ({int(np.count_nonzero(piece == k))} elements, vertices e.g. "
+                f"{v[:5].tolist()}, around {np.round(centre, 3).tolist()})")
+
+    automatic = count is not None and verts is None and not (kind == "clamp" and groups)
+    free = [k for k in range(n) if k not in base and (automatic or k not in actuated)]
+    head = f"the rest mesh is in {n} separate pieces (no vertex in common)"
+    if not free:
+        found.append(f"{head}; each is held by an actuator or the fixed base")
+        return
+    listed = ", ".join(describe(k) for k in free[:5]) + (
+        f", and {len(free) - 5} more" if len(free) > 5 else "")
+    if automatic:
+        found.append(f"note: {head}: every piece needs an actuator, which stage 1 must "
+                     f"choose there, or a fixed base: {listed} "
+                     f"{'has' if len(free) == 1 else 'have'} no fixed-base vertex")
+    else:
+        problems.append(f"{head}; {listed} {'is' if len(free) == 1 else 'are'} held by no "
+                        "actuator or fixed base: it would float free (connect the pieces, "
+                        "or put an actuator or a fixed_boxes box on each)")
+
+
+def _without_path(exc: Exception, path: Path) -> str:
+    """The message of a mesh reader's error without the file name it starts with (the
+    caller names the file)."""
+    msg = str(exc)
+    for prefix in (f"{path}: ", f"{Path(path).resolve()}: "):
+        if msg.startswith(prefix):
+            return msg[len(prefix):]
+    return msg
 
 
 def _outside_ring(ring: dict, X: np.ndarray) -> np.ndarray:
@@ -910,6 +1123,14 @@ def _clamp_groups(act: dict, mesh: Mesh | None, problems: list[str]) -> list[np.
                                 f"(min corner, max corner), got {b!r}")
                 continue
             lo, hi = np.asarray(b[:d], float), np.asarray(b[d:], float)
+            if np.any(lo > hi):
+                order = "[xmin, ymin, xmax, ymax]" if d == 2 else \
+                    "[xmin, ymin, zmin, xmax, ymax, zmax]"
+                axes = ", ".join(f"{'xyz'[i]}min {lo[i]:g} > {'xyz'[i]}max {hi[i]:g}"
+                                 for i in np.flatnonzero(lo > hi))
+                problems.append(f"[actuators].boxes[{k}] = {b!r}: min > max ({axes}); a box is "
+                                f"{order}")
+                continue
             inside = np.flatnonzero(np.all((mesh.vertices >= lo) & (mesh.vertices <= hi), axis=1))
             if inside.size == 0:
                 problems.append(f"[actuators].boxes[{k}] contains no rest vertex")

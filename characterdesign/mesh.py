@@ -131,6 +131,12 @@ class Mesh:
         if bad.size:
             raise MeshError(f"elements {_fmt_indices(bad)} are degenerate (zero volume)")
         bad = np.flatnonzero(vol < 0)
+        if bad.size == c.shape[0] and c.shape[0] > 1:  # the whole mesh, the other way round
+            raise MeshError(
+                "every triangle is clockwise: reverse each face's vertex order" if d == 2 else
+                "every tetrahedron is inverted (left-handed): swap two vertices of each, e.g. "
+                "the last two"
+            )
         if bad.size:
             raise MeshError(
                 f"elements {_fmt_indices(bad)} are inverted (negative "

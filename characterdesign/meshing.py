@@ -28,6 +28,7 @@ from characterdesign.mesh import Mesh, simplex_volumes
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "MAX_ELEMENTS",
     "MeshingError",
     "SurfaceError",
     "SurfaceReport",
@@ -44,6 +45,9 @@ _MAX_SEGMENTS_FOR_INTERSECTION_TEST = 5_000
 _FTETWILD_DEBRIS = "__tracked_surface.stl"
 # A surface face whose area relative to (longest edge)^2 is below this is degenerate.
 _DEGENERATE_RELATIVE_AREA = 1e-12
+# Default cap on the elements a size parameter may ask for (triangles or tetrahedra): a unit
+# slip (edge length 1e-3 on a 10-unit outline: about 2e8 triangles) would fill the memory.
+MAX_ELEMENTS = 2_000_000
 
 
 class SurfaceError(ValueError):
@@ -111,6 +115,15 @@ def _polygon_area(p: np.ndarray) -> float:
     """Signed area of a closed polygon (positive if counter-clockwise) [unit^2]."""
     x, y = p[:, 0], p[:, 1]
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def _check_element_cap(cap, name: str) -> int | None:
+    """``max_triangles`` / ``max_tets``: a positive integer, or None for no cap."""
+    if cap is None:
+        return None
+    if isinstance(cap, bool) or not isinstance(cap, (int, np.integer)) or cap < 1:
+        raise ValueError(f"{name} must be a positive integer or None, got {cap!r}")
+    return int(cap)
 
 
 def _points_in_polygon(q: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -190,6 +203,7 @@ def triangulate_outline(
     max_area: float | None = None,
     edge_length: float | None = None,
     min_angle: float | None = 30.0,
+    max_triangles: int | None = MAX_ELEMENTS,
 ) -> Mesh:
     """Triangulate a 2D region bounded by closed polygons (Shewchuk's Triangle via libigl).
 
@@ -209,6 +223,11 @@ def triangulate_outline(
     min_angle : float or None, default 30
         Smallest triangle angle [degrees], in ``[0, 34]`` (Triangle may not terminate above
         about 34); ``None`` or 0 turns quality refinement off.
+    max_triangles : int or None, default 2,000,000 (:data:`MAX_ELEMENTS`)
+        Refuse, before meshing, a ``max_area`` / ``edge_length`` that asks for more triangles
+        than this (estimated as the region's area over ``max_area``; with the quality
+        constraint Triangle makes about 1.6 times as many): a size in the wrong unit would
+        otherwise fill the memory. Raise it for a really fine mesh; None turns the check off.
 
     Returns
     -------
@@ -221,7 +240,8 @@ def triangulate_outline(
     ValueError
         For a malformed loop (fewer than 3 points, non-finite, zero-length segments,
         self-intersecting or touching loops), a hole outside every outer loop, an outer loop
-        inside another outer loop without a hole between, or bad size parameters.
+        inside another outer loop without a hole between, or bad size parameters (also a
+        size that asks for more than ``max_triangles`` triangles).
     """
     import igl
     import igl.triangle
@@ -246,6 +266,7 @@ def triangulate_outline(
         raise ValueError(f"max_area must be positive and finite, got {max_area!r}")
     if min_angle is not None and not (0 <= min_angle <= 34):
         raise ValueError(f"min_angle must be in [0, 34] degrees, got {min_angle!r}")
+    max_triangles = _check_element_cap(max_triangles, "max_triangles")
 
     _check_no_intersections(loops, names)
     for p, name in zip(loops, names):
@@ -268,6 +289,24 @@ def triangulate_outline(
             raise ValueError(
                 f"{name} lies inside another outer loop without a hole between them; "
                 "merge them into one loop or add the hole"
+            )
+    if max_area is not None and max_triangles is not None:
+        # Before any call of Triangle: the region's area (outer loops at even depth add,
+        # holes at odd depth subtract) over the largest triangle's.
+        region = sum((-1.0) ** int(k) * abs(_polygon_area(p)) for p, k in zip(loops, depth))
+        estimate = region / float(max_area)
+        if estimate > max_triangles:
+            side = math.sqrt(4.0 / math.sqrt(3.0) * float(max_area))
+            allp = np.concatenate(loops)
+            w, h = (allp.max(axis=0) - allp.min(axis=0)).tolist()
+            fits = math.sqrt(4.0 / math.sqrt(3.0) * region / max_triangles)
+            given = (f"edge_length {edge_length:.3g}" if edge_length is not None
+                     else f"max_area {max_area:.3g} (edge length {side:.3g})")
+            raise ValueError(
+                f"{given} would make at least {estimate:.3g} triangles for an outline of "
+                f"{w:.4g} x {h:.4g} (area {region:.4g}), more than max_triangles = "
+                f"{max_triangles}: is the size in the outline's unit? An edge length of at "
+                f"least {fits:.3g} stays below the cap; pass max_triangles=... to allow more"
             )
 
     vertices = np.concatenate(loops)
@@ -568,6 +607,7 @@ def tetrahedralize_surface(
     coarsen: bool = False,
     check: bool = True,
     max_volume_error: float = 0.03,
+    max_tets: int | None = MAX_ELEMENTS,
 ) -> Mesh:
     """Fill a closed triangle surface with tetrahedra (fTetWild via pytetwild).
 
@@ -600,6 +640,11 @@ def tetrahedralize_surface(
         volume by more than this fraction. fTetWild fills what the surface's winding number
         calls inside, so a part whose faces point inward, or a surface nested in another
         one, is lost or filled without a word (the bundled coarse models are 0.02-1.6 % off).
+    max_tets : int or None, default 2,000,000 (:data:`MAX_ELEMENTS`)
+        Refuse, before meshing, a target edge length that asks for more tetrahedra than this
+        (estimated as the enclosed volume over a regular tetrahedron's of that edge,
+        ``e**3 / (6 sqrt 2)``; fTetWild made 0.9-1.4 times that on the bundled models). Raise
+        it for a really fine mesh; None turns the check off.
 
     Returns
     -------
@@ -610,6 +655,8 @@ def tetrahedralize_surface(
     ------
     SurfaceError
         If ``check`` and the surface has problems; the message lists them.
+    ValueError
+        For bad parameters, also an edge length that asks for more than ``max_tets``.
     MeshingError
         If fTetWild fails, returns inverted tetrahedra, or (with ``check``) a mesh whose
         volume is off the surface's by more than ``max_volume_error``.
@@ -623,6 +670,7 @@ def tetrahedralize_surface(
         raise ValueError(f"edge_length must be positive and finite, got {edge_length!r}")
     if not (np.isfinite(epsilon) and epsilon > 0):
         raise ValueError(f"epsilon must be positive, got {epsilon!r}")
+    max_tets = _check_element_cap(max_tets, "max_tets")
     surface_volume = None
     if check:
         report = check_surface(v, f)
@@ -632,6 +680,25 @@ def tetrahedralize_surface(
                 report,
             )
         surface_volume = report.volume
+    if max_tets is not None:
+        size = v.max(axis=0) - v.min(axis=0)
+        diag = float(np.linalg.norm(size))
+        e = float(edge_length) if edge_length is not None else float(edge_length_fac) * diag
+        volume = surface_volume if surface_volume is not None else abs(_signed_volume(v, f))
+        if not volume > 0:  # an unchecked surface that encloses nothing: its box
+            volume = float(np.prod(size))
+        estimate = volume / (e ** 3 / (6.0 * math.sqrt(2.0)))
+        if estimate > max_tets:
+            fits = (6.0 * math.sqrt(2.0) * volume / max_tets) ** (1.0 / 3.0)
+            given = (f"edge_length {e:.3g}" if edge_length is not None
+                     else f"edge_length_fac {edge_length_fac:g} (edge length {e:.3g})")
+            raise ValueError(
+                f"{given} would make about {estimate:.3g} tetrahedra for a surface of "
+                f"{' x '.join(f'{x:.4g}' for x in size.tolist())} (diagonal {diag:.4g}, "
+                f"volume {volume:.4g}), more than max_tets = {max_tets}: is the size in the "
+                f"surface's unit? An edge length of at least {fits:.3g} (edge_length_fac "
+                f"{fits / diag:.3g}) stays below the cap; pass max_tets=... to allow more"
+            )
 
     import pytetwild
 

@@ -9,6 +9,7 @@ materials (stage 3: a two-material layout), each warm-started from the one befor
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import re
@@ -274,7 +275,10 @@ class StageRecord:
     ``rho`` is the per-element material weight of the stage's solution and ``build_seconds``
     the problem's build time. A record restored from a checkpoint (``restored``) has
     ``problem`` None (casadi functions are not stored; every result is), and its details have
-    no ``problem`` either.
+    no ``problem`` either. ``config`` is the stage's resolved settings as it ran
+    (:func:`stage_settings`: the stage config dataclass's fields and the solver name; a user
+    layout's solver settings), design.json's ``stages[i].config``; None in a record of an
+    older version.
     """
 
     name: str
@@ -288,12 +292,14 @@ class StageRecord:
     rho: np.ndarray | None = None
     build_seconds: float = float("nan")
     restored: bool = False
+    config: dict | None = None
 
 
-def _record(name, problem, result, errors, resim, terms, seconds, details=None) -> StageRecord:
+def _record(name, problem, result, errors, resim, terms, seconds, details=None,
+            config=None) -> StageRecord:
     return StageRecord(name, problem, result, errors, resim, tuple(terms), seconds, details,
                        rho=np.asarray(problem.rho(result.z), float),
-                       build_seconds=float(problem.build_seconds))
+                       build_seconds=float(problem.build_seconds), config=config)
 
 
 @dataclass(frozen=True, eq=False)
@@ -406,6 +412,91 @@ def stage_config(model: Model, table: str, cls, **fixed):
     return cls(**cfg)
 
 
+def _stage_dataclass(model: Model, stage: str, solver: str):
+    """The config dataclass a stage runs with (``stage``: ``actuation``, ``locations`` or
+    ``materials``; ``solver`` the stage's, :func:`_stage_solver`), or None for a user layout
+    (no stage-1 config)."""
+    from .stages import Stage1Config, Stage2Config, Stage3Config
+
+    if stage == "actuation":
+        if model.actuator_count is None:
+            return None
+        return stage_config(model, "stage1", Stage1Config, count=model.actuator_count,
+                            solver=solver)
+    if stage == "locations":
+        return stage_config(model, "stage2", Stage2Config, solver=solver)
+    return stage_config(model, "stage3", Stage3Config)
+
+
+def _user_layout_settings(model: Model, solver: str, options: dict) -> dict:
+    """A user layout's solver settings: the solver, its options (``tol``, ...), the start
+    (``[solver].start``) and the target homotopy's steps; strings also the strings' solver."""
+    from .stages import Stage1Config
+
+    start = model.solver.get("start", "equilibrium")
+    # Clamps default to the direct solve: linear blends of positions under large end-cap
+    # rotations are not poses of the bar (on a coarse question mark the t = 0.5 step did not
+    # converge in 500 iterations).
+    steps = int(model.solver.get("homotopy_steps",
+                                 1 if model.actuator_kind == "clamp" or start == "equilibrium"
+                                 else 4))
+    out = {"solver": solver, "options": dict(options), "start": start, "homotopy_steps": steps}
+    if model.actuator_kind == "string":
+        out["string_solver"] = model.config.get("stage1", {}).get("string_solver",
+                                                                  Stage1Config.string_solver)
+    return out
+
+
+def _json_safe(obj):
+    """``obj`` as JSON data: tuples and arrays as lists, numpy scalars as Python ones, any
+    other object as its text (a non-finite float stays: :func:`design_json` writes it as
+    null)."""
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if obj is None or isinstance(obj, (str, bool, int, float)):
+        return obj
+    return str(obj)
+
+
+def stage_settings(model: Model, stage: str, solver: str, options: dict | None = None) -> dict:
+    """The resolved settings of one stage as :func:`design_model` runs it, as JSON data
+    (design.json's ``stages[i].config``): ``solver`` (the stage's solver name) and every
+    field of its config dataclass (``dataclasses.asdict`` of the Stage1Config, Stage2Config or
+    Stage3Config, code defaults included); a user layout (no stage-1 config) its solver
+    settings only (:func:`_user_layout_settings`: ``solver``, ``options``, ``start``,
+    ``homotopy_steps``, strings also ``string_solver``)."""
+    cfg = _stage_dataclass(model, stage, solver)
+    if cfg is None:
+        return _json_safe(_user_layout_settings(model, solver, options or {}))
+    return _settings_of(cfg, solver)
+
+
+def _settings_of(cfg, solver: str) -> dict:
+    """A stage config dataclass and its solver name as :func:`stage_settings` gives them."""
+    return {"solver": solver, **_json_safe(dataclasses.asdict(cfg))}
+
+
+@functools.cache
+def code_digest() -> str:
+    """20 hex digits of SHA-256 over the package's own source files (every
+    ``characterdesign/**/*.py``, by relative path and content): computed once per process.
+    Part of the checkpoint key (:func:`stage_key`) and of a sweep run's key, so that a result
+    computed by other code is not reused when the version number was not bumped; written to
+    design.json as ``code_digest``."""
+    import hashlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(p.relative_to(root).as_posix().encode() + b"\0")
+        h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()[:20]
+
+
 def actuator_terms_with_solution(terms, values: dict, n_poses: int, dim: int) -> list:
     """Copies of the actuator terms starting from a solution's actuation (for the next stage)."""
     out = []
@@ -462,17 +553,30 @@ def _digest(h, obj) -> None:
         h.update(json.dumps(obj, sort_keys=True, default=str).encode())
 
 
-def stage_key(model: Model, solver: str, options: dict, stages: list[str]) -> str:
+def stage_key(model: Model, solver: str, options: dict, stages: list[str], *,
+              configs: list | None = None) -> str:
     """The checkpoint key of the last of ``stages``: a hash of everything its result depends
-    on (package version, mesh, targets, the model's settings without the tables of later
-    stages, solver and options, the stages run so far). The settings enter both as the TOML
-    table and as the resolved :class:`~characterdesign.io.Model` fields the stages use
-    (materials, thickness, actuators, clamps, fixed groups, ring, gravity, solver), so a model
-    changed in Python (``dataclasses.replace``) does not restore another model's checkpoint."""
+    on (package version and source, :func:`code_digest`; mesh, targets, the model's settings
+    without the tables of later stages, solver and options, the stages run so far and their
+    resolved settings). The settings enter both as the TOML table and as the resolved
+    :class:`~characterdesign.io.Model` fields the stages use (materials, thickness, actuators,
+    clamps, fixed groups, ring, gravity, solver), so a model changed in Python
+    (``dataclasses.replace``) does not restore another model's checkpoint; and as each
+    stage's config dataclass (:func:`stage_settings`), code defaults included, so a changed
+    default (``Stage3Config.k_soft``) does not either.
+
+    ``configs`` : the :func:`stage_settings` of each of ``stages`` as run (what
+    :func:`design_model` passes: each with its own solver); default: resolved here, the last
+    stage with ``solver`` and ``options``, the earlier ones with their own solver keys."""
     import hashlib
 
     from . import __version__
 
+    if configs is None:
+        default = model.solver.get("name", "ipopt-gn")
+        configs = [stage_settings(model, s, solver, options) if k == len(stages) - 1
+                   else stage_settings(model, s, _stage_solver(model, s, None, default))
+                   for k, s in enumerate(stages)]
     later = [STAGE_TABLES[n] for n in STAGE_TABLES if n not in stages]
     cfg = {k: v for k, v in model.config.items()
            if k not in later and k not in ("stages", "name", "description")}
@@ -482,9 +586,9 @@ def stage_key(model: Model, solver: str, options: dict, stages: list[str]) -> st
                 model.thickness, model.actuator_kind, model.actuator_vertices,
                 model.actuator_count, list(model.clamp_groups), list(model.fixed_groups),
                 model.ring, model.gravity, model.solver]
-    for part in (__version__, model.mesh.vertices, model.mesh.cells, model.targets,
-                 model.full_targets, model.tracked, cfg, resolved, solver, options,
-                 list(stages)):
+    for part in (__version__, code_digest(), model.mesh.vertices, model.mesh.cells,
+                 model.targets, model.full_targets, model.tracked, cfg, resolved, solver,
+                 options, list(stages), list(configs)):
         _digest(h, part)
     return h.hexdigest()[:20]
 
@@ -735,10 +839,13 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
     runners = {"actuation": _stage_actuation, "locations": _stage_locations,
                "materials": _stage_materials}
     records: list[StageRecord] = []
+    settings: list[dict] = []  # each stage's resolved settings, as it runs (stage_settings)
     for i, stage in enumerate(wanted):
         stage_solver = _stage_solver(model, stage, solver, name)
         user_layout = stage == "actuation" and model.actuator_count is None
-        key = stage_key(model, stage_solver, opts if user_layout else {}, wanted[:i + 1])
+        stage_opts = opts if user_layout else {}
+        settings.append(stage_settings(model, stage, stage_solver, stage_opts))
+        key = stage_key(model, stage_solver, stage_opts, wanted[:i + 1], configs=settings)
         if checkpoint_dir is not None and not restart:
             had = _checkpoint_path(checkpoint_dir, i, stage).exists()
             rec = load_checkpoint(checkpoint_dir, i, stage, key)
@@ -812,26 +919,21 @@ def _stage_solver(model: Model, stage: str, solver: str | None, name: str) -> st
 def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> StageRecord:
     if model.actuator_count is not None:
         x0 = _initial_positions(model, fem)
-        from .stages import Stage1Config, initial_actuation
+        from .stages import initial_actuation
 
-        st1 = initial_actuation(fem, model.targets, model.tracked,
-                                stage_config(model, "stage1", Stage1Config,
-                                             count=model.actuator_count, solver=name),
+        cfg1 = _stage_dataclass(model, "actuation", name)
+        st1 = initial_actuation(fem, model.targets, model.tracked, cfg1,
                                 x_init=x0, progress=progress, other_terms=base,
                                 ring=model.ring if model.actuator_kind == "string" else None)
         terms = (dist, st1.pins, *base)
         return _record("initial_actuation", st1.problem, st1.result,
                        pose_errors(model, st1.result.x),
-                       resimulate(fem, model, st1.problem, st1.result, terms), terms, 0.0, st1)
+                       resimulate(fem, model, st1.problem, st1.result, terms), terms, 0.0, st1,
+                       config=_settings_of(cfg1, name))
     act = (ClampActuators(model.clamp_groups) if model.actuator_kind == "clamp"
            else PinActuators(model.actuator_vertices))
-    # Clamps default to the direct solve: linear blends of positions under large end-cap
-    # rotations are not poses of the bar (on a coarse question mark the t = 0.5 step did not
-    # converge in 500 iterations).
-    start = model.solver.get("start", "equilibrium")
-    steps = int(model.solver.get("homotopy_steps",
-                                 1 if model.actuator_kind == "clamp" or start == "equilibrium"
-                                 else 4))
+    layout = _user_layout_settings(model, name, opts)
+    start, steps = layout["start"], layout["homotopy_steps"]
     if start == "equilibrium":
         def x_init():
             return _equilibrium_start(model, fem, [act, *base], progress)
@@ -843,23 +945,23 @@ def _stage_actuation(model, fem, name, opts, base, dist, records, progress) -> S
     if model.actuator_kind == "string":
         # The user's places become strings (anchors and tensions from the pin solve), so the
         # stage-1 layout is one strings can realize.
-        from .stages import Stage1Config, strings_at_points, strings_from_pins
+        from .stages import strings_at_points, strings_from_pins
 
         q = act.forces(result.values, model.mesh.n_vertices, model.n_poses, fem.dim)
         anchors, tens = strings_from_pins(act.weight_matrix(model.mesh.n_vertices), q,
                                           result.x, model.ring)
-        string_solver = model.config.get("stage1", {}).get("string_solver",
-                                                           Stage1Config.string_solver)
         problem, result, act = strings_at_points(
             fem, model.targets, model.tracked, act.rest_positions(model.mesh.vertices),
-            anchors, tens, result.x, model.ring, solver=string_solver, other_terms=base)
+            anchors, tens, result.x, model.ring, solver=layout["string_solver"],
+            other_terms=base)
         msg = f"strings at the user's places: E_d {result.distance:.4g}"
         log.info(msg)
         if progress is not None:
             progress(msg)
     terms = (dist, act, *base)
     return _record("user_layout", problem, result, pose_errors(model, result.x),
-                   resimulate(fem, model, problem, result, terms), terms, 0.0)
+                   resimulate(fem, model, problem, result, terms), terms, 0.0,
+                   config=_json_safe(layout))
 
 
 def _equilibrium_start(model: Model, fem: FemModel, actuators: list, progress=None):
@@ -982,10 +1084,11 @@ def solve_with_target_homotopy(fem: FemModel, model: Model, actuators: list, sol
 
 
 def _stage_locations(model, fem, name, opts, base, dist, records, progress) -> StageRecord:
-    from .stages import Stage2Config, actuator_locations
+    from .stages import actuator_locations
 
     prev = records[-1]
-    cfg2 = stage_config(model, "stage2", Stage2Config, solver=name)
+    cfg2 = _stage_dataclass(model, "locations", name)
+    config = _settings_of(cfg2, name)
     if model.actuator_kind == "string":
         from .stages import string_locations
 
@@ -1004,24 +1107,26 @@ def _stage_locations(model, fem, name, opts, base, dist, records, progress) -> S
     if st2.accepted:
         terms = (dist, st2.pins, *base)
         return _record("locations", st2.problem, st2.result, pose_errors(model, st2.result.x),
-                       resimulate(fem, model, st2.problem, st2.result, terms), terms, 0.0, st2)
+                       resimulate(fem, model, st2.problem, st2.result, terms), terms, 0.0, st2,
+                       config=config)
     # Keep the previous layout, but record the attempt and why it was not taken.
-    return dataclasses.replace(prev, name="locations", details=st2, restored=False)
+    return dataclasses.replace(prev, name="locations", details=st2, restored=False,
+                               config=config)
 
 
 def _stage_materials(model, fem, name, opts, base, dist, records, progress) -> StageRecord:
-    from .stages import Stage3Config, material_optimization
+    from .stages import material_optimization
 
     prev = records[-1]
     acts = actuator_terms_with_solution(prev.terms, prev.result.values, model.n_poses, fem.dim)
-    st3 = material_optimization(fem, model.targets, model.tracked, acts,
-                                stage_config(model, "stage3", Stage3Config),
+    cfg3 = _stage_dataclass(model, "materials", name)
+    st3 = material_optimization(fem, model.targets, model.tracked, acts, cfg3,
                                 x_init=prev.result.x, start=prev.result,
                                 progress=progress)
     terms = (dist, *acts)
     return _record("materials", st3.problem, st3.result, pose_errors(model, st3.result.x),
                    resimulate(st3.problem.fem, model, st3.problem, st3.result, terms), terms,
-                   0.0, st3)
+                   0.0, st3, config=_settings_of(cfg3, name))
 
 
 def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:
@@ -1080,6 +1185,8 @@ def design_dict(run: DesignRun) -> dict:
                "solver": {**r.to_dict(), "build_seconds": st.build_seconds},
                "resimulation": st.resim,
                "wall_seconds": st.seconds, "restored": bool(st.restored)}
+        if st.config is not None:  # the settings it ran with (a record of an older version:
+            rec["config"] = st.config  # none)
         if st.name == "initial_actuation":
             rec["stage1"] = _stage1_dict(st.details)
         elif st.name == "locations":
@@ -1095,7 +1202,12 @@ def design_dict(run: DesignRun) -> dict:
         elif st.name == "materials":
             rec["stage3"] = _stage3_dict(st.details)
         stages.append(rec)
-    out = {"schema": "characterdesign.design/1", "model": m.name, "unit": m.unit,
+    from . import __version__
+
+    out = {"schema": "characterdesign.design/1", "version": __version__,
+           # The package source that made it (pipeline.code_digest): runs of equal versions
+           # but other code differ here.
+           "code_digest": code_digest(), "model": m.name, "unit": m.unit,
            "size": m.size, "dim": m.mesh.dim,
            # 2D: the plate's thickness (the depth to cut or cast) [unit]; 3D: None.
            "thickness": m.thickness if m.mesh.dim == 2 else None,
@@ -1131,11 +1243,22 @@ def design_dict(run: DesignRun) -> dict:
 
 
 def _stage1_dict(st) -> dict:
+    path = [{"k_sparse": p.k_sparse, "n_active": p.n_active, "active": p.active.tolist(),
+             "distance": p.distance, "objective": p.objective, "success": p.success,
+             "iterations": _path_iterations(p), "seconds": p.seconds} for p in st.path]
+    k = getattr(st, "k_sparse", None)  # None in a record of an older version
     return {"status": st.status, "in_range": st.in_range, "n_solves": st.n_solves,
-            "seconds": st.seconds, "candidates": st.candidates.tolist(),
-            "path": [{"k_sparse": p.k_sparse, "n_active": p.n_active,
-                      "active": p.active.tolist(), "distance": p.distance,
-                      "objective": p.objective, "success": p.success} for p in st.path]}
+            "seconds": st.seconds, "k_sparse": None if k is None else float(k),
+            # every solve of the stage: each k_sparse's eps steps and the debias solve
+            "total_iterations": sum(p["iterations"] for p in path) + int(st.result.iterations),
+            "candidates": st.candidates.tolist(), "path": path}
+
+
+def _path_iterations(p) -> int:
+    """Solver iterations of a stage-1 path point over its eps steps (an older version's point:
+    those of its last step)."""
+    it = getattr(p, "iterations", None)
+    return int(it if it is not None else p.result.iterations)
 
 
 def actuator_points(terms, mesh) -> np.ndarray | None:
@@ -1266,7 +1389,9 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
                              # vertices); 3D: manifold shells need relabelling.
                              fix_labels=m.mesh.dim == 3,
                              single_material=run.final.name != "materials",
-                             thickness=m.thickness if m.mesh.dim == 2 else None)
+                             thickness=m.thickness if m.mesh.dim == 2 else None,
+                             fixed_vertices=(np.concatenate(m.fixed_groups) if m.fixed_groups
+                                             else None))
     if rep.relabelled.size:
         log.warning("fabrication export relabelled %d elements to get manifold shells; "
                     "the fabricated layout differs from the optimized one there",
@@ -1276,7 +1401,8 @@ def write_results(run: DesignRun, out_dir, *, render: bool = True) -> Path:
                         "relabelled_elements": rep.relabelled.tolist(),
                         "warnings": list(rep.warnings),
                         "element_counts": rep.element_counts,
-                        "volumes": rep.volumes}
+                        "volumes": rep.volumes,
+                        "fixed_base_vertices": rep.fixed_vertices.tolist()}
     if render:
         from .viz import render_design, write_report
 

@@ -153,7 +153,12 @@ class Stage1Config:
 
 @dataclass(frozen=True, eq=False)
 class PathPoint:
-    """One solved k_sparse: active count, E_d [unit^2], regularized objective, solver status."""
+    """One solved k_sparse: active count, E_d [unit^2], regularized objective, solver status.
+
+    ``result`` is the last eps step's solve (what the point's values are); ``iterations`` the
+    solver iterations of all its eps steps and ``seconds`` their wall time [s] (problem
+    builds included); None and NaN in a point of an older version.
+    """
 
     k_sparse: float
     n_active: int
@@ -163,6 +168,8 @@ class PathPoint:
     success: bool
     group_norms: np.ndarray
     result: SolveResult = field(repr=False)
+    iterations: int | None = None
+    seconds: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -181,6 +188,7 @@ class Stage1Result:
     seconds : wall time; n_solves : NLP solves (all eps steps and the debias solve).
     problem, pins : the debias problem and its actuator term (PinActuators, or for strings
         a SlidingStrings term with fixed locations).
+    k_sparse : the selected path point's k_sparse (None in a result of an older version).
     """
 
     vertices: np.ndarray
@@ -194,6 +202,7 @@ class Stage1Result:
     n_solves: int
     problem: object = None
     pins: object = None
+    k_sparse: float | None = None
 
 
 def select_candidates(mesh, candidates=None, max_candidates: int = 300) -> np.ndarray:
@@ -276,6 +285,7 @@ class _SparsityPath:
         off = np.zeros(cand.size, bool) if off is None else np.isin(np.arange(cand.size), off)
         res = None
         F0 = fem.force_scale
+        t0, iterations = time.perf_counter(), 0
         for step, eps in enumerate(cfg.eps_schedule):
             pins = self.candidates(np.flatnonzero(off) if off.any() else None)
             reg = SparseForces(pins, k, alpha=cfg.alpha, eps=eps)
@@ -284,6 +294,7 @@ class _SparsityPath:
             res = solve(prob, cfg.string_solver if self.ring is not None else cfg.solver,
                         warm_start=warm)
             self.n_solves += 1
+            iterations += int(res.iterations)
             warm = res
             norms = self._norms(res)
             if step + 1 < len(cfg.eps_schedule):  # the last step's line follows below
@@ -308,7 +319,8 @@ class _SparsityPath:
                                 & ~np.isin(cand, self.held))
         pt = PathPoint(k_sparse=k, n_active=int(active.size), active=cand[active],
                        distance=res.distance, objective=res.objective, success=res.success,
-                       group_norms=norms, result=res)
+                       group_norms=norms, result=res, iterations=iterations,
+                       seconds=time.perf_counter() - t0)
         self.path.append(pt)
         self.note(f"stage 1: k_sparse {k:.3g}: {active.size} active actuators, "
                   f"E_d {res.distance:.4g} ({'converged' if res.success else res.status})")
@@ -448,7 +460,7 @@ def initial_actuation(fem: FemModel, targets: np.ndarray, tracked, config: Stage
         vertices=sel, forces=forces,
         result=deb, path=path, candidates=cand, in_range=nmin <= found.n_active <= nmax,
         status=status, seconds=time.perf_counter() - t0, n_solves=n_solves, problem=prob,
-        pins=pins_sel)
+        pins=pins_sel, k_sparse=found.k_sparse)
 
 
 def _crowded_pairs(mesh, vertices: np.ndarray, max_pairs: int = 5) -> str:

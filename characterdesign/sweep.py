@@ -15,15 +15,22 @@ A run is :func:`~characterdesign.pipeline.design_model` on
 ``load_model(model_dir, overrides=...)`` for one point of the grids' cartesian product. The
 sweep folder holds::
 
-    runs.parquet    one row per run (rebuilt from runs/*.json, never edited in place)
+    runs.parquet    one row per run (rebuilt from runs/*.json, never edited in place), of
+                    every sweep into the folder
     runs/KEY.json   a run's summary: overrides, status, error, per-stage errors, actuator
-                    count, iterations, times
+                    count, iterations, times, the settings each stage ran with
     runs/KEY.npz    its arrays: final x per pose, actuator rest positions, positions and
                     forces per pose, rho after stage 3, and the design.json text
-    sweep.json      the last sweep's model folder, grids and stages
+    sweep.json      the last sweep's model folder, model hash, code digest, grids, stages
+                    and run keys
 
 KEY is a hash of the run's full config: the content of the model folder's files that
-model.toml names, the overrides, the stages and the package version. Every file is written to
+model.toml names, the overrides, the stages, the package version and the digest of its source
+(:func:`characterdesign.pipeline.code_digest`: a run of other code is not reused when the
+version number was not bumped). :func:`read_sweep` and ``sweep-plot`` show the runs of the last
+sweep (the keys in sweep.json) by default, not those of an edited model or of older code that
+the folder also holds (``all_runs=True``, ``--all-runs``: every run; the ``model_hash``,
+``model_dir`` and ``code_digest`` columns tell them apart). Every file is written to
 a temporary file and then ``os.replace``'d, the summary last, so a summary exists only for a
 finished run. A rerun skips keys whose summary exists: an interrupted sweep resumes where it
 stopped; a failed run (an exception in the run, e.g. the ValueError of a negative weight) is
@@ -65,10 +72,17 @@ __all__ = ["parse_value", "parse_grid", "grid_product", "check_override_keys", "
            "run_key", "with_override_files", "run_sweep", "read_sweep", "rebuild_table",
            "plot_sweep", "add_sweep_parsers", "STATUSES"]
 
-STATUSES = ("ok", "out_of_range", "not_converged", "failed")
-"""Run statuses: every stage converged and re-simulated to the optimizer's poses; the same,
-but stage 1 ended outside [actuators].count (``in_range`` False); finished but some stage did
-not converge or re-simulate; an exception stopped the run (its message is in ``error``)."""
+STATUSES = ("ok", "budget_stopped", "out_of_range", "not_converged", "failed")
+"""Run statuses, the first that applies from the end: ``failed``, an exception stopped the run
+(its message is in ``error``); ``not_converged``, finished but some stage did not converge or
+re-simulate; ``out_of_range``, stage 1 ended outside [actuators].count (``in_range`` False);
+``budget_stopped``, stage 3's time budget (``[stage3].max_seconds``) ended or cut its k_mat
+continuation (``stopped[materials]`` says how, ``chosen[materials]`` which layout won);
+``ok``, none of these: every stage converged and re-simulated to the optimizer's poses."""
+
+# Stage 3's ``stopped`` begins so when its time budget ended or cut the continuation
+# (stages.material_optimization).
+_BUDGET_STOP = "the time budget ("
 
 SUMMARY_SCHEMA = "characterdesign.sweep-run/1"
 TABLE = "runs.parquet"
@@ -319,13 +333,21 @@ def _canonical(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=True)
 
 
-def run_key(model_digest: str, overrides: Mapping, stages=None, version: str | None = None) -> str:
-    """The key of one run: 16 hex digits of SHA-256 over its full config."""
+def run_key(model_digest: str, overrides: Mapping, stages=None, version: str | None = None,
+            code: str | None = None) -> str:
+    """The key of one run: 16 hex digits of SHA-256 over its full config (``version``: the
+    package version, ``code``: the digest of its source, :func:`~characterdesign.pipeline.
+    code_digest`; by default this process's)."""
     if version is None:
         from . import __version__ as version
+    if code is None:
+        from .pipeline import code_digest
+
+        code = code_digest()
     cfg = {"model": model_digest,
            "overrides": {k: _key_value(_jsonable(v)) for k, v in overrides.items()},
-           "stages": list(stages) if stages is not None else None, "version": version}
+           "stages": list(stages) if stages is not None else None, "version": version,
+           "code": code}
     return hashlib.sha256(_canonical(cfg).encode()).hexdigest()[:16]
 
 
@@ -366,18 +388,34 @@ def _write_json(path: Path, obj) -> None:
 # One run (executed on a worker)
 
 
-def _stage_iterations(st) -> int:
-    """Solver iterations of a stage: its final solve, plus stage 1's path solves; stage 3's
-    total over its outer steps."""
-    det = st.details
-    total = getattr(det, "total_iterations", None)
-    if total is not None:
-        return int(total)
-    it = int(st.result.iterations)
-    for p in getattr(det, "path", None) or []:
-        r = getattr(p, "result", None)
-        it += int(getattr(r, "iterations", 0) or 0)
-    return it
+def _stage_iterations(st, rec: dict) -> int:
+    """Solver iterations of a stage (``rec`` its design.json entry): stage 1's total (every
+    eps step of every k_sparse, and the debias solve), stage 2's rounds (and the strings'
+    start solve, when stage 2 made it), stage 3's total over its outer steps; a user layout's
+    solve."""
+    if "stage1" in rec:
+        return int(rec["stage1"]["total_iterations"])
+    if "stage3" in rec:
+        return int(rec["stage3"]["total_iterations"])
+    if "stage2" in rec:  # a start given by stage 1 is stage 1's solve: not counted again
+        return (sum(int(r["iterations"]) for r in rec["stage2"]["rounds"]
+                    if r["round"] != "start")
+                + int(st.details.start.iterations if getattr(st.details, "start", None)
+                      is not None else 0))
+    return int(st.result.iterations)
+
+
+def _budget_stopped(stopped: str) -> bool:
+    """Whether stage 3's ``stopped`` text says its time budget ended the continuation."""
+    return str(stopped or "").startswith(_BUDGET_STOP)
+
+
+def _config_columns(stage: str, config: dict) -> dict:
+    """``config[STAGE].FIELD`` columns of a stage's resolved settings (design.json's
+    ``stages[i].config``): numbers, strings, booleans and None as they are, lists and tables
+    as JSON text."""
+    return {f"config[{stage}].{k}": (json.dumps(v) if isinstance(v, (list, dict)) else v)
+            for k, v in config.items()}
 
 
 def _actuator_count(acts: dict) -> int:
@@ -402,7 +440,7 @@ def _summary_of(run) -> tuple[dict, dict]:
     total_it = 0
     for st, rec in zip(run.stages, d["stages"]):
         s = st.name
-        it = _stage_iterations(st)
+        it = _stage_iterations(st, rec)
         total_it += it
         row[f"max_error[{s}]"] = max(e["max"] for e in st.errors)
         row[f"mean_error[{s}]"] = float(np.mean([e["mean"] for e in st.errors]))
@@ -418,11 +456,16 @@ def _summary_of(run) -> tuple[dict, dict]:
             row[f"in_range[{s}]"] = bool(rec["stage1"]["in_range"])
             row[f"n_solves[{s}]"] = int(rec["stage1"]["n_solves"])
             row[f"note[{s}]"] = str(rec["stage1"]["status"])
+            k = rec["stage1"]["k_sparse"]  # the selected path point's
+            row[f"k_sparse[{s}]"] = float("nan") if k is None else float(k)
         if "stage2" in rec:
             row[f"accepted[{s}]"] = bool(rec["stage2"]["accepted"])
         if "stage3" in rec:
             row[f"binary[{s}]"] = bool(rec["stage3"]["binary"])
             row[f"stiff_elements[{s}]"] = int(rec["stage3"]["stiff_elements"])
+            row[f"stopped[{s}]"] = str(rec["stage3"]["stopped"] or "")  # "": not stopped
+            row[f"chosen[{s}]"] = str(rec["stage3"]["chosen"] or "")
+        row.update(_config_columns(s, rec.get("config") or {}))
     final = d["stages"][-1]
     row["n_actuators"] = _actuator_count(final["actuators"])
     row["max_error"] = max(e["max"] for e in run.errors)
@@ -437,6 +480,8 @@ def _summary_of(run) -> tuple[dict, dict]:
     row["solver"] = final["solver"]["name"]
     row["design_seconds"] = float(run.seconds)
     row["resim_ok"] = bool(run.resim["ok"])
+    row["budget_stopped"] = any(_budget_stopped(rec["stage3"]["stopped"])
+                                for rec in d["stages"] if "stage3" in rec)
     arrays = {"x": np.asarray(run.result.x)}  # (n_poses, n, d) [unit]
     acts = final["actuators"]
     if "rest_positions" in acts:
@@ -478,7 +523,8 @@ def _run_one(spec: dict) -> dict:
         row, arrays = _summary_of(run)
         rec["metrics"].update(row)
         rec["status"] = ("not_converged" if not run.ok else
-                         "out_of_range" if row.get("in_range") is False else "ok")
+                         "out_of_range" if row.get("in_range") is False else
+                         "budget_stopped" if row["budget_stopped"] else "ok")
         _atomic_stream(runs / f"{spec['key']}.npz", lambda fh: np.savez_compressed(fh, **arrays))
     except Exception as exc:  # a failed run is a result: recorded, the sweep goes on
         rec["error"] = f"{type(exc).__name__}: {exc}"
@@ -531,6 +577,11 @@ def _table(recs: Iterable[dict]):
         row.update({k: _cell(r["overrides"].get(k)) for k in okeys})
         row.update({k: v for k, v in r["metrics"].items() if k not in row})
         row["version"] = r["config"].get("version")
+        # What keyed the run: which model folder, its content's hash, the package source's
+        # digest (runs of an edited model or of other code differ here).
+        row["model_dir"] = r["config"].get("model_dir")
+        row["model_hash"] = r["config"].get("model_hash")
+        row["code_digest"] = r["config"].get("code_digest")
         row["started_at"] = r.get("started_at")
         row["worker"] = r.get("worker")
         rows.append(row)
@@ -575,20 +626,45 @@ def rebuild_table(out_dir):
     return _write_table(out, _read_summaries(out).values())
 
 
-def read_sweep(out_dir):
+def read_sweep(out_dir, *, all_runs: bool = False):
     """The runs table of a sweep folder (a pandas.DataFrame, one row per finished run); rebuilt
-    from the run summaries if ``runs.parquet`` is missing or does not list every run."""
+    from the run summaries if ``runs.parquet`` is missing or does not list every run.
+
+    By default only the runs of the folder's last sweep (the keys its ``sweep.json`` lists:
+    that sweep's grid on the model and code as they were then), not those of an earlier sweep
+    of an edited model, of other code or of another grid that the folder also holds
+    (``runs.parquet`` lists them all; their ``model_hash``, ``model_dir`` and ``code_digest``
+    columns tell them apart). ``all_runs=True``: every run; so also without a sweep.json."""
     import pandas as pd
 
     out = Path(out_dir)
     recs = _read_summaries(out)
+    df = None
     if (out / TABLE).is_file():
         df = pd.read_parquet(out / TABLE)
-        if set(df["key"]) == set(recs):
-            return df
-    if not recs and not (out / RUNS).is_dir():
-        raise FileNotFoundError(f"{out} is not a sweep folder (no {RUNS}/ and no {TABLE})")
-    return _write_table(out, recs.values())
+        if set(df["key"]) != set(recs):
+            df = None
+    if df is None:
+        if not recs and not (out / RUNS).is_dir():
+            raise FileNotFoundError(f"{out} is not a sweep folder (no {RUNS}/ and no {TABLE})")
+        df = _write_table(out, recs.values())
+    if all_runs:
+        return df
+    try:
+        keys = json.loads((out / MANIFEST).read_text())["keys"]
+    except FileNotFoundError:
+        log.warning("%s has no %s: every run is listed", out, MANIFEST)
+        return df
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        log.warning("%s is unreadable (%s): every run is listed", out / MANIFEST, exc)
+        return df
+    mine = df[df["key"].isin(list(keys))].reset_index(drop=True)
+    mine.attrs = dict(df.attrs)
+    if len(mine) < len(df):
+        log.info("%s: %d of %d runs are of other sweeps (another model version, code or grid) "
+                 "and are left out (all_runs=True or --all-runs lists them)", out,
+                 len(df) - len(mine), len(df))
+    return mine
 
 
 # ---------------------------------------------------------------------------------------------
@@ -688,6 +764,7 @@ def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_work
     """
     from . import __version__
     from .io import load_model
+    from .pipeline import code_digest
 
     model_dir = Path(model_dir).resolve()
     out = Path(out_dir).resolve()
@@ -697,20 +774,25 @@ def run_sweep(model_dir, grids, out_dir, *, scheduler: str | None = None, n_work
     stages = list(stages) if stages is not None else None
     base = load_model(model_dir)  # validates the folder (and caches a 3D tet mesh) once
     digest = model_hash(model_dir)
+    code = code_digest()
     config = {"model_dir": str(model_dir), "model_hash": digest, "stages": stages,
-              "version": __version__, "model": base.name, "unit": base.unit}
+              "version": __version__, "code_digest": code, "model": base.name,
+              "unit": base.unit}
     specs: dict[str, dict] = {}
     for ov in combos:
         ov = {k: _jsonable(v) for k, v in ov.items()}
-        key = run_key(with_override_files(model_dir, digest, ov), ov, stages, __version__)
+        key = run_key(with_override_files(model_dir, digest, ov), ov, stages, __version__,
+                      code)
         specs.setdefault(key, {"key": key, "overrides": ov, "config": config,
                                "model_dir": str(model_dir), "out_dir": str(out)})
     recs = _read_summaries(out)
     others = sorted({r.get("config", {}).get("model") or "?" for r in recs.values()
                      if r.get("config", {}).get("model_hash") != digest})
     if others:
-        log.warning("%s also holds runs of another model or model version (%s): its table "
-                    "lists them too", out, ", ".join(others))
+        log.warning("%s also holds runs of another model or model version (%s): %s lists "
+                    "them too (column model_hash); read_sweep and sweep-plot show this "
+                    "sweep's runs only unless asked for all (all_runs=True, --all-runs)",
+                    out, ", ".join(others), TABLE)
     todo = [k for k in specs
             if k not in recs or (retry_failed and recs[k]["status"] == "failed")]
     if check_runs:
@@ -784,11 +866,20 @@ def _wide(values) -> bool:
     return v.size > 0 and v.min() > 0 and v.max() / v.min() > 10
 
 
+# Hollow markers of the finished runs that are not ok (failed runs: a red x at the bottom).
+_STATUS_MARKERS = {"budget_stopped": "v", "out_of_range": "^", "not_converged": "D"}
+
+
 def plot_sweep(table, out_png, *, x: str | None = None, y: str = "max_error",
                count: str = "n_actuators", group: str | None = None,
                title: str | None = None) -> Path:
     """Error and actuator count against a swept weight, and error against actuator count
     (the paper's Fig. 3): a PNG written atomically with matplotlib's Agg canvas.
+
+    The lines (and the coloured points) are the ``ok`` runs only; a finished run of another
+    status (``budget_stopped``, ``out_of_range``, ``not_converged``) is a hollow marker of its
+    own in the legend, a ``failed`` one a red x at the bottom; the title counts the runs per
+    status.
 
     Parameters
     ----------
@@ -825,8 +916,13 @@ def plot_sweep(table, out_png, *, x: str | None = None, y: str = "max_error",
         log.warning("%d runs have no %s (another sweep's, in the same folder): not drawn",
                     int(missing.sum()), x)
         df = df[~missing]
-    done = df[df["status"] != "failed"]
+    done = df[df["status"] != "failed"]  # every run with results (the axes' scales)
+    ok = df[df["status"] == "ok"]
     failed = df[df["status"] == "failed"]
+    order = {s: i for i, s in enumerate(STATUSES)}
+    # Finished runs that are not ok: points of their own, never on the lines.
+    others = [(s, done[done["status"] == s])
+              for s in sorted(set(done["status"]) - {"ok"}, key=lambda s: order.get(s, 99))]
     xs_all = df[x].dropna().tolist()
     numeric = _numeric(xs_all)
     cats = sorted(set(map(str, xs_all))) if not numeric else None
@@ -839,13 +935,21 @@ def plot_sweep(table, out_png, *, x: str | None = None, y: str = "max_error",
     FigureCanvasAgg(fig)
     ax, ax_r = fig.subplots(1, 2)
     ax_n = ax.twinx()
-    groups = [(None, done)] if group is None else list(done.groupby(group, dropna=False))
+    groups = [(None, ok)] if group is None else list(ok.groupby(group, dropna=False))
     for i, (gv, part) in enumerate(groups):
+        if part.empty:  # no ok run: no line (and no legend entry)
+            continue
         part = part.sort_values(x, key=xpos)
         label = "" if gv is None else f"{group}={gv}"
         ax.plot(xpos(part[x]), part[y], "o-", color=f"C{i}", label=f"{y} {label}".strip())
         ax_n.plot(xpos(part[x]), part[count], "s--", color=f"C{i}", alpha=0.5, ms=4,
                   label=f"{count} {label}".strip())
+    for s, part in others:  # hollow, one marker per status
+        mk = _STATUS_MARKERS.get(s, "X")
+        ax.plot(xpos(part[x]), part[y], linestyle="none", marker=mk, mfc="none", mec="k",
+                ms=8, label=f"{s} ({len(part)})")
+        ax_n.plot(xpos(part[x]), part[count], linestyle="none", marker=mk, mfc="none",
+                  mec="0.5", ms=5)
     if len(failed):  # at the bottom of the axes
         fx = xpos(failed[x].dropna())
         ax.plot(fx, np.full(len(fx), 0.03), "x", color="red", ms=8,
@@ -863,12 +967,18 @@ def plot_sweep(table, out_png, *, x: str | None = None, y: str = "max_error",
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax_n.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
-    cx = xpos(done[x]).to_numpy()
+    cx = xpos(ok[x]).to_numpy()
     norm = (LogNorm(cx.min(), cx.max()) if numeric and _wide(cx) and cx.size
             else Normalize(*(cx.min(), cx.max()) if cx.size else (0, 1)))
-    sc = ax_r.scatter(done[count], done[y], c=cx, cmap="viridis", norm=norm, s=36)
+    sc = ax_r.scatter(ok[count], ok[y], c=cx, cmap="viridis", norm=norm, s=36,
+                      label=f"ok ({len(ok)})" if len(ok) else None)
+    for s, part in others:
+        ax_r.scatter(part[count], part[y], marker=_STATUS_MARKERS.get(s, "X"),
+                     facecolors="none", edgecolors="k", s=48, label=f"{s} ({len(part)})")
+    if others:
+        ax_r.legend(fontsize=7, loc="best")
     cb = fig.colorbar(sc, ax=ax_r)
-    cb.set_label(x)
+    cb.set_label(f"{x} (ok runs)")
     if not numeric:
         cb.set_ticks(range(len(cats)), labels=cats)
     ax_r.set_xlabel(count)
@@ -878,8 +988,10 @@ def plot_sweep(table, out_png, *, x: str | None = None, y: str = "max_error",
         ax_r.set_yscale("log")
     model = done["model"].dropna().iloc[0] if "model" in done and done["model"].notna().any() \
         else ""
-    fig.suptitle(title or f"{model}: sweep over {x} ({len(done)} runs"
-                 f"{f', {len(failed)} failed' if len(failed) else ''})")
+    counts = df["status"].value_counts().to_dict()
+    per_status = ", ".join(f"{counts[s]} {s}" for s in sorted(counts,
+                                                                key=lambda s: order.get(s, 99)))
+    fig.suptitle(title or f"{model}: sweep over {x} ({len(df)} runs: {per_status})")
     fig.tight_layout()
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
@@ -915,6 +1027,9 @@ def add_sweep_parsers(sub) -> None:
     s.set_defaults(func=_cmd_sweep)
     p = sub.add_parser("sweep-plot", help="plot error and actuator count vs a swept weight")
     p.add_argument("sweep_dir")
+    p.add_argument("--all-runs", action="store_true",
+                   help="every run in the folder, not only the last sweep's (sweep.json): "
+                        "also those of an edited model or of other code")
     p.add_argument("--x", help="swept column (default: the first varied override)")
     p.add_argument("--y", default="max_error", help="error column (default max_error)")
     p.add_argument("--out", help="image (default SWEEP_DIR/sweep.png)")
@@ -1004,7 +1119,7 @@ def _cmd_sweep_plot(args) -> int:
     import sys
 
     try:
-        table = read_sweep(args.sweep_dir)
+        table = read_sweep(args.sweep_dir, all_runs=args.all_runs)
         out = plot_sweep(table, args.out or Path(args.sweep_dir) / "sweep.png", x=args.x,
                          y=args.y)
     except (FileNotFoundError, ValueError) as exc:

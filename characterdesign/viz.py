@@ -1,8 +1,10 @@
 """Off-screen renders of a design (pyvista) and the results report (``report.html``).
 
 Paper style: the rest shape coloured by material (soft blue, stiff grey), simulated poses in
-blue over the target poses in red, pins as arrows, strings as lines to their anchors. 3D
-models are viewed with y up from the front (+z), slightly from the right and above.
+blue over the target poses in red, pins as arrows, strings as lines to their anchors. A fixed
+base (``[actuators].fixed_boxes``: vertices held at rest, to be glued or clamped) is drawn as
+orange squares. 3D models are viewed with y up from the front (+z), slightly from the right
+and above.
 """
 
 from __future__ import annotations
@@ -19,10 +21,29 @@ from .materials import MATERIAL_COLOURS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["actuator_summary", "render_design", "write_report"]
+__all__ = ["actuator_summary", "fixed_base_vertices", "render_design", "write_report"]
 
 SOFT, STIFF = MATERIAL_COLOURS
 TARGET = "#d04a4a"
+FIXED = "#e69f00"  # the fixed base's vertices (orange squares)
+
+
+def fixed_base_vertices(run) -> np.ndarray:
+    """Sorted rest-mesh vertices of a design's fixed base (its fixed clamps; else the
+    model's ``fixed_groups``), empty without one."""
+    from .actuators import ClampActuators
+
+    groups = [g for t in run.terms if isinstance(t, ClampActuators) and t.fixed
+              for g in t.groups] or list(getattr(run.model, "fixed_groups", []) or [])
+    if not groups:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(np.concatenate([np.asarray(g, dtype=np.int64).ravel() for g in groups]))
+
+
+def _add_fixed_base(plotter, points) -> None:
+    if len(points):
+        plotter.add_points(_pad3(points), color=FIXED, point_size=9,
+                           render_points_as_spheres=False)  # squares: not a pin
 
 
 def _grid(mesh, x=None):
@@ -98,7 +119,11 @@ def render_design(run, out_dir) -> list[Path]:
     if acts_rest:
         p.add_points(_pad3(np.concatenate(acts_rest)), color="black", point_size=12,
                      render_points_as_spheres=True)
-    p.add_text(f"{m.name}: rest shape (soft blue, stiff grey)", font_size=10, color="black")
+    fixed = fixed_base_vertices(run)
+    _add_fixed_base(p, mesh.vertices[fixed])
+    legend = "soft blue, stiff grey" + ("; black dots: pins" if acts_rest else "") + (
+        f"; orange squares: fixed base ({fixed.size} vertices)" if fixed.size else "")
+    p.add_text(f"{m.name}: rest shape ({legend})", font_size=10, color="black")
     path = out / "render_rest.png"
     _save(p, path, mesh.dim)
     files.append(path)
@@ -109,6 +134,7 @@ def render_design(run, out_dir) -> list[Path]:
         p.add_mesh(_grid(mesh, xi), color=SOFT, opacity=0.85)
         p.add_points(_pad3(m.targets[i]), color=TARGET, point_size=5,
                      render_points_as_spheres=True)
+        _add_fixed_base(p, xi[fixed])
         for t in run.terms:
             if isinstance(t, PinActuators):
                 W = t.weight_matrix(mesh.n_vertices)
@@ -148,9 +174,10 @@ def actuator_summary(terms, mesh) -> str:
 
 
 def write_report(run, out_dir, images: list[Path], fabrication: dict | None = None) -> Path:
-    """``report.html``: Table 1 (errors per stage and pose), Table 2 (elements, actuators,
-    time), the fabrication files (``fabrication``: design.json's ``fabrication`` entry) and
-    the renders."""
+    """``report.html``: Table 1 (errors per stage and pose), Table 2 (elements, actuators
+    and the fixed base's vertex count, time), the fabrication files (``fabrication``:
+    design.json's ``fabrication`` entry, and the fixed base to glue or clamp) and the
+    renders."""
     out = Path(out_dir)
     m = run.model
     esc = html.escape
@@ -161,6 +188,9 @@ def write_report(run, out_dir, images: list[Path], fabrication: dict | None = No
                     f"</tr>")
     head = "".join(f"<th>{esc(n)}</th>" for n in m.pose_names)
     acts = actuator_summary(run.terms, m.mesh)
+    fixed = fixed_base_vertices(run)
+    if fixed.size:
+        acts += f"; fixed base: {fixed.size} vertices"
     ok = "all stages converged and re-simulated" if run.ok else "NOT all stages verified"
     # The stages' own times (a stage restored from a checkpoint: when it was computed).
     stage_s = sum(st.seconds for st in run.stages)
@@ -190,8 +220,11 @@ def write_report(run, out_dir, images: list[Path], fabrication: dict | None = No
         depth = (f" Plate thickness {m.thickness:g} {esc(m.unit)}."
                  if m.mesh.dim == 2 and m.thickness is not None else "")
         stl = "; STL in mm" if m.mesh.dim == 3 else ""
+        base = (f" Fixed base: {fixed.size} vertices held at rest (the rest vertices in "
+                "[actuators].fixed_boxes; orange in render_rest.png): glue or clamp the "
+                "character there." if fixed.size else "")
         fab = (f"<h2>Fabrication</h2><p>Files in fabrication/ (model unit {esc(m.unit)}"
-               f"{stl}).{depth}</p><table><tr><th>material</th><th>elements</th>"
+               f"{stl}).{depth}{esc(base)}</p><table><tr><th>material</th><th>elements</th>"
                f"<th>{measure} [{esc(m.unit)}^{power}]</th></tr>{mats}</table><ul>{files}</ul>"
                + (f"<p>Export warnings:</p><ul>{warn}</ul>" if warn else ""))
     imgs = "".join(f'<figure><img src="{esc(quote(p.name))}" width="600"><figcaption>'

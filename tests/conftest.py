@@ -1,5 +1,7 @@
 """Shared fixtures: small structured meshes and FEM models."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -76,8 +78,6 @@ def write_pinned_bar_model(d, toml: str, *, nx: int = 8, pin_points=([0, 4], [40
     """A model folder with a 40 x 8 mm bar of 2 x nx x 2 triangles posed by pins held at
     planted displacements (forward-simulated, so the targets are reachable); ``toml`` is the
     model.toml text (rest.obj, pose1.obj, pose2.obj, ...)."""
-    from pathlib import Path
-
     from characterdesign.forward import Loading, simulate
     from characterdesign.mesh_io import write_obj
 
@@ -95,3 +95,44 @@ def write_pinned_bar_model(d, toml: str, *, nx: int = 8, pin_points=([0, 4], [40
         write_obj(d / f"pose{k + 1}.obj", np.c_[x, z], mesh.cells)
     (d / "model.toml").write_text(toml)
     return d
+
+
+def pinned_bar_toml(name: str, stages: str) -> str:
+    """model.toml of :func:`write_pinned_bar_model`'s bar: stage 1 picks 1-3 pins (silicone,
+    VeroClear as the stiff material, ipopt-gn); ``stages`` the TOML list's items."""
+    return f"""name = "{name}"
+unit = "mm"
+rest = "rest.obj"
+poses = ["pose1.obj", "pose2.obj"]
+thickness = 5.0
+stages = [{stages}]
+[materials]
+soft = "silicone"
+stiff = "veroclear"
+[actuators]
+kind = "pin"
+count = [1, 3]
+[solver]
+name = "ipopt-gn"
+"""
+
+
+BAR2D = Path(__file__).resolve().parents[1] / "models" / "bar2d"
+
+
+@pytest.fixture
+def bar(tmp_path):
+    """A copy of the bundled bar2d model folder."""
+    import shutil
+
+    d = tmp_path / "bar2d"
+    shutil.copytree(BAR2D, d)
+    return d
+
+
+def edit_model_toml(d, old: str, new: str) -> None:
+    """Replace ``old`` (which must occur) by ``new`` in the model.toml of folder ``d``."""
+    p = Path(d) / "model.toml"
+    text = p.read_text()
+    assert old in text
+    p.write_text(text.replace(old, new))

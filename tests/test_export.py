@@ -411,3 +411,30 @@ def test_files_of_an_earlier_export_are_named(tmp_path):
     stale = sorted(w.split(" is left")[0].rsplit("/", 1)[1] for w in rep.warnings
                    if "earlier export" in w)
     assert stale == ["actuators.csv", "plastic_regions.dxf", "plastic_regions.svg"], rep.warnings
+
+
+def test_a_fixed_base_is_listed_in_the_fabrication_files(tmp_path):
+    """A fixed base (the rest vertices held at rest, to be glued or clamped): fixed_base.csv
+    lists its vertices with their rest positions, the SVG drawings' description says
+    "fixed base: N vertices", the report keeps them; nothing is drawn (a cutter would cut
+    it). Without one there is no fixed_base.csv."""
+    import csv
+
+    mesh = grid2d(4, 2, 8.0, 4.0)
+    base = np.flatnonzero(mesh.vertices[:, 1] == 0.0)  # the bottom row
+    rep = export_fabrication(mesh, np.zeros(mesh.n_cells), tmp_path / "a", unit="mm",
+                             fixed_vertices=base[::-1])
+    assert rep.fixed_vertices.tolist() == base.tolist()
+    rows = list(csv.reader(rep.files["fixed_base.csv"].open()))
+    assert rows[0] == ["vertex", "x_mm", "y_mm"]
+    assert [int(r[0]) for r in rows[1:]] == base.tolist()
+    np.testing.assert_array_equal(np.array([r[1:] for r in rows[1:]], dtype=float),
+                                  mesh.vertices[base])
+    svg = rep.files["outline.svg"].read_text()
+    assert f"fixed base: {base.size} vertices held at rest (fixed_base.csv)" in svg
+    assert svg.count("<circle") == 0
+    rep = export_fabrication(mesh, np.zeros(mesh.n_cells), tmp_path / "b")
+    assert "fixed_base.csv" not in rep.files and rep.fixed_vertices.size == 0
+    assert "fixed base" not in rep.files["outline.svg"].read_text()
+    with pytest.raises(ExportError, match=r"fixed_vertices 99 are outside \[0, 14\]"):
+        export_fabrication(mesh, np.zeros(mesh.n_cells), tmp_path / "c", fixed_vertices=[99])

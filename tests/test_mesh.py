@@ -313,3 +313,21 @@ def _divergence_check_loose(m: Mesh) -> None:
     c = m.vertices[m.boundary_facets].mean(axis=1)
     flux = (m.facet_sizes[:, None] * m.facet_normals * c).sum(axis=0)
     np.testing.assert_allclose(flux, m.volumes.sum(), rtol=1e-8)
+
+
+def test_a_clockwise_mesh_is_named_as_a_whole():
+    """Every triangle clockwise (a mesh exported the other way round): one instruction instead
+    of the list 0, 1, 2, ...; the same for a mesh of left-handed tetrahedra. One inverted
+    element among others is still named by index."""
+    m = square_mesh(3)
+    with pytest.raises(MeshError, match=r"^every triangle is clockwise: reverse each face's "
+                                        r"vertex order$"):
+        Mesh(m.vertices, m.cells[:, ::-1])
+    c = cube_mesh(2)
+    with pytest.raises(MeshError, match=r"^every tetrahedron is inverted \(left-handed\): "
+                                        r"swap two vertices of each"):
+        Mesh(c.vertices, c.cells[:, [0, 1, 3, 2]])
+    cells = m.cells.copy()
+    cells[4] = cells[4, ::-1]
+    with pytest.raises(MeshError, match=r"elements 4 are inverted \(negative area\)"):
+        Mesh(m.vertices, cells)

@@ -359,3 +359,60 @@ def test_decimate_keeps_a_closed_surface():
     np.testing.assert_allclose(r.volume, polyhedron_volume(v, f), rtol=0.1)
     with pytest.raises(ValueError, match="target_faces"):
         decimate_surface(v, f, 2)
+
+
+# ====================================================================== size caps
+def _no_meshing(*args, **kwargs):
+    raise AssertionError("the mesher ran although the size asks for too many elements")
+
+
+def test_edge_length_asking_for_too_many_triangles_is_refused_before_meshing(monkeypatch):
+    """A 10 x 10 square at edge length 0.2 asks for 100 / (sqrt(3) / 4 * 0.04) = 5774
+    triangles: above max_triangles=1000 it is refused before Triangle runs (a unit slip,
+    edge length 1e-3, would ask for 2.3e8 and fill the memory), naming the estimate, the
+    edge length and the outline's size; the default cap refuses the unit slip the same way."""
+    import igl.triangle
+
+    square = [(0.0, 0.0), (10.0, 0.0), (10.0, 10.0), (0.0, 10.0)]
+    monkeypatch.setattr(igl.triangle, "triangulate", _no_meshing)
+    with pytest.raises(ValueError, match=r"2\.31e\+08 triangles.*max_triangles = 2000000"):
+        triangulate_outline(square, edge_length=1e-3)  # refused long before Triangle
+    with pytest.raises(ValueError, match=r"edge_length 0\.2 would make at least 5\.77e\+03 "
+                                         r"triangles for an outline of 10 x 10 .*"
+                                         r"max_triangles = 1000"):
+        triangulate_outline(square, edge_length=0.2, max_triangles=1000)
+    with pytest.raises(ValueError, match=r"max_area 0\.01 .*1e\+04 triangles"):
+        triangulate_outline(square, max_area=0.01, max_triangles=1000)
+    with pytest.raises(ValueError, match="max_triangles must be a positive integer"):
+        triangulate_outline(square, edge_length=1.0, max_triangles=0)
+
+
+def test_triangle_estimate_subtracts_the_holes():
+    """A 10 x 10 frame around an 8 x 8 hole has area 36: at edge length 0.5 it asks for
+    36 / 0.108 = 333 triangles, below a cap of 500 that the full square (924) exceeds; the
+    mesh made stays within Triangle's usual 1.6 times the estimate."""
+    square = np.array([(0.0, 0.0), (10.0, 0.0), (10.0, 10.0), (0.0, 10.0)])
+    hole = np.array([(1.0, 1.0), (1.0, 9.0), (9.0, 9.0), (9.0, 1.0)])
+    with pytest.raises(ValueError, match="at least 924 triangles"):
+        triangulate_outline(square, edge_length=0.5, max_triangles=500)
+    m = triangulate_outline(square, [hole], edge_length=0.5, max_triangles=500)
+    assert m.volumes.sum() == pytest.approx(36.0, rel=1e-12)
+    assert 333 < m.n_cells < 2 * 333
+    assert triangulate_outline(square, edge_length=0.5, max_triangles=None).n_cells > 500
+
+
+def test_tet_edge_length_asking_for_too_many_tets_is_refused_before_meshing(sphere,
+                                                                            monkeypatch):
+    """The coarse unit icosphere (volume 3.66) at edge length fac 0.01 (of its diagonal
+    3.46) asks for 3.66 / (0.0346^3 / (6 sqrt 2)) = 7.5e5 tets: above max_tets=1000 it is
+    refused before fTetWild runs, with the edge length that fits."""
+    import pytetwild
+
+    v, f = sphere
+    monkeypatch.setattr(pytetwild, "tetrahedralize", _no_meshing)
+    with pytest.raises(ValueError, match=r"edge_length 0\.001 would make about 3\.1e\+10"):
+        tetrahedralize_surface(v, f, edge_length=1e-3, check=False)  # the default cap
+    with pytest.raises(ValueError, match=r"edge_length_fac 0\.01 \(edge length 0\.0346\) "
+                                         r"would make about 7\.47e\+05 tetrahedra.*"
+                                         r"max_tets = 1000.*edge_length_fac 0\.0907"):
+        tetrahedralize_surface(v, f, edge_length_fac=0.01, max_tets=1000)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import edit_model_toml
 
 from characterdesign.cli import main
 from characterdesign.io import ModelError, load_model, validate_model
@@ -15,18 +16,7 @@ from characterdesign.pipeline import design_model
 BAR = Path(__file__).resolve().parents[1] / "models" / "bar2d"
 
 
-@pytest.fixture
-def bar(tmp_path):
-    d = tmp_path / "bar2d"
-    shutil.copytree(BAR, d)
-    return d
-
-
-def _edit(d: Path, old: str, new: str) -> None:
-    p = d / "model.toml"
-    text = p.read_text()
-    assert old in text
-    p.write_text(text.replace(old, new))
+_edit = edit_model_toml
 
 
 def test_bundled_model_is_valid():
@@ -1088,14 +1078,15 @@ def test_cli_logging_leaves_a_configured_logging_alone(monkeypatch):
 
 
 def test_validate_notes_what_it_lets_pass(bar, capsys):
-    """A pose with two swapped vertex pairs passes (below the 10 % refusal) but is noted; a
-    mesh 1000x too small for its unit and a plate thicker than the character are noted; a
-    top-level key inside a table gets a hint; model.toml's own path names the folder."""
+    """A pose with two swapped interior vertex pairs passes (below the 10 % refusal) but is
+    noted; a mesh 1000x too small for its unit and a plate thicker than the character are
+    noted; a top-level key inside a table gets a hint; model.toml's own path names the
+    folder."""
     from characterdesign.mesh_io import read_mesh, write_obj
 
     m = read_mesh(bar / "rest.obj")
     pose = read_mesh(bar / "pose1.obj").vertices.copy()
-    pose[[10, 50]] = pose[[50, 10]]
+    pose[[15, 50]] = pose[[50, 15]]  # interior: a swap with boundary vertex 10 is refused
     pose[[60, 120]] = pose[[120, 60]]
     write_obj(bar / "pose1.obj", np.c_[pose, np.zeros(len(pose))], m.cells)
     rep = validate_model(bar)

@@ -346,7 +346,8 @@ def test_table_reads_back_with_pandas_and_plots(failing_sweep, tiny, scheduler, 
                "--scheduler", scheduler])
     text = capsys.readouterr().out
     assert rc == 1 and "[1/" not in text
-    assert "3 runs: 2 ok, 0 out_of_range, 0 not_converged, 1 failed" in text and "k_init must be > 0" in text
+    assert "3 runs: 2 ok, 0 budget_stopped, 0 out_of_range, 0 not_converged, 1 failed" in text
+    assert "k_init must be > 0" in text
     assert "max_error" in text  # the table
     rc = main(["-q", "sweep", str(tiny), "--grid", "stage1.k_init=1e-3,-1,1e-1", "--out",
                str(out), "--scheduler", scheduler])
