@@ -129,14 +129,18 @@ def build(out_dir, coarse: bool = False, tets=None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     V, F = surface(GRID[bool(coarse)])
     fac = EDGE[bool(coarse)] / float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
-    if tets is None:
-        tets = tetrahedralize_surface(V, F, edge_length_fac=fac)
     # The rig applied to the tets: none inverted, and (on the full mesh, which resolves the
-    # bend) stretches a silicone bar can take.
-    s = principal_stretches(tets.vertices, tets.cells, rig(tets.vertices))
+    # bend) stretches a silicone bar can take. fTetWild's mesh differs from run to run, and
+    # about 1 in 12 coarse ones (~240 tets) has a tet the bend inverts: up to 5 tries.
     lo, hi = (0.0, np.inf) if coarse else (0.6, 1.6)
-    if s.min() <= lo or s.max() > hi:
+    for _ in range(5 if tets is None else 1):
+        mesh = tetrahedralize_surface(V, F, edge_length_fac=fac) if tets is None else tets
+        s = principal_stretches(mesh.vertices, mesh.cells, rig(mesh.vertices))
+        if lo < s.min() and s.max() <= hi:
+            break
+    else:
         raise ValueError(f"pose: stretches {s.min():.3f}-{s.max():.3f} leave [{lo}, {hi}]")
+    tets = mesh
     write_mesh_vtu(out / "rest_tets.vtu", tets)
     write_obj(out / "pose1.obj", rig(tets.vertices))
     _write_text(out / "model.toml", MODEL_TOML.format(edge=EDGE[bool(coarse)]))
