@@ -33,7 +33,8 @@ A model folder holds::
     [meshing]                         # optional, for a surface rest shape
     edge_length_fac = 0.05            # also epsilon (1e-3), coarsen (false) and
     cache = "rest_tets.vtu"           # max_volume_error (0.03: the tets' volume vs the
-                                      # surface's, see meshing.tetrahedralize_surface)
+                                      # surface's, see meshing.tetrahedralize_surface),
+                                      # max_tets (2000000; 0: no cap; checked before meshing)
     [fabrication]                     # optional, 2D
     pin_hole_diameter = 1.6           # [unit]; default 2 % of the size
 
@@ -82,7 +83,8 @@ TABLE_KEYS = {
     "actuators": {"kind", "vertices", "count", "groups", "boxes", "fixed_boxes", "ring"},
     "actuators.ring": {"centre", "radius", "normal"},
     "solver": {"name", "tol", "start", "homotopy_steps"},
-    "meshing": {"edge_length_fac", "epsilon", "coarsen", "cache", "max_volume_error"},
+    "meshing": {"edge_length_fac", "epsilon", "coarsen", "cache", "max_volume_error",
+                "max_tets"},
     "fabrication": {"pin_hole_diameter"},
     "gravity": {"acceleration"},
 }
@@ -1157,6 +1159,19 @@ def _meshing_settings(meshing: dict) -> dict:
             "coarsen": bool(meshing.get("coarsen", False))}
 
 
+def _max_tets(meshing: dict) -> int | None:
+    """``[meshing] max_tets``: the cap on the estimated tetrahedron count that
+    :func:`~characterdesign.meshing.tetrahedralize_surface` checks before it runs fTetWild
+    (default :data:`~characterdesign.meshing.MAX_ELEMENTS`; 0: no cap, TOML has no None). A
+    cap, not a setting of the tetrahedra: it is not in the cache record."""
+    from .meshing import MAX_ELEMENTS
+
+    cap = meshing.get("max_tets", MAX_ELEMENTS)
+    if isinstance(cap, bool) or not isinstance(cap, int) or cap < 0:
+        raise ValueError(f"[meshing] max_tets must be an integer >= 0 (0: no cap), got {cap!r}")
+    return cap or None
+
+
 def tet_cache_record(surface: Path, meshing: dict) -> dict:
     """What a cached tetrahedralization was made from: the surface file (its name and a
     SHA-256 of its bytes) and the meshing settings. Stored next to the cache as
@@ -1246,7 +1261,8 @@ def _tets_from_surface(d: Path, path: Path, meshing: dict, found: list[str]):
     s = _meshing_settings(meshing)
     mesh = tetrahedralize_surface(V, F, edge_length_fac=s["edge_length_fac"],
                                   epsilon=s["epsilon"], coarsen=s["coarsen"],
-                                  max_volume_error=float(meshing.get("max_volume_error", 0.03)))
+                                  max_volume_error=float(meshing.get("max_volume_error", 0.03)),
+                                  max_tets=_max_tets(meshing))
     write_tet_cache(cache, mesh, path, meshing)
     found.append(f"tetrahedralized the rest surface; cached as {cache.name}"
                  + (f" (replacing a cache made before a change of {why})" if why else ""))

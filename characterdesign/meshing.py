@@ -697,7 +697,8 @@ def tetrahedralize_surface(
                 f"{' x '.join(f'{x:.4g}' for x in size.tolist())} (diagonal {diag:.4g}, "
                 f"volume {volume:.4g}), more than max_tets = {max_tets}: is the size in the "
                 f"surface's unit? An edge length of at least {fits:.3g} (edge_length_fac "
-                f"{fits / diag:.3g}) stays below the cap; pass max_tets=... to allow more"
+                f"{fits / diag:.3g}) stays below the cap; pass max_tets=... (a model's "
+                "[meshing] max_tets) to allow more"
             )
 
     import pytetwild

@@ -604,6 +604,22 @@ def test_tet_cache_is_made_again_when_its_surface_or_settings_change(tmp_path):
                for p in rep.problems), rep.problems
 
 
+def test_meshing_max_tets_caps_the_tetrahedralization(tmp_path):
+    d = tmp_path / "box3d"
+    _write_surface_model(d)
+    # edge_length_fac 0.1 of the 30 x 6 x 6 box asks for ~300 tets: refused before meshing.
+    rep = validate_model(d, overrides={"meshing.max_tets": 50})
+    assert not (d / "rest_tets.vtu").exists()
+    assert any("more than max_tets = 50" in p and "[meshing] max_tets" in p
+               for p in rep.problems), rep.problems
+    for bad in (-1, 2.5, True):
+        rep = validate_model(d, overrides={"meshing.max_tets": bad})
+        assert any("[meshing] max_tets must be an integer >= 0" in p for p in rep.problems), bad
+    # 0: no cap; a cap only, so the cache made with it serves a model without it.
+    assert validate_model(d, overrides={"meshing.max_tets": 0}).ok
+    assert any(f == "tetrahedra read from cache rest_tets.vtu" for f in validate_model(d).found)
+
+
 def test_surface_model_3d_embedded_targets(tmp_path):
     d = tmp_path / "box3d"
     V = _write_surface_model(d)
