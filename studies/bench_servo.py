@@ -62,7 +62,10 @@ def measure(cycles: int = 2000, seconds: float = 4.0, rig_path: pathlib.Path = R
             "schema": "characterdesign.design/1", "unit": "mm",
             "strings": {"count": len(ids), "rest_length": rest,
                         "poses": [{"name": "wind", "length": [r - 10.0 for r in rest], "tension": [1.0] * len(ids)}]}})
-        options = PlaybackOptions(seconds_per_pose=seconds / 2, hold_s=0.0)
+        # The emulator's servos sit at the shipped rig's placeholder zero offsets: nothing to
+        # calibrate, so the bench plays the uncalibrated rig (as `--uncalibrated` does).
+        options = PlaybackOptions(seconds_per_pose=seconds / 2, hold_s=0.0,
+                                  allow_uncalibrated=True)
         with tempfile.TemporaryDirectory() as tmp:
             report = run_playback(design, rig, bus_for_rig(rig, port=emu.port), options,
                                   log_path=pathlib.Path(tmp) / "log.csv")
