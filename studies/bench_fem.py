@@ -99,7 +99,8 @@ def bench(mesh, solve: bool = True) -> dict:
 
 
 def main(argv=None) -> list[dict]:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--no-solve-above", type=int, default=60000,
                     help="skip the forward solve above this many elements")

@@ -102,7 +102,8 @@ def stage3_bar_3d() -> dict:
 
 
 def main(argv=None) -> list[dict]:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--stages", default="1,3", help="which benchmarks: 1 (stages 1-2), 3")
     args = ap.parse_args(argv)

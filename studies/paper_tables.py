@@ -3,10 +3,12 @@ and elements, actuators, time and regularization weights per model.
 
 Each model runs through `design_model` with the stages its model.toml asks for, checkpointed in
 ``--results/MODEL`` (a rerun resumes; ``--restart`` recomputes). Writes
-``paper_tables.md``, ``table1.csv`` and ``table2.csv`` to ``--out``.
+``paper_tables.md``, ``table1.csv`` and ``table2.csv`` to ``--out`` (default: studies/tables,
+the committed tables, for a run of every model; a run of given model folders must name
+``--out``).
 
     python studies/paper_tables.py                         # every folder under models/
-    python studies/paper_tables.py models/palmy2d models/wormeye2d --out studies/tables
+    python studies/paper_tables.py models/palmy2d models/wormeye2d --out /tmp/tables   # some
 """
 
 from __future__ import annotations
@@ -161,11 +163,19 @@ def _csv(path: Path, rows) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("models", nargs="*", help="model folders (default: all under models/)")
-    ap.add_argument("--out", default=str(ROOT / "studies" / "tables"))
+    ap.add_argument("--out", default=None,
+                    help="folder for paper_tables.md, table1.csv and table2.csv (default: "
+                         "studies/tables, the committed tables, for a run of every model; "
+                         "required when model folders are given)")
     ap.add_argument("--results", default=str(ROOT / "results"),
                     help="results folders (and checkpoints) per model")
     ap.add_argument("--restart", action="store_true")
     args = ap.parse_args(argv)
+    if args.out is None:
+        if args.models:  # a partial table would replace the committed full one
+            ap.error("--out is required when model folders are given (the default, "
+                     "studies/tables, holds the committed tables of every model)")
+        args.out = str(ROOT / "studies" / "tables")
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     dirs = [Path(p) for p in args.models] or sorted(
         p for p in (ROOT / "models").iterdir() if (p / "model.toml").is_file())

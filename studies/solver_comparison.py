@@ -1,5 +1,6 @@
 """Solver comparison on the bundled models (issue 8): IPOPT with the exact Hessian, IPOPT with
-the Gauss-Newton Hessian, the paper's augmented Lagrangian method and a reduced-space L-BFGS-B
+the Gauss-Newton Hessian, IPOPT switching from Gauss-Newton to the exact Hessian
+(``ipopt-gn-exact``), the paper's augmented Lagrangian method and a reduced-space L-BFGS-B
 baseline, on each model's first-stage problem, in one run, side by side.
 
 Writes ``solver_comparison.md`` (table, findings, plots), ``solver_comparison.csv``,
@@ -159,7 +160,8 @@ def main(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("models", nargs="*", help="model folders (default: the bundled ones: "
                                               + ", ".join(DEFAULT_MODELS) + ", if present)")
-    ap.add_argument("--solvers", default=",".join(BENCH_SOLVERS))
+    ap.add_argument("--solvers", default=",".join(BENCH_SOLVERS),
+                    help=f"comma-separated solvers (default: {','.join(BENCH_SOLVERS)})")
     ap.add_argument("--time-limit", type=float, default=600.0, help="per run [s]")
     ap.add_argument("--tol", type=float, default=1e-8)
     ap.add_argument("--constr-tol", type=float, default=None)
@@ -212,7 +214,7 @@ def main(argv=None):
     paths = write_bench(df, out, stem="solver_comparison",
                         title="Solver comparison on the design problem (eq. 4)", preamble=pre,
                         plots=bool(df.attrs.get("histories")))
-    print(f"\nwritten: {', '.join(str(p) for p in paths.values())}")
+    print(f"\nwritten: {', '.join(str(p) for p in [*paths.values(), run_file])}")
     return df
 
 

@@ -74,3 +74,13 @@ def test_paper_tables_on_bar2d(tmp_path):
     assert f"characterdesign {characterdesign.__version__}" in md  # which code, on which CPU
     assert mod["_cpu_model"]() in md
     assert mod["_ratio"](17040 / 170.9) == "99.7" and mod["_ratio"](17040 / 136.3) == "125"
+
+
+def test_paper_tables_needs_out_for_given_models(capsys):
+    """A run of some models must name --out: the default folder holds the committed tables of
+    every model, which a partial run would replace."""
+    mod = runpy.run_path(str(STUDIES / "paper_tables.py"))
+    with pytest.raises(SystemExit) as exc:
+        mod["main"]([str(STUDIES.parent / "models" / "bar2d")])
+    assert exc.value.code == 2
+    assert "--out is required" in capsys.readouterr().err
