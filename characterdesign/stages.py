@@ -821,7 +821,8 @@ class Stage3Result:
     islands : list of (material, element indices) regions of at most ``island_size`` elements.
     chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
     start_distance : E_d of the homogeneous (all-soft) layout, actuation re-optimized.
-    stopped : why the continuation ended early (a failed step), else "".
+    stopped : why the continuation ended early (a failed step, the time budget, or
+        ``max_outer`` steps before every weight was binary), else "".
     relabelled : (r,) indices of the elements whose snapped label was changed to make the
         material shells manifold (``Stage3Config.manifold``); ``rho`` is the layout after it.
     gated : ((label, reason), ...) converged layouts that ``error_gate`` kept from competing,
@@ -1207,6 +1208,11 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 k_mat = 4.0 * config.k_mat_rel * max(res.objective, 1e-12)
         else:
             k_mat *= config.k_mat_factor
+    else:  # every outer step ran, none ended the loop
+        stopped = (f"the continuation ended after max_outer ({config.max_outer}) k_mat steps, "
+                   f"before every weight was binary (max rho(1-rho) {steps[-1]['max_rho_1_minus_rho']:.2g}"
+                   f" > binary_eps {config.binary_eps:g})")
+        note(f"stage 3: {stopped}")
     if warm is None and not candidates:
         raise RuntimeError(f"stage 3: the continuous layout solve failed ({steps[0]['status']})")
     if warm is not None:  # the paper's scheme: snap the last usable step (if not seen yet)

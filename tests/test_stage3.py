@@ -144,10 +144,13 @@ def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
     root = Path(__file__).resolve().parents[1]
     runpy.run_path(str(root / "models" / "palmy2d" / "make_model.py"))["build"](
         tmp_path / "palmy", coarse=True)
-    # The bundled model's k_smooth (0.3) is tuned for its 2,728 triangles; on these 268 it
-    # gives a layout of lower E_d but slightly larger errors (worst max 1.778 -> 1.806 mm).
-    model = load_model(tmp_path / "palmy", overrides={"stage3.k_smooth": 0.01,
-                                                      "fabrication.pin_hole_diameter": 3.0})
+    # The bundled model's [stage3] settings are tuned for its 2,728 triangles (k_smooth 1.0,
+    # four k_mat steps, no error gate); this test runs Stage3Config's defaults on these 268
+    # (with k_smooth 0.3 they gave a layout of lower E_d but slightly larger errors, worst max
+    # 1.778 -> 1.806 mm).
+    model = load_model(tmp_path / "palmy", overrides={
+        "stage3.k_smooth": 0.01, "stage3.freeze_tol": 0.0, "stage3.max_outer": 20,
+        "stage3.error_gate": True, "fabrication.pin_hole_diameter": 3.0})
     run = design_model(model, stages=["actuation", "locations", "materials"])
     st3 = run.final.details
     prev = run.stages[-2]
@@ -845,3 +848,15 @@ def test_every_solvers_iteration_limit_is_recognised():
     for status in ("Solve_Succeeded", "line search failed", "Stopped_Diverging",
                    "Newton matrix could not be made positive definite"):
         assert not _at_iteration_limit(status), status
+
+
+def test_max_outer_ending_before_binary_is_reported():
+    """A continuation cut by ``max_outer`` before every weight is binary says so in
+    ``stopped`` (it is not a time budget stop), and the layout reported is still binary."""
+    fem, X, B, pins, clamp, homog = _planted()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_outer=1),
+                               x_init=homog.x, start=homog)
+    assert len(st.steps) == 2 and not st.binary  # the continuous solve and one k_mat step
+    assert st.stopped.startswith("the continuation ended after max_outer (1) k_mat steps")
+    assert "binary_eps" in st.stopped
+    assert set(np.unique(st.rho)) <= {0.0, 1.0}

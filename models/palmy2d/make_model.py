@@ -46,7 +46,7 @@ rest = "rest.obj"
 poses = ["pose1.obj", "pose2.obj", "pose3.obj"]
 thickness = 10.0
 # "materials" is left out so that the model's pipeline stays under a minute: with the [stage3]
-# settings below stage 3 takes about 2 minutes more (run it with --stages
+# settings below stage 3 takes about a minute more (run it with --stages
 # actuation,locations,materials). With the default k_smooth 0.01 it found nothing better than
 # the homogeneous layout: the continuous solve needs ~500 IPOPT iterations, and snapped gray
 # layouts re-solved to E_d 6.9e3-1.9e5.
@@ -65,13 +65,20 @@ fixed_boxes = [[-30.0, -0.5, 30.0, 0.5]]   # the foot's sole (y = 0) is glued do
 name = "ipopt-gn"
 
 [stage3]
-# From the stage-2 design (E_d 34.44, max/mean 0.834/0.241 mm). Version 0.3.5 (before the
-# error gate) reached E_d 13.31 with k_smooth 0.3 and 120 s (k_smooth 1.0: 19.63). Every run
-# of 0.3.11-0.3.12 kept the homogeneous layout (studies/stage3_bench.md, sessions 15-16): the
-# continuous layout reaches E_d 3.1 but is gray throughout, and each snapped layout of the
-# paths tried (E_d 20-76) raised some pose's max or mean error, so the error gate turned it
-# away.
-k_smooth = 0.3
+# From the stage-2 design (E_d 34.44; max/mean per pose 0.676/0.231, 0.483/0.199 and
+# 0.834/0.293 mm). Eq. 17 at 1.0, weights within 1e-4 of a bound fixed, four k_mat steps (k_mat
+# 0.0026 to 0.07, growing 3x), no error gate: E_d 21.41, max/mean 0.663/0.188, 0.610/0.192 and
+# 0.658/0.215 mm, 77 % stiff (a stiff trunk and fronds, a soft patch low on the trunk, soft
+# frond tips), 362 IPOPT iterations, 49-62 s (version 0.3.21; studies/stage3_bench.md,
+# session 26). The worst max error and every pose's mean fall, but pose 2's max rises, which
+# the default error gate refuses: with the gate every run of 0.3.11-0.3.20 kept the homogeneous
+# layout (each snapped layout, E_d 20-76, raised some pose's max or mean error). Six steps
+# gained little (E_d 21.2 in 80 s). The step count, not a time budget, ends the path, so the
+# layout does not depend on the host's speed; max_seconds only bounds a much slower host.
+k_smooth = 1.0
+freeze_tol = 1e-4
+max_outer = 4
+error_gate = false
 max_seconds = 120
 """
 
