@@ -606,7 +606,8 @@ class Stage3Config:
         about 0.1.
     k_mat_init : an absolute first eq. 16 weight instead (None: use ``k_mat_rel``).
     k_mat_factor : growth of k_mat per outer step.
-    max_outer : budget of k_mat steps (retries included).
+    max_outer : budget of k_mat steps (retries included); a path it ends before every
+        weight is binary says so in ``Stage3Result.stopped``.
     max_retries : a failed k_mat step (not cut by the time budget) is solved again from the
         last usable step with half the log increment (k_mat = k_prev sqrt(k / k_prev)), at most
         this many times in a row, before the continuation ends.
@@ -1118,6 +1119,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     retries, ratio = 0, config.k_mat_factor  # failed-step retries; k_mat's growth this step
     binary = False
     stopped = ""
+    unretried = ""  # a failed step's retry that max_outer left no step for
     k_mat = 0.0
     # The continuous problem and those of the k_mat steps differ only in k_mat: built once
     # (~0.5 s on questionmark3d) and bound to each step's k_mat (~0.04 s). The continuous
@@ -1178,6 +1180,10 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 note(f"stage 3: the k_mat {failed:.3g} step failed ({res.status}, max residual "
                      f"{res.max_residual:.2g}); retrying from the step before with k_mat "
                      f"{k_mat:.3g} (retry {retries} of {config.max_retries})")
+                unretried = (f"the k_mat {failed:.3g} step failed ({res.status}, max residual "
+                             f"{res.max_residual:.2g}), and max_outer ({config.max_outer}) "
+                             "left no step for its retry; the continuation stops at the step "
+                             "before")
                 continue
             else:
                 stopped = (f"the k_mat {k_mat:.3g} step failed ({res.status}, max residual "
@@ -1187,6 +1193,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             note(f"stage 3: {stopped}")
             break
         warm, warm_step, warm_k = res, outer, k_mat
+        unretried = ""
         done = k_mat > 0 and bin_err < config.binary_eps
         if config.track_best and k_mat > 0 and step["mean_rho_1_minus_rho"] < _SNAP_MEAN:
             r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
@@ -1208,10 +1215,14 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 k_mat = 4.0 * config.k_mat_rel * max(res.objective, 1e-12)
         else:
             k_mat *= config.k_mat_factor
-    else:  # every outer step ran, none ended the loop
-        stopped = (f"the continuation ended after max_outer ({config.max_outer}) k_mat steps, "
-                   f"before every weight was binary (max rho(1-rho) {steps[-1]['max_rho_1_minus_rho']:.2g}"
-                   f" > binary_eps {config.binary_eps:g})")
+    else:  # every outer step ran, none ended the loop (the last may await a retry)
+        if unretried:
+            stopped = unretried
+        else:
+            last = float(np.max(warm.values["rho"] * (1 - warm.values["rho"])))
+            stopped = (f"the continuation ended after max_outer ({config.max_outer}) k_mat "
+                       f"steps, before every weight was binary (max rho(1-rho) {last:.3g} > "
+                       f"binary_eps {config.binary_eps:g})")
         note(f"stage 3: {stopped}")
     if warm is None and not candidates:
         raise RuntimeError(f"stage 3: the continuous layout solve failed ({steps[0]['status']})")

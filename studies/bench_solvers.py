@@ -2,8 +2,9 @@
 the augmented Lagrangian method, on the same problem objects, side by side in one run.
 
 Cases: a 2D strip and a character-like 2D shape (a "T" with a hole) at ~1k, ~3k and ~10k
-triangles (the case labels; the character's quality mesh has about 1.6x that, 1,585 and 4,764
-triangles at ~1k and ~3k: the table's elements column gives the counts), and a 3D bar at ~5k tets; 3 poses (1 in 3D), 4 pins. Targets: forward simulations
+triangles (the case labels; the character's quality mesh has about 1.6x that, 1,585 and
+4,764 triangles at ~1k and ~3k: the table's elements column gives the counts), and a 3D bar
+at ~5k tets; 3 poses (1 in 3D), 4 pins. Targets: forward simulations
 under known pin forces, plus a smooth bend the pins cannot reproduce (so E_d > 0 at the optimum).
 
 Case ``stage1``: the whole stage 1 (sparse selection over k_sparse, count range 3-5, then the

@@ -145,9 +145,10 @@ def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
     runpy.run_path(str(root / "models" / "palmy2d" / "make_model.py"))["build"](
         tmp_path / "palmy", coarse=True)
     # The bundled model's [stage3] settings are tuned for its 2,728 triangles (k_smooth 1.0,
-    # four k_mat steps, no error gate); this test runs Stage3Config's defaults on these 268
-    # (with k_smooth 0.3 they gave a layout of lower E_d but slightly larger errors, worst max
-    # 1.778 -> 1.806 mm).
+    # four k_mat steps, no error gate); this test runs Stage3Config's defaults on these 268,
+    # except the model's max_seconds (120 s, which this run ends far below). With k_smooth 0.3
+    # instead of 0.01 the defaults gave a layout of lower E_d but slightly larger errors (worst
+    # max 1.778 -> 1.806 mm).
     model = load_model(tmp_path / "palmy", overrides={
         "stage3.k_smooth": 0.01, "stage3.freeze_tol": 0.0, "stage3.max_outer": 20,
         "stage3.error_gate": True, "fabrication.pin_hole_diameter": 3.0})
@@ -859,4 +860,32 @@ def test_max_outer_ending_before_binary_is_reported():
     assert len(st.steps) == 2 and not st.binary  # the continuous solve and one k_mat step
     assert st.stopped.startswith("the continuation ended after max_outer (1) k_mat steps")
     assert "binary_eps" in st.stopped
-    assert set(np.unique(st.rho)) <= {0.0, 1.0}
+    from characterdesign.sweep import _budget_stopped
+
+    assert not _budget_stopped(st.stopped)  # a sweep does not count it as a budget stop
+
+
+def test_max_outer_ending_on_a_failed_step_names_the_failure(monkeypatch):
+    """When the last outer step fails and its retry would need one more step than
+    ``max_outer`` allows, ``stopped`` names the failure, not the unfinished binarization."""
+    import dataclasses
+
+    import characterdesign.stages as stages_mod
+
+    real = stages_mod.solve
+
+    def fail_k_mat(problem, solver, **kw):
+        res = real(problem, solver, **kw)
+        if problem.parameters.get("k_mat", 0.0) > 0:  # a k_mat step (not a snap)
+            return dataclasses.replace(res, success=False, status="Staged_Failure",
+                                       max_residual=10.0)
+        return res
+
+    monkeypatch.setattr(stages_mod, "solve", fail_k_mat)
+    fem, X, B, pins, clamp, homog = _planted()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_outer=1),
+                               x_init=homog.x, start=homog)
+    assert st.steps[-1]["status"] == "Staged_Failure"
+    assert "step failed (Staged_Failure" in st.stopped
+    assert "max_outer (1) left no step for its retry" in st.stopped
+    assert "binary_eps" not in st.stopped

@@ -66,14 +66,16 @@ name = "ipopt-gn"
 
 [stage3]
 # From the stage-2 design (E_d 34.44; max/mean per pose 0.676/0.231, 0.483/0.199 and
-# 0.834/0.293 mm). Eq. 17 at 1.0, weights within 1e-4 of a bound fixed, four k_mat steps (k_mat
-# 0.0026 to 0.07, growing 3x), no error gate: E_d 21.41, max/mean 0.663/0.188, 0.610/0.192 and
-# 0.658/0.215 mm, 77 % stiff (a stiff trunk and fronds, a soft patch low on the trunk, soft
-# frond tips), 362 IPOPT iterations, 49-62 s (version 0.3.21; studies/stage3_bench.md,
-# session 26). The worst max error and every pose's mean fall, but pose 2's max rises, which
-# the default error gate refuses: with the gate every run of 0.3.11-0.3.20 kept the homogeneous
-# layout (each snapped layout, E_d 20-76, raised some pose's max or mean error). Six steps
-# gained little (E_d 21.2 in 80 s). The step count, not a time budget, ends the path, so the
+# 0.834/0.293 mm). k_smooth (eq. 17's weight) 1.0, weights within 1e-4 of a bound fixed, four
+# k_mat steps (k_mat 0.0026 to 0.07, growing 3x), no error gate: E_d 21.41, max/mean
+# 0.663/0.188, 0.610/0.192 and 0.658/0.215 mm, 77 % stiff (a stiff trunk and fronds, a soft
+# patch low on the trunk, soft frond tips), 362 IPOPT iterations, 49-62 s for the stage alone
+# in three runs (version 0.3.21; studies/stage3_bench.md, session 26). The largest per-pose max
+# error and every pose's mean fall, but pose 2's max rises, and the default error gate turns
+# away any layout that raises a pose's max or mean error: with the gate every budgeted run of
+# 0.3.11-0.3.20 kept the homogeneous layout (each snapped layout, E_d 20-76, raised one), and
+# the one layout it let through took 713 s (rho_init 0.02, session 19). Six steps gained
+# little (E_d 21.2 in 80 s). The step count, not a time budget, ends the path, so the
 # layout does not depend on the host's speed; max_seconds only bounds a much slower host.
 k_smooth = 1.0
 freeze_tol = 1e-4
