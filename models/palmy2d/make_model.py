@@ -66,20 +66,22 @@ name = "ipopt-gn"
 
 [stage3]
 # From the stage-2 design (E_d 34.44; max/mean per pose 0.676/0.231, 0.483/0.199 and
-# 0.834/0.293 mm). k_smooth (eq. 17's weight) 1.0, weights within 1e-4 of a bound fixed, four
-# k_mat steps (k_mat 0.0026 to 0.07, growing 3x), no error gate: E_d 21.41, max/mean
-# 0.663/0.188, 0.610/0.192 and 0.658/0.215 mm, 77 % stiff (a stiff trunk and fronds, a soft
-# patch low on the trunk, soft frond tips), 362 IPOPT iterations, 49-62 s for the stage alone
-# in three runs (version 0.3.21; studies/stage3_bench.md, session 26). The largest per-pose max
-# error and every pose's mean fall, but pose 2's max rises, and the default error gate turns
-# away any layout that raises a pose's max or mean error: with the gate every budgeted run of
-# 0.3.11-0.3.20 kept the homogeneous layout (each snapped layout, E_d 20-76, raised one), and
-# the one layout it let through took 713 s (rho_init 0.02, session 19). Six steps gained
-# little (E_d 21.2 in 80 s). The step count, not a time budget, ends the path, so the
-# layout does not depend on the host's speed; max_seconds only bounds a much slower host.
+# 0.834/0.293 mm). k_smooth (eq. 17's weight) 1.0, weights within 1e-4 of a bound fixed, three
+# k_mat steps (k_mat 0.0026, 0.013, 0.065: growing 5x), no error gate: E_d 21.28, max/mean
+# 0.660/0.187, 0.603/0.190 and 0.657/0.217 mm, 77 % stiff (a stiff trunk and fronds, a soft
+# patch low on the trunk, soft frond tips), 334 IPOPT iterations (version 0.3.21;
+# studies/stage3_bench.md, session 26). Beside four steps growing 3x (E_d 21.41, 362
+# iterations) it took 56.1 / 64.4 s against 71.2 / 75.1 s, on a host that had run the latter in
+# 49.3-61.9 s earlier. The largest per-pose max error and every pose's mean fall, but pose 2's
+# max rises, and the default error gate turns away any layout that raises a pose's max or mean
+# error: with the gate every budgeted run of 0.3.11-0.3.20 kept the homogeneous layout (each
+# snapped layout, E_d 20-76, raised one), and the one layout it let through took 713 s
+# (rho_init 0.02, session 19). The step count, not a time budget, ends the path, so the layout
+# does not depend on the host's speed; max_seconds only bounds a much slower host.
 k_smooth = 1.0
 freeze_tol = 1e-4
-max_outer = 4
+k_mat_factor = 5.0
+max_outer = 3
 error_gate = false
 max_seconds = 120
 """
