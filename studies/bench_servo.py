@@ -82,8 +82,10 @@ def measure(cycles: int = 2000, seconds: float = 4.0, rig_path: pathlib.Path = R
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--cycles", type=int, default=2000, help="free-running cycles (default %(default)s)")
-    parser.add_argument("--seconds", type=float, default=4.0, help="length of the paced playback [s] (default %(default)s)")
+    parser.add_argument("--cycles", type=int, default=2000,
+                        help="free-running cycles (default %(default)s)")
+    parser.add_argument("--seconds", type=float, default=4.0,
+                        help="length of the paced playback [s] (default %(default)s)")
     args = parser.parse_args(argv)
     result = measure(args.cycles, args.seconds)
     n = int(result["servos"])

@@ -145,13 +145,13 @@ def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
     runpy.run_path(str(root / "models" / "palmy2d" / "make_model.py"))["build"](
         tmp_path / "palmy", coarse=True)
     # The bundled model's [stage3] settings are tuned for its 2,728 triangles (k_smooth 1.0,
-    # four k_mat steps, no error gate); this test runs Stage3Config's defaults on these 268,
-    # except the model's max_seconds (120 s, which this run ends far below). With k_smooth 0.3
-    # instead of 0.01 the defaults gave a layout of lower E_d but slightly larger errors (worst
-    # max 1.778 -> 1.806 mm).
+    # three k_mat steps growing 5x, no error gate); this test runs Stage3Config's defaults on
+    # these 268, except the model's max_seconds (120 s, which this run ends far below). With
+    # k_smooth 0.3 instead of 0.01 the defaults gave a layout of lower E_d but slightly larger
+    # errors (worst max 1.778 -> 1.806 mm).
     model = load_model(tmp_path / "palmy", overrides={
-        "stage3.k_smooth": 0.01, "stage3.freeze_tol": 0.0, "stage3.max_outer": 20,
-        "stage3.error_gate": True, "fabrication.pin_hole_diameter": 3.0})
+        "stage3.k_smooth": 0.01, "stage3.freeze_tol": 0.0, "stage3.k_mat_factor": 3.0,
+        "stage3.max_outer": 20, "stage3.error_gate": True, "fabrication.pin_hole_diameter": 3.0})
     run = design_model(model, stages=["actuation", "locations", "materials"])
     st3 = run.final.details
     prev = run.stages[-2]
@@ -853,7 +853,7 @@ def test_every_solvers_iteration_limit_is_recognised():
 
 def test_max_outer_ending_before_binary_is_reported():
     """A continuation cut by ``max_outer`` before every weight is binary says so in
-    ``stopped`` (it is not a time budget stop), and the layout reported is still binary."""
+    ``stopped``, which a sweep does not count as a time-budget stop."""
     fem, X, B, pins, clamp, homog = _planted()
     st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_outer=1),
                                x_init=homog.x, start=homog)
