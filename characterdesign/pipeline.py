@@ -1165,6 +1165,7 @@ def _stage3_dict(st) -> dict:
             "chosen": getattr(st, "chosen", ""),
             "homogeneous_distance": getattr(st, "start_distance", float("nan")),
             "stopped": getattr(st, "stopped", ""),
+            "stop_reason": getattr(st, "stop_reason", ""),
             "stiff_elements": int(st.rho.sum()), "layout": "poses.vtu:material_rho",
             "relabelled_elements": np.asarray(getattr(st, "relabelled", ()),
                                               dtype=np.int64).tolist(),

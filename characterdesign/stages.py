@@ -824,6 +824,8 @@ class Stage3Result:
     start_distance : E_d of the homogeneous (all-soft) layout, actuation re-optimized.
     stopped : why the continuation ended early (a failed step, the time budget, or
         ``max_outer`` steps before every weight was binary), else "".
+    stop_reason : the same as a word: ``"budget"`` (``max_seconds`` ended or cut the
+        continuation), ``"step_failed"``, ``"max_outer"``, or "" (not stopped early).
     relabelled : (r,) indices of the elements whose snapped label was changed to make the
         material shells manifold (``Stage3Config.manifold``); ``rho`` is the layout after it.
     gated : ((label, reason), ...) converged layouts that ``error_gate`` kept from competing,
@@ -844,6 +846,7 @@ class Stage3Result:
     chosen: str = ""
     start_distance: float = float("nan")
     stopped: str = ""
+    stop_reason: str = ""
     relabelled: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     gated: tuple = ()
 
@@ -1118,7 +1121,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     warm, warm_step, warm_k = None, -1, 0.0
     retries, ratio = 0, config.k_mat_factor  # failed-step retries; k_mat's growth this step
     binary = False
-    stopped = ""
+    stopped, stop_reason = "", ""
     unretried = ""  # a failed step's retry that max_outer left no step for
     k_mat = 0.0
     # The continuous problem and those of the k_mat steps differ only in k_mat: built once
@@ -1131,6 +1134,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 and time.perf_counter() - clock["start"] >= config.max_seconds):
             stopped = (f"the time budget ({config.max_seconds:g} s) ended the continuation "
                        f"after {outer} step(s)")
+            stop_reason = "budget"
             note(f"stage 3: {stopped}")
             break
         if kmat_problem is None:
@@ -1171,6 +1175,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 stopped = (f"the time budget ({config.max_seconds:g} s) cut the k_mat "
                            f"{k_mat:.3g} step at max residual {res.max_residual:.2g}; {snap}; "
                            "the continuation ends")
+                stop_reason = "budget"
             elif k_mat > 0 and retries < config.max_retries:
                 # A smaller increment from the last usable step: half the log step.
                 retries += 1
@@ -1190,6 +1195,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                            f"{res.max_residual:.2g})"
                            + (f" after {retries} smaller retries" if retries else "")
                            + "; the continuation stops at the step before")
+                stop_reason = "step_failed"
             note(f"stage 3: {stopped}")
             break
         warm, warm_step, warm_k = res, outer, k_mat
@@ -1217,8 +1223,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             k_mat *= config.k_mat_factor
     else:  # every outer step ran, none ended the loop (the last may await a retry)
         if unretried:
-            stopped = unretried
+            stopped, stop_reason = unretried, "step_failed"
         else:
+            stop_reason = "max_outer"
             last = float(np.max(warm.values["rho"] * (1 - warm.values["rho"])))
             stopped = (f"the continuation ended after max_outer ({config.max_outer}) k_mat "
                        f"steps, before every weight was binary (max rho(1-rho) {last:.3g} > "
@@ -1253,7 +1260,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                         steps=steps, binary=binary, islands=islands,
                         total_iterations=counts["iterations"], n_solves=counts["solves"],
                         seconds=time.perf_counter() - t0, chosen=chosen,
-                        start_distance=start_d, stopped=stopped, relabelled=flips,
+                        start_distance=start_d, stopped=stopped, stop_reason=stop_reason,
+                        relabelled=flips,
                         gated=tuple(gated))
 
 

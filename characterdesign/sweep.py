@@ -81,7 +81,8 @@ continuation (``stopped[materials]`` says how, ``chosen[materials]`` which layou
 ``ok``, none of these: every stage converged and re-simulated to the optimizer's poses."""
 
 # Stage 3's ``stopped`` begins so when its time budget ended or cut the continuation
-# (stages.material_optimization).
+# (stages.material_optimization): how a design.json without ``stop_reason`` (before 0.3.21)
+# says it.
 _BUDGET_STOP = "the time budget ("
 
 SUMMARY_SCHEMA = "characterdesign.sweep-run/1"
@@ -405,9 +406,13 @@ def _stage_iterations(st, rec: dict) -> int:
     return int(st.result.iterations)
 
 
-def _budget_stopped(stopped: str) -> bool:
-    """Whether stage 3's ``stopped`` text says its time budget ended the continuation."""
-    return str(stopped or "").startswith(_BUDGET_STOP)
+def _budget_stopped(stage3: dict) -> bool:
+    """Whether stage 3's time budget ended its continuation (``stage3``: design.json's
+    ``stages[i].stage3``): its ``stop_reason``, or in a record of a version without it the
+    ``stopped`` text's start."""
+    if "stop_reason" in stage3:
+        return stage3["stop_reason"] == "budget"
+    return str(stage3.get("stopped") or "").startswith(_BUDGET_STOP)
 
 
 def _config_columns(stage: str, config: dict) -> dict:
@@ -464,6 +469,7 @@ def _summary_of(run) -> tuple[dict, dict]:
             row[f"binary[{s}]"] = bool(rec["stage3"]["binary"])
             row[f"stiff_elements[{s}]"] = int(rec["stage3"]["stiff_elements"])
             row[f"stopped[{s}]"] = str(rec["stage3"]["stopped"] or "")  # "": not stopped
+            row[f"stop_reason[{s}]"] = str(rec["stage3"].get("stop_reason") or "")
             row[f"chosen[{s}]"] = str(rec["stage3"]["chosen"] or "")
         row.update(_config_columns(s, rec.get("config") or {}))
     final = d["stages"][-1]
@@ -480,7 +486,7 @@ def _summary_of(run) -> tuple[dict, dict]:
     row["solver"] = final["solver"]["name"]
     row["design_seconds"] = float(run.seconds)
     row["resim_ok"] = bool(run.resim["ok"])
-    row["budget_stopped"] = any(_budget_stopped(rec["stage3"]["stopped"])
+    row["budget_stopped"] = any(_budget_stopped(rec["stage3"])
                                 for rec in d["stages"] if "stage3" in rec)
     arrays = {"x": np.asarray(run.result.x)}  # (n_poses, n, d) [unit]
     acts = final["actuators"]

@@ -455,7 +455,7 @@ def test_time_budget_ends_the_continuation(track_best):
     st = material_optimization(fem, X[:, B], B, [pins, clamp], cfg, x_init=homog.x,
                                start=homog)
     assert len(st.steps) == 1 and st.steps[0]["k_mat"] == 0
-    assert "time budget" in st.stopped, st.stopped
+    assert "time budget" in st.stopped and st.stop_reason == "budget", st.stopped
     assert st.result.success and set(np.unique(st.rho)) <= {0.0, 1.0}
     if track_best:
         assert st.start_distance == pytest.approx(homog.distance, rel=1e-6)
@@ -481,7 +481,7 @@ def test_the_time_budget_reaches_the_alm_solves(monkeypatch):
                                Stage3Config(max_seconds=1e-6, solver="alm"), x_init=homog.x,
                                start=homog)
     assert limits and limits[0][0] == "alm" and limits[0][1] == pytest.approx(1.0, abs=0.05)
-    assert "time budget" in st.stopped, st.stopped
+    assert "time budget" in st.stopped and st.stop_reason == "budget", st.stopped
 
 
 @pytest.mark.parametrize("share", [None, 1.0])
@@ -507,7 +507,7 @@ def test_snapped_re_solves_share_the_time_budget(monkeypatch, share):
     budget = 600.0
     st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(max_seconds=budget),
                                x_init=homog.x, start=homog)
-    assert st.binary and not st.stopped
+    assert st.binary and not st.stopped and st.stop_reason == ""
     assert walls[0] is None  # the homogeneous start
     snaps = walls[1:]
     assert len(snaps) >= 2, walls
@@ -620,6 +620,7 @@ def test_cut_step_is_snapped_and_competes(monkeypatch):
                                x_init=homog.x, start=homog)
     assert len(st.steps) == 1 and st.steps[0]["snapped_distance"] is not None
     assert "cut the k_mat 0 step" in st.stopped and "re-solved to E_d" in st.stopped
+    assert st.stop_reason == "budget"
     assert st.result.success and st.result.distance <= st.start_distance
     assert _cut_by_time("time limit 5 s reached (stationarity 1.0e-03)")
     assert not _cut_by_time("Maximum_Iterations_Exceeded")
@@ -801,6 +802,7 @@ def test_diverging_k_mat_steps_are_stopped_and_retried(monkeypatch):
     assert len(failed) >= 2 and all(s["iterations"] == 1 for s in failed)
     assert [s["status"] for s in st.steps[-2:]] == [DIVERGED_STATUS] * 2
     assert "Stopped_Diverging" in st.stopped and "after 1 smaller retries" in st.stopped
+    assert st.stop_reason == "step_failed"
     for bad in (dict(diverge_iterations=-1), dict(diverge_residual=0.0),
                 dict(diverge_residual=float("inf"))):
         with pytest.raises(ValueError, match="diverge"):
@@ -859,10 +861,22 @@ def test_max_outer_ending_before_binary_is_reported():
                                x_init=homog.x, start=homog)
     assert len(st.steps) == 2 and not st.binary  # the continuous solve and one k_mat step
     assert st.stopped.startswith("the continuation ended after max_outer (1) k_mat steps")
-    assert "binary_eps" in st.stopped
+    assert "binary_eps" in st.stopped and st.stop_reason == "max_outer"
+    from characterdesign.pipeline import _stage3_dict
     from characterdesign.sweep import _budget_stopped
 
-    assert not _budget_stopped(st.stopped)  # a sweep does not count it as a budget stop
+    assert not _budget_stopped(_stage3_dict(st))  # a sweep does not count it as a budget stop
+
+
+def test_budget_stops_are_told_by_stop_reason_or_an_old_records_text():
+    from characterdesign.sweep import _budget_stopped
+
+    text = "the time budget (60 s) ended the continuation after 3 step(s)"
+    assert _budget_stopped({"stopped": text, "stop_reason": "budget"})
+    assert _budget_stopped({"stopped": text})  # design.json before stop_reason (0.3.21)
+    assert not _budget_stopped({"stopped": "the continuation ended after max_outer (3) k_mat "
+                                           "steps", "stop_reason": "max_outer"})
+    assert not _budget_stopped({"stopped": "", "stop_reason": ""})
 
 
 def test_max_outer_ending_on_a_failed_step_names_the_failure(monkeypatch):
@@ -888,4 +902,4 @@ def test_max_outer_ending_on_a_failed_step_names_the_failure(monkeypatch):
     assert st.steps[-1]["status"] == "Staged_Failure"
     assert "step failed (Staged_Failure" in st.stopped
     assert "max_outer (1) left no step for its retry" in st.stopped
-    assert "binary_eps" not in st.stopped
+    assert "binary_eps" not in st.stopped and st.stop_reason == "step_failed"

@@ -191,8 +191,9 @@ def test_a_run_cut_by_the_stage3_budget_is_budget_stopped(tiny, tmp_path, schedu
     assert cut["status"] == "budget_stopped" and bool(cut["budget_stopped"])
     assert cut["stopped[materials]"].startswith("the time budget (1e-06 s) ended the "
                                                 "continuation")
-    assert cut["chosen[materials]"] != ""
+    assert cut["chosen[materials]"] != "" and cut["stop_reason[materials]"] == "budget"
     assert full["status"] == "ok" and full["stopped[materials]"] == ""
+    assert full["stop_reason[materials]"] == ""
     assert full["chosen[materials]"] != "" and not bool(full["budget_stopped"])
     assert "budget_stopped" in STATUSES
 
