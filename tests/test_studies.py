@@ -84,3 +84,31 @@ def test_paper_tables_needs_out_for_given_models(capsys):
         mod["main"]([str(STUDIES.parent / "models" / "bar2d")])
     assert exc.value.code == 2
     assert "--out is required" in capsys.readouterr().err
+
+
+def test_grampolo_joints_zones_of_planted_layouts(tmp_path):
+    """grampolo_joints.py's zones on the cached coarse grampolo3d mesh: an all-stiff layout
+    has no soft share anywhere; a soft waist band counts in the waist zone and in no rigid
+    limb; a layout of the wrong length is refused."""
+    from characterdesign.mesh_io import read_mesh
+
+    mod = runpy.run_path(str(STUDIES / "grampolo_joints.py"))
+    mesh = read_mesh(Path(__file__).resolve().parent / "data" / "coarse" / "grampolo3d.vtu")
+    V, C = mesh.vertices, mesh.cells
+    rows = {r["zone"]: r for r in mod["zone_rows"](V, C, np.ones(len(C)))}
+    assert rows["all"]["elements"] == len(C)
+    assert all(r["soft_percent"] == 0 for r in rows.values() if r["elements"])
+    cen = V[C].mean(axis=1)
+    band = (cen[:, 1] > 43) & (cen[:, 1] < 53) & (np.abs(cen[:, 0]) < 12)  # around y = 48
+    rows = {r["zone"]: r for r in mod["zone_rows"](V, C, np.where(band, 0.0, 1.0))}
+    assert rows["all"]["soft_percent"] == pytest.approx(100 * band.mean())
+    waist = rows["joint: waist (pelvis-spine)"]
+    assert waist["elements"] > 0 and waist["soft_percent"] > 50
+    for limb in ("r_forearm", "l_forearm", "r_shin", "l_shin"):
+        assert rows[f"rigid: {limb}"]["elements"] > 0
+        assert rows[f"rigid: {limb}"]["soft_percent"] == 0
+    assert "| joint: waist (pelvis-spine) |" in mod["markdown"](list(rows.values()))
+    with pytest.raises(ValueError, match="values for"):
+        mod["zone_rows"](V, C, np.ones(len(C) - 1))
+    with pytest.raises(FileNotFoundError, match="no poses.vtu"):
+        mod["results_rows"](tmp_path)

@@ -16,9 +16,11 @@ the left arm swings forward 25 degrees with the elbow bent 20, the spine leans 4
 left and turns 6 degrees, the head tilts 10 degrees.
 
 Pins: 7 user-selected rest-surface vertices: the two hands, the two elbows, the back of the
-head and the two shoulders (written to model.toml); stage 2 slides them. Stage 3 should put soft
-material at the joints and stiff material in the limbs, as the paper reports; it is not in the
-model's stages until it converges here.
+head and the two shoulders (written to model.toml); stage 2 slides them. Stage 3 is not in the
+model's stages: on these tets it costs ~2.2 s per IPOPT iteration and kept the homogeneous
+layout after 40 minutes. On the medium version (``build(..., res=MEDIUM)``, ~3.9k tets;
+studies/grampolo_joints.py) it puts soft material at the joints the pose bends (the waist,
+partly the shoulders) and stiff material in the limbs, as the paper reports.
 
 Run: python models/grampolo3d/make_model.py   (regenerates this folder in place, new tets)
 """
@@ -60,6 +62,8 @@ FEET = (([-7, 3.5, -2], [-7, 3.5, 9]), ([7, 3.5, -2], [7, 3.5, 9]))   # capsules
 # full / coarse: marching-cubes grid [mm], surface faces, tet edge length [mm], fTetWild
 # envelope (relative), coarsen
 RES = {False: (0.7, 8000, 2.4, 2e-3, False), True: (1.6, 400, 8.0, 8e-3, True)}
+# A medium version (~3.9k tets) for studies/grampolo_joints.py: stage 3 runs in minutes on it.
+MEDIUM = (1.0, 2000, 4.5, 4e-3, False)
 BLEND = 7.0
 # The pose [deg]: right shoulder raise and elbow bend, left arm swing forward and elbow bend,
 # spine lean to the left and turn, head tilt.
@@ -78,10 +82,10 @@ description = "100 mm figure with arms and legs, feet fixed, one waving pose (LB
 unit = "mm"
 rest = "rest.obj"             # closed surface; tetrahedralized once, cached in rest_tets.vtu
 poses = ["pose1.obj"]         # positions of the rest-surface vertices
-# "materials" is left out: on the coarse version (378 tets) stage 3 keeps the homogeneous
-# layout (its binary step reaches E_d 43.2 from 57.05, but only through elements joined at
-# edges or vertices; made manifold, that layout re-solves to E_d 1090), and on these 20.7k
-# tets it would take hours. So the pins slide in stage 2 instead.
+# "materials" is left out: on these 20.7k tets stage 3 costs ~2.2 s per IPOPT iteration, and a
+# 40-minute run (k_smooth 1.0) kept the homogeneous layout, its snapped layouts' re-solves
+# unconverged. On a 3.9k-tet version (studies/grampolo_joints.py) it takes ~1 minute and puts
+# soft material at the waist and stiff material in the limbs. The pins slide in stage 2.
 stages = ["actuation", "locations"]
 
 [materials]
@@ -212,16 +216,18 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def build(out_dir, coarse: bool = False, tets=None) -> Path:
+def build(out_dir, coarse: bool = False, tets=None, res=None) -> Path:
     """Write the complete model folder to ``out_dir``, tet cache included (coarse: a few
     hundred tets, same rig).
 
     ``tets``: a tet mesh of this shape to use instead of running fTetWild, which gives a
-    different mesh on every run (the tests pass a cached coarse mesh).
+    different mesh on every run (the tests pass a cached coarse mesh). ``res``: a (grid,
+    faces, edge, envelope, coarsen) tuple like ``RES``'s entries (e.g. ``MEDIUM``) instead of
+    ``RES[coarse]``; ``coarse`` then only relaxes the pose's stretch check.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    h, faces, edge, eps, coarsen = RES[bool(coarse)]
+    h, faces, edge, eps, coarsen = RES[bool(coarse)] if res is None else res
     V, F = surface(h, faces)
     rep = check_surface(V, F)
     if not rep.ok:
