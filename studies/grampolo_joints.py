@@ -1,10 +1,11 @@
 """Where stage 3 puts soft material on grampolo3d (issue #7; the paper, section 5: "putting soft
 material at joint locations and rigid material at limbs").
 
-The bundled grampolo3d (20.7k tets) needs ~2.2 s per stage-3 IPOPT iteration on the 2-core
-host, and 40 minutes did not binarize its layout (studies/stage3_bench.md, session 27). This
-study runs the same rig on a medium mesh of ~3.9k tets, where the stage takes minutes, and
-measures the layout against the skeleton:
+The bundled grampolo3d (20.7k tets) needs 2.2-2.7 s per stage-3 IPOPT iteration on the 2-core
+host; in a 40-minute run its snapped layouts' re-solves did not converge, and the homogeneous
+layout was kept (studies/stage3_bench.md, session 27). This study runs the same rig on a
+medium mesh of ~3.9k tets, where the stage takes about a minute, and measures the layout
+against the skeleton:
 
 - per bent joint (the pose rotates a bone against its parent: the waist, the neck, both
   shoulders and elbows), the soft share of the elements whose centroid has skinning weight
@@ -16,7 +17,9 @@ measures the layout against the skeleton:
     python studies/grampolo_joints.py --results /tmp/gj/results   # the table of a finished run
 
 The medium mesh is ``studies/grampolo_joints_tets.vtu`` (fTetWild is not deterministic: the
-file makes the run repeatable); ``--new-mesh`` makes another. The design runs stages 1-3 with
+file makes the run repeatable); ``--new-mesh`` makes another. The model is built with
+``coarse=True``, which skips make_model's stretch bounds for the bundled mesh ([0.45, 1.8]):
+the pose compresses a tet of the medium mesh to 0.396 (``zone_rows`` refuses inverted ones). The design runs stages 1-3 with
 ``[stage3]`` k_smooth 1.0, freeze_tol 1e-4 and no error gate (``--set`` adds overrides).
 Writes a Markdown table to stdout and, with ``--out``, to that file (atomically).
 """
@@ -37,6 +40,7 @@ STAGE3 = {"stage3.k_smooth": 1.0, "stage3.freeze_tol": 1e-4, "stage3.error_gate"
 # Bones the waving pose rotates against their parent (make_model.keyframe): child -> parent.
 BENT = {"spine": "pelvis", "head": "neck", "r_upperarm": "r_shoulder",
         "r_forearm": "r_upperarm", "l_upperarm": "l_shoulder", "l_forearm": "l_upperarm"}
+LIMBS = ("upperarm", "forearm", "thigh", "shin")
 JOINT_NAMES = {"spine": "waist", "head": "neck", "r_upperarm": "right shoulder",
                "r_forearm": "right elbow", "l_upperarm": "left shoulder",
                "l_forearm": "left elbow"}
@@ -52,14 +56,36 @@ def make_model():
 
 
 def zone_rows(vertices: np.ndarray, cells: np.ndarray, rho: np.ndarray, mm=None) -> list[dict]:
-    """Soft shares of a layout ``rho`` (1 = stiff) on a grampolo3d tet mesh, by skeleton zone
-    and by target strain: rows of (zone, elements, soft %)."""
+    """Soft shares of a two-material layout on a grampolo3d tet mesh.
+
+    Parameters
+    ----------
+    vertices, cells : (n, 3) rest positions [mm] and (m, 4) tetrahedra of the mesh.
+    rho : (m,) material weights, 1 = stiff (an element below 0.5 counts as soft).
+    mm : models/grampolo3d/make_model.py as a module (None: load it), for its skeleton,
+        skinning blend and pose.
+
+    Returns
+    -------
+    Rows ``{"zone", "elements", "soft_percent"}`` (soft_percent NaN for an empty zone): every
+    element; per bent joint the elements whose centroid has skinning weight > 0.1 on both of
+    its bones, and those joints together; the rigidly skinned elements (one weight > 0.999),
+    together, in the limbs and per bone; four bins of the target pose's strain (max |log principal stretch|
+    per element, dimensionless) at its 50th, 80th and 95th percentiles, each element in one
+    bin (a strain equal to an edge goes to the upper bin).
+    """
     from characterdesign.rigs import bone_weights, principal_stretches
 
-    mm = mm or make_model()
+    if mm is None:
+        mm = make_model()
     rho = np.asarray(rho, dtype=float)
     if rho.shape != (len(cells),):
         raise ValueError(f"rho has {rho.shape} values for {len(cells)} tets")
+    stretches = principal_stretches(vertices, cells, mm.poses(vertices)[0])
+    bad = np.flatnonzero(~(stretches.min(axis=1) > 0))
+    if bad.size:
+        raise ValueError(f"the target pose inverts or degenerates {bad.size} tets (first: "
+                         f"{bad[0]}); their strain is undefined")
     sk = mm.skeleton()
     names = list(mm.BONES)
     W = bone_weights(vertices[cells].mean(axis=1), sk, mm.BLEND)
@@ -81,35 +107,48 @@ def zone_rows(vertices: np.ndarray, cells: np.ndarray, rho: np.ndarray, mm=None)
     rigid = W.max(axis=1) > 0.999
     row("rigidly skinned together", rigid)
     top = W.argmax(axis=1)
+    limbs = [names.index(n) for n in names if n.endswith(LIMBS)]
+    row("rigid limbs (upper arms, forearms, thighs, shins)", rigid & np.isin(top, limbs))
     for j, n in enumerate(names):
-        if np.any(rigid & (top == j)):
-            row(f"rigid: {n}", rigid & (top == j))
-    strain = np.abs(np.log(principal_stretches(vertices, cells, mm.poses(vertices)[0]))).max(1)
+        row(f"rigid: {n}", rigid & (top == j))
+    strain = np.abs(np.log(stretches)).max(axis=1)
     edges = np.quantile(strain, [0.0, 0.5, 0.8, 0.95, 1.0])
-    for lo, hi, q in zip(edges[:-1], edges[1:], ("0-50", "50-80", "80-95", "95-100")):
-        row(f"target strain, percentile {q} ({lo:.3f}-{hi:.3f})",
-            (strain >= lo) & (strain <= hi))
+    bins = np.searchsorted(edges[1:-1], strain, side="right")
+    for k, q in enumerate(("0-50", "50-80", "80-95", "95-100")):
+        row(f"target strain, percentile {q} ({edges[k]:.3f}-{edges[k + 1]:.3f})", bins == k)
     return rows
 
 
 def results_rows(results: Path) -> list[dict]:
-    """``zone_rows`` of a finished design's poses.vtu (its material_rho)."""
+    """``zone_rows`` of a finished design (its poses.vtu's material_rho); the design must have
+    run stage 3 (design.json's stages), since every results folder has a material_rho."""
+    import json
+
     import pyvista as pv
 
-    path = Path(results) / "poses.vtu"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no poses.vtu (is {results} a finished design?)")
+    results = Path(results)
+    path, record = results / "poses.vtu", results / "design.json"
+    for f in (path, record):
+        if not f.is_file():
+            raise FileNotFoundError(f"{f}: missing (is {results} a finished design?)")
+    stages = [st.get("name") for st in json.loads(record.read_text()).get("stages", [])]
+    if "materials" not in stages:
+        raise ValueError(f"{record}: the design ran no stage 3 (stages {stages}), so its "
+                         "material_rho is the homogeneous soft layout")
     m = pv.read(path)
     if "material_rho" not in m.cell_data:
-        raise ValueError(f"{path} has no material_rho: the design ran no stage 3")
+        raise ValueError(f"{path} has no material_rho")
     cells = m.cells_dict[pv.CellType.TETRA]
     return zone_rows(np.asarray(m.points), cells, np.asarray(m.cell_data["material_rho"]))
 
 
 def markdown(rows: list[dict], header: str = "") -> str:
-    lines = [header, "", "| zone | elements | soft % |", "|---|---:|---:|"] if header else \
-        ["| zone | elements | soft % |", "|---|---:|---:|"]
-    lines += [f"| {r['zone']} | {r['elements']} | {r['soft_percent']:.1f} |" for r in rows]
+    """``zone_rows`` as a Markdown table (an empty zone's share as "-"), after ``header``."""
+    lines = [header, ""] if header else []
+    lines += ["| zone | elements | soft % |", "|---|---:|---:|"]
+    for r in rows:
+        share = "-" if np.isnan(r["soft_percent"]) else f"{r['soft_percent']:.1f}"
+        lines.append(f"| {r['zone']} | {r['elements']} | {share} |")
     return "\n".join(lines) + "\n"
 
 
@@ -148,6 +187,8 @@ def main(argv=None) -> list[dict]:
     args = ap.parse_args(argv)
     if (args.work is None) == (args.results is None):
         ap.error("give exactly one of --work (build and design) and --results (tabulate)")
+    if args.results is not None and (args.set or args.new_mesh):
+        ap.error("--set and --new-mesh only apply to a design run (--work)")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     header = ""
     if args.work is not None:
@@ -165,7 +206,10 @@ def main(argv=None) -> list[dict]:
         results, header = run_design(args.work, args.new_mesh, overrides)
     else:
         results = args.results
-    rows = results_rows(results)
+    try:
+        rows = results_rows(results)
+    except (FileNotFoundError, ValueError) as exc:
+        ap.error(str(exc))
     text = markdown(rows, header)
     sys.stdout.write(text)
     if args.out is not None:

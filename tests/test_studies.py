@@ -86,10 +86,15 @@ def test_paper_tables_needs_out_for_given_models(capsys):
     assert "--out is required" in capsys.readouterr().err
 
 
-def test_grampolo_joints_zones_of_planted_layouts(tmp_path):
+def test_grampolo_joints_zones_of_planted_layouts(tmp_path, capsys):
     """grampolo_joints.py's zones on the cached coarse grampolo3d mesh: an all-stiff layout
     has no soft share anywhere; a soft waist band counts in the waist zone and in no rigid
-    limb; a layout of the wrong length is refused."""
+    limb; each element is in one strain bin; a layout of the wrong length, a missing results
+    folder and a design without stage 3 are refused."""
+    import json
+
+    import pyvista as pv
+
     from characterdesign.mesh_io import read_mesh
 
     mod = runpy.run_path(str(STUDIES / "grampolo_joints.py"))
@@ -98,17 +103,35 @@ def test_grampolo_joints_zones_of_planted_layouts(tmp_path):
     rows = {r["zone"]: r for r in mod["zone_rows"](V, C, np.ones(len(C)))}
     assert rows["all"]["elements"] == len(C)
     assert all(r["soft_percent"] == 0 for r in rows.values() if r["elements"])
+    strain_bins = [r for z, r in rows.items() if z.startswith("target strain")]
+    assert len(strain_bins) == 4 and sum(r["elements"] for r in strain_bins) == len(C)
     cen = V[C].mean(axis=1)
     band = (cen[:, 1] > 43) & (cen[:, 1] < 53) & (np.abs(cen[:, 0]) < 12)  # around y = 48
-    rows = {r["zone"]: r for r in mod["zone_rows"](V, C, np.where(band, 0.0, 1.0))}
+    rho = np.where(band, 0.0, 1.0)
+    rows = {r["zone"]: r for r in mod["zone_rows"](V, C, rho)}
     assert rows["all"]["soft_percent"] == pytest.approx(100 * band.mean())
     waist = rows["joint: waist (pelvis-spine)"]
     assert waist["elements"] > 0 and waist["soft_percent"] > 50
     for limb in ("r_forearm", "l_forearm", "r_shin", "l_shin"):
         assert rows[f"rigid: {limb}"]["elements"] > 0
         assert rows[f"rigid: {limb}"]["soft_percent"] == 0
-    assert "| joint: waist (pelvis-spine) |" in mod["markdown"](list(rows.values()))
+    assert rows["rigid limbs (upper arms, forearms, thighs, shins)"]["soft_percent"] == 0
+    md = mod["markdown"](list(rows.values()))
+    assert "| joint: waist (pelvis-spine) |" in md and "nan" not in md
     with pytest.raises(ValueError, match="values for"):
         mod["zone_rows"](V, C, np.ones(len(C) - 1))
-    with pytest.raises(FileNotFoundError, match="no poses.vtu"):
-        mod["results_rows"](tmp_path)
+    # A results folder: poses.vtu with the layout, design.json naming the stages.
+    grid = pv.UnstructuredGrid({pv.CellType.TETRA: C}, V)
+    grid.cell_data["material_rho"] = rho
+    grid.save(tmp_path / "poses.vtu")
+    (tmp_path / "design.json").write_text(json.dumps({"stages": [{"name": "user_layout"}]}))
+    with pytest.raises(SystemExit) as exc:
+        mod["main"](["--results", str(tmp_path)])
+    assert exc.value.code == 2 and "ran no stage 3" in capsys.readouterr().err
+    (tmp_path / "design.json").write_text(json.dumps({"stages": [{"name": "materials"}]}))
+    got = mod["main"](["--results", str(tmp_path), "--out", str(tmp_path / "zones.md")])
+    assert got[0]["soft_percent"] == pytest.approx(100 * band.mean())
+    assert (tmp_path / "zones.md").read_text() == mod["markdown"](got)
+    with pytest.raises(SystemExit):
+        mod["main"](["--results", str(tmp_path / "missing")])
+    assert "missing" in capsys.readouterr().err

@@ -4,8 +4,8 @@ feet fixed, one waving pose from its skeleton, 7 pins (the paper's Grampolo).
 Shape: a smooth union (fillet ~2 mm) of tapered capsules along the bones: torso, neck, head,
 upper and lower arms with hands, thighs and shins with feet; the zero level set of this signed
 distance is extracted by marching cubes (libigl), decimated (pymeshlab) into rest.obj and
-filled with ~18k tetrahedra by fTetWild, cached as rest_tets.vtu (not deterministic: the cache
-is the model's mesh). The y axis points up; the soles lie in y = 0, the figure faces +z.
+filled with ~21k tetrahedra (20,667) by fTetWild, cached as rest_tets.vtu (not deterministic:
+the cache is the model's mesh). The y axis points up; the soles lie in y = 0, the figure faces +z.
 
 Rig: a skeleton with linear blend skinning (characterdesign.rigs): the pelvis is the root;
 spine, neck and head in a chain; shoulder -> upper arm -> forearm on each side from the
@@ -17,10 +17,10 @@ left and turns 6 degrees, the head tilts 10 degrees.
 
 Pins: 7 user-selected rest-surface vertices: the two hands, the two elbows, the back of the
 head and the two shoulders (written to model.toml); stage 2 slides them. Stage 3 is not in the
-model's stages: on these tets it costs ~2.2 s per IPOPT iteration and kept the homogeneous
-layout after 40 minutes. On the medium version (``build(..., res=MEDIUM)``, ~3.9k tets;
-studies/grampolo_joints.py) it puts soft material at the joints the pose bends (the waist,
-partly the shoulders) and stiff material in the limbs, as the paper reports.
+model's stages: on these tets it costs 2.2-2.7 s per IPOPT iteration and kept the
+homogeneous layout after 40 minutes. On the medium version (``build(..., res=MEDIUM)``, ~3.9k
+tets; studies/grampolo_joints.py) it makes the waist soft and the limbs stiff, as the paper
+reports for its Grampolo; the other bent joints are about as soft as the whole figure.
 
 Run: python models/grampolo3d/make_model.py   (regenerates this folder in place, new tets)
 """
@@ -82,10 +82,10 @@ description = "100 mm figure with arms and legs, feet fixed, one waving pose (LB
 unit = "mm"
 rest = "rest.obj"             # closed surface; tetrahedralized once, cached in rest_tets.vtu
 poses = ["pose1.obj"]         # positions of the rest-surface vertices
-# "materials" is left out: on these 20.7k tets stage 3 costs ~2.2 s per IPOPT iteration, and a
-# 40-minute run (k_smooth 1.0) kept the homogeneous layout, its snapped layouts' re-solves
-# unconverged. On a 3.9k-tet version (studies/grampolo_joints.py) it takes ~1 minute and puts
-# soft material at the waist and stiff material in the limbs. The pins slide in stage 2.
+# "materials" is left out: on these 20.7k tets stage 3 costs 2.2-2.7 s per IPOPT iteration,
+# and a 40-minute run (k_smooth 1.0) kept the homogeneous layout, its snapped layouts'
+# re-solves unconverged. On a 3.9k-tet version (studies/grampolo_joints.py) it takes ~1 minute
+# and makes the waist soft and the limbs stiff. The pins slide in stage 2.
 stages = ["actuation", "locations"]
 
 [materials]
