@@ -2,8 +2,8 @@
 material at joint locations and rigid material at limbs").
 
 The bundled grampolo3d (20.7k tets) needs 2.2-2.7 s per stage-3 IPOPT iteration on the 2-core
-host; in a 40-minute run its snapped layouts' re-solves did not converge, and the homogeneous
-layout was kept (studies/stage3_bench.md, session 27). This study runs the same rig on a
+host; in two 40-minute runs its snapped layouts re-solved far above the homogeneous E_d, or
+did not converge, and the homogeneous layout was kept (studies/stage3_bench.md, session 27). This study runs the same rig on a
 medium mesh of ~3.9k tets, where the stage takes about a minute, and measures the layout
 against the skeleton:
 

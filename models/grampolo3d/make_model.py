@@ -18,8 +18,8 @@ left and turns 6 degrees, the head tilts 10 degrees.
 Pins: 7 user-selected rest-surface vertices: the two hands, the two elbows, the back of the
 head and the two shoulders (written to model.toml); stage 2 slides them. Stage 3 is not in the
 model's stages: on these tets it costs 2.2-2.7 s per IPOPT iteration and kept the
-homogeneous layout after 40 minutes. On the medium version (``build(..., res=MEDIUM)``, ~3.9k
-tets; studies/grampolo_joints.py) it makes the waist soft and the limbs stiff, as the paper
+homogeneous layout in two 40-minute runs. On the medium version (``build(..., res=MEDIUM)``,
+~3.9k tets; studies/grampolo_joints.py) it makes the waist soft and the limbs stiff, as the paper
 reports for its Grampolo; the other bent joints are about as soft as the whole figure.
 
 Run: python models/grampolo3d/make_model.py   (regenerates this folder in place, new tets)
@@ -83,9 +83,10 @@ unit = "mm"
 rest = "rest.obj"             # closed surface; tetrahedralized once, cached in rest_tets.vtu
 poses = ["pose1.obj"]         # positions of the rest-surface vertices
 # "materials" is left out: on these 20.7k tets stage 3 costs 2.2-2.7 s per IPOPT iteration,
-# and a 40-minute run (k_smooth 1.0) kept the homogeneous layout, its snapped layouts'
-# re-solves unconverged. On a 3.9k-tet version (studies/grampolo_joints.py) it takes ~1 minute
-# and makes the waist soft and the limbs stiff. The pins slide in stage 2.
+# and two 40-minute runs (k_smooth 1.0) kept the homogeneous layout: their snapped layouts
+# re-solved far above it, or did not converge. On a 3.9k-tet version
+# (studies/grampolo_joints.py) it takes ~1 minute and makes the waist soft and the limbs
+# stiff. The pins slide in stage 2.
 stages = ["actuation", "locations"]
 
 [materials]
