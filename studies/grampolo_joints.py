@@ -3,14 +3,15 @@ material at joint locations and rigid material at limbs").
 
 The bundled grampolo3d (20.7k tets) needs 2.2-2.7 s per stage-3 IPOPT iteration on the 2-core
 host; in two 40-minute runs its snapped layouts re-solved far above the homogeneous E_d, or
-did not converge, and the homogeneous layout was kept (studies/stage3_bench.md, session 27). This study runs the same rig on a
-medium mesh of ~3.9k tets, where the stage takes about a minute, and measures the layout
-against the skeleton:
+did not converge, and the homogeneous layout was kept (studies/stage3_bench.md, session 27).
+This study runs the same rig on a medium mesh of ~3.9k tets, where the stage takes about a
+minute, and measures the layout against the skeleton:
 
 - per bent joint (the pose rotates a bone against its parent: the waist, the neck, both
   shoulders and elbows), the soft share of the elements whose centroid has skinning weight
   > 0.1 on both bones;
-- the soft share of the rigidly skinned elements (one bone's weight > 0.999), per bone;
+- the soft share of the rigidly skinned elements (one bone's weight > 0.999): together, in the
+  limbs and per bone;
 - the soft share by the target pose's strain (max |log principal stretch| per element).
 
     python studies/grampolo_joints.py --work /tmp/gj          # build, design (~2 min), table
@@ -19,8 +20,9 @@ against the skeleton:
 The medium mesh is ``studies/grampolo_joints_tets.vtu`` (fTetWild is not deterministic: the
 file makes the run repeatable); ``--new-mesh`` makes another. The model is built with
 ``coarse=True``, which skips make_model's stretch bounds for the bundled mesh ([0.45, 1.8]):
-the pose compresses a tet of the medium mesh to 0.396 (``zone_rows`` refuses inverted ones). The design runs stages 1-3 with
-``[stage3]`` k_smooth 1.0, freeze_tol 1e-4 and no error gate (``--set`` adds overrides).
+the pose compresses a tet of the medium mesh to 0.396 (``zone_rows`` refuses inverted ones).
+The design runs stages 1-3 with ``[stage3]`` k_smooth 1.0, freeze_tol 1e-4 and no error gate
+(``--set`` adds overrides).
 Writes a Markdown table to stdout and, with ``--out``, to that file (atomically).
 """
 
@@ -70,9 +72,9 @@ def zone_rows(vertices: np.ndarray, cells: np.ndarray, rho: np.ndarray, mm=None)
     Rows ``{"zone", "elements", "soft_percent"}`` (soft_percent NaN for an empty zone): every
     element; per bent joint the elements whose centroid has skinning weight > 0.1 on both of
     its bones, and those joints together; the rigidly skinned elements (one weight > 0.999),
-    together, in the limbs and per bone; four bins of the target pose's strain (max |log principal stretch|
-    per element, dimensionless) at its 50th, 80th and 95th percentiles, each element in one
-    bin (a strain equal to an edge goes to the upper bin).
+    together, in the limbs and per bone; four bins of the target pose's strain (max |log
+    principal stretch| per element, dimensionless) split at its 50th, 80th and 95th
+    percentiles, each element in one bin (a strain equal to an edge goes to the upper bin).
     """
     from characterdesign.rigs import bone_weights, principal_stretches
 
@@ -166,7 +168,8 @@ def run_design(work: Path, new_mesh: bool, overrides: dict) -> tuple[Path, str]:
                        stages=["actuation", "locations", "materials"])
     write_results(run, out, render=True)
     lines = [f"grampolo3d, medium mesh: {model.mesh.n_cells} tets, {model.mesh.n_vertices} "
-             f"vertices; overrides {', '.join(f'{k}={v}' for k, v in model.overrides.items())}", ""]
+             f"vertices; overrides "
+             f"{', '.join(f'{k}={v}' for k, v in model.overrides.items())}", ""]
     for st in run.stages:
         errs = ", ".join(f"{e['max']:.3g}/{e['mean']:.3g}" for e in st.errors)
         lines.append(f"- {st.name}: {st.result.status}, E_d {st.result.distance:.4g}, "

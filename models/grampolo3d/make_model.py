@@ -5,7 +5,8 @@ Shape: a smooth union (fillet ~2 mm) of tapered capsules along the bones: torso,
 upper and lower arms with hands, thighs and shins with feet; the zero level set of this signed
 distance is extracted by marching cubes (libigl), decimated (pymeshlab) into rest.obj and
 filled with ~21k tetrahedra (20,667) by fTetWild, cached as rest_tets.vtu (not deterministic:
-the cache is the model's mesh). The y axis points up; the soles lie in y = 0, the figure faces +z.
+the cache is the model's mesh). The y axis points up; the soles lie in y = 0, the figure faces
++z.
 
 Rig: a skeleton with linear blend skinning (characterdesign.rigs): the pelvis is the root;
 spine, neck and head in a chain; shoulder -> upper arm -> forearm on each side from the
@@ -19,8 +20,8 @@ Pins: 7 user-selected rest-surface vertices: the two hands, the two elbows, the 
 head and the two shoulders (written to model.toml); stage 2 slides them. Stage 3 is not in the
 model's stages: on these tets it costs 2.2-2.7 s per IPOPT iteration and kept the
 homogeneous layout in two 40-minute runs. On the medium version (``build(..., res=MEDIUM)``,
-~3.9k tets; studies/grampolo_joints.py) it makes the waist soft and the limbs stiff, as the paper
-reports for its Grampolo; the other bent joints are about as soft as the whole figure.
+~3.9k tets; studies/grampolo_joints.py) it makes the waist soft and the limbs stiff, as the
+paper reports for its Grampolo; the other bent joints are about as soft as the whole figure.
 
 Run: python models/grampolo3d/make_model.py   (regenerates this folder in place, new tets)
 """
