@@ -18,9 +18,11 @@ minute, and measures the layout against the skeleton:
     python studies/grampolo_joints.py --results /tmp/gj/results   # the table of a finished run
 
 The medium mesh is ``studies/grampolo_joints_tets.vtu`` (fTetWild is not deterministic: the
-file makes the run repeatable); ``--new-mesh`` makes another. The model is built with
-``coarse=True``, which skips make_model's stretch bounds for the bundled mesh ([0.45, 1.8]):
-the pose compresses a tet of the medium mesh to 0.396 (``zone_rows`` refuses inverted ones).
+file makes the run repeatable); ``--new-mesh`` makes another (one such, 4,261 tets, kept the
+homogeneous layout: its snapped layouts' re-solves ended far worse than they started). The
+model is built with ``coarse=True``, which skips make_model's stretch bounds for the bundled
+mesh ([0.45, 1.8]): the pose compresses a tet of the medium mesh to 0.396 (``zone_rows``
+refuses inverted ones).
 The design runs stages 1-3 with ``[stage3]`` k_smooth 1.0, freeze_tol 1e-4 and no error gate
 (``--set`` adds overrides).
 Writes a Markdown table to stdout and, with ``--out``, to that file (atomically).

@@ -20,8 +20,9 @@ Pins: 7 user-selected rest-surface vertices: the two hands, the two elbows, the 
 head and the two shoulders (written to model.toml); stage 2 slides them. Stage 3 is not in the
 model's stages: on these tets it costs 2.2-2.7 s per IPOPT iteration and kept the
 homogeneous layout in two 40-minute runs. On the medium version (``build(..., res=MEDIUM)``,
-~3.9k tets; studies/grampolo_joints.py) it makes the waist soft and the limbs stiff, as the
-paper reports for its Grampolo; the other bent joints are about as soft as the whole figure.
+~3.9k tets; studies/grampolo_joints.py) it made the waist soft and the limbs stiff on one mesh,
+as the paper reports for its Grampolo (the other bent joints about as soft as the whole
+figure), and kept the homogeneous layout on another.
 
 Run: python models/grampolo3d/make_model.py   (regenerates this folder in place, new tets)
 """
@@ -86,8 +87,8 @@ poses = ["pose1.obj"]         # positions of the rest-surface vertices
 # "materials" is left out: on these 20.7k tets stage 3 costs 2.2-2.7 s per IPOPT iteration,
 # and two 40-minute runs (k_smooth 1.0) kept the homogeneous layout: their snapped layouts
 # re-solved far above it, or did not converge. On a 3.9k-tet version
-# (studies/grampolo_joints.py) it takes ~1 minute and makes the waist soft and the limbs
-# stiff. The pins slide in stage 2.
+# (studies/grampolo_joints.py) it takes ~1 minute; on one such mesh it made the waist soft
+# and the limbs stiff, on another it kept the homogeneous layout. The pins slide in stage 2.
 stages = ["actuation", "locations"]
 
 [materials]
