@@ -211,10 +211,12 @@ def _cmd_design(args) -> int:
         say(f"{pose:<14}{cells}")
     for st in run.stages:
         rs = st.resim
+        unstable = [p["pose"] for p in rs.get("poses", ()) if p.get("stable") is False]
         (say if rs["ok"] else print)(
             f"re-simulation [{st.name}]: max distance to the optimizer's poses "
             f"{rs['max_distance']:.3g} {model.unit} ({rs['relative']:.2e} of size)"
-            f"{'' if rs['ok'] else ' FAILED'}")
+            + (f"; unstable equilibrium: {', '.join(unstable)}" if unstable else "")
+            + f"{'' if rs['ok'] else ' FAILED'}")
     print(f"total {run.seconds:.1f} s; results written to {out}/")
     final = run.stages[-1]
     if not run.ok and final.result.success and final.resim["ok"]:

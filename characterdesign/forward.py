@@ -11,6 +11,10 @@ direction, a backtracking (Armijo) line search that rejects inverted elements, a
 load stepping: if a full step fails, the load (and the prescribed motion) is applied in
 smaller increments. A solve that does not converge raises :class:`ForwardSolveError` with its
 iteration count and residual; a wrong state is never returned silently.
+
+:func:`stability` tells whether a state is a stable equilibrium (Pi's Hessian on the free
+dofs positive definite): the design problem asks for equilibrium only, and an optimum can be
+an unstable one.
 """
 
 from __future__ import annotations
@@ -85,6 +89,13 @@ class Loading:
         [unit]: pins between vertices (stage 2), as pins in a plate hold them. Enforced
         exactly by an augmented Lagrangian around the Newton solver (to 1e-10 of the model
         size); their reaction forces are in ``ForwardResult.reactions``.
+    held_reactions : (k, d) array or None
+        A guess of the held points' reaction forces [N] (the forces they apply to the body),
+        the augmented Lagrangian's first multipliers; None: zero. Without a guess the first
+        Newton solve holds the points by the penalty alone, so a start at an equilibrium
+        leaves it: on a 4.3k-tet grampolo3d, pins at an optimized pose, it moved 6.2 mm to
+        another equilibrium (E_d 63 -> 1,906). With the equilibrium's reactions the solve
+        stays there.
     """
 
     forces: np.ndarray | None = None
@@ -93,6 +104,7 @@ class Loading:
     strings: Sequence[StringLoad] = ()
     rigid_reference: np.ndarray | None = None
     held_points: tuple | None = None
+    held_reactions: np.ndarray | None = None
 
 
 def rigid_mode_matrix(x_ref: np.ndarray) -> sp.csr_matrix:
@@ -179,8 +191,19 @@ class _Potential:
                                  f"{rows[off[:10]].round(6).tolist()}")
             A = sp.kron(W, sp.identity(d), format="csr")  # rows: point-major coordinates
             K0 = fem.stiffness(fem.mesh.vertices, rho)
+            mult = np.zeros(A.shape[0])
+            if loading.held_reactions is not None:
+                R = np.asarray(loading.held_reactions, dtype=float)
+                if R.shape != P.shape:
+                    raise ValueError(f"held_reactions must have shape {P.shape} (one force "
+                                     f"per held point), got {R.shape}")
+                if not np.all(np.isfinite(R)):
+                    raise ValueError("held_reactions contain non-finite values")
+                mult = -R.ravel()  # reactions = -multipliers (see simulate)
             self.lin = {"A": A, "target": P.ravel(), "rho": 1e3 * float(np.mean(np.abs(
-                K0.diagonal()))), "mult": np.zeros(A.shape[0]), "start": None}
+                K0.diagonal()))), "mult": mult, "start": None}
+        elif loading.held_reactions is not None:
+            raise ValueError("held_reactions given without held_points")
         for k, s in enumerate(self.strings):
             if not np.isfinite(s.tension) or s.tension < 0:
                 raise ValueError(f"string tension must be finite and >= 0, got {s.tension}")
@@ -491,3 +514,70 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
              total_it, steps, res, secs)
     return ForwardResult(x=x.reshape(n, d), iterations=total_it, load_steps=steps,
                          residual=res, tolerance=tol, seconds=secs, reactions=reactions)
+
+
+@dataclass(frozen=True)
+class Stability:
+    """Whether a state is a stable equilibrium: the stiffness (energy Hessian, with the
+    strings' load stiffness and the held points' penalty) on the free dofs is positive
+    definite.
+
+    Attributes
+    ----------
+    stable : the Cholesky factorization of that matrix succeeded unshifted.
+    lowest_eigenvalue : its lowest eigenvalue [N / unit] (NaN if ARPACK did not converge).
+    scale : the mean |diagonal| of that matrix [N / unit], for ``lowest_eigenvalue / scale``.
+    seconds : wall time.
+    """
+
+    stable: bool
+    lowest_eigenvalue: float
+    scale: float
+    seconds: float
+
+
+def stability(fem: FemModel, loading: Loading, x: np.ndarray,
+              rho: np.ndarray | None = None) -> Stability:
+    """Stability of the state ``x`` (n, d) under ``loading`` (prescribed vertices fixed, held
+    points by the forward solver's penalty, 1e3 x the mean stiffness diagonal): an
+    equilibrium is stable when the stiffness on the free dofs is positive definite, so that
+    a fabricated character held by its actuators stays there; at an unstable one it snaps
+    to another state. The design problem (eq. 4) asks for equilibrium only: its optimum can
+    be an unstable equilibrium (on a 4.3k-tet grampolo3d, stage 3's gray steps had lowest
+    eigenvalues -0.05 to -0.64 against +0.2 for the next ones), which the forward
+    re-simulation then misses.
+
+    The lowest eigenvalue comes from ARPACK in shift-invert mode: about 0 with the unshifted
+    factor when stable, else about -tau with the factor of the smallest positive definite
+    shift K + tau I (:func:`~characterdesign.linalg.factor_positive_definite`), whose nearest
+    eigenvalue is the lowest one. ``x`` is not checked for equilibrium.
+    """
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
+
+    t0 = time.perf_counter()
+    n, d = fem.mesh.n_vertices, fem.dim
+    xa = np.asarray(x, dtype=float)
+    if xa.shape != (n, d) or not np.all(np.isfinite(xa)):
+        raise ValueError(f"x must be a finite ({n}, {d}) array, got shape {xa.shape}")
+    rho = fem.rho_or_soft(rho)
+    pot = _Potential(fem, loading, rho)
+    pv = np.asarray(loading.prescribed_vertices, dtype=np.int64).ravel()
+    free = np.setdiff1d(np.arange(n * d), dof_indices(pv, d).ravel())
+    _, K = pot.grad_hess(xa.ravel(), 1.0)
+    K = sp.csc_matrix(K[free][:, free])
+    scale = float(np.mean(np.abs(K.diagonal()))) if free.size else 1.0
+    if not free.size:
+        return Stability(True, float("inf"), scale, time.perf_counter() - t0)
+    try:
+        solve, tau, _ = factor_positive_definite(K, max_tries=1)
+    except np.linalg.LinAlgError:
+        solve, tau, _ = factor_positive_definite(K)  # raises if no shift helps
+    stable = tau == 0.0
+    op = LinearOperator(K.shape, matvec=lambda b: solve(np.asarray(b, dtype=float)),
+                        dtype=float)
+    try:
+        lowest = float(eigsh(K, k=1, sigma=-tau, which="LM", OPinv=op, tol=1e-8,
+                             return_eigenvectors=False)[0])
+    except ArpackNoConvergence:
+        lowest = float("nan")
+    return Stability(stable, lowest, scale, time.perf_counter() - t0)

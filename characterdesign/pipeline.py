@@ -186,7 +186,11 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem | None,
     equilibrium, its maximum relative to the model size, forward-solver statistics, and ``ok``:
     every forward solve converged and landed within ``match_tol`` x size of the optimizer's
     poses (otherwise the forward path found another equilibrium branch, or the design is not
-    what the optimizer claims).
+    what the optimizer claims), at a stable equilibrium. Each converged pose has ``stable``
+    and ``lowest_eigenvalue`` [N / unit] (:func:`~characterdesign.forward.stability` of the
+    forward equilibrium with the actuator points held there; None where the terms hold an
+    actuator kind it does not know): the design problem asks for equilibrium only, and an
+    unstable one is not a pose a fabricated character keeps.
 
     ``problem`` may be None (a stage restored from a checkpoint) with the layout given as
     ``rho``; ``fem`` may then model other physics than the design's (``characterdesign
@@ -254,6 +258,10 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem | None,
                 continue
             if dist <= match_tol * model.size:
                 break
+        if rec["converged"]:
+            st = _stability(fem, terms, result.values, n_poses, i, best_x, rho)
+            rec["stable"] = None if st is None else bool(st.stable)
+            rec["lowest_eigenvalue"] = None if st is None else st.lowest_eigenvalue
         per_pose.append(rec)
         if positions is not None:
             positions.append(best_x)
@@ -264,7 +272,29 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem | None,
     rel = worst / model.size if np.isfinite(worst) else float("nan")
     return {"poses": per_pose, "max_distance": worst, "relative": rel,
             "tolerance": match_tol,
-            "ok": all(p["converged"] for p in per_pose) and bool(rel <= match_tol)}
+            "ok": (all(p["converged"] and p.get("stable") is not False for p in per_pose)
+                   and bool(rel <= match_tol))}
+
+
+def _stability(fem, terms, values, n_poses, i, x, rho):
+    """Stability of pose ``i``'s state ``x`` with the actuator points held there (None if a
+    term is neither a known actuator nor a known objective or regularizer term)."""
+    from .forward import stability
+    from .regularizers import MaterialWeights, SparseForces, _RhoRegularizer
+    from .stages import _holding_loading
+
+    actuators = [t for t in terms if isinstance(t, (PinActuators, ClampActuators,
+                                                    SlidingStrings))]
+    known = (PinActuators, ClampActuators, SlidingStrings, TargetDistance, SparseForces,
+             MaterialWeights, _RhoRegularizer)
+    if not all(isinstance(t, known) for t in terms):
+        return None
+    try:
+        return stability(fem, _holding_loading(fem, actuators, values, i, n_poses, x, rho),
+                         x, rho)
+    except np.linalg.LinAlgError as exc:  # no shift made the stiffness definite
+        log.warning("pose %d: stability not known (%s)", i + 1, exc)
+        return None
 
 
 @dataclass(frozen=True, eq=False)

@@ -695,6 +695,15 @@ class Stage3Config:
         never worsens a pose. Lowest E_d alone let wormeye2d's pose 3 max error rise 0.518 ->
         0.593 mm while E_d fell 10.53 -> 8.39. The layouts it turns away are in
         ``Stage3Result.gated``. False: lowest E_d wins.
+    stable_only : the lowest-E_d layout is kept only if each of its poses is a stable
+        equilibrium (:func:`pose_stability`: the stiffness on the free dofs, actuator points
+        held, positive definite); an unstable one is turned away (in ``Stage3Result.gated``)
+        and the next one is checked, so a fabricated character stays in the poses it is
+        reported in. Eq. 4 asks for equilibrium only: on a 4.3k-tet grampolo3d every gray
+        step from k_mat 0.03 on was an unstable equilibrium (lowest eigenvalue -0.05 to
+        -0.64). If no layout is stable, the lowest E_d wins as without it (logged). Each
+        usable k_mat step's state is checked too (``Stage3Result.steps``: where the path
+        leaves the stable equilibria). False: no check.
     freeze_tol : 0 or None (the default: off; TOML has no None) or a tolerance: each k_mat
         step fixes the elements whose weight in the step before satisfied rho (1 - rho) <
         ``freeze_tol`` at the nearer bound (0 or 1; lower bound = upper bound, so the solver
@@ -742,6 +751,7 @@ class Stage3Config:
     shift_always: bool = True
     shift_decrease: float = 1.0 / 3.0
     error_gate: bool = True
+    stable_only: bool = True
     freeze_tol: float | None = None
     diverge_iterations: int | None = 20
     diverge_residual: float = 10.0
@@ -817,7 +827,10 @@ class Stage3Result:
     problem : its DesignProblem (``fixed_rho = rho``).
     steps : per outer step: k_mat, max and mean rho (1 - rho), E_d, iterations, solver status,
         with ``track_best`` E_d of its snapped layout (``snapped_distance``), and with
-        ``freeze_tol`` the number of weights the step held fixed (``fixed_elements``).
+        ``freeze_tol`` the number of weights the step held fixed (``fixed_elements``), and
+        with ``stable_only`` (usable steps) whether each pose of the step's state is a stable
+        equilibrium (``stable``) and the lowest stiffness eigenvalue over the poses
+        (``lowest_eigenvalue`` [N / unit]).
     binary : whether rho (1 - rho) < binary_eps was reached before snapping.
     islands : list of (material, element indices) regions of at most ``island_size`` elements.
     chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
@@ -905,7 +918,13 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
     """Positions per pose at equilibrium for the layout ``rho``, with every actuator point held
     where ``x`` has it: pins at vertices and clamps prescribed, pins between vertices as held
     points (stage 2), strings as their loads (anchors and tensions from ``values``). The
-    forward solve starts from ``x``: it finds the equilibrium nearest to it.
+    forward solve starts from ``x``, with the held points' reactions started at the forces
+    that hold the body there: it finds the equilibrium nearest to it (with zero multipliers
+    the first Newton solve held the points by the penalty alone and could leave for another
+    equilibrium: 6.2 mm away on a 4.3k-tet grampolo3d, from a state that was already one).
+    Energy descent usually ends at a stable equilibrium, but not from a state that already
+    is an equilibrium of ``rho``, stable or not (Newton stops at once): see
+    :func:`pose_stability`.
 
     The gray positions are not an equilibrium of a snapped layout (an element at rho = 0.3
     that snaps to 0 is ~10x softer with the geometric interpolation). Pin forces are replaced
@@ -915,7 +934,7 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
     ``x`` and their forces (logged). Returns the positions, the values with the pin forces
     replaced (a copy), and how many poses were solved.
     """
-    from .forward import ForwardSolveError, Loading, simulate
+    from .forward import ForwardSolveError, simulate
     from .sliding import SlidingStrings
 
     mesh = fem.mesh
@@ -932,20 +951,7 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
     solved = 0
     for i in range(n_poses):
         xi = out[i]
-        verts, held, strings = [], None, []
-        for t in actuators:
-            if isinstance(t, SlidingStrings):
-                strings += t.string_loads(values, i, n_poses, mesh)
-            elif isinstance(t, ClampActuators):
-                verts.append(np.concatenate(t.groups))
-            elif t.vertices is not None:
-                verts.append(t.vertices)
-            else:
-                W = t.weight_matrix(n)
-                held = (W, W @ xi)
-        pv = np.concatenate(verts) if verts else np.zeros(0, np.int64)
-        loading = Loading(prescribed_vertices=pv, prescribed_positions=xi[pv] if pv.size
-                          else None, strings=strings, held_points=held)
+        loading = _holding_loading(fem, actuators, values, i, n_poses, xi, rho)
         try:
             out[i] = simulate(fem, loading, rho, x0=xi).x
         except (ForwardSolveError, ValueError) as exc:
@@ -958,6 +964,50 @@ def equilibrium_start(fem: FemModel, actuators: list, values: dict, x: np.ndarra
             if t.off.size:
                 q[i, t.off] = 0.0
     return out, vals, solved
+
+
+def _holding_loading(fem: FemModel, actuators: list, values: dict, i: int, n_poses: int,
+                     xi: np.ndarray, rho: np.ndarray):
+    """Pose ``i``'s Loading with every actuator point held where ``xi`` has it: pins at
+    vertices and clamps prescribed, pins between vertices as held points (their reactions
+    started at the forces that hold the body at ``xi`` for ``rho``, so a forward solve from
+    an equilibrium stays there: Loading.held_reactions), strings as their loads."""
+    from .forward import Loading
+    from .sliding import SlidingStrings
+
+    n = fem.mesh.n_vertices
+    verts, held, reactions, strings = [], None, None, []
+    for t in actuators:
+        if isinstance(t, SlidingStrings):
+            strings += t.string_loads(values, i, n_poses, fem.mesh)
+        elif isinstance(t, ClampActuators):
+            verts.append(np.concatenate(t.groups))
+        elif t.vertices is not None:
+            verts.append(t.vertices)
+        else:
+            W = t.weight_matrix(n)
+            held = (W, W @ xi)
+            reactions = t.balancing_forces(fem, xi, rho)
+    pv = np.concatenate(verts) if verts else np.zeros(0, np.int64)
+    return Loading(prescribed_vertices=pv, prescribed_positions=xi[pv] if pv.size else None,
+                   strings=strings, held_points=held, held_reactions=reactions)
+
+
+def pose_stability(fem: FemModel, actuators: list, values: dict, x: np.ndarray,
+                   rho: np.ndarray) -> list:
+    """Per pose, :func:`~characterdesign.forward.stability` of the positions ``x``
+    (n_poses, n, d) held by the actuators as they are there (pins and clamps fixed, strings
+    pulling with their tensions in ``values``). Empty for actuator terms it does not know
+    (then nothing is known about stability)."""
+    from .forward import stability
+    from .sliding import SlidingStrings
+
+    if not all(isinstance(t, (PinActuators, ClampActuators, SlidingStrings))
+               for t in actuators):
+        return []
+    x = np.asarray(x, dtype=float)
+    return [stability(fem, _holding_loading(fem, actuators, values, i, x.shape[0], x[i], rho),
+                      x[i], rho) for i in range(x.shape[0])]
 
 
 class _Candidate(NamedTuple):
@@ -1200,6 +1250,11 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             break
         warm, warm_step, warm_k = res, outer, k_mat
         unretried = ""
+        if config.stable_only:  # where the path leaves the stable equilibria, if it does
+            stab = _safe_stability(fem, actuators, res.values, res.x, rho)
+            if stab:
+                step["stable"] = all(st.stable for st in stab)
+                step["lowest_eigenvalue"] = min(st.lowest_eigenvalue for st in stab)
         done = k_mat > 0 and bin_err < config.binary_eps
         if config.track_best and k_mat > 0 and step["mean_rho_1_minus_rho"] < _SNAP_MEAN:
             r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
@@ -1209,6 +1264,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         note(f"stage 3: k_mat {k_mat:.3g}: max rho(1-rho) {bin_err:.2e}, E_d {res.distance:.4g}"
              + (f", snapped E_d {step['snapped_distance']:.4g}"
                 if step.get("snapped_distance") is not None else "")
+             + (f", unstable (lowest stiffness eigenvalue {step['lowest_eigenvalue']:.3g})"
+                if step.get("stable") is False else "")
              + f", {res.iterations} iterations ({'converged' if res.success else res.status})")
         if done:
             binary = True
@@ -1251,7 +1308,21 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             else:
                 kept.append(c)
         ok = kept
-    chosen, rho_bin, rho_c, prob, final, flips = min(ok, key=lambda c: c.result.distance)
+    ok = sorted(ok, key=lambda c: c.result.distance)
+    pick = ok[0]
+    if config.stable_only:
+        for c in ok:
+            why = _unstable_pose(_safe_stability(fem, actuators, c.result.values,
+                                                 c.result.x, c.rho))
+            if not why:
+                pick = c
+                break
+            gated.append((c.label, why))
+            note(f"stage 3: {c.label} (E_d {c.result.distance:.4g}) does not compete: {why}")
+        else:
+            note("stage 3: no layout is a stable equilibrium in every pose; the lowest E_d "
+                 "is kept")
+    chosen, rho_bin, rho_c, prob, final, flips = pick
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
     start_d = homog.distance if config.track_best else float("nan")
     note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "
@@ -1273,6 +1344,26 @@ def _fix_binary(prob, rho: np.ndarray, tol: float):
     lb, ub = prob.lbz.copy(), prob.ubz.copy()
     lb[idx] = ub[idx] = np.where(rho[idx - off] >= 0.5, prob.ubz[idx], prob.lbz[idx])
     return dataclasses.replace(prob, lbz=lb, ubz=ub), int(idx.size)
+
+
+def _safe_stability(fem, actuators, values, x, rho) -> list:
+    """:func:`pose_stability`, or [] (not known, logged) if no shift made a pose's stiffness
+    positive definite."""
+    try:
+        return pose_stability(fem, actuators, values, x, rho)
+    except np.linalg.LinAlgError as exc:
+        log.warning("stage 3: stability not known (%s)", exc)
+        return []
+
+
+def _unstable_pose(stab: list) -> str:
+    """Which pose is an unstable equilibrium ("" if none), from :func:`pose_stability`."""
+    for i, st in enumerate(stab):
+        if not st.stable:
+            return (f"pose {i + 1} is an unstable equilibrium (lowest stiffness eigenvalue "
+                    f"{st.lowest_eigenvalue:.3g} N/unit, {st.lowest_eigenvalue / st.scale:.2g} "
+                    "of the mean diagonal)")
+    return ""
 
 
 def _worse_pose(errors: np.ndarray, start: np.ndarray) -> str:

@@ -131,6 +131,39 @@ def test_error_gate_turns_layouts_away(monkeypatch):
     assert st.result.distance < st.start_distance
 
 
+def test_unstable_layouts_do_not_compete(monkeypatch):
+    """A layout whose pose is an unstable equilibrium is turned away (listed with the
+    reason) and the next is checked: with every layout with stiff elements judged unstable
+    the homogeneous start is kept; stable_only=false lets the lowest E_d win again. The
+    planted case's winner passes the real check (test_planted_layout_is_approached)."""
+    import characterdesign.stages as stages
+    from characterdesign.forward import Stability
+
+    fem, X, B, pins, clamp, homog = _planted()
+    real = stages.pose_stability
+    seen = []
+
+    def judged(fem_, acts, values, x, rho):
+        if np.all((rho == 0) | (rho == 1)):  # a snapped layout (steps are checked too)
+            seen.append(real(fem_, acts, values, x, rho))
+        return [Stability(not rho.any(), -1.0 if rho.any() else 1.0, 10.0, 0.0)]
+
+    monkeypatch.setattr(stages, "pose_stability", judged)
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(), x_init=homog.x)
+    assert st.chosen == "homogeneous start" and not st.rho.any()
+    assert st.gated and all(lab.startswith("k_mat step") for lab, _ in st.gated)
+    assert all(why == "pose 1 is an unstable equilibrium (lowest stiffness eigenvalue -1 "
+               "N/unit, -0.1 of the mean diagonal)" for _, why in st.gated)
+    # the real check ran on each, and found the planted layouts stable
+    assert len(seen) == len(st.gated) + 1 and all(s[0].stable for s in seen)
+    # each usable k_mat step was checked too (with k_mat > 0 its weights are gray here)
+    assert all(s.get("stable") is False and s.get("lowest_eigenvalue") == -1.0
+               for s in st.steps)
+    st = material_optimization(fem, X[:, B], B, [pins, clamp],
+                               Stage3Config(stable_only=False), x_init=homog.x)
+    assert st.chosen.startswith("k_mat step") and st.gated == ()
+
+
 @pytest.mark.slow
 def test_stage3_never_worse_than_the_homogeneous_start(tmp_path):
     """Coarse palmy2d (pins, fixed foot): the binary layout of the last k_mat step alone is
