@@ -33,7 +33,7 @@ from .linalg import factor_positive_definite
 log = logging.getLogger(__name__)
 
 __all__ = ["StringLoad", "Loading", "ForwardResult", "ForwardSolveError", "simulate",
-           "rigid_mode_matrix"]
+           "rigid_mode_matrix", "Stability", "stability"]
 
 
 class ForwardSolveError(RuntimeError):
@@ -519,13 +519,16 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
 @dataclass(frozen=True)
 class Stability:
     """Whether a state is a stable equilibrium: the stiffness (energy Hessian, with the
-    strings' load stiffness and the held points' penalty) on the free dofs is positive
-    definite.
+    strings' load stiffness, the held points' penalty and a ``rigid_reference`` anchor's
+    penalty) on the free dofs is positive definite.
 
     Attributes
     ----------
-    stable : the Cholesky factorization of that matrix succeeded unshifted.
-    lowest_eigenvalue : its lowest eigenvalue [N / unit] (NaN if ARPACK did not converge).
+    stable : the Cholesky factorization of that matrix succeeded unshifted and its lowest
+        eigenvalue is above 1e-10 of its mean |diagonal| (a free rigid motion or a mechanism,
+        eigenvalue ~0, is not stable).
+    lowest_eigenvalue : its lowest eigenvalue [N / unit] (NaN if ARPACK did not converge;
+        inf without free dofs).
     scale : the mean |diagonal| of that matrix [N / unit], for ``lowest_eigenvalue / scale``.
     seconds : wall time.
     """
@@ -536,33 +539,54 @@ class Stability:
     seconds: float
 
 
+# A lowest eigenvalue at or below this share of the mean |diagonal| is a zero mode (a free
+# rigid motion, a mechanism), not stiffness: round-off of the factorization is ~1e-16 of it.
+_ZERO_MODE = 1e-10
+
+
 def stability(fem: FemModel, loading: Loading, x: np.ndarray,
               rho: np.ndarray | None = None) -> Stability:
-    """Stability of the state ``x`` (n, d) under ``loading`` (prescribed vertices fixed, held
-    points by the forward solver's penalty, 1e3 x the mean stiffness diagonal): an
-    equilibrium is stable when the stiffness on the free dofs is positive definite, so that
+    """Stability of the state ``x`` (n, d) under ``loading``: prescribed vertices fixed,
+    strings with their load stiffness, held points by the forward solver's penalty (1e3 x
+    the mean stiffness diagonal; a finite penalty can only lower the eigenvalue, so it errs
+    towards "unstable"), a ``rigid_reference`` anchor's penalty on the rigid modes. An
+    equilibrium is stable when that stiffness on the free dofs is positive definite, so that
     a fabricated character held by its actuators stays there; at an unstable one it snaps
     to another state. The design problem (eq. 4) asks for equilibrium only: its optimum can
-    be an unstable equilibrium (on a 4.3k-tet grampolo3d, stage 3's gray steps had lowest
-    eigenvalues -0.05 to -0.64 against +0.2 for the next ones), which the forward
-    re-simulation then misses.
+    be an unstable equilibrium (on a 4.3k-tet grampolo3d, stage 3's steps from the third on
+    had lowest eigenvalues -0.05 to -1.0 N/mm against +0.2 for the next ones), which the
+    forward re-simulation then misses.
 
     The lowest eigenvalue comes from ARPACK in shift-invert mode: about 0 with the unshifted
-    factor when stable, else about -tau with the factor of the smallest positive definite
-    shift K + tau I (:func:`~characterdesign.linalg.factor_positive_definite`), whose nearest
-    eigenvalue is the lowest one. ``x`` is not checked for equilibrium.
+    factor when positive definite, else about -tau with the factor of the smallest positive
+    definite shift K + tau I (:func:`~characterdesign.linalg.factor_positive_definite`);
+    every eigenvalue is above -tau, so the nearest is the lowest. ``x`` is not checked for
+    equilibrium.
+
+    Raises
+    ------
+    ValueError for ``x`` of the wrong shape or not finite, ``x`` with an inverted element,
+        prescribed vertices that are not distinct indices of the mesh, or a ``rho`` of the
+        wrong length.
+    np.linalg.LinAlgError if no shift made the stiffness positive definite.
     """
-    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
+    from scipy.sparse.linalg import ArpackError, LinearOperator, eigsh
 
     t0 = time.perf_counter()
     n, d = fem.mesh.n_vertices, fem.dim
     xa = np.asarray(x, dtype=float)
     if xa.shape != (n, d) or not np.all(np.isfinite(xa)):
         raise ValueError(f"x must be a finite ({n}, {d}) array, got shape {xa.shape}")
+    if np.min(fem.jdet(xa.ravel())) <= 0:
+        raise ValueError("x has inverted elements: its stiffness is not defined")
+    pv = np.asarray(loading.prescribed_vertices).ravel()
+    if pv.size and (not np.issubdtype(pv.dtype, np.integer) or pv.min() < 0
+                    or pv.max() >= n or np.unique(pv).size != pv.size):
+        raise ValueError(f"prescribed vertices must be distinct integer indices in "
+                         f"[0, {n - 1}], got {pv[:10].tolist()}")
     rho = fem.rho_or_soft(rho)
     pot = _Potential(fem, loading, rho)
-    pv = np.asarray(loading.prescribed_vertices, dtype=np.int64).ravel()
-    free = np.setdiff1d(np.arange(n * d), dof_indices(pv, d).ravel())
+    free = np.setdiff1d(np.arange(n * d), dof_indices(pv.astype(np.int64), d).ravel())
     _, K = pot.grad_hess(xa.ravel(), 1.0)
     K = sp.csc_matrix(K[free][:, free])
     scale = float(np.mean(np.abs(K.diagonal()))) if free.size else 1.0
@@ -570,14 +594,14 @@ def stability(fem: FemModel, loading: Loading, x: np.ndarray,
         return Stability(True, float("inf"), scale, time.perf_counter() - t0)
     try:
         solve, tau, _ = factor_positive_definite(K, max_tries=1)
-    except np.linalg.LinAlgError:
-        solve, tau, _ = factor_positive_definite(K)  # raises if no shift helps
-    stable = tau == 0.0
+    except np.linalg.LinAlgError:  # indefinite: the smallest shift that is not, from 1e-8
+        solve, tau, _ = factor_positive_definite(K, start_shift=1e-8 * scale)
     op = LinearOperator(K.shape, matvec=lambda b: solve(np.asarray(b, dtype=float)),
                         dtype=float)
     try:
         lowest = float(eigsh(K, k=1, sigma=-tau, which="LM", OPinv=op, tol=1e-8,
                              return_eigenvectors=False)[0])
-    except ArpackNoConvergence:
+    except ArpackError:  # no convergence (or ARPACK's other failures): not known
         lowest = float("nan")
-    return Stability(stable, lowest, scale, time.perf_counter() - t0)
+    stable = tau == 0.0 and not lowest <= _ZERO_MODE * scale
+    return Stability(bool(stable), lowest, scale, time.perf_counter() - t0)

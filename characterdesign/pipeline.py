@@ -186,11 +186,14 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem | None,
     equilibrium, its maximum relative to the model size, forward-solver statistics, and ``ok``:
     every forward solve converged and landed within ``match_tol`` x size of the optimizer's
     poses (otherwise the forward path found another equilibrium branch, or the design is not
-    what the optimizer claims), at a stable equilibrium. Each converged pose has ``stable``
-    and ``lowest_eigenvalue`` [N / unit] (:func:`~characterdesign.forward.stability` of the
-    forward equilibrium with the actuator points held there; None where the terms hold an
-    actuator kind it does not know): the design problem asks for equilibrium only, and an
-    unstable one is not a pose a fabricated character keeps.
+    what the optimizer claims), and no optimizer's pose is an unstable equilibrium. Each pose
+    has ``stable`` and ``lowest_eigenvalue`` [N / unit]: :func:`~characterdesign.forward.
+    stability` of the optimizer's pose with the actuator points held there (None where not
+    known: an actuator kind it does not know, an inverted element, no definite shift; the
+    eigenvalue also where ARPACK did not converge). The design problem asks for equilibrium
+    only, and an unstable one is not a pose a fabricated character keeps; the forward solve
+    from rest, an energy descent, usually ends at a stable state, so its match alone does not
+    say it.
 
     ``problem`` may be None (a stage restored from a checkpoint) with the layout given as
     ``rho``; ``fem`` may then model other physics than the design's (``characterdesign
@@ -258,10 +261,10 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem | None,
                 continue
             if dist <= match_tol * model.size:
                 break
-        if rec["converged"]:
-            st = _stability(fem, terms, result.values, n_poses, i, best_x, rho)
-            rec["stable"] = None if st is None else bool(st.stable)
-            rec["lowest_eigenvalue"] = None if st is None else st.lowest_eigenvalue
+        st = _stability(fem, terms, result.values, n_poses, i, xi, rho)
+        rec["stable"] = None if st is None else bool(st.stable)
+        rec["lowest_eigenvalue"] = (None if st is None or not np.isfinite(st.lowest_eigenvalue)
+                                    else st.lowest_eigenvalue)
         per_pose.append(rec)
         if positions is not None:
             positions.append(best_x)
@@ -278,7 +281,8 @@ def resimulate(fem: FemModel, model: Model, problem: DesignProblem | None,
 
 def _stability(fem, terms, values, n_poses, i, x, rho):
     """Stability of pose ``i``'s state ``x`` with the actuator points held there (None if a
-    term is neither a known actuator nor a known objective or regularizer term)."""
+    term is neither a known actuator nor a known objective or regularizer term, or if it
+    cannot be computed: logged)."""
     from .forward import stability
     from .regularizers import MaterialWeights, SparseForces, _RhoRegularizer
     from .stages import _holding_loading
@@ -292,7 +296,7 @@ def _stability(fem, terms, values, n_poses, i, x, rho):
     try:
         return stability(fem, _holding_loading(fem, actuators, values, i, n_poses, x, rho),
                          x, rho)
-    except np.linalg.LinAlgError as exc:  # no shift made the stiffness definite
+    except (np.linalg.LinAlgError, ValueError) as exc:  # no definite shift, inverted element
         log.warning("pose %d: stability not known (%s)", i + 1, exc)
         return None
 

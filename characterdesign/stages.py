@@ -659,8 +659,9 @@ class Stage3Config:
     track_best : snap the layout of every k_mat step to {0, 1} (once the mean rho (1 - rho) is
         below 0.05), re-optimize its actuation and keep the best binary layout seen, the
         homogeneous (all-soft) start included, so stage 3 never ends above the layout it
-        started from (in E_d; a pose's max error can rise, as wormeye2d's pose 3 did). Off:
-        only the last step is snapped (the paper's scheme).
+        started from (in E_d; a pose's max error can rise, as wormeye2d's pose 3 did; with
+        ``stable_only`` unless the start is an unstable equilibrium). Off: only the last
+        step is snapped (the paper's scheme).
     equilibrium_start : start each snapped layout's re-optimization from its equilibrium with
         the actuator points held where the step's solution has them
         (:func:`equilibrium_start`), instead of from the gray layout's positions.
@@ -699,11 +700,15 @@ class Stage3Config:
         equilibrium (:func:`pose_stability`: the stiffness on the free dofs, actuator points
         held, positive definite); an unstable one is turned away (in ``Stage3Result.gated``)
         and the next one is checked, so a fabricated character stays in the poses it is
-        reported in. Eq. 4 asks for equilibrium only: on a 4.3k-tet grampolo3d every gray
+        reported in. Eq. 4 asks for equilibrium only: on a 4.3k-tet grampolo3d every
         step from k_mat 0.03 on was an unstable equilibrium (lowest eigenvalue -0.05 to
-        -0.64). If no layout is stable, the lowest E_d wins as without it (logged). Each
-        usable k_mat step's state is checked too (``Stage3Result.steps``: where the path
-        leaves the stable equilibria). False: no check.
+        -1.0). If no layout is stable, the lowest E_d wins as without it (logged, none
+        listed). A layout whose stability is not known (an actuator kind
+        :func:`pose_stability` does not know, a stiffness no shift made definite) is not
+        turned away. The homogeneous start is checked like the others, so with it stage 3
+        can end above the start's E_d when the start is unstable. Each usable k_mat step's
+        state is checked too (``Stage3Result.steps``: where the path leaves the stable
+        equilibria). False: no check.
     freeze_tol : 0 or None (the default: off; TOML has no None) or a tolerance: each k_mat
         step fixes the elements whose weight in the step before satisfied rho (1 - rho) <
         ``freeze_tol`` at the nearer bound (0 or 1; lower bound = upper bound, so the solver
@@ -842,7 +847,9 @@ class Stage3Result:
     relabelled : (r,) indices of the elements whose snapped label was changed to make the
         material shells manifold (``Stage3Config.manifold``); ``rho`` is the layout after it.
     gated : ((label, reason), ...) converged layouts that ``error_gate`` kept from competing,
-        e.g. ``("k_mat step 6", "pose 3 max error 0.593 above the start's 0.518")``.
+        e.g. ``("k_mat step 6", "pose 3 max error 0.593 above the start's 0.518")``, and,
+        with ``stable_only``, those of lower E_d than the kept one that had an unstable pose
+        (none when no layout was stable).
     total_iterations, n_solves, seconds.
     """
 
@@ -1254,7 +1261,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             stab = _safe_stability(fem, actuators, res.values, res.x, rho)
             if stab:
                 step["stable"] = all(st.stable for st in stab)
-                step["lowest_eigenvalue"] = min(st.lowest_eigenvalue for st in stab)
+                known = [st.lowest_eigenvalue for st in stab if np.isfinite(st.lowest_eigenvalue)]
+                step["lowest_eigenvalue"] = min(known) if known else None
         done = k_mat > 0 and bin_err < config.binary_eps
         if config.track_best and k_mat > 0 and step["mean_rho_1_minus_rho"] < _SNAP_MEAN:
             r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
@@ -1264,7 +1272,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         note(f"stage 3: k_mat {k_mat:.3g}: max rho(1-rho) {bin_err:.2e}, E_d {res.distance:.4g}"
              + (f", snapped E_d {step['snapped_distance']:.4g}"
                 if step.get("snapped_distance") is not None else "")
-             + (f", unstable (lowest stiffness eigenvalue {step['lowest_eigenvalue']:.3g})"
+             + (f", unstable (lowest stiffness eigenvalue {_num(step['lowest_eigenvalue'])})"
                 if step.get("stable") is False else "")
              + f", {res.iterations} iterations ({'converged' if res.success else res.status})")
         if done:
@@ -1311,17 +1319,21 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     ok = sorted(ok, key=lambda c: c.result.distance)
     pick = ok[0]
     if config.stable_only:
+        unstable = []
         for c in ok:
             why = _unstable_pose(_safe_stability(fem, actuators, c.result.values,
                                                  c.result.x, c.rho))
             if not why:
                 pick = c
                 break
-            gated.append((c.label, why))
-            note(f"stage 3: {c.label} (E_d {c.result.distance:.4g}) does not compete: {why}")
+            unstable.append((c.label, why))
         else:
+            unstable = []  # none is stable: nothing is turned away
             note("stage 3: no layout is a stable equilibrium in every pose; the lowest E_d "
                  "is kept")
+        for label, why in unstable:
+            note(f"stage 3: {label} does not compete: {why}")
+        gated += unstable
     chosen, rho_bin, rho_c, prob, final, flips = pick
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
     start_d = homog.distance if config.track_best else float("nan")
@@ -1348,12 +1360,18 @@ def _fix_binary(prob, rho: np.ndarray, tol: float):
 
 def _safe_stability(fem, actuators, values, x, rho) -> list:
     """:func:`pose_stability`, or [] (not known, logged) if no shift made a pose's stiffness
-    positive definite."""
+    positive definite or a pose has an inverted element. Stage 3 treats "not known" as not
+    unstable: it turns a layout away only for a pose known to be unstable."""
     try:
         return pose_stability(fem, actuators, values, x, rho)
-    except np.linalg.LinAlgError as exc:
+    except (np.linalg.LinAlgError, ValueError) as exc:
         log.warning("stage 3: stability not known (%s)", exc)
         return []
+
+
+def _num(v) -> str:
+    """A number for a log line, 'not known' for None."""
+    return "not known" if v is None else f"{v:.3g}"
 
 
 def _unstable_pose(stab: list) -> str:

@@ -249,6 +249,8 @@ def test_design_bar2d_end_to_end(tmp_path):
     stage = d["stages"][0]
     assert stage["solver"]["success"]
     assert stage["resimulation"]["relative"] < 1e-6
+    assert all(p["stable"] and p["lowest_eigenvalue"] > 0
+               for p in stage["resimulation"]["poses"])
     size = d["size"]
     for e in stage["errors"]:
         assert e["mean"] < 0.01 * size and e["max"] < 0.03 * size
@@ -818,6 +820,10 @@ def test_resimulation_flags_an_unstable_equilibrium(tmp_path):
     K = st.problem.fem.stiffness(st.result.x[0]).tocsc()[dofs][:, dofs]
     lowest = spla.eigsh(K, k=2, sigma=-1e-3, which="LM", return_eigenvectors=False)
     assert lowest.min() < 0, lowest
+    # The record says it itself: the optimizer's pose is unstable, with that eigenvalue.
+    pose = st.resim["poses"][0]
+    assert pose["stable"] is False
+    assert pose["lowest_eigenvalue"] == pytest.approx(lowest.min(), rel=1e-5)
 
 
 @pytest.mark.parametrize("name", ["questionmark3d"])

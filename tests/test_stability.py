@@ -101,3 +101,66 @@ def test_bad_held_reactions_are_named(soft):
         simulate(fem, Loading(**base, held_reactions=np.zeros((1, 2))))
     with pytest.raises(ValueError, match="x must be a finite"):
         stability(fem, Loading(**base), V[:-1])
+
+
+def test_held_points_and_strings_in_the_stiffness(soft):
+    """Held points: the penalty's lowest eigenvalue is the constrained one (dense, on the null
+    space of the held rows) to 1e-4. A string adds its load stiffness T / L (I - u u^T)
+    through its weights (built here from the formula)."""
+    from characterdesign.forward import StringLoad
+
+    fem, left, W, P = _held_tip(soft)
+    V = fem.mesh.vertices
+    n, d = V.shape
+    x = simulate(fem, Loading(prescribed_vertices=left, prescribed_positions=V[left],
+                              held_points=(W, P))).x
+    free = np.setdiff1d(np.arange(n * d), (left[:, None] * d + np.arange(d)).ravel())
+    K = fem.stiffness(x, None).toarray()[np.ix_(free, free)]
+    A = sp.kron(W, sp.identity(d)).toarray()[:, free]
+    Z = sl.null_space(A)
+    exact = sl.eigvalsh(Z.T @ K @ Z, subset_by_index=[0, 0])[0]
+    base = dict(prescribed_vertices=left, prescribed_positions=x[left])
+    st = stability(fem, Loading(**base, held_points=(W, W @ x)), x)
+    assert st.stable and st.lowest_eigenvalue == pytest.approx(exact, rel=1e-4)
+    free_only = stability(fem, Loading(**base), x)  # without the held point: softer
+    assert free_only.lowest_eigenvalue < 0.5 * st.lowest_eigenvalue
+
+    tip = np.flatnonzero(np.isclose(V[:, 0], 60))[:2]
+    w = np.array([0.3, 0.7])
+    anchor = np.array([90.0, 40.0])
+    T = 50.0 * fem.force_scale
+    p = w @ x[tip]
+    L = np.linalg.norm(anchor - p)
+    u = (anchor - p) / L
+    Ks = fem.stiffness(x, None).toarray()
+    dofs = (tip[:, None] * d + np.arange(d)).ravel()
+    Ks[np.ix_(dofs, dofs)] += np.kron(np.outer(w, w), T / L * (np.eye(d) - np.outer(u, u)))
+    dense = sl.eigvalsh(Ks[np.ix_(free, free)], subset_by_index=[0, 0])[0]
+    st = stability(fem, Loading(**base, strings=[StringLoad(tip, w, anchor, T)]), x)
+    assert st.lowest_eigenvalue == pytest.approx(dense, rel=1e-6)
+    assert st.lowest_eigenvalue > free_only.lowest_eigenvalue * (1 + 1e-3)
+
+
+def test_a_free_body_is_not_stable(soft):
+    """Nothing holds it: its rigid motions have zero stiffness, so it is not stable; with a
+    rigid_reference anchor (as force-held bodies are solved) it is."""
+    fem, _ = _clamped_bar(soft)
+    V = fem.mesh.vertices
+    st = stability(fem, Loading(), V)
+    assert not st.stable and abs(st.lowest_eigenvalue) <= 1e-9 * st.scale
+    assert stability(fem, Loading(rigid_reference=V), V).stable
+
+
+def test_bad_stability_inputs_are_named(soft):
+    fem, ends = _clamped_bar(soft)
+    V = fem.mesh.vertices
+    with pytest.raises(ValueError, match="prescribed vertices must be distinct integer"):
+        stability(fem, Loading(prescribed_vertices=np.array([-1]),
+                               prescribed_positions=V[:1]), V)
+    with pytest.raises(ValueError, match="prescribed vertices must be distinct integer"):
+        stability(fem, Loading(prescribed_vertices=np.array([0, 0]),
+                               prescribed_positions=V[:2]), V)
+    x = V.copy()
+    x[:, 1] *= -1.0  # mirrored: every element inverted
+    with pytest.raises(ValueError, match="inverted"):
+        stability(fem, Loading(prescribed_vertices=ends, prescribed_positions=x[ends]), x)

@@ -162,6 +162,12 @@ def test_unstable_layouts_do_not_compete(monkeypatch):
     st = material_optimization(fem, X[:, B], B, [pins, clamp],
                                Stage3Config(stable_only=False), x_init=homog.x)
     assert st.chosen.startswith("k_mat step") and st.gated == ()
+    # none stable: the lowest E_d is kept, as without the check, and none is listed
+    monkeypatch.setattr(stages, "pose_stability",
+                        lambda *a: [Stability(False, -1.0, 10.0, 0.0)])
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(), x_init=homog.x)
+    assert st.chosen.startswith("k_mat step") and st.gated == ()
+    assert st.result.distance < st.start_distance
 
 
 @pytest.mark.slow
