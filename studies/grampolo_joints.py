@@ -19,7 +19,8 @@ minute, and measures the layout against the skeleton:
 
 The medium mesh is ``studies/grampolo_joints_tets.vtu`` (fTetWild is not deterministic: the
 file makes the run repeatable); ``--new-mesh`` makes another (one such, 4,261 tets, kept the
-homogeneous layout: its snapped layouts re-solved far above the gray steps' E_d). The
+homogeneous layout: from its third k_mat step on the path's states were unstable equilibria,
+and its snapped layouts' stable equilibria were far above the steps' E_d). The
 model is built with ``coarse=True``, which skips make_model's stretch bounds for the bundled
 mesh ([0.45, 1.8]): the pose compresses a tet of the medium mesh to 0.396 (``zone_rows``
 refuses inverted ones).
