@@ -346,6 +346,23 @@ def _predict(pot: _Potential, x: np.ndarray, xt: np.ndarray, free: np.ndarray,
     return xt
 
 
+def _prescribed_vertices(loading: Loading, n: int) -> np.ndarray:
+    """The loading's prescribed vertices as distinct int64 indices in [0, n) (ValueError
+    naming the problem otherwise)."""
+    pv_in = np.asarray(loading.prescribed_vertices).ravel()
+    if pv_in.size and not np.issubdtype(pv_in.dtype, np.integer):
+        if not np.all(np.isfinite(pv_in)) or not np.all(np.mod(pv_in, 1) == 0):
+            raise ValueError(f"prescribed vertices must be integer indices, got "
+                             f"{pv_in[:10].tolist()}")
+    pv = pv_in.astype(np.int64)
+    if pv.size and (pv.min() < 0 or pv.max() >= n):
+        raise ValueError(f"prescribed vertex indices must lie in [0, {n - 1}]")
+    if np.unique(pv).size != pv.size:
+        u, c = np.unique(pv, return_counts=True)
+        raise ValueError(f"prescribed vertices repeat: {u[c > 1][:10].tolist()}")
+    return pv
+
+
 def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
              x0: np.ndarray | None = None, rtol: float = 1e-9, max_iter: int = 60,
              max_load_steps: int = 200) -> ForwardResult:
@@ -381,17 +398,7 @@ def simulate(fem: FemModel, loading: Loading, rho: np.ndarray | None = None, *,
     x = x0a.reshape(-1).copy()
     if np.min(fem.jdet(x)) <= 0:
         raise ValueError("x0 has inverted elements")
-    pv_in = np.asarray(loading.prescribed_vertices).ravel()
-    if pv_in.size and not np.issubdtype(pv_in.dtype, np.integer):
-        if not np.all(np.isfinite(pv_in)) or not np.all(np.mod(pv_in, 1) == 0):
-            raise ValueError(f"prescribed vertices must be integer indices, got "
-                             f"{pv_in[:10].tolist()}")
-    pv = pv_in.astype(np.int64)
-    if pv.size and (pv.min() < 0 or pv.max() >= n):
-        raise ValueError(f"prescribed vertex indices must lie in [0, {n - 1}]")
-    if np.unique(pv).size != pv.size:
-        u, c = np.unique(pv, return_counts=True)
-        raise ValueError(f"prescribed vertices repeat: {u[c > 1][:10].tolist()}")
+    pv = _prescribed_vertices(loading, n)
     pdofs = dof_indices(pv, d).ravel()
     free = np.setdiff1d(np.arange(n * d), pdofs)
     start = x[pdofs].copy()
@@ -566,8 +573,8 @@ def stability(fem: FemModel, loading: Loading, x: np.ndarray,
     Raises
     ------
     ValueError for ``x`` of the wrong shape or not finite, ``x`` with an inverted element,
-        prescribed vertices that are not distinct indices of the mesh, or a ``rho`` of the
-        wrong length.
+        prescribed vertices that are not distinct integer indices of the mesh (as
+        :func:`simulate`), or a ``rho`` of the wrong length.
     np.linalg.LinAlgError if no shift made the stiffness positive definite.
     """
     from scipy.sparse.linalg import ArpackError, LinearOperator, eigsh
@@ -579,14 +586,10 @@ def stability(fem: FemModel, loading: Loading, x: np.ndarray,
         raise ValueError(f"x must be a finite ({n}, {d}) array, got shape {xa.shape}")
     if np.min(fem.jdet(xa.ravel())) <= 0:
         raise ValueError("x has inverted elements: its stiffness is not defined")
-    pv = np.asarray(loading.prescribed_vertices).ravel()
-    if pv.size and (not np.issubdtype(pv.dtype, np.integer) or pv.min() < 0
-                    or pv.max() >= n or np.unique(pv).size != pv.size):
-        raise ValueError(f"prescribed vertices must be distinct integer indices in "
-                         f"[0, {n - 1}], got {pv[:10].tolist()}")
+    pv = _prescribed_vertices(loading, n)
     rho = fem.rho_or_soft(rho)
     pot = _Potential(fem, loading, rho)
-    free = np.setdiff1d(np.arange(n * d), dof_indices(pv.astype(np.int64), d).ravel())
+    free = np.setdiff1d(np.arange(n * d), dof_indices(pv, d).ravel())
     _, K = pot.grad_hess(xa.ravel(), 1.0)
     K = sp.csc_matrix(K[free][:, free])
     scale = float(np.mean(np.abs(K.diagonal()))) if free.size else 1.0

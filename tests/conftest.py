@@ -41,6 +41,15 @@ def fem3d(soft, stiff):
     return FemModel(box3d(4, 1, 1), soft, stiff, unit="mm")
 
 
+def cantilever(soft):
+    """A 60 x 6 mm bar (30 x 3 cells, 5 mm thick): its FemModel, left-end and right-end
+    vertices."""
+    mesh = grid2d(30, 3, 60.0, 6.0)
+    fem = FemModel(mesh, soft, unit="mm", thickness=5.0)
+    V = mesh.vertices
+    return fem, np.flatnonzero(np.isclose(V[:, 0], 0)), np.flatnonzero(np.isclose(V[:, 0], 60))
+
+
 def lagrangian_hessian_taylor_rates(P, rng, *, z_noise=1e-4, step=1e-3, sigma=0.7):
     """Taylor remainders of the Lagrangian gradient of a DesignProblem along a random
     direction (variables fixed by equal bounds are not perturbed): their halving rates, which

@@ -5,20 +5,11 @@ import pytest
 
 from characterdesign.fem import FemModel
 from characterdesign.forward import ForwardSolveError, Loading, StringLoad, simulate
-from characterdesign.shapes import grid2d
-
-
-def _cantilever(soft):
-    mesh = grid2d(30, 3, 60.0, 6.0)
-    fem = FemModel(mesh, soft, unit="mm", thickness=5.0)
-    V = mesh.vertices
-    left = np.flatnonzero(np.isclose(V[:, 0], 0))
-    right = np.flatnonzero(np.isclose(V[:, 0], 60))
-    return fem, left, right
+from conftest import cantilever
 
 
 def test_large_bend_reaches_equilibrium(soft):
-    fem, left, right = _cantilever(soft)
+    fem, left, right = cantilever(soft)
     V = fem.mesh.vertices
     f = np.zeros_like(V)
     f[right, 1] = 0.3 * fem.force_scale / right.size
@@ -38,7 +29,7 @@ def test_large_bend_reaches_equilibrium(soft):
 
 def test_prescribed_rotation_half_turn_follows_path(soft):
     """A clamp rotating the right end by 180 degrees, applied along its rigid path."""
-    fem, left, right = _cantilever(soft)
+    fem, left, right = cantilever(soft)
     V = fem.mesh.vertices
     c = V[right].mean(axis=0)
 
@@ -54,7 +45,7 @@ def test_prescribed_rotation_half_turn_follows_path(soft):
 
 
 def test_string_pulls_toward_anchor(soft):
-    fem, left, right = _cantilever(soft)
+    fem, left, right = cantilever(soft)
     V = fem.mesh.vertices
     tip = right[-1]
     s = StringLoad(np.array([tip]), np.array([1.0]), np.array([60.0, 80.0]),
@@ -68,7 +59,7 @@ def test_string_pulls_toward_anchor(soft):
 
 
 def test_failure_is_an_error_not_a_state(soft):
-    fem, left, right = _cantilever(soft)
+    fem, left, right = cantilever(soft)
     V = fem.mesh.vertices
     f = np.zeros_like(V)
     f[right, 1] = 5 * fem.force_scale / right.size
@@ -87,7 +78,7 @@ def test_a_loading_constant_along_the_path_fails_after_one_step(soft, held):
     retried with smaller steps (max_load_steps of them)."""
     import scipy.sparse as sp
 
-    fem, left, right = _cantilever(soft)
+    fem, left, right = cantilever(soft)
     V = fem.mesh.vertices
     x0 = V.copy()  # stretched 20 % and bent 3 mm, not at equilibrium
     x0[:, 0] *= 1.2
@@ -113,7 +104,7 @@ def test_a_loading_constant_along_the_path_fails_after_one_step(soft, held):
 
 
 def test_bad_loading_inputs(soft):
-    fem, left, _ = _cantilever(soft)
+    fem, left, _ = cantilever(soft)
     with pytest.raises(ValueError, match="forces must have shape"):
         simulate(fem, Loading(forces=np.zeros((3, 2))))
     with pytest.raises(ValueError, match="prescribed"):
@@ -243,7 +234,7 @@ def test_cholmod_factors_are_kept_per_thread():
 
 def test_bad_loadings_are_named(soft):
     """Each of these was accepted before and gave a wrong state or a misleading error."""
-    fem, left, right = _cantilever(soft)
+    fem, left, right = cantilever(soft)
     V = fem.mesh.vertices
     held = np.r_[left, right]
     moved = np.r_[V[left], V[right] + [1.0, 0.0]]

@@ -8,6 +8,7 @@ import scipy.sparse as sp
 from characterdesign.fem import FemModel
 from characterdesign.forward import Loading, simulate, stability
 from characterdesign.shapes import grid2d
+from conftest import cantilever
 
 
 def _clamped_bar(soft, L=80.0, h=2.0):
@@ -60,11 +61,8 @@ def test_buckled_equilibrium_is_stable(soft):
 
 def _held_tip(soft):
     """A cantilever whose tip (the mean of its right-end vertices) is held 15 mm up."""
-    mesh = grid2d(30, 3, 60.0, 6.0)
-    fem = FemModel(mesh, soft, unit="mm", thickness=5.0)
-    V = mesh.vertices
-    left = np.flatnonzero(np.isclose(V[:, 0], 0))
-    right = np.flatnonzero(np.isclose(V[:, 0], 60))
+    fem, left, right = cantilever(soft)
+    V = fem.mesh.vertices
     W = sp.csr_matrix((np.full(right.size, 1.0 / right.size),
                        (np.zeros(right.size, int), right)), shape=(1, len(V)))
     P = (W @ V) + np.array([[0.0, 15.0]])
@@ -154,12 +152,15 @@ def test_a_free_body_is_not_stable(soft):
 def test_bad_stability_inputs_are_named(soft):
     fem, ends = _clamped_bar(soft)
     V = fem.mesh.vertices
-    with pytest.raises(ValueError, match="prescribed vertices must be distinct integer"):
+    with pytest.raises(ValueError, match=r"prescribed vertex indices must lie in \[0, "):
         stability(fem, Loading(prescribed_vertices=np.array([-1]),
                                prescribed_positions=V[:1]), V)
-    with pytest.raises(ValueError, match="prescribed vertices must be distinct integer"):
+    with pytest.raises(ValueError, match=r"prescribed vertices repeat: \[0\]"):
         stability(fem, Loading(prescribed_vertices=np.array([0, 0]),
                                prescribed_positions=V[:2]), V)
+    with pytest.raises(ValueError, match="prescribed vertices must be integer indices"):
+        stability(fem, Loading(prescribed_vertices=np.array([0.5]),
+                               prescribed_positions=V[:1]), V)
     x = V.copy()
     x[:, 1] *= -1.0  # mirrored: every element inverted
     with pytest.raises(ValueError, match="inverted"):
