@@ -78,6 +78,24 @@ def interpolation_weight(rho, soft: Material, stiff: Material, interpolation: st
     raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
 
 
+def _element_energy(d: int, soft: Material, stiff: Material, interpolation: str, xe, geo, rho):
+    """One element's energy (eq. 1, interpolated per eq. 15) and det F, as SX expressions of
+    its nodal positions ``xe``, geometry ``geo`` (vec(Dm^-1) and volume coefficient) and
+    material weight ``rho``."""
+    Dminv = ca.reshape(geo[: d * d], d, d)
+    coef = geo[d * d]
+    X = ca.reshape(xe, d, d + 1)  # columns are nodal positions
+    Ds = X[:, 1:] - ca.repmat(X[:, 0], 1, d)
+    F = ca.mtimes(Ds, Dminv)
+    J = ca.det(F)
+
+    def psi(mat: Material):
+        return neohookean_2d(F, mat.mu) if d == 2 else neohookean_3d(F, mat.mu, mat.kappa)
+
+    wt = interpolation_weight(rho, soft, stiff, interpolation)
+    return wt * (coef * psi(stiff)) + (1.0 - wt) * (coef * psi(soft)), J
+
+
 @dataclass(frozen=True)
 class ElementKernels:
     """Per-element casadi Functions for one element type and one pair of base materials.
@@ -112,20 +130,7 @@ class ElementKernels:
         geo = ca.SX.sym("geo", d * d + 1)
         rho = ca.SX.sym("rho")
         lam = ca.SX.sym("lam", nloc)
-        Dminv = ca.reshape(geo[: d * d], d, d)
-        coef = geo[d * d]
-        X = ca.reshape(xe, d, d + 1)  # columns are nodal positions
-        Ds = X[:, 1:] - ca.repmat(X[:, 0], 1, d)
-        F = ca.mtimes(Ds, Dminv)
-        J = ca.det(F)
-
-        def psi(mat: Material):
-            return neohookean_2d(F, mat.mu) if d == 2 else neohookean_3d(F, mat.mu, mat.kappa)
-
-        w_soft = coef * psi(soft)
-        w_stiff = coef * psi(stiff)
-        wt = interpolation_weight(rho, soft, stiff, interpolation)
-        w = wt * w_stiff + (1.0 - wt) * w_soft
+        w, J = _element_energy(d, soft, stiff, interpolation, xe, geo, rho)
         g = ca.gradient(w, xe)
         h = ca.jacobian(g, xe)
         g_rho = ca.jacobian(g, rho)
@@ -175,6 +180,68 @@ class ElementKernels:
         if funcs is None:
             return self
         return dataclasses.replace(self, **funcs)
+
+
+def mode_pairs(k: int) -> list[tuple[int, int]]:
+    """The (a, b), a >= b, entries of a symmetric k x k matrix in the order the basis kernels
+    and the stability rows use (lower triangle, row by row)."""
+    return [(a, b) for a in range(k) for b in range(a + 1)]
+
+
+def _mode_kernel_functions(dim: int, soft: Material, stiff: Material, interpolation: str,
+                           k: int) -> dict[str, ca.Function]:
+    """SX kernels of a basis U = (u_1 .. u_k) of fixed vectors on one element: the stiffness
+    in that basis, q_ab = u_a^T H_e u_b (H_e the element stiffness) for the pairs of
+    :func:`mode_pairs`: ``q(xe, geo, rho, ue) -> (npair,)`` (``ue``: the k vectors' nodal
+    values, column-major (nloc, k)), its Jacobian ``grad -> (npair, nloc+1)`` in
+    ``(xe, rho)``, and ``hess(xe, geo, rho, ue, we) -> (nloc+1, nloc+1)``, the Hessian in
+    ``(xe, rho)`` of sum_a u_a^T H_e w_a: with w = U M (M symmetric) that is the Hessian of
+    sum_ab M_ab q_ab, the rows' part of the Lagrangian.
+
+    q_ab is the energy's second derivative along u_a and u_b, by forward-mode AD (two
+    directional derivatives), so that the Hessian, the energy's fourth derivatives
+    contracted with two vectors, stays small: 8.4k instructions per vector in 3D, against
+    48.5k for the Hessian of u^T H_e u built from H_e."""
+    d = dim
+    nloc = d * (d + 1)
+    xe = ca.SX.sym("xe", nloc)
+    geo = ca.SX.sym("geo", d * d + 1)
+    rho = ca.SX.sym("rho")
+    ue = ca.SX.sym("ue", nloc * k)
+    we = ca.SX.sym("we", nloc * k)
+    w, J = _element_energy(d, soft, stiff, interpolation, xe, geo, rho)
+    U = [ue[a * nloc:(a + 1) * nloc] for a in range(k)]
+    Wv = [we[a * nloc:(a + 1) * nloc] for a in range(k)]
+    first = [ca.jtimes(w, xe, u) for u in U]
+    q = ca.vertcat(*[ca.jtimes(first[a], xe, U[b]) for a, b in mode_pairs(k)])
+    z = ca.vertcat(xe, rho)
+    gq = ca.jacobian(q, z)
+    lag = sum(ca.jtimes(first[a], xe, Wv[a]) for a in range(k))
+    hq = ca.hessian(lag, z)[0]
+    ok = J > 0
+    nan = np.nan
+    opts = {"cse": True}
+    return {
+        "q": ca.Function(f"mode{k}_q", [xe, geo, rho, ue], [ca.if_else(ok, q, nan)], opts),
+        "grad": ca.Function(f"mode{k}_grad", [xe, geo, rho, ue], [ca.if_else(ok, gq, nan)],
+                            opts),
+        "hess": ca.Function(f"mode{k}_hess", [xe, geo, rho, ue, we],
+                            [ca.if_else(ok, hq, nan)], opts),
+    }
+
+
+@functools.lru_cache(maxsize=32)
+def _mode_kernels(dim: int, soft: Material, stiff: Material, interpolation: str,
+                  compiled: bool, k: int) -> dict[str, ca.Function]:
+    """:func:`_mode_kernel_functions`, built (and compiled) once per process and basis size,
+    on first use: only problems with stability rows need them."""
+    funcs = _mode_kernel_functions(dim, soft, stiff, interpolation, k)
+    if compiled:
+        from .codegen import compiled_functions
+
+        # q builds the rows g, which nlpsol differentiates once: its Jacobian is compiled too
+        return compiled_functions(funcs, with_jacobian=("q",)) or funcs
+    return funcs
 
 
 @functools.lru_cache(maxsize=32)
@@ -505,6 +572,82 @@ class FemModel:
         if self.interpolation == "linear":  # the energy is linear in rho: (rho, rho) is zero
             keep &= ~((a == nloc) & (b == nloc))[None, :].repeat(m, axis=0).ravel()
         return rows, cols, keep
+
+    # ------------------------------------------------------------------ stiffness in a basis
+    def _mode_map(self, k: int) -> dict[str, ca.Function]:
+        from .codegen import wants_compiled
+
+        cache = self.__dict__.setdefault("_mode_map_cache", {})
+        if k not in cache:
+            funcs = _mode_kernels(self.dim, self.soft, self.stiff, self.interpolation,
+                                  wants_compiled(self.mesh.n_cells, self.compiled), k)
+            cache[k] = {name: self._map(f) for name, f in funcs.items()}
+        return cache[k]
+
+    def _basis(self, U) -> np.ndarray:
+        if isinstance(U, ca.MX):  # a symbolic basis (e.g. an eigenvector callback's output)
+            if U.size1() != self.n_dof or U.size2() < 1:
+                raise ValueError(f"a mode basis must be ({self.n_dof}, k), got "
+                                 f"{U.size1()} x {U.size2()}")
+            return U
+        U = np.asarray(U, dtype=float)
+        if U.ndim == 1:
+            U = U[:, None]
+        if U.ndim != 2 or U.shape[0] != self.n_dof or U.shape[1] < 1 \
+                or not np.all(np.isfinite(U)):
+            raise ValueError(f"a mode basis must be a finite ({self.n_dof}, k) array (or one "
+                             f"({self.n_dof},) vector), got shape {U.shape}")
+        return U
+
+    def _basis_gather(self, U):
+        """(nloc * k, m) element values of the basis columns (DM for numbers, MX else)."""
+        k = U.shape[1] if isinstance(U, np.ndarray) else U.size2()
+        if isinstance(U, np.ndarray):
+            return ca.DM(U[self.elem_dofs].transpose(2, 1, 0).reshape(k * self.nloc, -1))
+        # MX: column a of U gathered per element, stacked vertically
+        return ca.vertcat(*[self.gather(U[:, a]) for a in range(k)])
+
+    def basis_stiffness_expr(self, x: ca.MX, rho, U: np.ndarray) -> ca.MX:
+        """(npair,) the stiffness in the basis ``U`` (n_dof, k), u_a^T K(x, rho) u_b for the
+        pairs of :func:`mode_pairs` [N/unit], as a casadi expression (stability rows)."""
+        U = self._basis(U)
+        q = self._mode_map(U.shape[1])["q"](self.gather(x), self.geo, self._rho_row(rho),
+                                            self._basis_gather(U))
+        return ca.sum2(q)
+
+    def basis_gradient_values(self, x: ca.MX, rho, U: np.ndarray) -> ca.MX:
+        """(m * (nloc+1) * npair,) Jacobian of :meth:`basis_stiffness_expr` per element in
+        z_e = (xe, rho_e): element e's (npair, nloc+1) block column-major, at
+        e * npair * (nloc+1) + c * npair + p."""
+        U = self._basis(U)
+        gq = self._mode_map(U.shape[1])["grad"](self.gather(x), self.geo, self._rho_row(rho),
+                                                self._basis_gather(U))
+        return ca.vec(gq)
+
+    def basis_hessian_values(self, x: ca.MX, rho, U: np.ndarray, M: ca.MX) -> ca.MX:
+        """(m * (nloc+1)^2,) Hessian in (x, rho) of sum_ab M_ab u_a^T K u_b (``M`` a
+        symmetric (k, k) casadi matrix), element-local blocks in :meth:`hess_lag_values`'s
+        layout (so :meth:`hess_lag_index` indexes it)."""
+        U = self._basis(U)
+        k = U.shape[1]
+        m, nloc = self.mesh.n_cells, self.nloc
+        W = ca.mtimes(ca.DM(U) if isinstance(U, np.ndarray) else U, M)  # w_a = U M[:, a]
+        hq = self._mode_map(k)["hess"](self.gather(x), self.geo, self._rho_row(rho),
+                                       self._basis_gather(U), self._basis_gather(W))
+        return ca.vec(ca.reshape(hq, (nloc + 1) ** 2, m))
+
+    def basis_stiffness(self, x: np.ndarray, U: np.ndarray, rho=None) -> np.ndarray:
+        """(k, k) U^T K(x, rho) U [N/unit] at numeric positions (``x`` (n, d) or (n_dof,));
+        ``U`` (n_dof, k) or one (n_dof,) vector."""
+        U = self._basis(U)
+        k = U.shape[1]
+        q = self._mode_map(k)["q"](ca.DM(self._positions(x)[self.elem_dofs].T), self.geo,
+                                   ca.DM(self.rho_or_soft(rho)[None, :]), self._basis_gather(U))
+        vals = np.asarray(ca.sum2(q)).ravel()
+        out = np.zeros((k, k))
+        for p, (a, b) in enumerate(mode_pairs(k)):
+            out[a, b] = out[b, a] = vals[p]
+        return out
 
     # ------------------------------------------------------------------ numeric functions
     @cached_property

@@ -20,6 +20,7 @@ an unstable one.
 from __future__ import annotations
 
 import logging
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -538,12 +539,25 @@ class Stability:
         inf without free dofs).
     scale : the mean |diagonal| of that matrix [N / unit], for ``lowest_eigenvalue / scale``.
     seconds : wall time.
+    modes : (n, d, k) the eigenvectors of the k lowest eigenvalues (``n_modes``), lowest
+        first, unit norm, zero on prescribed vertices (the directions a fabricated character
+        would leave an unstable equilibrium in); None where the eigenvalues are not known or
+        there are no free dofs.
+    eigenvalues : (k,) those eigenvalues [N / unit] (empty where not known).
     """
 
     stable: bool
     lowest_eigenvalue: float
     scale: float
     seconds: float
+    modes: np.ndarray | None = field(default=None, repr=False, compare=False)
+    eigenvalues: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False,
+                                    compare=False)
+
+    @property
+    def mode(self) -> np.ndarray | None:
+        """(n, d) the eigenvector of ``lowest_eigenvalue`` (None if not known)."""
+        return None if self.modes is None else self.modes[..., 0]
 
 
 # A lowest eigenvalue at or below this share of the mean |diagonal| is a zero mode (a free
@@ -552,7 +566,7 @@ _ZERO_MODE = 1e-10
 
 
 def stability(fem: FemModel, loading: Loading, x: np.ndarray,
-              rho: np.ndarray | None = None) -> Stability:
+              rho: np.ndarray | None = None, *, n_modes: int = 1) -> Stability:
     """Stability of the state ``x`` (n, d) under ``loading``: prescribed vertices fixed,
     strings with their load stiffness, held points by the forward solver's penalty (1e3 x
     the mean stiffness diagonal; a finite penalty can only lower the eigenvalue, so it errs
@@ -568,7 +582,8 @@ def stability(fem: FemModel, loading: Loading, x: np.ndarray,
     factor when positive definite, else about -tau with the factor of the smallest positive
     definite shift K + tau I (:func:`~characterdesign.linalg.factor_positive_definite`);
     every eigenvalue is above -tau, so the nearest is the lowest. ``x`` is not checked for
-    equilibrium.
+    equilibrium. ``n_modes``: how many of the lowest eigenpairs to return (``modes``,
+    ``eigenvalues``; at most the free dofs less one).
 
     Raises
     ------
@@ -601,10 +616,22 @@ def stability(fem: FemModel, loading: Loading, x: np.ndarray,
         solve, tau, _ = factor_positive_definite(K, start_shift=1e-8 * scale)
     op = LinearOperator(K.shape, matvec=lambda b: solve(np.asarray(b, dtype=float)),
                         dtype=float)
+    if isinstance(n_modes, bool) or not isinstance(n_modes, numbers.Integral) or n_modes < 1:
+        raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
+    k = int(min(n_modes, max(free.size - 1, 1)))
+    modes, w = None, np.zeros(0)
     try:
-        lowest = float(eigsh(K, k=1, sigma=-tau, which="LM", OPinv=op, tol=1e-8,
-                             return_eigenvectors=False)[0])
+        # ARPACK's start vector fixed: its default is random, and the eigenvectors of a
+        # (near-)repeated eigenvalue, which stability rows are built from, would vary by run
+        v0 = np.random.default_rng(0).standard_normal(free.size)
+        w, V = eigsh(K, k=k, sigma=-tau, which="LM", OPinv=op, tol=1e-8, v0=v0)
+        order = np.argsort(w)
+        w, V = w[order], V[:, order]
+        lowest = float(w[0])
+        full = np.zeros((n * d, k))
+        full[free] = V / np.linalg.norm(V, axis=0)
+        modes = full.reshape(n, d, k)
     except ArpackError:  # no convergence (or ARPACK's other failures): not known
         lowest = float("nan")
     stable = tau == 0.0 and not lowest <= _ZERO_MODE * scale
-    return Stability(bool(stable), lowest, scale, time.perf_counter() - t0)
+    return Stability(bool(stable), lowest, scale, time.perf_counter() - t0, modes, w)

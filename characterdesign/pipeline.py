@@ -284,13 +284,14 @@ def _stability(fem, terms, values, n_poses, i, x, rho):
     term is neither a known actuator nor a known objective or regularizer term, or if it
     cannot be computed: logged)."""
     from .forward import stability
+    from .modes import EigenvalueBound
     from .regularizers import MaterialWeights, SparseForces, _RhoRegularizer
     from .stages import _holding_loading
 
     actuators = [t for t in terms if isinstance(t, (PinActuators, ClampActuators,
                                                     SlidingStrings))]
     known = (PinActuators, ClampActuators, SlidingStrings, TargetDistance, SparseForces,
-             MaterialWeights, _RhoRegularizer)
+             MaterialWeights, _RhoRegularizer, EigenvalueBound)
     if not all(isinstance(t, known) for t in terms):
         return None
     try:
@@ -1204,6 +1205,7 @@ def _stage3_dict(st) -> dict:
             "relabelled_elements": np.asarray(getattr(st, "relabelled", ()),
                                               dtype=np.int64).tolist(),
             "gated": [{"layout": lab, "reason": why} for lab, why in getattr(st, "gated", ())],
+            "bounded_poses": list(getattr(st, "bounded_poses", ())),
             "islands": [{"material": "stiff" if mat else "soft", "elements": e.tolist()}
                         for mat, e in st.islands]}
 

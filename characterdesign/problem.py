@@ -42,6 +42,7 @@ __all__ = [
     "Term",
     "BuildContext",
     "DesignProblem",
+    "EigenRow",
     "build_problem",
     "ProblemError",
 ]
@@ -113,10 +114,82 @@ class Contribution:
     distance: bool = False
 
 
+@dataclass(frozen=True)
+class EigenRow:
+    """A lowest-eigenvalue row: ``lambda_min(x^pose, rho) - s = 0``, with ``s`` a variable of
+    the term's (its lower bound, a margin, makes the row an inequality). ``provider`` computes
+    the eigenpair at numbers: ``provider(x (n_dof,), rho (m,)) -> (lambda, v (n_dof,))``
+    (lambda NaN where it is not known), and ``provider.elastic_gradient(x, rho, v) ->
+    (n_dof + m,)``, v^T dK/d(x, rho) v. The row's Jacobian is v^T dK v at the current
+    eigenvector (exact for a simple eigenvalue); its Hessian is v^T d^2K v, without the
+    eigenvector's own derivative (an approximation: the dropped part is negative
+    semidefinite, of size (v^T dK w_j)^2 / (lambda_j - lambda) over the other eigenpairs).
+
+    Attributes
+    ----------
+    pose, provider, slack (global variable index of s), scale [N/unit] (the row is scaled
+    by 1 / scale), label.
+    """
+
+    pose: int
+    provider: object
+    slack: int
+    scale: float
+    label: str = ""
+
+
+class _EigenCallback(ca.Callback):
+    """casadi Callback of an EigenRow's provider: output ``"value"`` (lambda) or
+    ``"vector"`` (v); the value's Jacobian is a callback too (v^T dK v)."""
+
+    def __init__(self, name: str, provider, n_dof: int, m: int, what: str):
+        ca.Callback.__init__(self)
+        self.provider, self.n_dof, self.m, self.what = provider, n_dof, m, what
+        self._jac = None
+        self.construct(name, {"enable_fd": False})
+
+    def get_n_in(self):
+        return 3 if self.what == "jacobian" else 2
+
+    def get_n_out(self):
+        return 2 if self.what == "jacobian" else 1
+
+    def get_sparsity_in(self, i):
+        if i == 2:  # the jacobian's nominal output
+            return ca.Sparsity.dense(1, 1)
+        return ca.Sparsity.dense(self.n_dof if i == 0 else self.m, 1)
+
+    def get_sparsity_out(self, i):
+        if self.what == "jacobian":
+            return ca.Sparsity.dense(1, self.n_dof if i == 0 else self.m)
+        return ca.Sparsity.dense(1 if self.what == "value" else self.n_dof, 1)
+
+    def eval(self, args):
+        x = np.asarray(args[0], dtype=float).ravel()
+        rho = np.asarray(args[1], dtype=float).ravel()
+        lam, v = self.provider(x, rho)
+        if self.what == "value":
+            return [lam]
+        if v is None:
+            v = np.full(self.n_dof, np.nan)
+        if self.what == "vector":
+            return [v]
+        g = self.provider.elastic_gradient(x, rho, v)
+        return [g[:self.n_dof][None, :], g[self.n_dof:][None, :]]
+
+    def has_jacobian(self):
+        return self.what == "value"
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jac = _EigenCallback(name, self.provider, self.n_dof, self.m, "jacobian")
+        return self._jac
+
+
 class Term:
     """Base class of everything that plugs into the design problem.
 
-    Subclasses override :meth:`blocks` (variables they own) and :meth:`contributions`.
+    Subclasses override :meth:`blocks` (variables they own) and :meth:`contributions`
+    (and :meth:`eigen_rows` for lowest-eigenvalue rows).
     """
 
     name = "term"
@@ -125,6 +198,11 @@ class Term:
         return []
 
     def contributions(self, ctx: "BuildContext") -> list[Contribution]:
+        return []
+
+    def eigen_rows(self, ctx: "BuildContext") -> list[EigenRow]:
+        """Lowest-eigenvalue rows (:class:`EigenRow`), appended after the equilibrium rows in
+        the order of the terms."""
         return []
 
     def describe(self) -> dict:
@@ -331,7 +409,8 @@ class DesignProblem:
     fem : FemModel
     n_poses : int
     terms : tuple of Term
-    n_variables, n_constraints : sizes of the NLP.
+    n_variables, n_constraints : sizes of the NLP: the equilibrium rows (n_poses x n_dof,
+        pose-major) come first, then ``n_mode_rows`` lowest-eigenvalue rows (:class:`EigenRow`).
     var_scale : (n_variables,) physical value per NLP unit.
     row_scale : (n_constraints,) NLP row per physical unit.
     obj_scale : NLP objective per physical objective unit (1 / L^2).
@@ -372,6 +451,8 @@ class DesignProblem:
     parameters: dict = field(default_factory=dict)
     # the functions with the parameter vector as their last input (None: no parameters)
     parametric_functions: dict | None = field(default=None, repr=False)
+    n_mode_rows: int = 0  # lowest-eigenvalue rows after the equilibrium rows (EigenRow)
+    callbacks: tuple = field(default=(), repr=False)  # casadi Callbacks the functions call
 
     def __repr__(self) -> str:  # the dataclass repr printed every array and casadi Function
         blocks = ", ".join(f"{name}[{b.size}]" for name, (_, b) in self.blocks.items())
@@ -587,6 +668,18 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
             raise ProblemError(f"{c.label}: parameter {c.parameter!r} "
                                + ("is for objective contributions only" if c.kind != "objective"
                                   else "is declared by no term"))
+    eigen_rows = [r for term in terms for r in term.eigen_rows(ctx)]
+    for r in eigen_rows:
+        what = r.label or "eigenvalue row"
+        if not (isinstance(r.pose, (int, np.integer)) and 0 <= r.pose < n_poses):
+            raise ProblemError(f"{what}: pose {r.pose!r} is not in [0, {n_poses - 1}]")
+        if not (np.isfinite(r.scale) and r.scale > 0):
+            raise ProblemError(f"{what}: scale must be > 0, got {r.scale!r}")
+        if not (isinstance(r.slack, (int, np.integer)) and n_poses * n * d <= r.slack < nz):
+            raise ProblemError(f"{what}: slack {r.slack!r} is not a design variable's index")
+        if not (callable(r.provider) and hasattr(r.provider, "elastic_gradient")):
+            raise ProblemError(f"{what}: the provider must be callable and have "
+                               "elastic_gradient")
     unused = sorted(set(params) - {c.parameter for c in contribs})
     if unused:
         raise ProblemError(f"parameter(s) {', '.join(unused)} declared but used by no "
@@ -635,7 +728,8 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     zs = ca.MX.sym("z", nz)
     zphys = zs * ca.DM(var_scale)
     sigma = ca.MX.sym("sigma")
-    lam = ca.MX.sym("lam", n_poses * n_dof)
+    n_eq = n_poses * n_dof
+    lam = ca.MX.sym("lam", n_eq + len(eigen_rows))
     rho_mx = zphys[ctx.block_index("rho").tolist()] if has_rho else ca.DM(rho_fixed)
     rho_off = int(ctx.block_index("rho")[0]) if has_rho else None
     eq_mask = (~replaced).astype(float)
@@ -645,7 +739,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     jr, jc, jv, jw = [], [], [], []  # Jacobian triplets (rows, cols, values MX, weights)
     hr, hc, hv, hw = [], [], [], []
     hr_gn, hc_gn, hv_gn, hw_gn = [], [], [], []
-    lam_phys = lam * ca.DM(row_scale * eq_mask)  # multipliers of physical equilibrium rows
+    lam_phys = lam[:n_eq] * ca.DM(row_scale * eq_mask)  # multipliers of physical equilibrium rows
     weight = fem.body_force_expr(rho_mx)  # gravity (FemModel's), None without
     weight_rho = fem.body_force_rho_values() if has_rho else None
     for i in range(n_poses):
@@ -723,7 +817,40 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
             hv.append(hnz)
             hw.append(var_scale[rr] * var_scale[cl])
 
-    ncon = n_poses * n_dof
+    # Lowest-eigenvalue rows (EigenRow): (lambda_min - s) / scale, lambda_min and its
+    # eigenvector v from casadi Callbacks; the Jacobian v^T dK v and the Hessian part (the
+    # row's multiplier times v^T d^2K v, on the elastic Hessian's pattern) from the kernels.
+    m_g, m_jr, m_jc, m_jv, m_jw = [], [], [], [], []
+    z_elem_rho = (np.arange(m) + rho_off) if has_rho else np.full(m, -1)
+    callbacks = []  # the eigen rows' casadi Callbacks, kept alive with the problem
+    rho_in = rho_mx if has_rho else ca.DM(rho_fixed)
+    for j, r in enumerate(eigen_rows):
+        i, w = int(r.pose), 1.0 / float(r.scale)
+        xi = zphys[i * n_dof:(i + 1) * n_dof]
+        cb_val = _EigenCallback(f"eig_value_{j}", r.provider, n_dof, m, "value")
+        cb_vec = _EigenCallback(f"eig_vector_{j}", r.provider, n_dof, m, "vector")
+        callbacks += [cb_val, cb_vec]
+        v = cb_vec(xi, rho_in)
+        m_g.append((cb_val(xi, rho_in) - zphys[int(r.slack)]) * w)
+        zc = np.hstack([fem.elem_dofs + i * n_dof, z_elem_rho[:, None]])
+        cols = zc.ravel()
+        vals = fem.basis_gradient_values(xi, rho_mx, v)
+        if not has_rho:
+            keep = np.flatnonzero(cols >= 0)
+            cols, vals = cols[keep], vals[keep.tolist()]
+        row = j
+        m_jr += [np.full(cols.size, row), np.array([row])]
+        m_jc += [cols, np.array([int(r.slack)])]
+        m_jv += [vals, ca.DM([-1.0])]
+        m_jw += [w * var_scale[cols], np.array([w * var_scale[int(r.slack)]])]
+        hrows, hcols, keep = fem.hess_lag_index(i * n_dof, rho_off)
+        hvals = fem.basis_hessian_values(xi, rho_mx, v, lam[n_eq + row] * w)
+        hr.append(hrows[keep])
+        hc.append(hcols[keep])
+        hv.append(hvals[np.flatnonzero(keep).tolist()] if not np.all(keep) else hvals)
+        hw.append(var_scale[hrows[keep]] * var_scale[hcols[keep]])
+
+    ncon = n_eq
     # Extra constraint values: sum into rows with a constant weighted scatter.
     if g_extra_rows:
         er = np.concatenate(g_extra_rows)
@@ -733,6 +860,9 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     else:
         g_extra = ca.DM.zeros(ncon)
     g_all = g_eq * ca.DM(row_scale) + g_extra
+    if eigen_rows:
+        g_all = ca.vertcat(g_all, *m_g)
+        row_scale = np.concatenate([row_scale, [1.0 / float(r.scale) for r in eigen_rows]])
     f_phys = ca.sum1(ca.vertcat(*f_terms)) if f_terms else ca.MX(0)
     f_all = objective_scale * f_phys
 
@@ -766,6 +896,10 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     J_t, _ = assemble(jr[n_fem_j:], jc[n_fem_j:], jv[n_fem_j:], jw[n_fem_j:], (ncon, nz),
                       upper=False)
     J = J_el + J_t
+    if eigen_rows:
+        J_m, _ = assemble(m_jr, m_jc, m_jv, m_jw, (len(eigen_rows), nz), upper=False)
+        J = ca.vertcat(J, J_m)
+        ncon = n_eq + len(eigen_rows)
     H_el, _ = assemble(hr[:n_fem_h], hc[:n_fem_h], hv[:n_fem_h], hw[:n_fem_h], (nz, nz),
                        upper=True, cached=True)
     H_t, _ = assemble(hr[n_fem_h:], hc[n_fem_h:], hv[n_fem_h:], hw[n_fem_h:], (nz, nz),
@@ -813,4 +947,5 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         functions=functions, fixed_rho=rho_fixed, replaced_rows=replaced,
         build_seconds=secs, labels=tuple(c.label for c in contribs),
         parameters=dict(params), parametric_functions=parametric,
+        n_mode_rows=ncon - n_eq, callbacks=tuple(callbacks),
     )

@@ -709,6 +709,23 @@ class Stage3Config:
         can end above the start's E_d when the start is unstable. Each usable k_mat step's
         state is checked too (``Stage3Result.steps``: where the path leaves the stable
         equilibria). False: no check.
+    stability_bound : with ``stable_only``, keep the path on stable equilibria: when a
+        step's state is an unstable equilibrium, the step is solved again from the step
+        before with lambda_min(K) >= ``stability_margin`` for each unstable pose
+        (:class:`~characterdesign.modes.EigenvalueBound`: the lowest eigenvalue of the
+        stiffness, actuator points held, computed at every evaluation), and the bound stays
+        for the later steps and the snapped layouts' re-solves. If a re-solve fails, the
+        unstable step leads the path (logged) and no more bounds are added. IPOPT solvers
+        and pins and clamps only (else it is off, logged). A path that stays stable is
+        unchanged. Off by default: IPOPT converges slowly with the bound (its Hessian drops
+        the eigenvector's derivative): on a 4.3k-tet grampolo3d the bounded re-solve of the
+        first unstable step did not converge in 500 iterations (0.4 s each), so cap the steps
+        (``step_max_iter``; 150 there). With it every step of that path was stable and the
+        binary step reached E_d 49.76 against the homogeneous 73.05, but its manifold
+        relabelling (11 elements) re-solved to 1,103 (``studies/stage3_bench.md``,
+        session 29).
+    stability_margin : the bound's margin relative to the mean diagonal of the stiffness
+        (:attr:`characterdesign.forward.Stability.scale`), > 0.
     freeze_tol : 0 or None (the default: off; TOML has no None) or a tolerance: each k_mat
         step fixes the elements whose weight in the step before satisfied rho (1 - rho) <
         ``freeze_tol`` at the nearer bound (0 or 1; lower bound = upper bound, so the solver
@@ -757,6 +774,8 @@ class Stage3Config:
     shift_decrease: float = 1.0 / 3.0
     error_gate: bool = True
     stable_only: bool = True
+    stability_bound: bool = False
+    stability_margin: float = 1e-6
     freeze_tol: float | None = None
     diverge_iterations: int | None = 20
     diverge_residual: float = 10.0
@@ -800,6 +819,11 @@ class Stage3Config:
             raise ValueError(f"diverge_residual must be > 0, got {self.diverge_residual!r}")
         if self.max_outer < 1:
             raise ValueError(f"max_outer must be >= 1, got {self.max_outer!r}")
+        if (isinstance(self.stability_margin, bool)
+                or not isinstance(self.stability_margin, numbers.Real)
+                or not (np.isfinite(self.stability_margin) and self.stability_margin > 0)):
+            raise ValueError(f"stability_margin must be a number > 0, got "
+                             f"{self.stability_margin!r}")
         if self.island_size < 0:
             raise ValueError(f"island_size must be >= 0, got {self.island_size!r}")
         if (isinstance(self.max_retries, bool) or not isinstance(self.max_retries, numbers.Integral)
@@ -814,7 +838,7 @@ class Stage3Config:
             raise ValueError(f"freeze_tol must be None or lie in [0, 0.25) (0: off), got "
                              f"{self.freeze_tol!r}")
         for name in ("manifold", "error_gate", "shift_always", "track_best",
-                     "equilibrium_start"):
+                     "equilibrium_start", "stable_only", "stability_bound"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
@@ -835,7 +859,11 @@ class Stage3Result:
         ``freeze_tol`` the number of weights the step held fixed (``fixed_elements``), and
         with ``stable_only`` (usable steps) whether each pose of the step's state is a stable
         equilibrium (``stable``) and the lowest stiffness eigenvalue over the poses
-        (``lowest_eigenvalue`` [N / unit]).
+        (``lowest_eigenvalue`` [N / unit]); with ``stability_bound``, the poses whose lowest
+        eigenvalue the step's problem bounded (``bounded_poses``, 1-based) and the unstable
+        solutions it replaced (``unstable_solutions``: E_d, lowest eigenvalue, iterations).
+    bounded_poses : the poses (1-based) whose lowest stiffness eigenvalue the continuation
+        bounded (``Stage3Config.stability_bound``).
     binary : whether rho (1 - rho) < binary_eps was reached before snapping.
     islands : list of (material, element indices) regions of at most ``island_size`` elements.
     chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
@@ -869,6 +897,7 @@ class Stage3Result:
     stop_reason: str = ""
     relabelled: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     gated: tuple = ()
+    bounded_poses: tuple = ()
 
 
 # track_best snaps a step's layout only once most elements have chosen (mean rho (1 - rho)
@@ -1049,6 +1078,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     ``track_best`` every step's snapped layout and the homogeneous start compete, and the
     lowest E_d wins.
     """
+    from .modes import EigenvalueBound, LowestEigenvalue, extend_warm_start, start_eigen_slacks
     from .regularizers import BinaryPenalty, MaterialWeights, SmoothMaterial, SoftMaterial
 
     t0 = time.perf_counter()
@@ -1058,6 +1088,21 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     base = [dist, *actuators, MaterialWeights(config.rho_init),
             SoftMaterial(config.k_soft), SmoothMaterial(config.k_smooth)]
     counts = {"iterations": 0, "solves": 0}
+    # config.stability_bound: pose -> (provider, margin, scale) of the poses bounded so far
+    bounds: dict = {}
+    held = _held_structure(actuators, fem.mesh.n_vertices)
+    use_bound = (config.stable_only and config.stability_bound and held is not None
+                 and config.solver.startswith("ipopt"))
+    if config.stability_bound and not use_bound:
+        log.warning("stage 3: stability_bound needs stable_only, an IPOPT solver and pins or "
+                    "clamps only (not strings); it is off")
+
+    def bound_terms() -> list:
+        if not bounds:
+            return []
+        return [EigenvalueBound({i: b[0] for i, b in bounds.items()},
+                                {i: b[1] for i, b in bounds.items()},
+                                {i: b[2] for i, b in bounds.items()})]
 
     def note(msg):
         log.info(msg)
@@ -1089,12 +1134,14 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         layout's equilibrium near ``x`` (:func:`equilibrium_start`)."""
         if config.equilibrium_start and warm is None and x is not None and values:
             x, values, _ = equilibrium_start(fem, actuators, values, x, rho_bin)
-        prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=x,
-                             fixed_rho=rho_bin, block_init=values)
+        prob = build_problem(fem, [dist, *actuators, *bound_terms()], n_poses=n_poses,
+                             x_init=x, fixed_rho=rho_bin, block_init=values)
         if warm is not None and (warm.z.size != prob.n_variables
                                  or warm.multipliers is None
                                  or warm.multipliers.size != prob.n_constraints):
             warm = None
+        if warm is None and bounds:  # the slacks start at the eigenvalues there
+            prob = dataclasses.replace(prob, z0=start_eigen_slacks(prob, prob.z0))
         kw, opts = {}, {}
         if cap and config.max_seconds is not None:  # what is left of the budget, or 10 %
             seconds = max(remaining(), SNAP_BUDGET_SHARE * config.max_seconds)
@@ -1194,23 +1241,33 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             stop_reason = "budget"
             note(f"stage 3: {stopped}")
             break
-        if kmat_problem is None:
-            kmat_problem = build_problem(
-                fem, base + [BinaryPenalty(k_mat, parameter="k_mat")], n_poses=n_poses,
-                x_init=x_init)
-        prob = kmat_problem.with_parameters(k_mat=k_mat)
-        n_fixed = 0
-        if k_mat > 0 and config.freeze_tol:  # None or 0: off
-            prob, n_fixed = _fix_binary(prob, warm.values["rho"], config.freeze_tol)
+        def step_problem():
+            nonlocal kmat_problem
+            if kmat_problem is None:
+                kmat_problem = build_problem(
+                    fem, base + [BinaryPenalty(k_mat, parameter="k_mat")] + bound_terms(),
+                    n_poses=n_poses, x_init=x_init)
+            p = kmat_problem.with_parameters(k_mat=k_mat)
+            nfix = 0
+            if k_mat > 0 and config.freeze_tol:  # None or 0: off
+                p, nfix = _fix_binary(p, warm.values["rho"], config.freeze_tol)
+            return p, nfix
+
+        def usable_result(r):
+            cap = config.step_max_iter if k_mat > 0 else config.continuous_max_iter
+            capped = (_at_iteration_limit(r.status) or _cut_by_time(r.status)
+                      or r.iterations >= (cap or np.inf))
+            return r.success or (capped and r.max_residual < _STEP_RESIDUAL)
+
+        prob, n_fixed = step_problem()
+        if n_fixed:
             note(f"stage 3: k_mat {k_mat:.3g}: {n_fixed} of {m} material weights fixed at "
                  "their bounds")
-        res = run(prob, warm_start=warm, **step_options(k_mat))
+        res = run(prob, warm_start=None if warm is None else extend_warm_start(warm, prob),
+                  **step_options(k_mat))
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))
-        cap = config.step_max_iter if k_mat > 0 else config.continuous_max_iter
-        capped = (_at_iteration_limit(res.status) or _cut_by_time(res.status)
-                  or res.iterations >= (cap or np.inf))
-        usable = res.success or (capped and res.max_residual < _STEP_RESIDUAL)
+        usable = usable_result(res)
         step = {"k_mat": k_mat, "max_rho_1_minus_rho": bin_err,
                 "mean_rho_1_minus_rho": float(np.mean(rho * (1 - rho))),
                 "distance": res.distance, "objective": res.objective,
@@ -1255,14 +1312,55 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 stop_reason = "step_failed"
             note(f"stage 3: {stopped}")
             break
-        warm, warm_step, warm_k = res, outer, k_mat
-        unretried = ""
         if config.stable_only:  # where the path leaves the stable equilibria, if it does
             stab = _safe_stability(fem, actuators, res.values, res.x, rho)
+            while use_bound and stab:
+                new = {i: st for i, st in enumerate(stab)
+                       if not st.stable and i not in bounds and np.isfinite(st.lowest_eigenvalue)}
+                if not new:
+                    break
+                for i, st in new.items():
+                    margin = config.stability_margin * st.scale
+                    bounds[i] = (LowestEigenvalue(fem, *held), margin,
+                                 max(abs(st.lowest_eigenvalue), 10.0 * margin))
+                lowest = min(st.lowest_eigenvalue for st in new.values())
+                kmat_problem = None  # rebuilt with the new rows
+                prob, _ = step_problem()
+                note(f"stage 3: k_mat {k_mat:.3g}: the step's state is an unstable equilibrium "
+                     f"(E_d {res.distance:.4g}, lowest stiffness eigenvalue {lowest:.3g}); "
+                     "solved again with its lowest eigenvalue bounded in pose"
+                     f"{'s' if len(new) > 1 else ''} {', '.join(str(i + 1) for i in new)}")
+                again = run(prob, warm_start=extend_warm_start(warm if warm is not None
+                                                               else res, prob),
+                            **step_options(k_mat))
+                step.setdefault("unstable_solutions", []).append(
+                    {"distance": res.distance, "lowest_eigenvalue": lowest,
+                     "iterations": res.iterations})
+                if not usable_result(again):
+                    note(f"stage 3: k_mat {k_mat:.3g}: the re-solve with the eigenvalue bound "
+                         f"failed ({again.status}); the unstable step leads the path, and no "
+                         "more bounds are added")
+                    for i in new:
+                        del bounds[i]
+                    kmat_problem = None
+                    use_bound = False
+                    break
+                res, rho = again, again.values["rho"]
+                bin_err = float(np.max(rho * (1 - rho)))
+                step.update({"max_rho_1_minus_rho": bin_err,
+                             "mean_rho_1_minus_rho": float(np.mean(rho * (1 - rho))),
+                             "distance": res.distance, "objective": res.objective,
+                             "iterations": res.iterations, "status": res.status,
+                             "stiff_fraction": float(np.mean(rho > 0.5))})
+                stab = _safe_stability(fem, actuators, res.values, res.x, rho)
+            if bounds:
+                step["bounded_poses"] = sorted(i + 1 for i in bounds)
             if stab:
                 step["stable"] = all(st.stable for st in stab)
                 known = [st.lowest_eigenvalue for st in stab if np.isfinite(st.lowest_eigenvalue)]
                 step["lowest_eigenvalue"] = min(known) if known else None
+        warm, warm_step, warm_k = res, outer, k_mat
+        unretried = ""
         done = k_mat > 0 and bin_err < config.binary_eps
         if config.track_best and k_mat > 0 and step["mean_rho_1_minus_rho"] < _SNAP_MEAN:
             r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
@@ -1345,7 +1443,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                         seconds=time.perf_counter() - t0, chosen=chosen,
                         start_distance=start_d, stopped=stopped, stop_reason=stop_reason,
                         relabelled=flips,
-                        gated=tuple(gated))
+                        gated=tuple(gated),
+                        bounded_poses=tuple(sorted(i + 1 for i in bounds)))
 
 
 def _fix_binary(prob, rho: np.ndarray, tol: float):
@@ -1356,6 +1455,26 @@ def _fix_binary(prob, rho: np.ndarray, tol: float):
     lb, ub = prob.lbz.copy(), prob.ubz.copy()
     lb[idx] = ub[idx] = np.where(rho[idx - off] >= 0.5, prob.ubz[idx], prob.lbz[idx])
     return dataclasses.replace(prob, lbz=lb, ubz=ub), int(idx.size)
+
+
+def _held_structure(actuators: list, n: int):
+    """(prescribed vertices, held-point weights or None) of the actuators as a fabricated
+    character has them (pins at vertices and clamps fixed, pins between vertices held), for
+    :class:`~characterdesign.modes.LowestEigenvalue`; None if an actuator is of another kind
+    (strings: their load stiffness depends on the tensions)."""
+    verts, held = [], None
+    for t in actuators:
+        if isinstance(t, ClampActuators):
+            verts.append(np.concatenate(t.groups))
+        elif isinstance(t, PinActuators):
+            if t.vertices is not None:
+                verts.append(np.asarray(t.vertices, dtype=np.int64))
+            else:
+                held = t.weight_matrix(n)
+        else:
+            return None
+    pv = np.concatenate(verts) if verts else np.zeros(0, np.int64)
+    return pv, held
 
 
 def _safe_stability(fem, actuators, values, x, rho) -> list:

@@ -165,3 +165,25 @@ def test_bad_stability_inputs_are_named(soft):
     x[:, 1] *= -1.0  # mirrored: every element inverted
     with pytest.raises(ValueError, match="inverted"):
         stability(fem, Loading(prescribed_vertices=ends, prescribed_positions=x[ends]), x)
+
+
+def test_lowest_eigenpairs(soft):
+    """n_modes = 3: the three lowest eigenvalues of the squeezed bar, ascending, equal to a
+    dense eigendecomposition's; the eigenvectors unit, zero at the clamps, K v = lambda v; the
+    same start vector every time (the same modes from the same state)."""
+    fem, ends = _clamped_bar(soft)
+    x = fem.mesh.vertices * np.array([0.9, 1.0])
+    loading = Loading(prescribed_vertices=ends, prescribed_positions=x[ends])
+    st = stability(fem, loading, x, n_modes=3)
+    d = fem.dim
+    free = np.setdiff1d(np.arange(x.size), (ends[:, None] * d + np.arange(d)).ravel())
+    K = fem.stiffness(x, None).toarray()[np.ix_(free, free)]
+    assert np.allclose(st.eigenvalues, sl.eigvalsh(K, subset_by_index=[0, 2]), rtol=1e-6)
+    assert st.modes.shape == (*x.shape, 3) and st.lowest_eigenvalue == st.eigenvalues[0]
+    V = st.modes.reshape(-1, 3)
+    assert np.allclose(np.linalg.norm(V, axis=0), 1.0) and np.all(st.modes[ends] == 0)
+    assert np.allclose(K @ V[free], V[free] * st.eigenvalues, atol=1e-6 * np.abs(K).max())
+    again = stability(fem, loading, x, n_modes=3)
+    assert np.array_equal(again.modes, st.modes)
+    with pytest.raises(ValueError, match="n_modes must be"):
+        stability(fem, loading, x, n_modes=0)

@@ -158,6 +158,10 @@ class ReducedSpace:
         nz, ncon = P.n_variables, P.n_constraints
         n_dof, d = P.fem.n_dof, P.fem.dim
         nx = P.n_poses * n_dof
+        if P.n_mode_rows:
+            raise ValueError(f"the reduced space cannot hold the problem's {P.n_mode_rows} "
+                             "eigenvalue rows (it eliminates the positions by forward "
+                             "solves); use ipopt")
         if ncon != nx:
             raise ValueError(f"reduced space needs one constraint row per position dof; the "
                              f"problem has {ncon} rows for {nx} positions")
