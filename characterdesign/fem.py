@@ -239,8 +239,7 @@ def _mode_kernels(dim: int, soft: Material, stiff: Material, interpolation: str,
     if compiled:
         from .codegen import compiled_functions
 
-        # q builds the rows g, which nlpsol differentiates once: its Jacobian is compiled too
-        return compiled_functions(funcs, with_jacobian=("q",)) or funcs
+        return compiled_functions(funcs) or funcs
     return funcs
 
 
@@ -607,17 +606,9 @@ class FemModel:
         # MX: column a of U gathered per element, stacked vertically
         return ca.vertcat(*[self.gather(U[:, a]) for a in range(k)])
 
-    def basis_stiffness_expr(self, x: ca.MX, rho, U: np.ndarray) -> ca.MX:
-        """(npair,) the stiffness in the basis ``U`` (n_dof, k), u_a^T K(x, rho) u_b for the
-        pairs of :func:`mode_pairs` [N/unit], as a casadi expression (stability rows)."""
-        U = self._basis(U)
-        q = self._mode_map(U.shape[1])["q"](self.gather(x), self.geo, self._rho_row(rho),
-                                            self._basis_gather(U))
-        return ca.sum2(q)
-
     def basis_gradient_values(self, x: ca.MX, rho, U: np.ndarray) -> ca.MX:
-        """(m * (nloc+1) * npair,) Jacobian of :meth:`basis_stiffness_expr` per element in
-        z_e = (xe, rho_e): element e's (npair, nloc+1) block column-major, at
+        """(m * (nloc+1) * npair,) Jacobian of u_a^T K(x, rho) u_b (the pairs of
+        :func:`mode_pairs`, :meth:`basis_stiffness`) per element in z_e = (xe, rho_e): element e's (npair, nloc+1) block column-major, at
         e * npair * (nloc+1) + c * npair + p."""
         U = self._basis(U)
         gq = self._mode_map(U.shape[1])["grad"](self.gather(x), self.geo, self._rho_row(rho),

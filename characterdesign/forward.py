@@ -594,6 +594,8 @@ def stability(fem: FemModel, loading: Loading, x: np.ndarray,
     """
     from scipy.sparse.linalg import ArpackError, LinearOperator, eigsh
 
+    if isinstance(n_modes, bool) or not isinstance(n_modes, numbers.Integral) or n_modes < 1:
+        raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
     t0 = time.perf_counter()
     n, d = fem.mesh.n_vertices, fem.dim
     xa = np.asarray(x, dtype=float)
@@ -616,8 +618,6 @@ def stability(fem: FemModel, loading: Loading, x: np.ndarray,
         solve, tau, _ = factor_positive_definite(K, start_shift=1e-8 * scale)
     op = LinearOperator(K.shape, matvec=lambda b: solve(np.asarray(b, dtype=float)),
                         dtype=float)
-    if isinstance(n_modes, bool) or not isinstance(n_modes, numbers.Integral) or n_modes < 1:
-        raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
     k = int(min(n_modes, max(free.size - 1, 1)))
     modes, w = None, np.zeros(0)
     try:

@@ -46,10 +46,20 @@ class LowestEigenvalue:
 
     def __init__(self, fem, prescribed=None, held=None):
         self.fem = fem
-        self.prescribed = np.asarray([] if prescribed is None else prescribed, dtype=np.int64)
+        n = fem.mesh.n_vertices
+        pv = np.asarray([] if prescribed is None else prescribed)
+        if pv.size and (not np.issubdtype(pv.dtype, np.integer) or pv.ndim != 1
+                        or pv.min() < 0 or pv.max() >= n or np.unique(pv).size != pv.size):
+            raise ValueError(f"prescribed vertices must be distinct integer indices in "
+                             f"[0, {n - 1}]")
+        self.prescribed = pv.astype(np.int64)
+        if held is not None and np.shape(held)[1] != n:
+            raise ValueError(f"held-point weights must have {n} columns, got "
+                             f"{np.shape(held)}")
         self.held = held  # (k, n) sparse weights of the held points, or None
         self._cache: dict = {}
         self.evaluations = 0
+        self.failures = 0
 
     def _loading(self, X):
         from .forward import Loading
@@ -71,7 +81,12 @@ class LowestEigenvalue:
                 st = stability(self.fem, self._loading(X), X, rho)
                 hit = (float(st.lowest_eigenvalue),
                        None if st.mode is None else st.mode.ravel().copy())
-            except (ValueError, np.linalg.LinAlgError):  # an inverted element, no shift
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                # a trial point with an inverted element or NaN, no definite shift: the
+                # solver sees NaN and steps back (the inputs were checked when made)
+                if not self.failures:
+                    log.info("lowest eigenvalue not known at a trial point (%s)", exc)
+                self.failures += 1
                 hit = (float("nan"), None)
             self.evaluations += 1
             self._cache[key] = hit
@@ -105,6 +120,10 @@ class EigenvalueBound(Term):
     name = "eigenvalue_bound"
 
     def __init__(self, providers: dict, margins: dict, scales: dict):
+        bad = [i for i in providers
+               if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or i < 0]
+        if bad:
+            raise ProblemError(f"EigenvalueBound: poses are 0-based integers, got {bad!r}")
         self.providers = dict(providers)
         self.margins = {i: float(v) for i, v in margins.items()}
         self.scales = {i: float(v) for i, v in scales.items()}
@@ -143,9 +162,14 @@ class EigenvalueBound(Term):
 def start_eigen_slacks(prob, z: np.ndarray) -> np.ndarray:
     """``z`` with the eigen slacks at their rows' values (the lowest eigenvalues there,
     clipped to the margins). The eigen_slack block must be the problem's last variables."""
+    if "eigen_slack" not in prob.blocks:
+        raise ValueError("the problem has no eigen_slack block (no EigenvalueBound term)")
     off, blk = prob.blocks["eigen_slack"]
-    if off + blk.size != prob.n_variables:
-        raise ValueError("the eigen_slack block must be the problem's last variables")
+    if off + blk.size != prob.n_variables or prob.n_mode_rows != blk.size:
+        raise ValueError("the eigen_slack block must be the problem's last variables and its "
+                         "rows its last constraints (EigenvalueBound as the last term)")
+    if not np.allclose(prob.var_scale[off:] * prob.row_scale[-blk.size:], 1.0):
+        raise ValueError("the eigen rows' scales must be their slacks' scales")
     z = np.array(z, dtype=float, copy=True)
     z[off:] = 0.0
     g = prob.constraints(z)[-blk.size:]  # (lambda - 0) / scale: the slack's scaled value
@@ -161,6 +185,8 @@ def extend_warm_start(res, prob):
     if res.z.size == prob.n_variables and (res.multipliers is None
                                           or res.multipliers.size == prob.n_constraints):
         return res
+    if "eigen_slack" not in prob.blocks:
+        raise ValueError("the problem has no eigen_slack block (no EigenvalueBound term)")
     off, _ = prob.blocks["eigen_slack"]
     n_eq = prob.n_constraints - prob.n_mode_rows
     if res.z.size < off:

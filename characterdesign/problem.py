@@ -121,9 +121,13 @@ class EigenRow:
     the eigenpair at numbers: ``provider(x (n_dof,), rho (m,)) -> (lambda, v (n_dof,))``
     (lambda NaN where it is not known), and ``provider.elastic_gradient(x, rho, v) ->
     (n_dof + m,)``, v^T dK/d(x, rho) v. The row's Jacobian is v^T dK v at the current
-    eigenvector (exact for a simple eigenvalue); its Hessian is v^T d^2K v, without the
-    eigenvector's own derivative (an approximation: the dropped part is negative
-    semidefinite, of size (v^T dK w_j)^2 / (lambda_j - lambda) over the other eigenpairs).
+    eigenvector (exact for a simple eigenvalue of the elastic stiffness; a held point's
+    penalty, which scales with the mean stiffness diagonal, is taken as constant); its
+    Hessian is v^T d^2K v, without the eigenvector's own derivative (an approximation: the
+    dropped part is negative semidefinite, -2 sum_j (v^T dK w_j)^2 / (lambda_j - lambda)
+    over the other eigenpairs). The problem's functions call the row's casadi Callbacks,
+    which live as long as the :class:`DesignProblem` (its ``callbacks``): keep the problem
+    while its functions are used.
 
     Attributes
     ----------
@@ -145,7 +149,7 @@ class _EigenCallback(ca.Callback):
     def __init__(self, name: str, provider, n_dof: int, m: int, what: str):
         ca.Callback.__init__(self)
         self.provider, self.n_dof, self.m, self.what = provider, n_dof, m, what
-        self._jac = None
+        self._jacobians = []  # every Jacobian casadi asked for stays referenced
         self.construct(name, {"enable_fd": False})
 
     def get_n_in(self):
@@ -181,8 +185,9 @@ class _EigenCallback(ca.Callback):
         return self.what == "value"
 
     def get_jacobian(self, name, inames, onames, opts):
-        self._jac = _EigenCallback(name, self.provider, self.n_dof, self.m, "jacobian")
-        return self._jac
+        jac = _EigenCallback(name, self.provider, self.n_dof, self.m, "jacobian")
+        self._jacobians.append(jac)
+        return jac
 
 
 class Term:
@@ -452,7 +457,8 @@ class DesignProblem:
     # the functions with the parameter vector as their last input (None: no parameters)
     parametric_functions: dict | None = field(default=None, repr=False)
     n_mode_rows: int = 0  # lowest-eigenvalue rows after the equilibrium rows (EigenRow)
-    callbacks: tuple = field(default=(), repr=False)  # casadi Callbacks the functions call
+    # casadi Callbacks the functions call (EigenRow): they live as long as the problem
+    callbacks: tuple = field(default=(), repr=False)
 
     def __repr__(self) -> str:  # the dataclass repr printed every array and casadi Function
         blocks = ", ".join(f"{name}[{b.size}]" for name, (_, b) in self.blocks.items())

@@ -715,7 +715,9 @@ class Stage3Config:
         (:class:`~characterdesign.modes.EigenvalueBound`: the lowest eigenvalue of the
         stiffness, actuator points held, computed at every evaluation), and the bound stays
         for the later steps and the snapped layouts' re-solves. If a re-solve fails, the
-        unstable step leads the path (logged) and no more bounds are added. IPOPT solvers
+        unstable step leads the path (logged, ``bound_failed`` in its record), and so it
+        does if the re-solve's state is still unstable in a bounded pose; no more bounds are
+        added then. The re-solve does not start once ``max_seconds`` has ended. IPOPT solvers
         and pins and clamps only (else it is off, logged). A path that stays stable is
         unchanged. Off by default: IPOPT converges slowly with the bound (its Hessian drops
         the eigenvector's derivative): on a 4.3k-tet grampolo3d the bounded re-solve of the
@@ -860,8 +862,9 @@ class Stage3Result:
         with ``stable_only`` (usable steps) whether each pose of the step's state is a stable
         equilibrium (``stable``) and the lowest stiffness eigenvalue over the poses
         (``lowest_eigenvalue`` [N / unit]); with ``stability_bound``, the poses whose lowest
-        eigenvalue the step's problem bounded (``bounded_poses``, 1-based) and the unstable
-        solutions it replaced (``unstable_solutions``: E_d, lowest eigenvalue, iterations).
+        eigenvalue the step's problem bounded (``bounded_poses``, 1-based), the unstable
+        solutions it replaced (``unstable_solutions``: E_d, lowest eigenvalue, iterations) and
+        why a re-solve with a new bound was not used (``bound_failed``).
     bounded_poses : the poses (1-based) whose lowest stiffness eigenvalue the continuation
         bounded (``Stage3Config.stability_bound``).
     binary : whether rho (1 - rho) < binary_eps was reached before snapping.
@@ -1090,7 +1093,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     counts = {"iterations": 0, "solves": 0}
     # config.stability_bound: pose -> (provider, margin, scale) of the poses bounded so far
     bounds: dict = {}
-    held = _held_structure(actuators, fem.mesh.n_vertices)
+    held = (_held_structure(actuators, fem.mesh.n_vertices) if config.stability_bound
+            else None)
     use_bound = (config.stable_only and config.stability_bound and held is not None
                  and config.solver.startswith("ipopt"))
     if config.stability_bound and not use_bound:
@@ -1276,6 +1280,8 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         if k_mat > 0 and config.freeze_tol:
             step["fixed_elements"] = n_fixed
         steps.append(step)
+        if bounds:
+            step["bounded_poses"] = sorted(i + 1 for i in bounds)
         if not usable:
             if _cut_by_time(res.status) and np.all(np.isfinite(rho)):
                 # Cut by the time budget off equilibrium: its layout still competes (its
@@ -1319,6 +1325,12 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                        if not st.stable and i not in bounds and np.isfinite(st.lowest_eigenvalue)}
                 if not new:
                     break
+                if (config.max_seconds is not None
+                        and time.perf_counter() - clock["start"] >= config.max_seconds):
+                    note(f"stage 3: k_mat {k_mat:.3g}: the step's state is an unstable "
+                         "equilibrium, and the time budget leaves no re-solve with the "
+                         "eigenvalue bound")
+                    break
                 for i, st in new.items():
                     margin = config.stability_margin * st.scale
                     bounds[i] = (LowestEigenvalue(fem, *held), margin,
@@ -1333,18 +1345,26 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                 again = run(prob, warm_start=extend_warm_start(warm if warm is not None
                                                                else res, prob),
                             **step_options(k_mat))
-                step.setdefault("unstable_solutions", []).append(
-                    {"distance": res.distance, "lowest_eigenvalue": lowest,
-                     "iterations": res.iterations})
-                if not usable_result(again):
+                ok = usable_result(again)
+                stab_again = (_safe_stability(fem, actuators, again.values, again.x,
+                                              again.values["rho"]) if ok else [])
+                still = [i + 1 for i in new if stab_again and not stab_again[i].stable]
+                if not ok or still:
+                    why = (f"failed ({again.status}, max residual {again.max_residual:.2g})"
+                           if not ok else "ended unstable in pose"
+                           f"{'s' if len(still) > 1 else ''} {', '.join(map(str, still))}")
                     note(f"stage 3: k_mat {k_mat:.3g}: the re-solve with the eigenvalue bound "
-                         f"failed ({again.status}); the unstable step leads the path, and no "
-                         "more bounds are added")
+                         f"{why}; the unstable step leads the path, and no more bounds are "
+                         "added")
+                    step["bound_failed"] = why
                     for i in new:
                         del bounds[i]
                     kmat_problem = None
                     use_bound = False
                     break
+                step.setdefault("unstable_solutions", []).append(
+                    {"distance": res.distance, "lowest_eigenvalue": lowest,
+                     "iterations": res.iterations})
                 res, rho = again, again.values["rho"]
                 bin_err = float(np.max(rho * (1 - rho)))
                 step.update({"max_rho_1_minus_rho": bin_err,
@@ -1352,7 +1372,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                              "distance": res.distance, "objective": res.objective,
                              "iterations": res.iterations, "status": res.status,
                              "stiff_fraction": float(np.mean(rho > 0.5))})
-                stab = _safe_stability(fem, actuators, res.values, res.x, rho)
+                stab = stab_again
             if bounds:
                 step["bounded_poses"] = sorted(i + 1 for i in bounds)
             if stab:

@@ -71,10 +71,9 @@ def _bounded(fem, terms, target, clamped, margin, extra=()):
 def test_eigenvalue_row_derivatives(soft, rng):
     """The lowest-eigenvalue row: its value is forward.stability's eigenvalue; its Jacobian
     (v^T dK v) matches central differences with an error of order h^2 (exact: the lowest
-    eigenvalue of the gray bar is simple); its Hessian (v^T d^2K v, the eigenvector's own
-    derivative dropped) bounds the row's second difference from above, as the dropped part
-    is negative semidefinite. With the row's multiplier 0 the Lagrangian Hessian stays exact
-    (Taylor rates 2)."""
+    eigenvalue of the gray bar is simple); its Hessian is v^T d^2K v with v held fixed (the
+    eigenvector's own derivative dropped), against central differences of v^T dK v. With the
+    row's multiplier 0 the Lagrangian Hessian stays exact (Taylor rates 2)."""
     fem, terms, target, clamped = _squeezed_bar(soft)
     fem = _two_materials(fem, soft)
     P = _bounded(fem, terms, target, clamped, 1e-6, extra=[MaterialWeights(0.4)])
@@ -98,14 +97,27 @@ def test_eigenvalue_row_derivatives(soft, rng):
         fd = (P.constraints(z + h * dz)[-1] - P.constraints(z - h * dz)[-1]) / (2 * h)
         errs.append(abs((J @ dz)[0] - fd) / abs(fd))
     assert errs[1] < 1e-4 and errs[1] < 0.03 * errs[0], errs  # O(h^2)
+    # the Hessian: the second derivatives of v^T K v with v held at the point's eigenvector
+    # (the part it keeps), against central differences of provider.elastic_gradient
     lam = np.zeros(P.n_constraints)
     lam[-1] = 1.0
     H = P.functions["hess_lag"](z, 0.0, lam).sparse().toarray()  # upper triangle
     H = H + H.T - np.diag(H.diagonal())
-    h = 1e-4
-    c = [P.constraints(z + t * dz)[-1] for t in (-h, 0.0, h)]
-    second = (c[0] - 2 * c[1] + c[2]) / h**2
-    assert second <= dz @ (H @ dz) + 1e-6 * abs(dz @ (H @ dz))
+    prov = P.terms[-1].providers[0]
+    x, rho = vals["x"][0].ravel(), vals["rho"]
+    v = prov(x, rho)[1]
+    n_dof, off = fem.n_dof, P.blocks["rho"][0]
+    idx = np.concatenate([np.arange(n_dof), off + np.arange(fem.mesh.n_cells)])
+    dp = rng.standard_normal(idx.size)
+    dz = np.zeros(P.n_variables)
+    dz[idx] = dp / P.var_scale[idx]
+    h = 1e-6
+    fd = (prov.elastic_gradient(x + h * dp[:n_dof], rho + h * dp[n_dof:], v)
+          - prov.elastic_gradient(x - h * dp[:n_dof], rho - h * dp[n_dof:], v)) / (2 * h)
+    expected = P.var_scale[idx] * fd / scale  # the row is scaled by 1 / scale
+    got = (H @ dz)[idx]
+    assert np.abs(got - expected).max() < 1e-5 * np.abs(expected).max()
+    assert np.abs(H @ dz).max() == pytest.approx(np.abs(got).max())  # no other entries
     rates = lagrangian_hessian_taylor_rates(_without_last_multiplier(P), rng)
     assert np.all(np.abs(rates[-3:] - 2.0) < 0.1), rates
 
@@ -186,7 +198,7 @@ def test_stage3_keeps_its_path_on_stable_equilibria(soft):
     straight bar, an unstable equilibrium. With stability_bound that step is solved again
     with the lowest eigenvalue bounded; every usable step is then stable, the replaced
     solution is recorded with its negative eigenvalue, and the kept layout's pose is
-    stable. Without it (the default) the steps stay unstable."""
+    stable. Without it (the default) the continuous step is unstable."""
     from characterdesign.stages import Stage3Config, material_optimization, pose_stability
 
     fem, terms, target, clamped = _squeezed_bar(soft)
