@@ -608,8 +608,9 @@ class FemModel:
 
     def basis_gradient_values(self, x: ca.MX, rho, U: np.ndarray) -> ca.MX:
         """(m * (nloc+1) * npair,) Jacobian of u_a^T K(x, rho) u_b (the pairs of
-        :func:`mode_pairs`, :meth:`basis_stiffness`) per element in z_e = (xe, rho_e): element e's (npair, nloc+1) block column-major, at
-        e * npair * (nloc+1) + c * npair + p."""
+        :func:`mode_pairs`, :meth:`basis_stiffness`) per element in z_e = (xe, rho_e):
+        element e's (npair, nloc+1) block column-major, at e * npair * (nloc+1) + c * npair
+        + p."""
         U = self._basis(U)
         gq = self._mode_map(U.shape[1])["grad"](self.gather(x), self.geo, self._rho_row(rho),
                                                 self._basis_gather(U))

@@ -186,6 +186,14 @@ def test_bad_eigenvalue_bounds(soft):
     P = _bounded(fem, terms, target, clamped, 1e-3)
     with pytest.raises(ValueError, match="stability rows|eigenvalue rows"):
         solve(P, "lbfgsb")
+    with pytest.raises(ValueError, match="distinct integer indices"):
+        LowestEigenvalue(fem, np.array([0, 0]))
+    with pytest.raises(ValueError, match="distinct integer indices"):
+        LowestEigenvalue(fem, np.array([fem.mesh.n_vertices]))
+    with pytest.raises(ProblemError, match="0-based integers"):
+        EigenvalueBound({1.0: prov}, {1.0: 1e-3}, {1.0: 1.0})
+    with pytest.raises(ValueError, match="no eigen_slack block"):
+        start_eigen_slacks(build_problem(fem, terms, n_poses=1, x_init=target), np.zeros(3))
     # an inverted state: the eigenvalue is not known (NaN), not an exception
     x = fem.mesh.vertices.copy()
     x[0] = x[1] + 5.0
