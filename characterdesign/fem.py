@@ -182,60 +182,43 @@ class ElementKernels:
         return dataclasses.replace(self, **funcs)
 
 
-def mode_pairs(k: int) -> list[tuple[int, int]]:
-    """The (a, b), a >= b, entries of a symmetric k x k matrix in the order the basis kernels
-    and the stability rows use (lower triangle, row by row)."""
-    return [(a, b) for a in range(k) for b in range(a + 1)]
+def _mode_kernel_functions(dim: int, soft: Material, stiff: Material,
+                           interpolation: str) -> dict[str, ca.Function]:
+    """SX kernels of the stiffness along a fixed vector on one element, q_e = v_e^T H_e v_e
+    (H_e the element stiffness, v_e the vector's nodal values): ``q(xe, geo, rho, ve)``, its
+    gradient ``grad -> (nloc+1,)`` and Hessian ``hess -> (nloc+1, nloc+1)`` in ``(xe, rho)``.
 
-
-def _mode_kernel_functions(dim: int, soft: Material, stiff: Material, interpolation: str,
-                           k: int) -> dict[str, ca.Function]:
-    """SX kernels of a basis U = (u_1 .. u_k) of fixed vectors on one element: the stiffness
-    in that basis, q_ab = u_a^T H_e u_b (H_e the element stiffness) for the pairs of
-    :func:`mode_pairs`: ``q(xe, geo, rho, ue) -> (npair,)`` (``ue``: the k vectors' nodal
-    values, column-major (nloc, k)), its Jacobian ``grad -> (npair, nloc+1)`` in
-    ``(xe, rho)``, and ``hess(xe, geo, rho, ue, we) -> (nloc+1, nloc+1)``, the Hessian in
-    ``(xe, rho)`` of sum_a u_a^T H_e w_a: with w = U M (M symmetric) that is the Hessian of
-    sum_ab M_ab q_ab, the rows' part of the Lagrangian.
-
-    q_ab is the energy's second derivative along u_a and u_b, by forward-mode AD (two
-    directional derivatives), so that the Hessian, the energy's fourth derivatives
-    contracted with two vectors, stays small: 8.4k instructions per vector in 3D, against
-    48.5k for the Hessian of u^T H_e u built from H_e."""
+    q_e is the energy's second derivative along v_e, by forward-mode AD (two directional
+    derivatives), so that its Hessian, the energy's fourth derivatives contracted with v_e
+    twice, stays small: 8.4k instructions in 3D, against 48.5k for the Hessian of
+    v_e^T H_e v_e built from H_e."""
     d = dim
     nloc = d * (d + 1)
     xe = ca.SX.sym("xe", nloc)
     geo = ca.SX.sym("geo", d * d + 1)
     rho = ca.SX.sym("rho")
-    ue = ca.SX.sym("ue", nloc * k)
-    we = ca.SX.sym("we", nloc * k)
+    ve = ca.SX.sym("ve", nloc)
     w, J = _element_energy(d, soft, stiff, interpolation, xe, geo, rho)
-    U = [ue[a * nloc:(a + 1) * nloc] for a in range(k)]
-    Wv = [we[a * nloc:(a + 1) * nloc] for a in range(k)]
-    first = [ca.jtimes(w, xe, u) for u in U]
-    q = ca.vertcat(*[ca.jtimes(first[a], xe, U[b]) for a, b in mode_pairs(k)])
+    q = ca.jtimes(ca.jtimes(w, xe, ve), xe, ve)
     z = ca.vertcat(xe, rho)
-    gq = ca.jacobian(q, z)
-    lag = sum(ca.jtimes(first[a], xe, Wv[a]) for a in range(k))
-    hq = ca.hessian(lag, z)[0]
     ok = J > 0
     nan = np.nan
     opts = {"cse": True}
     return {
-        "q": ca.Function(f"mode{k}_q", [xe, geo, rho, ue], [ca.if_else(ok, q, nan)], opts),
-        "grad": ca.Function(f"mode{k}_grad", [xe, geo, rho, ue], [ca.if_else(ok, gq, nan)],
-                            opts),
-        "hess": ca.Function(f"mode{k}_hess", [xe, geo, rho, ue, we],
-                            [ca.if_else(ok, hq, nan)], opts),
+        "q": ca.Function("mode_q", [xe, geo, rho, ve], [ca.if_else(ok, q, nan)], opts),
+        "grad": ca.Function("mode_grad", [xe, geo, rho, ve],
+                            [ca.if_else(ok, ca.gradient(q, z), nan)], opts),
+        "hess": ca.Function("mode_hess", [xe, geo, rho, ve],
+                            [ca.if_else(ok, ca.hessian(q, z)[0], nan)], opts),
     }
 
 
 @functools.lru_cache(maxsize=32)
 def _mode_kernels(dim: int, soft: Material, stiff: Material, interpolation: str,
-                  compiled: bool, k: int) -> dict[str, ca.Function]:
-    """:func:`_mode_kernel_functions`, built (and compiled) once per process and basis size,
-    on first use: only problems with stability rows need them."""
-    funcs = _mode_kernel_functions(dim, soft, stiff, interpolation, k)
+                  compiled: bool) -> dict[str, ca.Function]:
+    """:func:`_mode_kernel_functions`, built (and compiled) once per process, on first use:
+    only problems with eigenvalue rows need them."""
+    funcs = _mode_kernel_functions(dim, soft, stiff, interpolation)
     if compiled:
         from .codegen import compiled_functions
 
@@ -572,73 +555,55 @@ class FemModel:
             keep &= ~((a == nloc) & (b == nloc))[None, :].repeat(m, axis=0).ravel()
         return rows, cols, keep
 
-    # ------------------------------------------------------------------ stiffness in a basis
-    def _mode_map(self, k: int) -> dict[str, ca.Function]:
+    # ------------------------------------------------------------------ stiffness along v
+    @cached_property
+    def _mode_maps(self) -> dict[str, ca.Function]:
         from .codegen import wants_compiled
 
-        cache = self.__dict__.setdefault("_mode_map_cache", {})
-        if k not in cache:
-            funcs = _mode_kernels(self.dim, self.soft, self.stiff, self.interpolation,
-                                  wants_compiled(self.mesh.n_cells, self.compiled), k)
-            cache[k] = {name: self._map(f) for name, f in funcs.items()}
-        return cache[k]
+        funcs = _mode_kernels(self.dim, self.soft, self.stiff, self.interpolation,
+                              wants_compiled(self.mesh.n_cells, self.compiled))
+        return {name: self._map(f) for name, f in funcs.items()}
 
-    def _basis(self, U) -> np.ndarray:
-        if isinstance(U, ca.MX):  # a symbolic basis (e.g. an eigenvector callback's output)
-            if U.size1() != self.n_dof or U.size2() < 1:
-                raise ValueError(f"a mode basis must be ({self.n_dof}, k), got "
-                                 f"{U.size1()} x {U.size2()}")
-            return U
-        U = np.asarray(U, dtype=float)
-        if U.ndim == 1:
-            U = U[:, None]
-        if U.ndim != 2 or U.shape[0] != self.n_dof or U.shape[1] < 1 \
-                or not np.all(np.isfinite(U)):
-            raise ValueError(f"a mode basis must be a finite ({self.n_dof}, k) array (or one "
-                             f"({self.n_dof},) vector), got shape {U.shape}")
-        return U
+    def _mode_gather(self, v):
+        """(nloc, m) element values of a vector: DM for numbers (checked), MX else."""
+        if isinstance(v, ca.MX):  # symbolic (an eigenvector callback's output)
+            return self.gather(v)
+        v = np.asarray(v, dtype=float).ravel()
+        if v.shape != (self.n_dof,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"a mode must be {self.n_dof} finite values, got shape {v.shape}")
+        return ca.DM(v[self.elem_dofs].T)
 
-    def _basis_gather(self, U):
-        """(nloc * k, m) element values of the basis columns (DM for numbers, MX else)."""
-        k = U.shape[1] if isinstance(U, np.ndarray) else U.size2()
-        if isinstance(U, np.ndarray):
-            return ca.DM(U[self.elem_dofs].transpose(2, 1, 0).reshape(k * self.nloc, -1))
-        # MX: column a of U gathered per element, stacked vertically
-        return ca.vertcat(*[self.gather(U[:, a]) for a in range(k)])
+    def mode_gradient_values(self, x: ca.MX, rho, v) -> ca.MX:
+        """(m * (nloc+1),) gradient of v^T K(x, rho) v per element in z_e = (xe, rho_e),
+        element-major (element e's entry c at e * (nloc+1) + c); ``v`` numbers or MX."""
+        return ca.vec(self._mode_maps["grad"](self.gather(x), self.geo, self._rho_row(rho),
+                                              self._mode_gather(v)))
 
-    def basis_gradient_values(self, x: ca.MX, rho, U: np.ndarray) -> ca.MX:
-        """(m * (nloc+1) * npair,) Jacobian of u_a^T K(x, rho) u_b (the pairs of
-        :func:`mode_pairs`, :meth:`basis_stiffness`) per element in z_e = (xe, rho_e):
-        element e's (npair, nloc+1) block column-major, at e * npair * (nloc+1) + c * npair
-        + p."""
-        U = self._basis(U)
-        gq = self._mode_map(U.shape[1])["grad"](self.gather(x), self.geo, self._rho_row(rho),
-                                                self._basis_gather(U))
-        return ca.vec(gq)
-
-    def basis_hessian_values(self, x: ca.MX, rho, U: np.ndarray, M: ca.MX) -> ca.MX:
-        """(m * (nloc+1)^2,) Hessian in (x, rho) of sum_ab M_ab u_a^T K u_b (``M`` a
-        symmetric (k, k) casadi matrix), element-local blocks in :meth:`hess_lag_values`'s
-        layout (so :meth:`hess_lag_index` indexes it)."""
-        U = self._basis(U)
-        k = U.shape[1]
+    def mode_hessian_values(self, x: ca.MX, rho, v, weight) -> ca.MX:
+        """(m * (nloc+1)^2,) ``weight`` times the Hessian of v^T K(x, rho) v in (x, rho),
+        element-local blocks in :meth:`hess_lag_values`'s layout (so :meth:`hess_lag_index`
+        indexes it)."""
         m, nloc = self.mesh.n_cells, self.nloc
-        W = ca.mtimes(ca.DM(U) if isinstance(U, np.ndarray) else U, M)  # w_a = U M[:, a]
-        hq = self._mode_map(k)["hess"](self.gather(x), self.geo, self._rho_row(rho),
-                                       self._basis_gather(U), self._basis_gather(W))
-        return ca.vec(ca.reshape(hq, (nloc + 1) ** 2, m))
+        hq = self._mode_maps["hess"](self.gather(x), self.geo, self._rho_row(rho),
+                                     self._mode_gather(v))
+        return ca.vec(ca.reshape(hq, (nloc + 1) ** 2, m)) * weight
 
-    def basis_stiffness(self, x: np.ndarray, U: np.ndarray, rho=None) -> np.ndarray:
-        """(k, k) U^T K(x, rho) U [N/unit] at numeric positions (``x`` (n, d) or (n_dof,));
-        ``U`` (n_dof, k) or one (n_dof,) vector."""
-        U = self._basis(U)
-        k = U.shape[1]
-        q = self._mode_map(k)["q"](ca.DM(self._positions(x)[self.elem_dofs].T), self.geo,
-                                   ca.DM(self.rho_or_soft(rho)[None, :]), self._basis_gather(U))
-        vals = np.asarray(ca.sum2(q)).ravel()
-        out = np.zeros((k, k))
-        for p, (a, b) in enumerate(mode_pairs(k)):
-            out[a, b] = out[b, a] = vals[p]
+    def _mode_numeric(self, name, x, v, rho):
+        return self._mode_maps[name](ca.DM(self._positions(x)[self.elem_dofs].T), self.geo,
+                                     ca.DM(self.rho_or_soft(rho)[None, :]),
+                                     self._mode_gather(v))
+
+    def mode_curvature(self, x: np.ndarray, v: np.ndarray, rho=None) -> float:
+        """v^T K(x, rho) v [N/unit x |v|^2] at numeric positions (``x`` (n, d) or (n_dof,))."""
+        return float(ca.sum2(self._mode_numeric("q", x, v, rho)))
+
+    def mode_gradient(self, x: np.ndarray, v: np.ndarray, rho=None) -> np.ndarray:
+        """(n_dof + m,) the gradient of v^T K(x, rho) v in (x, rho) at numbers."""
+        m, nloc = self.mesh.n_cells, self.nloc
+        vals = np.asarray(self._mode_numeric("grad", x, v, rho)).T.reshape(m, nloc + 1)
+        out = np.zeros(self.n_dof + m)
+        np.add.at(out, self.elem_dofs.ravel(), vals[:, :nloc].ravel())
+        out[self.n_dof:] = vals[:, nloc]
         return out
 
     # ------------------------------------------------------------------ numeric functions

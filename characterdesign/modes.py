@@ -13,13 +13,14 @@ as an equality row with a bounded slack (``lambda_min - s = 0, s >= margin``,
 (:class:`LowestEigenvalue`: CHOLMOD and ARPACK, 0.03-0.35 s on the bundled meshes); the row's
 Jacobian v^T dK v is exact for a simple eigenvalue, its Hessian v^T d^2K v drops the
 eigenvector's own derivative. K's derivatives along v are the energy's third and fourth
-derivatives, from element kernels (:meth:`~characterdesign.fem.FemModel.basis_gradient_values`).
+derivatives, from element kernels (:meth:`~characterdesign.fem.FemModel.mode_gradient_values`).
 
 Conditions on fixed vectors instead (u^T K u >= margin for the unstable eigenvectors found, or
 U^T K U >= margin I on their span) were tried first and did not hold: on that grampolo3d each
 re-solve found a new unstable vector just outside the span (-0.195, -0.147, -0.099, -0.098,
 -0.101 with 1-5 vectors, at E_d 24.4-24.5 throughout). A gray layout stiffens any few given
 directions at almost no cost, and an out-of-span part of 1e-3 couples to stiffnesses of 1e4.
+(Those conditions were removed.)
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 
-import casadi as ca
 import numpy as np
 
 from .problem import Block, ProblemError, Term
@@ -96,20 +96,10 @@ class LowestEigenvalue:
 
     def elastic_gradient(self, x, rho, v) -> np.ndarray:
         """(n_dof + m,) v^T dK/d(x, rho) v at numbers (NaN where v is not known)."""
-        fem = self.fem
-        m, nloc = fem.mesh.n_cells, fem.nloc
         v = np.asarray(v, dtype=float).ravel()
-        out = np.zeros(fem.n_dof + m)
         if not np.all(np.isfinite(v)):
-            return out + np.nan
-        xv = np.asarray(x, dtype=float).ravel()
-        gq = fem._mode_map(1)["grad"](ca.DM(xv[fem.elem_dofs].T), fem.geo,
-                                      ca.DM(np.asarray(rho, dtype=float)[None, :]),
-                                      ca.DM(v[fem.elem_dofs].T))
-        vals = np.asarray(gq).reshape(m, nloc + 1)  # element e's (1, nloc+1) block
-        np.add.at(out, fem.elem_dofs.ravel(), vals[:, :nloc].ravel())
-        out[fem.n_dof:] = vals[:, nloc]
-        return out
+            return np.full(self.fem.n_dof + self.fem.mesh.n_cells, np.nan)
+        return self.fem.mode_gradient(x, v, rho)
 
 
 class EigenvalueBound(Term):

@@ -829,18 +829,17 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
     m_g, m_jr, m_jc, m_jv, m_jw = [], [], [], [], []
     z_elem_rho = (np.arange(m) + rho_off) if has_rho else np.full(m, -1)
     callbacks = []  # the eigen rows' casadi Callbacks, kept alive with the problem
-    rho_in = rho_mx if has_rho else ca.DM(rho_fixed)
     for j, r in enumerate(eigen_rows):
         i, w = int(r.pose), 1.0 / float(r.scale)
         xi = zphys[i * n_dof:(i + 1) * n_dof]
         cb_val = _EigenCallback(f"eig_value_{j}", r.provider, n_dof, m, "value")
         cb_vec = _EigenCallback(f"eig_vector_{j}", r.provider, n_dof, m, "vector")
         callbacks += [cb_val, cb_vec]
-        v = cb_vec(xi, rho_in)
-        m_g.append((cb_val(xi, rho_in) - zphys[int(r.slack)]) * w)
+        v = cb_vec(xi, rho_mx)
+        m_g.append((cb_val(xi, rho_mx) - zphys[int(r.slack)]) * w)
         zc = np.hstack([fem.elem_dofs + i * n_dof, z_elem_rho[:, None]])
         cols = zc.ravel()
-        vals = fem.basis_gradient_values(xi, rho_mx, v)
+        vals = fem.mode_gradient_values(xi, rho_mx, v)
         if not has_rho:
             keep = np.flatnonzero(cols >= 0)
             cols, vals = cols[keep], vals[keep.tolist()]
@@ -850,7 +849,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
         m_jv += [vals, ca.DM([-1.0])]
         m_jw += [w * var_scale[cols], np.array([w * var_scale[int(r.slack)]])]
         hrows, hcols, keep = fem.hess_lag_index(i * n_dof, rho_off)
-        hvals = fem.basis_hessian_values(xi, rho_mx, v, lam[n_eq + row] * w)
+        hvals = fem.mode_hessian_values(xi, rho_mx, v, lam[n_eq + row] * w)
         hr.append(hrows[keep])
         hc.append(hcols[keep])
         hv.append(hvals[np.flatnonzero(keep).tolist()] if not np.all(keep) else hvals)

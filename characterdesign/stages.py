@@ -1015,19 +1015,14 @@ def _holding_loading(fem: FemModel, actuators: list, values: dict, i: int, n_pos
     from .sliding import SlidingStrings
 
     n = fem.mesh.n_vertices
-    verts, held, reactions, strings = [], None, None, []
-    for t in actuators:
-        if isinstance(t, SlidingStrings):
-            strings += t.string_loads(values, i, n_poses, fem.mesh)
-        elif isinstance(t, ClampActuators):
-            verts.append(np.concatenate(t.groups))
-        elif t.vertices is not None:
-            verts.append(t.vertices)
-        else:
-            W = t.weight_matrix(n)
-            held = (W, W @ xi)
-            reactions = t.balancing_forces(fem, xi, rho)
-    pv = np.concatenate(verts) if verts else np.zeros(0, np.int64)
+    pv, between = _held_parts(actuators, n)
+    held = reactions = None
+    if between is not None:
+        W = between.weight_matrix(n)
+        held = (W, W @ xi)
+        reactions = between.balancing_forces(fem, xi, rho)
+    strings = [ld for t in actuators if isinstance(t, SlidingStrings)
+               for ld in t.string_loads(values, i, n_poses, fem.mesh)]
     return Loading(prescribed_vertices=pv, prescribed_positions=xi[pv] if pv.size else None,
                    strings=strings, held_points=held, held_reactions=reactions)
 
@@ -1237,6 +1232,30 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     # solve is the k_mat = 0 one: the values of one built without R_mat, and its Hessian
     # pattern too unless k_soft = k_smooth = 0 (then R_mat adds the rho diagonal).
     kmat_problem = None
+
+    def step_problem():
+        """The problem of the step at ``k_mat`` (built when ``kmat_problem`` is None: at the
+        first step and after a new eigenvalue bound), with ``freeze_tol``'s fixed weights from
+        ``warm``, and how many were fixed."""
+        nonlocal kmat_problem
+        if kmat_problem is None:
+            kmat_problem = build_problem(
+                fem, base + [BinaryPenalty(k_mat, parameter="k_mat")] + bound_terms(),
+                n_poses=n_poses, x_init=x_init)
+        p = kmat_problem.with_parameters(k_mat=k_mat)
+        nfix = 0
+        if k_mat > 0 and config.freeze_tol:  # None or 0: off
+            p, nfix = _fix_binary(p, warm.values["rho"], config.freeze_tol)
+        return p, nfix
+
+    def usable_result(r):
+        """Whether a step's solve leads the path: converged, or stopped by a cap or the budget
+        near an equilibrium."""
+        cap = config.step_max_iter if k_mat > 0 else config.continuous_max_iter
+        capped = (_at_iteration_limit(r.status) or _cut_by_time(r.status)
+                  or r.iterations >= (cap or np.inf))
+        return r.success or (capped and r.max_residual < _STEP_RESIDUAL)
+
     for outer in range(config.max_outer + 1):
         if (outer > 0 and config.max_seconds is not None
                 and time.perf_counter() - clock["start"] >= config.max_seconds):
@@ -1245,24 +1264,6 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             stop_reason = "budget"
             note(f"stage 3: {stopped}")
             break
-        def step_problem():
-            nonlocal kmat_problem
-            if kmat_problem is None:
-                kmat_problem = build_problem(
-                    fem, base + [BinaryPenalty(k_mat, parameter="k_mat")] + bound_terms(),
-                    n_poses=n_poses, x_init=x_init)
-            p = kmat_problem.with_parameters(k_mat=k_mat)
-            nfix = 0
-            if k_mat > 0 and config.freeze_tol:  # None or 0: off
-                p, nfix = _fix_binary(p, warm.values["rho"], config.freeze_tol)
-            return p, nfix
-
-        def usable_result(r):
-            cap = config.step_max_iter if k_mat > 0 else config.continuous_max_iter
-            capped = (_at_iteration_limit(r.status) or _cut_by_time(r.status)
-                      or r.iterations >= (cap or np.inf))
-            return r.success or (capped and r.max_residual < _STEP_RESIDUAL)
-
         prob, n_fixed = step_problem()
         if n_fixed:
             note(f"stage 3: k_mat {k_mat:.3g}: {n_fixed} of {m} material weights fixed at "
@@ -1477,12 +1478,11 @@ def _fix_binary(prob, rho: np.ndarray, tol: float):
     return dataclasses.replace(prob, lbz=lb, ubz=ub), int(idx.size)
 
 
-def _held_structure(actuators: list, n: int):
-    """(prescribed vertices, held-point weights or None) of the actuators as a fabricated
-    character has them (pins at vertices and clamps fixed, pins between vertices held), for
-    :class:`~characterdesign.modes.LowestEigenvalue`; None if an actuator is of another kind
-    (strings: their load stiffness depends on the tensions)."""
-    verts, held = [], None
+def _held_parts(actuators: list, n: int):
+    """(vertices held fixed: pins at vertices and clamps, the pin term held between vertices
+    or None) of the actuators as a fabricated character has them; other terms (strings) are
+    skipped."""
+    verts, between = [], None
     for t in actuators:
         if isinstance(t, ClampActuators):
             verts.append(np.concatenate(t.groups))
@@ -1490,11 +1490,19 @@ def _held_structure(actuators: list, n: int):
             if t.vertices is not None:
                 verts.append(np.asarray(t.vertices, dtype=np.int64))
             else:
-                held = t.weight_matrix(n)
-        else:
-            return None
-    pv = np.concatenate(verts) if verts else np.zeros(0, np.int64)
-    return pv, held
+                between = t
+    return (np.concatenate(verts) if verts else np.zeros(0, np.int64)), between
+
+
+def _held_structure(actuators: list, n: int):
+    """(prescribed vertices, held-point weights or None) for
+    :class:`~characterdesign.modes.LowestEigenvalue` (:func:`_held_parts`); None if an
+    actuator is neither a pin nor a clamp (strings: their load stiffness depends on the
+    tensions)."""
+    if not all(isinstance(t, (PinActuators, ClampActuators)) for t in actuators):
+        return None
+    pv, between = _held_parts(actuators, n)
+    return pv, None if between is None else between.weight_matrix(n)
 
 
 def _safe_stability(fem, actuators, values, x, rho) -> list:

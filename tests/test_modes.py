@@ -20,20 +20,25 @@ from tests.conftest import lagrangian_hessian_taylor_rates
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("interpolation", ["linear", "geometric"])
-def test_stiffness_in_a_basis_is_U_K_U(soft, stiff, rng, dim, interpolation):
-    """The kernels' U^T K U equals the assembled stiffness's, for a gray layout."""
+def test_stiffness_along_a_vector_is_v_K_v(soft, stiff, rng, dim, interpolation):
+    """The kernels' v^T K v equals the assembled stiffness's, for a gray layout, and their
+    gradient in (x, rho) matches central differences of it."""
     mesh = grid2d(6, 2) if dim == 2 else box3d(2, 1, 1)
     fem = FemModel(mesh, soft, stiff, unit="mm", thickness=5.0 if dim == 2 else None,
                    interpolation=interpolation)
     x = mesh.vertices + 0.02 * rng.standard_normal(mesh.vertices.shape)
-    rho = rng.random(mesh.n_cells)
-    U = rng.standard_normal((fem.n_dof, 3))
-    expected = U.T @ (fem.stiffness(x, rho) @ U)
-    assert np.allclose(fem.basis_stiffness(x, U, rho), expected, rtol=1e-12, atol=0)
-    assert fem.basis_stiffness(x, U[:, 0], rho)[0, 0] == pytest.approx(expected[0, 0],
-                                                                        rel=1e-12)
-    with pytest.raises(ValueError, match="a mode basis must be"):
-        fem.basis_stiffness(x, U[:-1], rho)
+    rho = rng.uniform(0.2, 0.8, mesh.n_cells)
+    for v in rng.standard_normal((3, fem.n_dof)):
+        assert fem.mode_curvature(x, v, rho) == pytest.approx(
+            v @ (fem.stiffness(x, rho) @ v), rel=1e-12)
+    g = fem.mode_gradient(x, v, rho)
+    dx, dr = rng.standard_normal(fem.n_dof), rng.standard_normal(mesh.n_cells)
+    h = 1e-6
+    fd = (fem.mode_curvature(x.ravel() + h * dx, v, rho + h * dr)
+          - fem.mode_curvature(x.ravel() - h * dx, v, rho - h * dr)) / (2 * h)
+    assert g @ np.concatenate([dx, dr]) == pytest.approx(fd, rel=1e-5)
+    with pytest.raises(ValueError, match="a mode must be"):
+        fem.mode_curvature(x, v[:-1], rho)
 
 
 def _squeezed_bar(soft, strain=-0.01):
