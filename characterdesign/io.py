@@ -707,7 +707,7 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
                                 "the part that stays")
     if problems or mesh is None:
         # The stage tables too, so that one validation lists every problem.
-        problems.extend(_stage_table_problems(cfg, kind, count, name))
+        problems.extend(_stage_table_problems(cfg, kind, count, name, d))
         return None, found, problems
     model = Model(
         directory=d, name=str(name), unit=unit, mesh=mesh, targets=np.asarray(targets),
@@ -716,13 +716,13 @@ def _read_model(model_dir, overrides=None) -> tuple[Model | None, list[str], lis
         fixed_groups=fixed, ring=ring, gravity=gravity,
         solver=dict(solver), config=cfg, full_targets=np.asarray(full) if full else None,
         overrides={k: _toml_value(v) for k, v in (overrides or {}).items()})
-    problems.extend(_stage_table_problems(cfg, kind, count, name))
+    problems.extend(_stage_table_problems(cfg, kind, count, name, d))
     if problems:
         return None, found, problems
     return model, found, problems
 
 
-def _stage_table_problems(cfg: dict, kind, count, name) -> list[str]:
+def _stage_table_problems(cfg: dict, kind, count, name, directory: Path) -> list[str]:
     """The stage tables read into their configs, as the stages will read them, and the
     ``stages`` list (:func:`characterdesign.pipeline.check_stage_tables`), from the raw
     configuration (also when other problems keep the model from being built)."""
@@ -731,7 +731,8 @@ def _stage_table_problems(cfg: dict, kind, count, name) -> list[str]:
     from .pipeline import check_stage_tables
 
     return check_stage_tables(SimpleNamespace(config=cfg, actuator_kind=kind,
-                                              actuator_count=count, name=str(name)))
+                                              actuator_count=count, name=str(name),
+                                              directory=Path(directory)))
 
 
 def _is_int(v) -> bool:

@@ -602,7 +602,9 @@ def stage_key(model: Model, solver: str, options: dict, stages: list[str], *,
 
     ``configs`` : the :func:`stage_settings` of each of ``stages`` as run (what
     :func:`design_model` passes: each with its own solver); default: resolved here, the last
-    stage with ``solver`` and ``options``, the earlier ones with their own solver keys."""
+    stage with ``solver`` and ``options``, the earlier ones with their own solver keys.
+    With ``[stage3] layout_model`` and stage 3 among ``stages``, the files of that folder
+    count too (a checkpoint of another layout model is not restored)."""
     import hashlib
 
     from . import __version__
@@ -625,6 +627,14 @@ def stage_key(model: Model, solver: str, options: dict, stages: list[str], *,
                  model.targets, model.full_targets, model.tracked, cfg, resolved, solver,
                  options, list(stages), list(configs)):
         _digest(h, part)
+    st3 = model.config.get("stage3", {})
+    lm = st3.get("layout_model") if "materials" in stages and isinstance(st3, dict) else None
+    if isinstance(lm, str) and lm:  # stage 3 ran on that folder's model: its files count
+        folder = Path(model.directory) / lm
+        for f in sorted(folder.rglob("*")) if folder.is_dir() else []:
+            if f.is_file():
+                h.update(f.relative_to(folder).as_posix().encode() + b"\0")
+                h.update(hashlib.sha256(f.read_bytes()).digest())
     return h.hexdigest()[:20]
 
 
@@ -798,10 +808,13 @@ def check_stage_tables(model: Model) -> list[str]:
         if bad:
             continue
         try:
-            stage_config(model, table, cls, **fixed)
+            cfg_obj = stage_config(model, table, cls, **fixed)
         except (TypeError, ValueError) as exc:
             msg = str(exc)
             problems.append(msg if msg.startswith(f"[{table}]") else f"[{table}]: {msg}")
+            continue
+        if table == "stage3" and (cfg_obj.layout_edge_length_fac or cfg_obj.layout_model):
+            problems.extend(layout_mesh_problems(model, cfg_obj))
     return problems
 
 
@@ -1155,13 +1168,145 @@ def _stage_materials(model, fem, name, opts, base, dist, records, progress) -> S
     prev = records[-1]
     acts = actuator_terms_with_solution(prev.terms, prev.result.values, model.n_poses, fem.dim)
     cfg3 = _stage_dataclass(model, "materials", name)
-    st3 = material_optimization(fem, model.targets, model.tracked, acts, cfg3,
-                                x_init=prev.result.x, start=prev.result,
-                                progress=progress)
+    if cfg3.layout_edge_length_fac or cfg3.layout_model:
+        st3 = _materials_on_layout_mesh(model, fem, acts, cfg3, prev.result, progress)
+    else:
+        st3 = material_optimization(fem, model.targets, model.tracked, acts, cfg3,
+                                    x_init=prev.result.x, start=prev.result,
+                                    progress=progress)
     terms = (dist, *acts)
     return _record("materials", st3.problem, st3.result, pose_errors(model, st3.result.x),
                    resimulate(st3.problem.fem, model, st3.problem, st3.result, terms), terms,
                    0.0, st3, config=_settings_of(cfg3, name))
+
+
+def layout_mesh_problems(model: Model, config) -> list[str]:
+    """Why stage 3 cannot run on a layout mesh for this model (``config``: its
+    Stage3Config with ``layout_edge_length_fac``), or []."""
+    from .io import _is_3d_surface
+
+    problems = []
+    if model.actuator_kind == "string":
+        problems.append("[stage3] layout mesh: pins and clamps only (strings' anchors and "
+                        "paths are not carried to another mesh)")
+    if config.layout_model:
+        d = model.directory / config.layout_model
+        if not (d / "model.toml").is_file():
+            problems.append(f"[stage3].layout_model: {d} holds no model.toml")
+        elif d.resolve() == Path(model.directory).resolve():
+            problems.append("[stage3].layout_model is the model's own folder")
+        return problems
+    rest = model.config.get("rest")
+    if not (isinstance(rest, str) and (model.directory / rest).is_file()
+            and _is_3d_surface(model.directory / rest)):
+        problems.append(f"[stage3].layout_edge_length_fac: the layout mesh is a coarser "
+                        f"tetrahedralization of the rest surface, and this model's rest "
+                        f"({rest!r}) is not a closed 3D surface")
+    meshing = model.config.get("meshing", {})
+    own = meshing.get("cache", "rest_tets.vtu") if isinstance(meshing, dict) else None
+    if config.layout_cache == own:
+        problems.append(f"[stage3].layout_cache {config.layout_cache!r} is the model's own "
+                        "tetrahedra cache ([meshing] cache): name another file")
+    return problems
+
+
+def layout_model(model: Model, config) -> Model:
+    """The model on stage 3's layout mesh (``config``: a Stage3Config): with
+    ``layout_model`` that folder's model, checked to be a version of this one (unit,
+    dimension, poses, actuator kind, materials, clamp and fixed groups, thickness); with
+    ``layout_edge_length_fac`` this model loaded from its folder again with ``[meshing]``'s
+    ``edge_length_fac``, ``epsilon`` (``layout_epsilon``, if given) and ``cache``
+    (``layout_cache``) replaced, so its targets and actuator groups are the model's on that
+    mesh. Raises UnsupportedModelError (:func:`layout_mesh_problems`, a mismatch) or the
+    loader's ModelError."""
+    from .io import load_model
+
+    problems = layout_mesh_problems(model, config)
+    if problems:
+        raise UnsupportedModelError(f"model {model.name}: " + "; ".join(problems))
+    if config.layout_model:
+        sub = load_model(model.directory / config.layout_model)
+        diff = [f"{what} {a!r} (the model's: {b!r})" for what, a, b in (
+            ("unit", sub.unit, model.unit), ("dimension", sub.mesh.dim, model.mesh.dim),
+            ("poses", sub.pose_names, model.pose_names),
+            ("actuator kind", sub.actuator_kind, model.actuator_kind),
+            ("materials", (sub.soft.name, sub.stiff.name), (model.soft.name, model.stiff.name)),
+            ("clamps", len(sub.clamp_groups), len(model.clamp_groups)),
+            ("fixed groups", len(sub.fixed_groups), len(model.fixed_groups)),
+            ("thickness", sub.thickness, model.thickness),
+            ("gravity", None if sub.gravity is None else tuple(sub.gravity),
+             None if model.gravity is None else tuple(model.gravity))) if a != b]
+        if diff:
+            raise UnsupportedModelError(f"model {model.name}: [stage3].layout_model "
+                                        f"{config.layout_model!r} is not a version of it: "
+                                        + "; ".join(diff))
+        return sub
+    over = {**model.overrides, "meshing.edge_length_fac": float(config.layout_edge_length_fac),
+            "meshing.cache": config.layout_cache, "stage3.layout_edge_length_fac": 0.0}
+    if config.layout_epsilon is not None:
+        over["meshing.epsilon"] = float(config.layout_epsilon)
+    return load_model(model.directory, overrides=over)
+
+
+def layout_actuators(model: Model, coarse: Model, actuators: list) -> list:
+    """The actuator terms ``actuators`` (on ``model``'s mesh, with their actuation as
+    ``init``) carried to the layout mesh's model ``coarse``: pins to their rest points
+    projected onto its surface (eq. 10 kernel weights there, as stage 2's sliding pins),
+    clamps and the fixed base to its vertex groups of the same boxes, with their motions."""
+    from .sliding import project_to_surface
+    from .stages import kernel_weight_matrix
+
+    out = []
+    for t in actuators:
+        if isinstance(t, PinActuators):
+            loc = np.array([project_to_surface(coarse.mesh, p)
+                            for p in t.rest_positions(model.mesh.vertices)])
+            out.append(PinActuators(weights=kernel_weight_matrix(coarse.mesh, loc),
+                                    init=t.init, locations=loc, off=t.off))
+        elif isinstance(t, ClampActuators):
+            groups = coarse.fixed_groups if t.fixed else coarse.clamp_groups
+            if len(groups) != len(t.groups):
+                raise UnsupportedModelError(
+                    f"model {model.name}: the layout mesh has {len(groups)} "
+                    f"{'fixed' if t.fixed else 'clamp'} groups, the model's mesh "
+                    f"{len(t.groups)}")
+            out.append(ClampActuators(groups, init=t.init, fixed=t.fixed))
+        else:
+            raise UnsupportedModelError(f"model {model.name}: stage 3's layout mesh takes "
+                                        f"pins and clamps, not {type(t).__name__}")
+    return out
+
+
+def _materials_on_layout_mesh(model, fem, acts, cfg3, prev_result, progress):
+    """Stage 3's continuation on the layout mesh, its layout re-solved on the model's mesh
+    (:func:`characterdesign.stages.transferred_materials`)."""
+    from .stages import material_optimization, transferred_materials
+
+    coarse = layout_model(model, cfg3)
+    fem_c = FemModel(coarse.mesh, coarse.soft, coarse.stiff, unit=coarse.unit,
+                     thickness=coarse.thickness, parallel=fem.parallel, gravity=coarse.gravity)
+    acts_c = layout_actuators(model, coarse, acts)
+    msg = (f"stage 3: the layout on a layout mesh of {coarse.mesh.n_cells} elements "
+           f"(the model's: {model.mesh.n_cells}), "
+           + (f"model {cfg3.layout_model}" if cfg3.layout_model
+              else f"cached as {cfg3.layout_cache}"))
+    log.info(msg)
+    if progress is not None:
+        progress(msg)
+    solver = model.solver.get("name", "ipopt-gn")
+    prob = build_problem(fem_c, [TargetDistance(coarse.targets, coarse.tracked), *acts_c],
+                         n_poses=coarse.n_poses, x_init=_initial_positions(coarse, fem_c))
+    start_c = solve(prob, solver)
+    if not start_c.success:
+        raise RuntimeError(f"stage 3: the homogeneous layout's solve on the layout mesh "
+                           f"({coarse.mesh.n_cells} elements, {solver}) did not converge "
+                           f"({start_c.status}, max residual {start_c.max_residual:.2g})")
+    acts_c = actuator_terms_with_solution(acts_c, start_c.values, coarse.n_poses, fem.dim)
+    layout = material_optimization(fem_c, coarse.targets, coarse.tracked, acts_c, cfg3,
+                                   x_init=start_c.x, start=start_c, progress=progress)
+    return transferred_materials(fem, model.targets, model.tracked, acts, cfg3, layout,
+                                 coarse.mesh, x_init=prev_result.x, start=prev_result,
+                                 progress=progress)
 
 
 def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:
@@ -1206,6 +1351,7 @@ def _stage3_dict(st) -> dict:
                                               dtype=np.int64).tolist(),
             "gated": [{"layout": lab, "reason": why} for lab, why in getattr(st, "gated", ())],
             "bounded_poses": list(getattr(st, "bounded_poses", ())),
+            "layout_mesh": getattr(st, "layout_mesh", None),
             "islands": [{"material": "stiff" if mat else "soft", "elements": e.tolist()}
                         for mat, e in st.islands]}
 

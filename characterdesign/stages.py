@@ -50,7 +50,8 @@ log = logging.getLogger(__name__)
 
 __all__ = ["Stage1Config", "Stage1Result", "PathPoint", "initial_actuation", "select_candidates",
            "sparsity_path", "plot_sparsity_path", "Stage3Config", "Stage3Result",
-           "material_optimization", "material_islands", "Stage2Config", "Stage2Result",
+           "material_optimization", "material_islands", "element_map", "interpolated_positions",
+           "transferred_materials", "Stage2Config", "Stage2Result",
            "actuator_locations", "kernel_weight_matrix", "string_locations", "ring_anchor",
            "candidate_string_start", "strings_at_points", "strings_from_pins"]
 
@@ -750,6 +751,27 @@ class Stage3Config:
         unchanged; at most 4.4 for one iteration, 0.21 held for 20), while palmy2d's k_mat
         4.04 step (with a 900 s budget) stayed at residual 20-225 from iteration 40 on,
         entered IPOPT's restoration phase and from iteration ~90 took 10-30 s per iteration.
+    layout_edge_length_fac : None or 0 (the default: off) or fTetWild's relative edge length
+        of a layout mesh (the pipeline's ``characterdesign design``, for models whose rest
+        shape is a closed surface): the continuation runs on a coarser tetrahedralization
+        of the same rest surface (the same targets, actuators and settings), and its layout
+        is transferred to the model's mesh (each element takes the material of the layout
+        mesh's element that holds its centroid), made manifold and re-solved there
+        (:func:`transferred_materials`); it competes with the homogeneous start on the
+        model's mesh. For a fine mesh whose stage-3 iterations are slow: the bundled
+        grampolo3d's 20.7k tets cost 2.2-2.7 s per iteration, and ~4k tets ~0.1 s.
+    layout_model : "" (the default: none) or a model folder, relative to the model's (the
+        pipeline's ``characterdesign design``): the continuation runs on that model's mesh
+        and targets, a lower-resolution version of the same character (the same unit,
+        materials, actuator kind and boxes, poses), and its layout is transferred as with
+        ``layout_edge_length_fac`` (give one of the two). Its own stage settings are not
+        used: this table's are.
+    layout_epsilon : fTetWild's relative envelope for the layout mesh (None: the model's
+        ``[meshing] epsilon``).
+    layout_cache : file name (in the model folder) of the layout mesh's cache, with a
+        record of what it was made from as the model's own tetrahedra have
+        (``[meshing] cache``); fTetWild is not deterministic, so commit both to make runs
+        repeatable.
     """
 
     k_soft: float = 1e-5
@@ -781,6 +803,10 @@ class Stage3Config:
     freeze_tol: float | None = None
     diverge_iterations: int | None = 20
     diverge_residual: float = 10.0
+    layout_edge_length_fac: float | None = None
+    layout_epsilon: float | None = None
+    layout_cache: str = "stage3_tets.vtu"
+    layout_model: str = ""
 
     def __post_init__(self):
         _check_field_types(self, {"solver": SOLVERS})
@@ -839,6 +865,24 @@ class Stage3Config:
                 or not 0 <= self.freeze_tol < 0.25):
             raise ValueError(f"freeze_tol must be None or lie in [0, 0.25) (0: off), got "
                              f"{self.freeze_tol!r}")
+        for name in ("layout_edge_length_fac", "layout_epsilon"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and 0 <= v < 1):
+                raise ValueError(f"{name} must be None or lie in [0, 1) (relative to the "
+                                 f"bounding-box diagonal), got {v!r}")
+        if self.layout_epsilon == 0:
+            raise ValueError("layout_epsilon must be > 0 (None: the model's [meshing] epsilon)")
+        lm = self.layout_model
+        if lm and (lm != lm.strip() or lm.startswith(("/", "\\")) or ":" in lm):
+            raise ValueError(f"layout_model must be a folder relative to the model's, got "
+                             f"{lm!r}")
+        if lm and self.layout_edge_length_fac:
+            raise ValueError("give layout_model or layout_edge_length_fac, not both")
+        c = self.layout_cache
+        if (not c.endswith(".vtu") or c != c.strip() or "/" in c or "\\" in c
+                or c in (".vtu", "..vtu")):
+            raise ValueError(f"layout_cache must be a file name ending in .vtu (in the model "
+                             f"folder), got {c!r}")
         for name in ("manifold", "error_gate", "shift_always", "track_best",
                      "equilibrium_start", "stable_only", "stability_bound"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
@@ -867,6 +911,13 @@ class Stage3Result:
         why a re-solve with a new bound was not used (``bound_failed``).
     bounded_poses : the poses (1-based) whose lowest stiffness eigenvalue the continuation
         bounded (``Stage3Config.stability_bound``).
+    layout_mesh : None, or with ``Stage3Config.layout_edge_length_fac`` (the continuation on
+        a layout mesh, :func:`transferred_materials`; ``steps`` are then its steps): its
+        ``elements`` and ``vertices``, its own result (``chosen``, ``distance``,
+        ``homogeneous_distance``, ``stiff_elements``, ``relabelled``, ``seconds``), the
+        model's elements whose centroid lies outside it (``outside_centroids``, given the
+        nearest element's material) and the transferred layout's re-solve
+        (``distance``, ``status``, ``iterations`` under ``transferred``).
     binary : whether rho (1 - rho) < binary_eps was reached before snapping.
     islands : list of (material, element indices) regions of at most ``island_size`` elements.
     chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
@@ -901,6 +952,7 @@ class Stage3Result:
     relabelled: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     gated: tuple = ()
     bounded_poses: tuple = ()
+    layout_mesh: dict | None = None
 
 
 # track_best snaps a step's layout only once most elements have chosen (mean rho (1 - rho)
@@ -1421,9 +1473,32 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         # Without track_best this is the only candidate: its re-solve is not capped.
         consider((warm.values["rho"] >= 0.5).astype(float), warm.values["rho"], warm.x,
                  warm.values, f"k_mat step {warm_step}", cap=config.track_best)
+    pick, gated = _choose(candidates, homog if config.track_best else None, dist, fem,
+                          actuators, config, note)
+    chosen, rho_bin, rho_c, prob, final, flips = pick
+    islands = material_islands(fem.mesh, rho_bin, config.island_size)
+    start_d = homog.distance if config.track_best else float("nan")
+    note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "
+         f"E_d {final.distance:.4g} (homogeneous {start_d:.4g}), {len(islands)} small islands")
+    return Stage3Result(rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob,
+                        steps=steps, binary=binary, islands=islands,
+                        total_iterations=counts["iterations"], n_solves=counts["solves"],
+                        seconds=time.perf_counter() - t0, chosen=chosen,
+                        start_distance=start_d, stopped=stopped, stop_reason=stop_reason,
+                        relabelled=flips,
+                        gated=tuple(gated),
+                        bounded_poses=tuple(sorted(i + 1 for i in bounds)))
+
+
+def _choose(candidates: list, homog, dist, fem, actuators, config, note):
+    """The winning layout among re-solved ``candidates`` (:class:`_Candidate`), and the
+    ``(label, reason)`` of those turned away: the converged ones (all, if none converged),
+    with ``error_gate`` none with a pose's max or mean error above the homogeneous start's
+    (``homog``, its SolveResult, or None), and with ``stable_only`` the one of lowest E_d
+    that is a stable equilibrium in every pose (the lowest E_d if none is)."""
     ok = [c for c in candidates if c.result.success] or candidates
     gated = []
-    if config.track_best and config.error_gate and homog.success:
+    if homog is not None and config.error_gate and homog.success:
         start_err = dist.pose_errors(homog.x)  # (n_poses, 2): max, mean
         kept = []
         for c in ok:
@@ -1453,19 +1528,155 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         for label, why in unstable:
             note(f"stage 3: {label} does not compete: {why}")
         gated += unstable
+    return pick, gated
+
+
+def element_map(layout_mesh, mesh) -> tuple[np.ndarray, int]:
+    """For each element of ``mesh``, the element of ``layout_mesh`` (a mesh of the same shape,
+    same dimension) that holds its centroid, or the nearest element for a centroid outside
+    it; and how many centroids lay outside."""
+    if layout_mesh.dim != mesh.dim:
+        raise ValueError(f"the layout mesh is {layout_mesh.dim}D, the model's mesh "
+                         f"{mesh.dim}D")
+    cell, outside = _locate(layout_mesh, mesh.vertices[mesh.cells].mean(axis=1))
+    return cell, int(outside.sum())
+
+
+def _locate(mesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The element of ``mesh`` holding each point (the nearest element for a point outside
+    it), and which points were outside."""
+    import pyvista as pv
+
+    def three(v):
+        v = np.asarray(v, dtype=float)
+        return v if v.shape[1] == 3 else np.column_stack([v, np.zeros(v.shape[0])])
+
+    kind = pv.CellType.TETRA if mesh.dim == 3 else pv.CellType.TRIANGLE
+    grid = pv.UnstructuredGrid({kind: np.asarray(mesh.cells)}, three(mesh.vertices))
+    pts = three(points)
+    cell = np.asarray(grid.find_containing_cell(pts), dtype=np.int64).reshape(-1)
+    outside = cell < 0
+    if outside.any():
+        cell[outside] = np.asarray(grid.find_closest_cell(pts[outside]),
+                                   dtype=np.int64).reshape(-1)
+    return cell, outside
+
+
+def interpolated_positions(layout_mesh, x: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n_poses, k, d) positions of rest ``points`` (k, d) in the deformations ``x``
+    (n_poses, n, d) of ``layout_mesh``: linear in the element holding each point (the
+    nearest element's affine map extended for a point outside it)."""
+    cell, _ = _locate(layout_mesh, points)
+    X = layout_mesh.vertices[layout_mesh.cells[cell]]  # (k, d + 1, d)
+    T = np.transpose(X[:, 1:] - X[:, :1], (0, 2, 1))
+    lam = np.linalg.solve(T, (np.asarray(points, dtype=float) - X[:, 0])[..., None])[..., 0]
+    w = np.column_stack([1.0 - lam.sum(axis=1), lam])  # (k, d + 1) barycentric
+    return np.einsum("kj,pkjd->pkd", w, np.asarray(x, dtype=float)[:, layout_mesh.cells[cell]])
+
+
+def transferred_materials(fem: FemModel, targets: np.ndarray, tracked, actuators: list,
+                          config: Stage3Config, layout: Stage3Result, layout_mesh, *,
+                          x_init: np.ndarray, start: SolveResult | None = None,
+                          progress=None) -> Stage3Result:
+    """Stage 3 on the model's mesh from a layout found on a layout mesh.
+
+    ``layout`` is :func:`material_optimization`'s result on ``layout_mesh`` (a coarser mesh
+    of the same rest shape, with the same targets and actuators there). Its binary layout is
+    transferred (:func:`element_map`: each element takes the material of the layout mesh's
+    element holding its centroid), made manifold (``config.manifold``) and the actuation
+    re-optimized for it from its equilibrium near the layout mesh's state
+    (:func:`interpolated_positions`, with the actuator points held there). The homogeneous
+    layout is re-solved from ``x_init`` (the previous stage's state; ``start``, its
+    SolveResult with the same actuator terms, warm-starts it). The two compete as in :func:`material_optimization`
+    (``error_gate``, ``stable_only``, the lowest E_d). ``steps`` are the layout mesh's;
+    ``layout_mesh`` in the result records what happened there and in the transfer.
+    """
+    t0 = time.perf_counter()
+    fem = fem.with_interpolation(config.interpolation)
+    n_poses, m = targets.shape[0], fem.mesh.n_cells
+    dist = TargetDistance(targets, tracked)
+    counts = {"iterations": 0, "solves": 0}
+
+    def note(msg):
+        log.info(msg)
+        if progress is not None:
+            progress(msg)
+
+    def run(rho_bin, x, values, warm):
+        prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=x,
+                             fixed_rho=rho_bin, block_init=values)
+        if warm is not None and (warm.z.size != prob.n_variables or warm.multipliers is None
+                                 or warm.multipliers.size != prob.n_constraints):
+            warm = None
+        kw = {}
+        if config.solver.startswith("ipopt"):
+            kw["shift_always"] = config.shift_always
+            if config.shift_always:
+                kw["options"] = {"perturb_dec_fact": float(config.shift_decrease)}
+        res = solve(prob, config.solver, warm_start=warm, **kw)
+        counts["iterations"] += res.iterations
+        counts["solves"] += 1
+        return prob, res
+
+    cell, outside = element_map(layout_mesh, fem.mesh)
+    zeros = np.zeros(m)
+    hprob, homog = run(zeros, x_init, None, start)
+    note(f"stage 3: homogeneous start E_d {homog.distance:.4g} on the model's mesh "
+         f"({m} elements)")
+    candidates = [_Candidate("homogeneous start", zeros, zeros, hprob, homog,
+                             np.zeros(0, dtype=np.int64))]
+    rho_t = layout.rho[cell].astype(float)
+    info = {"elements": int(layout_mesh.n_cells), "vertices": int(layout_mesh.n_vertices),
+            "chosen": layout.chosen, "distance": layout.result.distance,
+            "homogeneous_distance": layout.start_distance,
+            "stiff_elements": int(layout.rho.sum()), "relabelled": int(layout.relabelled.size),
+            "seconds": layout.seconds, "outside_centroids": outside, "transferred": None}
+    if rho_t.any():
+        flips = np.zeros(0, dtype=np.int64)
+        if config.manifold and not rho_t.all():
+            from .export import manifold_layout
+
+            lab, flips = manifold_layout(fem.mesh, rho_t)
+            rho_t = lab.astype(float)
+        # From the layout mesh's state, carried over (its clamp motions too): the
+        # homogeneous state was far from the layout's optimum (on a planted bar the re-solve
+        # from there did not converge in 500 iterations).
+        x = interpolated_positions(layout_mesh, layout.result.x, fem.mesh.vertices)
+        values = {k: (np.array(layout.result.values[k], dtype=float, copy=True)
+                      if k != "x" and np.shape(layout.result.values.get(k)) == np.shape(v)
+                      else v) for k, v in homog.values.items()}
+        if config.equilibrium_start:
+            x, values, _ = equilibrium_start(fem, actuators, values, x, rho_t)
+        prob, res = run(rho_t, x, values, None)
+        label = f"the layout mesh's {layout.chosen}"
+        if flips.size:
+            label += (f"; here {flips.size} element{'s' if flips.size != 1 else ''} "
+                      "relabelled to manifold shells")
+        note(f"stage 3: the layout mesh's layout ({int(rho_t.sum())} of {m} elements stiff) "
+             f"re-solved to E_d {res.distance:.4g} ({res.iterations} iterations, "
+             f"{'converged' if res.success else res.status})")
+        info["transferred"] = {"distance": res.distance, "status": res.status,
+                               "iterations": res.iterations, "stiff_elements": int(rho_t.sum()),
+                               "relabelled": int(flips.size)}
+        candidates.append(_Candidate(label, rho_t, layout.rho_continuous[cell], prob, res,
+                                     flips))
+    pick, gated = _choose(candidates, homog if config.track_best else None, dist, fem,
+                          actuators, config, note)
     chosen, rho_bin, rho_c, prob, final, flips = pick
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
-    start_d = homog.distance if config.track_best else float("nan")
     note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "
-         f"E_d {final.distance:.4g} (homogeneous {start_d:.4g}), {len(islands)} small islands")
-    return Stage3Result(rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob,
-                        steps=steps, binary=binary, islands=islands,
-                        total_iterations=counts["iterations"], n_solves=counts["solves"],
-                        seconds=time.perf_counter() - t0, chosen=chosen,
-                        start_distance=start_d, stopped=stopped, stop_reason=stop_reason,
-                        relabelled=flips,
-                        gated=tuple(gated),
-                        bounded_poses=tuple(sorted(i + 1 for i in bounds)))
+         f"E_d {final.distance:.4g} (homogeneous {homog.distance:.4g}), {len(islands)} small "
+         "islands")
+    return Stage3Result(
+        rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob, steps=layout.steps,
+        binary=layout.binary, islands=islands,
+        total_iterations=layout.total_iterations + counts["iterations"],
+        n_solves=layout.n_solves + counts["solves"],
+        seconds=layout.seconds + time.perf_counter() - t0, chosen=chosen,
+        start_distance=homog.distance, stopped=layout.stopped, stop_reason=layout.stop_reason,
+        relabelled=flips,
+        gated=tuple((f"{lab} (layout mesh)", why) for lab, why in layout.gated) + tuple(gated),
+        bounded_poses=layout.bounded_poses, layout_mesh=info)
 
 
 def _fix_binary(prob, rho: np.ndarray, tol: float):

@@ -5,7 +5,9 @@ The bundled grampolo3d (20.7k tets) needs 2.2-2.7 s per stage-3 IPOPT iteration 
 host; in two 40-minute runs its snapped layouts re-solved far above the homogeneous E_d, or
 did not converge, and the homogeneous layout was kept (studies/stage3_bench.md, session 27).
 This study runs the same rig on a medium mesh of ~3.9k tets, where the stage takes about a
-minute, and measures the layout against the skeleton:
+minute (the bundled model now runs its continuation there too, ``[stage3] layout_model``,
+and transfers the layout: ``--results`` tabulates its results folder as well), and measures
+the layout against the skeleton:
 
 - per bent joint (the pose rotates a bone against its parent: the waist, the neck, both
   shoulders and elbows), the soft share of the elements whose centroid has skinning weight
@@ -17,8 +19,9 @@ minute, and measures the layout against the skeleton:
     python studies/grampolo_joints.py --work /tmp/gj          # build, design (~2 min), table
     python studies/grampolo_joints.py --results /tmp/gj/results   # the table of a finished run
 
-The medium mesh is ``studies/grampolo_joints_tets.vtu`` (fTetWild is not deterministic: the
-file makes the run repeatable); ``--new-mesh`` makes another (one such, 4,261 tets, kept the
+The medium mesh is ``models/grampolo3d/medium/rest_tets.vtu``, the bundled model's layout
+model (``[stage3] layout_model``; fTetWild is not deterministic: the file makes the run
+repeatable); ``--new-mesh`` makes another (one such, 4,261 tets, kept the
 homogeneous layout: from its third k_mat step on the path's states were unstable equilibria,
 and its snapped layouts' stable equilibria were far above the steps' E_d). The
 model is built with ``coarse=True``, which skips make_model's stretch bounds for the bundled
@@ -40,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-MESH = Path(__file__).resolve().parent / "grampolo_joints_tets.vtu"
+MESH = ROOT / "models" / "grampolo3d" / "medium" / "rest_tets.vtu"
 STAGE3 = {"stage3.k_smooth": 1.0, "stage3.freeze_tol": 1e-4, "stage3.error_gate": False}
 # Bones the waving pose rotates against their parent (make_model.keyframe): child -> parent.
 BENT = {"spine": "pelvis", "head": "neck", "r_upperarm": "r_shoulder",
@@ -164,7 +167,7 @@ def run_design(work: Path, new_mesh: bool, overrides: dict) -> tuple[Path, str]:
 
     mm = make_model()
     tets = None if new_mesh else read_mesh(MESH)
-    model_dir = mm.build(work / "model", coarse=True, tets=tets, res=mm.MEDIUM)
+    model_dir = mm.build(work / "model", coarse=True, tets=tets, res=mm.MEDIUM, layout=False)
     model = load_model(model_dir, overrides={**STAGE3, **overrides})
     out = work / "results"
     run = design_model(model, checkpoint_dir=out,

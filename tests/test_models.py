@@ -900,6 +900,14 @@ def test_coarse_character_through_all_its_stages(name, tmp_path):
         st3 = run.final.details
         assert np.array_equal(manifold_layout(model.mesh, st3.rho)[0], st3.rho)
         assert np.array_equal(run.final.problem.fixed_rho, st3.rho)
+        lm = model.config.get("stage3", {}).get("layout_model")
+        if lm:  # grampolo3d: the continuation ran on the layout model's mesh
+            sub = load_model(d / lm)
+            assert st3.layout_mesh["elements"] == sub.mesh.n_cells, st3.layout_mesh
+            assert (st3.layout_mesh["transferred"] is None) == (st3.layout_mesh["chosen"]
+                                                                == "homogeneous start")
+        else:
+            assert st3.layout_mesh is None
 
 
 def test_user_pins_follow_the_targets_from_rest():
