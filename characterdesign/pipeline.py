@@ -604,7 +604,9 @@ def stage_key(model: Model, solver: str, options: dict, stages: list[str], *,
     :func:`design_model` passes: each with its own solver); default: resolved here, the last
     stage with ``solver`` and ``options``, the earlier ones with their own solver keys.
     With ``[stage3] layout_model`` and stage 3 among ``stages``, the files of that folder
-    count too (a checkpoint of another layout model is not restored)."""
+    count too (a checkpoint of another layout model is not restored), and with
+    ``layout_edge_length_fac`` the layout mesh's cache and its record (:func:`design_model`
+    makes them before it keys stage 3)."""
     import hashlib
 
     from . import __version__
@@ -629,12 +631,16 @@ def stage_key(model: Model, solver: str, options: dict, stages: list[str], *,
         _digest(h, part)
     st3 = model.config.get("stage3", {})
     lm = st3.get("layout_model") if "materials" in stages and isinstance(st3, dict) else None
+    files = []
     if isinstance(lm, str) and lm:  # stage 3 ran on that folder's model: its files count
         folder = Path(model.directory) / lm
-        for f in sorted(folder.rglob("*")) if folder.is_dir() else []:
-            if f.is_file():
-                h.update(f.relative_to(folder).as_posix().encode() + b"\0")
-                h.update(hashlib.sha256(f.read_bytes()).digest())
+        files = sorted(f for f in folder.rglob("*") if f.is_file()) if folder.is_dir() else []
+    elif "materials" in stages and isinstance(st3, dict) and st3.get("layout_edge_length_fac"):
+        cache = Path(model.directory) / str(st3.get("layout_cache", "stage3_tets.vtu"))
+        files = [f for f in (cache, cache.with_name(cache.name + ".json")) if f.is_file()]
+    for f in files:
+        h.update(f.relative_to(model.directory).as_posix().encode() + b"\0")
+        h.update(hashlib.sha256(f.read_bytes()).digest())
     return h.hexdigest()[:20]
 
 
@@ -893,6 +899,10 @@ def design_model(model: Model, *, solver: str | None = None, parallel: int = 1,
         user_layout = stage == "actuation" and model.actuator_count is None
         stage_opts = opts if user_layout else {}
         settings.append(stage_settings(model, stage, stage_solver, stage_opts))
+        if stage == "materials" and checkpoint_dir is not None:
+            cfg3 = _stage_dataclass(model, stage, stage_solver)
+            if cfg3.layout_edge_length_fac:  # the layout mesh's cache, which the key covers,
+                layout_model(model, cfg3)    # made (or checked against its record) first
         key = stage_key(model, stage_solver, stage_opts, wanted[:i + 1], configs=settings)
         if checkpoint_dir is not None and not restart:
             had = _checkpoint_path(checkpoint_dir, i, stage).exists()
@@ -1195,6 +1205,8 @@ def layout_mesh_problems(model: Model, config) -> list[str]:
             problems.append(f"[stage3].layout_model: {d} holds no model.toml")
         elif d.resolve() == Path(model.directory).resolve():
             problems.append("[stage3].layout_model is the model's own folder")
+        else:
+            problems.extend(_layout_toml_problems(model, d))
         return problems
     rest = model.config.get("rest")
     if not (isinstance(rest, str) and (model.directory / rest).is_file()
@@ -1203,17 +1215,58 @@ def layout_mesh_problems(model: Model, config) -> list[str]:
                         f"tetrahedralization of the rest surface, and this model's rest "
                         f"({rest!r}) is not a closed 3D surface")
     meshing = model.config.get("meshing", {})
-    own = meshing.get("cache", "rest_tets.vtu") if isinstance(meshing, dict) else None
+    meshing = meshing if isinstance(meshing, dict) else {}
+    own = meshing.get("cache", "rest_tets.vtu")
+    fac = meshing.get("edge_length_fac", 0.05)
+    if isinstance(fac, (int, float)) and not config.layout_edge_length_fac > fac:
+        problems.append(f"[stage3].layout_edge_length_fac {config.layout_edge_length_fac:g} "
+                        f"must be larger than [meshing] edge_length_fac {fac:g} (a coarser "
+                        "mesh than the model's)")
     if config.layout_cache == own:
         problems.append(f"[stage3].layout_cache {config.layout_cache!r} is the model's own "
                         "tetrahedra cache ([meshing] cache): name another file")
     return problems
 
 
+def _layout_toml_problems(model: Model, folder: Path) -> list[str]:
+    """What in the layout model's model.toml differs from the model's, where it must not:
+    the unit, the pose files' names, the actuator kind and boxes (clamps, fixed base)."""
+    import tomllib
+
+    try:
+        sub = tomllib.loads((folder / "model.toml").read_text())
+    except (OSError, ValueError) as exc:
+        return [f"[stage3].layout_model: {folder / 'model.toml'} unreadable ({exc})"]
+    cfg = model.config
+
+    def stems(c):
+        poses = c.get("poses")
+        return ([Path(p).stem for p in poses] if isinstance(poses, list)
+                and all(isinstance(p, str) for p in poses) else poses)
+
+    def act(c, key):
+        a = c.get("actuators")
+        return a.get(key) if isinstance(a, dict) else None
+
+    out = []
+    for what, a, b in (("unit", sub.get("unit"), cfg.get("unit")),
+                       ("poses", stems(sub), stems(cfg)),
+                       ("[actuators] kind", act(sub, "kind"), act(cfg, "kind")),
+                       ("[actuators] boxes", act(sub, "boxes"), act(cfg, "boxes")),
+                       ("[actuators] fixed_boxes", act(sub, "fixed_boxes"),
+                        act(cfg, "fixed_boxes"))):
+        if a != b:
+            out.append(f"[stage3].layout_model {folder.name!r} is not a version of this "
+                       f"model: its {what} {a!r}, the model's {b!r}")
+    return out
+
+
 def layout_model(model: Model, config) -> Model:
     """The model on stage 3's layout mesh (``config``: a Stage3Config): with
-    ``layout_model`` that folder's model, checked to be a version of this one (unit,
-    dimension, poses, actuator kind, materials, clamp and fixed groups, thickness); with
+    ``layout_model`` that folder's model (its mesh and targets; :func:`layout_mesh_problems`
+    checks its model.toml against this one's, and here its dimension, pose names and clamp
+    and fixed group counts are compared; it is loaded without this model's overrides, and
+    stage 3 simulates it with this model's materials, thickness and gravity); with
     ``layout_edge_length_fac`` this model loaded from its folder again with ``[meshing]``'s
     ``edge_length_fac``, ``epsilon`` (``layout_epsilon``, if given) and ``cache``
     (``layout_cache``) replaced, so its targets and actuator groups are the model's on that
@@ -1227,15 +1280,10 @@ def layout_model(model: Model, config) -> Model:
     if config.layout_model:
         sub = load_model(model.directory / config.layout_model)
         diff = [f"{what} {a!r} (the model's: {b!r})" for what, a, b in (
-            ("unit", sub.unit, model.unit), ("dimension", sub.mesh.dim, model.mesh.dim),
+            ("dimension", sub.mesh.dim, model.mesh.dim),
             ("poses", sub.pose_names, model.pose_names),
-            ("actuator kind", sub.actuator_kind, model.actuator_kind),
-            ("materials", (sub.soft.name, sub.stiff.name), (model.soft.name, model.stiff.name)),
             ("clamps", len(sub.clamp_groups), len(model.clamp_groups)),
-            ("fixed groups", len(sub.fixed_groups), len(model.fixed_groups)),
-            ("thickness", sub.thickness, model.thickness),
-            ("gravity", None if sub.gravity is None else tuple(sub.gravity),
-             None if model.gravity is None else tuple(model.gravity))) if a != b]
+            ("fixed groups", len(sub.fixed_groups), len(model.fixed_groups))) if a != b]
         if diff:
             raise UnsupportedModelError(f"model {model.name}: [stage3].layout_model "
                                         f"{config.layout_model!r} is not a version of it: "
@@ -1251,16 +1299,32 @@ def layout_model(model: Model, config) -> Model:
 def layout_actuators(model: Model, coarse: Model, actuators: list) -> list:
     """The actuator terms ``actuators`` (on ``model``'s mesh, with their actuation as
     ``init``) carried to the layout mesh's model ``coarse``: pins to their rest points
-    projected onto its surface (eq. 10 kernel weights there, as stage 2's sliding pins),
-    clamps and the fixed base to its vertex groups of the same boxes, with their motions."""
+    projected onto its IMLS surface (eq. 9, where stage 2's sliding pins live; a projection
+    that moves a point by more than half a mean boundary edge, as at a sharp edge that the
+    IMLS surface rounds, is replaced by the nearest point of its boundary facets), with
+    eq. 10 kernel weights there and their forces kept; clamps and the fixed base to its
+    vertex groups of the same boxes (motions fitted to its start positions: a motion is
+    about its group's centroid, which differs between the meshes)."""
+    import igl
+
     from .sliding import project_to_surface
     from .stages import kernel_weight_matrix
 
     out = []
+    F = np.ascontiguousarray(coarse.mesh.boundary_facets, dtype=np.int64)
+    V = np.ascontiguousarray(coarse.mesh.vertices, dtype=float)
     for t in actuators:
         if isinstance(t, PinActuators):
-            loc = np.array([project_to_surface(coarse.mesh, p)
-                            for p in t.rest_positions(model.mesh.vertices)])
+            P = np.ascontiguousarray(t.rest_positions(model.mesh.vertices), dtype=float)
+            loc = np.array([project_to_surface(coarse.mesh, p) for p in P])
+            moved = np.linalg.norm(loc - P, axis=1)
+            far = moved > 0.5 * coarse.mesh.boundary_edge_length
+            if far.any():
+                loc[far] = np.asarray(igl.point_mesh_squared_distance(
+                    np.ascontiguousarray(P[far]), V, F)[2], dtype=float)
+                log.info("layout mesh: pins %s carried to the nearest boundary point (the "
+                         "IMLS projection moved them by %s)", np.flatnonzero(far).tolist(),
+                         np.round(moved[far], 3).tolist())
             out.append(PinActuators(weights=kernel_weight_matrix(coarse.mesh, loc),
                                     init=t.init, locations=loc, off=t.off))
         elif isinstance(t, ClampActuators):
@@ -1270,7 +1334,7 @@ def layout_actuators(model: Model, coarse: Model, actuators: list) -> list:
                     f"model {model.name}: the layout mesh has {len(groups)} "
                     f"{'fixed' if t.fixed else 'clamp'} groups, the model's mesh "
                     f"{len(t.groups)}")
-            out.append(ClampActuators(groups, init=t.init, fixed=t.fixed))
+            out.append(ClampActuators(groups, fixed=t.fixed))
         else:
             raise UnsupportedModelError(f"model {model.name}: stage 3's layout mesh takes "
                                         f"pins and clamps, not {type(t).__name__}")
@@ -1283,8 +1347,9 @@ def _materials_on_layout_mesh(model, fem, acts, cfg3, prev_result, progress):
     from .stages import material_optimization, transferred_materials
 
     coarse = layout_model(model, cfg3)
-    fem_c = FemModel(coarse.mesh, coarse.soft, coarse.stiff, unit=coarse.unit,
-                     thickness=coarse.thickness, parallel=fem.parallel, gravity=coarse.gravity)
+    # The model's physics (its materials, also when overridden, thickness and gravity).
+    fem_c = FemModel(coarse.mesh, model.soft, model.stiff, unit=model.unit,
+                     thickness=model.thickness, parallel=fem.parallel, gravity=model.gravity)
     acts_c = layout_actuators(model, coarse, acts)
     msg = (f"stage 3: the layout on a layout mesh of {coarse.mesh.n_cells} elements "
            f"(the model's: {model.mesh.n_cells}), "
@@ -1293,20 +1358,29 @@ def _materials_on_layout_mesh(model, fem, acts, cfg3, prev_result, progress):
     log.info(msg)
     if progress is not None:
         progress(msg)
+    # Its homogeneous layout's optimum, from its targets as a user layout starts (the
+    # measured grampolo3d path starts there), with the model's user-layout solver and tol.
     solver = model.solver.get("name", "ipopt-gn")
+    tol = {"tol": float(model.solver["tol"])} if "tol" in model.solver else {}
     prob = build_problem(fem_c, [TargetDistance(coarse.targets, coarse.tracked), *acts_c],
                          n_poses=coarse.n_poses, x_init=_initial_positions(coarse, fem_c))
-    start_c = solve(prob, solver)
+    start_c = solve(prob, solver, **tol)
+    layout, why = None, ""
     if not start_c.success:
-        raise RuntimeError(f"stage 3: the homogeneous layout's solve on the layout mesh "
-                           f"({coarse.mesh.n_cells} elements, {solver}) did not converge "
-                           f"({start_c.status}, max residual {start_c.max_residual:.2g})")
-    acts_c = actuator_terms_with_solution(acts_c, start_c.values, coarse.n_poses, fem.dim)
-    layout = material_optimization(fem_c, coarse.targets, coarse.tracked, acts_c, cfg3,
-                                   x_init=start_c.x, start=start_c, progress=progress)
+        why = (f"its homogeneous layout's solve ({solver}) did not converge ({start_c.status}, "
+               f"max residual {start_c.max_residual:.2g})")
+    else:
+        acts_c = actuator_terms_with_solution(acts_c, start_c.values, coarse.n_poses, fem.dim)
+        try:
+            layout = material_optimization(fem_c, coarse.targets, coarse.tracked, acts_c, cfg3,
+                                           x_init=start_c.x, start=start_c, progress=progress)
+        except RuntimeError as exc:  # its continuous solve failed
+            why = str(exc)
+    if layout is None:
+        log.warning("stage 3: the layout mesh gave no layout: %s", why)
     return transferred_materials(fem, model.targets, model.tracked, acts, cfg3, layout,
                                  coarse.mesh, x_init=prev_result.x, start=prev_result,
-                                 progress=progress)
+                                 progress=progress, why_none=why)
 
 
 def _actuators_dict(model: Model, terms, values: dict, x: np.ndarray) -> dict:

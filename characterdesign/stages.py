@@ -752,9 +752,11 @@ class Stage3Config:
         4.04 step (with a 900 s budget) stayed at residual 20-225 from iteration 40 on,
         entered IPOPT's restoration phase and from iteration ~90 took 10-30 s per iteration.
     layout_edge_length_fac : None or 0 (the default: off) or fTetWild's relative edge length
-        of a layout mesh (the pipeline's ``characterdesign design``, for models whose rest
-        shape is a closed surface): the continuation runs on a coarser tetrahedralization
-        of the same rest surface (the same targets, actuators and settings), and its layout
+        of a layout mesh, larger than ``[meshing] edge_length_fac`` (the pipeline's
+        ``characterdesign design``, for models whose rest shape is a closed surface): the
+        continuation runs on a coarser tetrahedralization of the same rest surface (the
+        same targets, actuators and settings; pins are carried to their points projected
+        onto its surface, clamps and the fixed base by their boxes), and its layout
         is transferred to the model's mesh (each element takes the material of the layout
         mesh's element that holds its centroid), made manifold and re-solved there
         (:func:`transferred_materials`); it competes with the homogeneous start on the
@@ -762,10 +764,11 @@ class Stage3Config:
         grampolo3d's 20.7k tets cost 2.2-2.7 s per iteration, and ~4k tets ~0.1 s.
     layout_model : "" (the default: none) or a model folder, relative to the model's (the
         pipeline's ``characterdesign design``): the continuation runs on that model's mesh
-        and targets, a lower-resolution version of the same character (the same unit,
-        materials, actuator kind and boxes, poses), and its layout is transferred as with
-        ``layout_edge_length_fac`` (give one of the two). Its own stage settings are not
-        used: this table's are.
+        and targets, a lower-resolution version of the same character (the same unit, pose
+        names, actuator kind and boxes; checked), simulated with this model's materials,
+        thickness and gravity, and its layout is transferred as with
+        ``layout_edge_length_fac`` (give one of the two). Its own settings (stage tables,
+        overrides) are not used: this model's are.
     layout_epsilon : fTetWild's relative envelope for the layout mesh (None: the model's
         ``[meshing] epsilon``).
     layout_cache : file name (in the model folder) of the layout mesh's cache, with a
@@ -872,6 +875,9 @@ class Stage3Config:
                                  f"bounding-box diagonal), got {v!r}")
         if self.layout_epsilon == 0:
             raise ValueError("layout_epsilon must be > 0 (None: the model's [meshing] epsilon)")
+        if self.layout_epsilon is not None and not self.layout_edge_length_fac:
+            raise ValueError("layout_epsilon applies to layout_edge_length_fac's mesh, which "
+                             "is off")
         lm = self.layout_model
         if lm and (lm != lm.strip() or lm.startswith(("/", "\\")) or ":" in lm):
             raise ValueError(f"layout_model must be a folder relative to the model's, got "
@@ -911,13 +917,17 @@ class Stage3Result:
         why a re-solve with a new bound was not used (``bound_failed``).
     bounded_poses : the poses (1-based) whose lowest stiffness eigenvalue the continuation
         bounded (``Stage3Config.stability_bound``).
-    layout_mesh : None, or with ``Stage3Config.layout_edge_length_fac`` (the continuation on
-        a layout mesh, :func:`transferred_materials`; ``steps`` are then its steps): its
-        ``elements`` and ``vertices``, its own result (``chosen``, ``distance``,
-        ``homogeneous_distance``, ``stiff_elements``, ``relabelled``, ``seconds``), the
-        model's elements whose centroid lies outside it (``outside_centroids``, given the
-        nearest element's material) and the transferred layout's re-solve
-        (``distance``, ``status``, ``iterations`` under ``transferred``).
+    layout_mesh : None, or with ``Stage3Config.layout_model`` or ``layout_edge_length_fac``
+        (the continuation on a layout mesh, :func:`transferred_materials`; ``steps`` are then
+        its steps, and ``seconds``, ``total_iterations`` and ``n_solves`` count its
+        continuation and the re-solves here, not the layout model's loading and its
+        homogeneous solve): its ``elements`` and ``vertices``, its own result (``chosen``,
+        ``distance``, ``homogeneous_distance``, ``stiff_elements``, ``relabelled``,
+        ``seconds``), how many of the model's elements have their centroid outside it
+        (``outside_centroids``; they take the nearest element's material), the transferred
+        layout's re-solve (``distance``, ``status``, ``iterations``, ``stiff_elements``,
+        ``relabelled`` under ``transferred``; None if there was none) and, if it gave no
+        layout, why (``failed``).
     binary : whether rho (1 - rho) < binary_eps was reached before snapping.
     islands : list of (material, element indices) regions of at most ``island_size`` elements.
     chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
@@ -1575,21 +1585,26 @@ def interpolated_positions(layout_mesh, x: np.ndarray, points: np.ndarray) -> np
 
 
 def transferred_materials(fem: FemModel, targets: np.ndarray, tracked, actuators: list,
-                          config: Stage3Config, layout: Stage3Result, layout_mesh, *,
+                          config: Stage3Config, layout: Stage3Result | None, layout_mesh, *,
                           x_init: np.ndarray, start: SolveResult | None = None,
-                          progress=None) -> Stage3Result:
+                          progress=None, why_none: str = "") -> Stage3Result:
     """Stage 3 on the model's mesh from a layout found on a layout mesh.
 
     ``layout`` is :func:`material_optimization`'s result on ``layout_mesh`` (a coarser mesh
-    of the same rest shape, with the same targets and actuators there). Its binary layout is
+    of the same shape, with the model's targets and actuators there; None: it failed,
+    ``why_none`` says why, and only the homogeneous layout is left). Its binary layout is
     transferred (:func:`element_map`: each element takes the material of the layout mesh's
     element holding its centroid), made manifold (``config.manifold``) and the actuation
     re-optimized for it from its equilibrium near the layout mesh's state
-    (:func:`interpolated_positions`, with the actuator points held there). The homogeneous
-    layout is re-solved from ``x_init`` (the previous stage's state; ``start``, its
-    SolveResult with the same actuator terms, warm-starts it). The two compete as in :func:`material_optimization`
-    (``error_gate``, ``stable_only``, the lowest E_d). ``steps`` are the layout mesh's;
-    ``layout_mesh`` in the result records what happened there and in the transfer.
+    (:func:`interpolated_positions`; clamp motions fitted to it and the clamped vertices
+    moved rigidly, pins held where it has them), capped like a snapped layout's re-solve
+    (``snap_max_iter``, with ``max_seconds`` a tenth of the budget). With ``track_best`` the
+    homogeneous layout, re-solved from ``x_init`` (the previous stage's state; ``start``, its
+    SolveResult with the same actuator terms, warm-starts it), competes with it as in
+    :func:`material_optimization` (``error_gate``, ``stable_only``, the lowest E_d); without
+    it the transferred layout is the result (the homogeneous one if the layout mesh kept
+    it). ``steps`` are the layout mesh's; ``layout_mesh`` in the result records what
+    happened there and in the transfer.
     """
     t0 = time.perf_counter()
     fem = fem.with_interpolation(config.interpolation)
@@ -1602,52 +1617,75 @@ def transferred_materials(fem: FemModel, targets: np.ndarray, tracked, actuators
         if progress is not None:
             progress(msg)
 
-    def run(rho_bin, x, values, warm):
+    def run(rho_bin, x, values, warm, cap=False):
         prob = build_problem(fem, [dist, *actuators], n_poses=n_poses, x_init=x,
                              fixed_rho=rho_bin, block_init=values)
         if warm is not None and (warm.z.size != prob.n_variables or warm.multipliers is None
                                  or warm.multipliers.size != prob.n_constraints):
             warm = None
-        kw = {}
-        if config.solver.startswith("ipopt"):
+        kw, opts = {}, {}
+        ipopt = config.solver.startswith("ipopt")
+        if ipopt:
             kw["shift_always"] = config.shift_always
             if config.shift_always:
-                kw["options"] = {"perturb_dec_fact": float(config.shift_decrease)}
+                opts["perturb_dec_fact"] = float(config.shift_decrease)
+        if cap and config.snap_max_iter:
+            if ipopt:
+                opts["max_iter"] = int(config.snap_max_iter)
+            else:
+                kw["max_iter"] = int(config.snap_max_iter)
+        if cap and config.max_seconds is not None:
+            seconds = SNAP_BUDGET_SHARE * config.max_seconds
+            if ipopt:
+                opts["max_wall_time"] = seconds
+            elif config.solver in ("lbfgsb", "alm"):
+                kw["time_limit"] = seconds
+        if opts:
+            kw["options"] = opts
         res = solve(prob, config.solver, warm_start=warm, **kw)
         counts["iterations"] += res.iterations
         counts["solves"] += 1
         return prob, res
 
-    cell, outside = element_map(layout_mesh, fem.mesh)
     zeros = np.zeros(m)
-    hprob, homog = run(zeros, x_init, None, start)
-    note(f"stage 3: homogeneous start E_d {homog.distance:.4g} on the model's mesh "
-         f"({m} elements)")
-    candidates = [_Candidate("homogeneous start", zeros, zeros, hprob, homog,
-                             np.zeros(0, dtype=np.int64))]
-    rho_t = layout.rho[cell].astype(float)
+    none = np.zeros(0, dtype=np.int64)
     info = {"elements": int(layout_mesh.n_cells), "vertices": int(layout_mesh.n_vertices),
-            "chosen": layout.chosen, "distance": layout.result.distance,
-            "homogeneous_distance": layout.start_distance,
-            "stiff_elements": int(layout.rho.sum()), "relabelled": int(layout.relabelled.size),
-            "seconds": layout.seconds, "outside_centroids": outside, "transferred": None}
+            "transferred": None}
+    rho_t = zeros
+    if layout is None:
+        info["failed"] = why_none
+        note(f"stage 3: no layout from the layout mesh ({why_none}); the homogeneous layout "
+             "stays")
+    else:
+        cell, outside = element_map(layout_mesh, fem.mesh)
+        rho_t = layout.rho[cell].astype(float)
+        info.update({"chosen": layout.chosen, "distance": layout.result.distance,
+                     "homogeneous_distance": layout.start_distance,
+                     "stiff_elements": int(layout.rho.sum()),
+                     "relabelled": int(layout.relabelled.size), "seconds": layout.seconds,
+                     "outside_centroids": outside})
+    homog = None
+    candidates = []
+    if config.track_best or not rho_t.any():
+        hprob, homog = run(zeros, x_init, None, start)
+        note(f"stage 3: homogeneous start E_d {homog.distance:.4g} on the model's mesh "
+             f"({m} elements)")
+        candidates.append(_Candidate("homogeneous start", zeros, zeros, hprob, homog, none))
     if rho_t.any():
-        flips = np.zeros(0, dtype=np.int64)
+        flips = none
         if config.manifold and not rho_t.all():
             from .export import manifold_layout
 
             lab, flips = manifold_layout(fem.mesh, rho_t)
             rho_t = lab.astype(float)
-        # From the layout mesh's state, carried over (its clamp motions too): the
-        # homogeneous state was far from the layout's optimum (on a planted bar the re-solve
-        # from there did not converge in 500 iterations).
-        x = interpolated_positions(layout_mesh, layout.result.x, fem.mesh.vertices)
-        values = {k: (np.array(layout.result.values[k], dtype=float, copy=True)
-                      if k != "x" and np.shape(layout.result.values.get(k)) == np.shape(v)
-                      else v) for k, v in homog.values.items()}
+        # From the layout mesh's state: the homogeneous state was far from the layout's
+        # optimum (on a planted bar the re-solve from there did not converge in 500
+        # iterations).
+        x, values = _carried_state(fem.mesh, actuators, layout_mesh, layout.result,
+                                   start.values if start is not None else None)
         if config.equilibrium_start:
             x, values, _ = equilibrium_start(fem, actuators, values, x, rho_t)
-        prob, res = run(rho_t, x, values, None)
+        prob, res = run(rho_t, x, values, None, cap=config.track_best)
         label = f"the layout mesh's {layout.chosen}"
         if flips.size:
             label += (f"; here {flips.size} element{'s' if flips.size != 1 else ''} "
@@ -1660,23 +1698,48 @@ def transferred_materials(fem: FemModel, targets: np.ndarray, tracked, actuators
                                "relabelled": int(flips.size)}
         candidates.append(_Candidate(label, rho_t, layout.rho_continuous[cell], prob, res,
                                      flips))
-    pick, gated = _choose(candidates, homog if config.track_best else None, dist, fem,
-                          actuators, config, note)
+    pick, gated = _choose(candidates, homog, dist, fem, actuators, config, note)
     chosen, rho_bin, rho_c, prob, final, flips = pick
     islands = material_islands(fem.mesh, rho_bin, config.island_size)
+    start_d = homog.distance if homog is not None else float("nan")
     note(f"stage 3 binary layout ({chosen}): {int(rho_bin.sum())} of {m} elements stiff, "
-         f"E_d {final.distance:.4g} (homogeneous {homog.distance:.4g}), {len(islands)} small "
+         f"E_d {final.distance:.4g} (homogeneous {start_d:.4g}), {len(islands)} small "
          "islands")
+    base = layout if layout is not None else Stage3Result(
+        rho=zeros, rho_continuous=zeros, result=final, problem=None, steps=[], binary=False,
+        islands=[], total_iterations=0, n_solves=0, seconds=0.0, stopped=why_none,
+        stop_reason="step_failed")
     return Stage3Result(
-        rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob, steps=layout.steps,
-        binary=layout.binary, islands=islands,
-        total_iterations=layout.total_iterations + counts["iterations"],
-        n_solves=layout.n_solves + counts["solves"],
-        seconds=layout.seconds + time.perf_counter() - t0, chosen=chosen,
-        start_distance=homog.distance, stopped=layout.stopped, stop_reason=layout.stop_reason,
+        rho=rho_bin, rho_continuous=rho_c, result=final, problem=prob, steps=base.steps,
+        binary=base.binary, islands=islands,
+        total_iterations=base.total_iterations + counts["iterations"],
+        n_solves=base.n_solves + counts["solves"],
+        seconds=base.seconds + time.perf_counter() - t0, chosen=chosen,
+        start_distance=start_d, stopped=base.stopped, stop_reason=base.stop_reason,
         relabelled=flips,
-        gated=tuple((f"{lab} (layout mesh)", why) for lab, why in layout.gated) + tuple(gated),
-        bounded_poses=layout.bounded_poses, layout_mesh=info)
+        gated=tuple((f"{lab} (layout mesh)", why) for lab, why in base.gated) + tuple(gated),
+        bounded_poses=base.bounded_poses, layout_mesh=info)
+
+
+def _carried_state(mesh, actuators: list, layout_mesh, result: SolveResult, values):
+    """Start positions and values on ``mesh`` from a solution on ``layout_mesh``: the
+    positions interpolated (:func:`interpolated_positions`), each clamp group's motion fitted
+    to them and its vertices moved by it (fixed groups at rest), so the clamp rows hold; the
+    other values ``values`` (the actuators' on ``mesh``, e.g. the homogeneous solution's; pin
+    forces are replaced by the equilibrium start)."""
+    x = interpolated_positions(layout_mesh, result.x, mesh.vertices)
+    vals = {k: np.array(v, dtype=float, copy=True) for k, v in (values or {}).items()}
+    X, d = mesh.vertices, mesh.dim
+    for t in actuators:
+        if not isinstance(t, ClampActuators):
+            continue
+        motions = (np.zeros((x.shape[0], len(t.groups), t._nr(d) + d)) if t.fixed
+                   else t.fitted_motions(mesh, x))
+        for i in range(x.shape[0]):
+            x[i, np.concatenate(t.groups)] = t.path(motions[i], X, d)(1.0)
+        if t.block in vals and not t.fixed:  # a fixed group's block is zero by its bounds
+            vals[t.block] = motions.ravel()
+    return x, vals
 
 
 def _fix_binary(prob, rho: np.ndarray, tol: float):

@@ -280,13 +280,17 @@ def check_override_keys(keys: Iterable[str], model_dir=None) -> None:
 
 
 def _named_files(d: Path, cfg) -> set[Path]:
-    """Files in ``d`` that a string anywhere in model.toml names."""
+    """Files in ``d`` that a string anywhere in model.toml names, and every file in a
+    sub-folder of ``d`` that one names (``[stage3] layout_model``)."""
     out = set()
     if isinstance(cfg, str):
         p = d / cfg
         try:
             if p.is_file():
                 out.add(p.resolve())
+            elif cfg and p.is_dir() and p.resolve() != d.resolve() \
+                    and d.resolve() in p.resolve().parents:
+                out |= {f.resolve() for f in p.rglob("*") if f.is_file()}
         except (OSError, ValueError):
             pass
     elif isinstance(cfg, dict):
@@ -300,13 +304,16 @@ def _named_files(d: Path, cfg) -> set[Path]:
 
 def model_hash(model_dir) -> str:
     """SHA-256 of a model folder's model.toml and of the files it names (meshes, poses, a
-    tet-mesh cache; ``rest_tets.vtu``, the default cache, if present), by relative path."""
+    tet-mesh cache, every file of a folder it names such as ``[stage3] layout_model``;
+    ``rest_tets.vtu`` and ``stage3_tets.vtu``, the default caches, if present), by relative
+    path."""
     d = Path(model_dir).resolve()
     toml = d / "model.toml"
     cfg = tomllib.loads(toml.read_text())
     files = {toml.resolve()} | _named_files(d, cfg)
-    if (d / "rest_tets.vtu").is_file():
-        files.add((d / "rest_tets.vtu").resolve())
+    for default in ("rest_tets.vtu", "stage3_tets.vtu"):
+        if (d / default).is_file():
+            files.add((d / default).resolve())
     return _files_digest(hashlib.sha256(), d, files)
 
 

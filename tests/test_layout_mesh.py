@@ -155,32 +155,37 @@ def test_layout_mesh_needs_a_surface_model(tmp_path):
 
 
 def test_layout_model_must_exist_and_match(tmp_path):
-    """A layout model folder without model.toml is named by the model check; one that is
-    not a version of the model (other poses, materials) is refused when stage 3 loads it."""
+    """A layout model folder without model.toml, or one that is not a version of the model
+    (other poses), is named by the model check; the layout model's files enter stage 3's
+    checkpoint key."""
     from characterdesign.io import load_model, validate_model
-    from characterdesign.pipeline import UnsupportedModelError, layout_model
+    from characterdesign.pipeline import stage_key
 
     d = tmp_path / "bar"
     toml = pinned_bar_toml("bar", '"actuation", "materials"')
     write_pinned_bar_model(d, toml + '[stage3]\nlayout_model = "coarse"\n')
     rep = validate_model(d)
     assert any("coarse holds no model.toml" in p for p in rep.problems), rep.problems
-    write_pinned_bar_model(d / "coarse", toml.replace('"pose1.obj", "pose2.obj"', '"pose1.obj"')
-                           .replace('soft = "silicone"', 'soft = "tangoblack"'),
+    write_pinned_bar_model(d / "coarse", toml.replace('"pose1.obj", "pose2.obj"', '"pose1.obj"'),
                            displacements=(((0, 0), (0, 4)),))
-    assert validate_model(d).ok, validate_model(d).problems
+    rep = validate_model(d)
+    assert rep.problems == ["[stage3].layout_model 'coarse' is not a version of this model: "
+                            "its poses ['pose1'], the model's ['pose1', 'pose2']"], rep.problems
+    (d / "coarse" / "model.toml").write_text(toml.replace('soft = "silicone"',
+                                                          'soft = "tangoblack"'))
+    assert validate_model(d).ok, validate_model(d).problems  # its materials are not used
     model = load_model(d)
-    with pytest.raises(UnsupportedModelError, match=r"not a version of it: poses \('pose1',\)"
-                       r".*materials"):
-        layout_model(model, Stage3Config(layout_model="coarse"))
-    # stage 3's checkpoint key covers the layout model's files, the earlier stages' does not
-    from characterdesign.pipeline import stage_key
-
     keys = [stage_key(model, "ipopt", {}, s) for s in (["actuation"], ["actuation", "materials"])]
     with open(d / "coarse" / "pose1.obj", "a") as fh:
         fh.write("# edited\n")
     assert stage_key(model, "ipopt", {}, ["actuation"]) == keys[0]
     assert stage_key(model, "ipopt", {}, ["actuation", "materials"]) != keys[1]
+    from characterdesign.sweep import model_hash
+
+    h = model_hash(d)
+    with open(d / "coarse" / "pose2.obj", "a") as fh:
+        fh.write("# edited\n")
+    assert model_hash(d) != h
 
 
 def test_interpolated_positions_reproduce_an_affine_motion():
@@ -195,3 +200,71 @@ def test_interpolated_positions_reproduce_an_affine_motion():
     got = interpolated_positions(coarse, x, pts)
     np.testing.assert_allclose(got[0], pts @ A.T + b, atol=1e-12)
     np.testing.assert_allclose(got[1], 2.0 * pts, atol=1e-12)
+
+
+def test_interpolated_positions_in_2d_inside_and_outside():
+    coarse = grid2d(4, 2, 8.0, 4.0)
+    A, b = np.array([[0.9, -0.3], [0.2, 1.1]]), np.array([1.0, -2.0])
+    x = (coarse.vertices @ A.T + b)[None]
+    pts = np.array([[0.1, 0.1], [7.9, 3.9], [4.0, 2.0], [-1.0, 2.0], [9.0, -0.5]])
+    np.testing.assert_allclose(interpolated_positions(coarse, x, pts)[0], pts @ A.T + b,
+                               atol=1e-12)
+
+
+def test_layout_actuators_carry_pins_and_clamps_to_another_mesh():
+    """Pins go to their rest points on the layout mesh's surface (eq. 10 weights there, their
+    forces kept), clamps to the layout model's groups of the same boxes; a group count that
+    differs is refused."""
+    from types import SimpleNamespace
+
+    from characterdesign.pipeline import UnsupportedModelError, layout_actuators
+
+    fine, coarse = box3d(8, 2, 2, (8.0, 2.0, 2.0)), box3d(4, 1, 1, (8.0, 2.0, 2.0))
+
+    def groups(mesh, x0):
+        return [np.flatnonzero(np.isclose(mesh.vertices[:, 0], x0))]
+
+    tip = int(np.flatnonzero(np.all(np.isclose(fine.vertices, [8.0, 1.0, 2.0]), axis=1))[0])
+    q = np.array([[[0.0, 0.1, -0.2]]])
+    model = SimpleNamespace(name="box", mesh=fine, fixed_groups=groups(fine, 0.0),
+                            clamp_groups=[])
+    sub = SimpleNamespace(name="box_coarse", mesh=coarse, fixed_groups=groups(coarse, 0.0),
+                          clamp_groups=[])
+    pins, base = layout_actuators(model, sub, [PinActuators([tip], init=q),
+                                               ClampActuators(model.fixed_groups, fixed=True)])
+    np.testing.assert_allclose(pins.locations, [[8.0, 1.0, 2.0]], atol=1e-9)  # on an edge there
+    W = pins.weight_matrix(coarse.n_vertices)
+    assert W.shape == (1, coarse.n_vertices)
+    np.testing.assert_allclose(np.asarray(W.sum(axis=1)).ravel(), 1.0)
+    np.testing.assert_array_equal(pins.init, q)
+    assert base.fixed and np.array_equal(base.groups[0], sub.fixed_groups[0])
+    sub.fixed_groups = groups(coarse, 0.0) + groups(coarse, 8.0)
+    with pytest.raises(UnsupportedModelError, match="layout mesh has 2 fixed groups, the "
+                                                    "model's mesh 1"):
+        layout_actuators(model, sub, [ClampActuators(model.fixed_groups, fixed=True)])
+
+
+def test_carried_state_moves_clamped_vertices_rigidly():
+    """From a layout mesh's state whose clamp turned 0.5 rad, the model's clamped vertices
+    (another group, another centroid) start exactly on a rigid motion fitted to the
+    interpolated positions, and a fixed base exactly at rest."""
+    from types import SimpleNamespace
+
+    from characterdesign.actuators import rotation_matrix
+    from characterdesign.stages import _carried_state
+
+    fine, coarse = box3d(6, 2, 2, (6.0, 2.0, 2.0)), box3d(3, 1, 1, (6.0, 2.0, 2.0))
+    R = rotation_matrix(np.array([0.0, 0.0, 0.5]), 3)
+    Xc = coarse.vertices
+    s = Xc[:, 0:1] / 6.0  # the right end turns, the left stays
+    x_c = (1 - s) * Xc + s * (Xc @ R.T + [0.3, 0.1, 0.0])
+    right = [np.flatnonzero(fine.vertices[:, 0] > 5.4)]
+    left = [np.flatnonzero(fine.vertices[:, 0] < 0.1)]
+    clamp, base = ClampActuators(right), ClampActuators(left, fixed=True)
+    x, vals = _carried_state(fine, [clamp, base], coarse, SimpleNamespace(x=x_c[None]),
+                             {"clamp_motion": np.zeros(6)})
+    m = vals["clamp_motion"].reshape(1, 1, 6)
+    np.testing.assert_allclose(x[0, right[0]], clamp.path(m[0], fine.vertices, 3)(1.0),
+                               atol=1e-12)
+    np.testing.assert_allclose(m[0, 0, :3], [0.0, 0.0, 0.5], atol=0.05)
+    np.testing.assert_array_equal(x[0, left[0]], fine.vertices[left[0]])

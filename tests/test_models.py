@@ -794,7 +794,11 @@ def _build_coarse(name: str, out: Path) -> Path:
 
     cached = COARSE_TETS / f"{name}.vtu"
     tets = read_mesh(cached) if cached.is_file() else None
-    return _make_model(name).build(out, coarse=True, **({"tets": tets} if tets else {}))
+    kw = {"tets": tets} if tets else {}
+    layout = COARSE_TETS / f"{name}_medium.vtu"  # grampolo3d's layout model: another mesh
+    if layout.is_file():
+        kw["layout_tets"] = read_mesh(layout)
+    return _make_model(name).build(out, coarse=True, **kw)
 
 
 def test_resimulation_flags_an_unstable_equilibrium(tmp_path):
@@ -901,8 +905,9 @@ def test_coarse_character_through_all_its_stages(name, tmp_path):
         assert np.array_equal(manifold_layout(model.mesh, st3.rho)[0], st3.rho)
         assert np.array_equal(run.final.problem.fixed_rho, st3.rho)
         lm = model.config.get("stage3", {}).get("layout_model")
-        if lm:  # grampolo3d: the continuation ran on the layout model's mesh
+        if lm:  # grampolo3d: the continuation ran on the layout model's (other) mesh
             sub = load_model(d / lm)
+            assert sub.mesh.n_cells != model.mesh.n_cells
             assert st3.layout_mesh["elements"] == sub.mesh.n_cells, st3.layout_mesh
             assert (st3.layout_mesh["transferred"] is None) == (st3.layout_mesh["chosen"]
                                                                 == "homogeneous start")

@@ -106,22 +106,12 @@ coarsen = {coarsen}
 cache = "rest_tets.vtu"
 
 [solver]
-# Gauss-Newton until near equilibrium, then the exact Hessian: the user layout's direct solve
-# reached Gauss-Newton's optimum (E_d 877.53) in 74 + 25 iterations (92 s) instead of 244
-# (227 s); the exact Hessian alone diverged from the start positions.
-name = "ipopt-gn-exact"
-# The direct solve reaches the 4-step target homotopy's optimum (E_d 877.5) in about half the
-# time (Gauss-Newton: 227 vs 503 s, one measurement each under load).
-homotopy_steps = 1
+{solver_notes}name = "ipopt-gn-exact"
+{homotopy_notes}homotopy_steps = 1
 
 [stage2]
-# Gauss-Newton rounds took over 50 minutes in all; the exact Hessian: 6 rounds of 15-18
-# iterations, 194 s, E_d 877 -> 274.
-solver = "ipopt"
-# Each round moved the pins by nearly the whole move radius (h / 2): with a radius of h,
-# 3 rounds instead of 5, stage 2 in 119.9 s instead of 144.0 s (run one after the other),
-# E_d 277.6 -> 273.6, max/mean error 1.519/0.301 -> 1.495/0.298 mm.
-move_factor = 1.0
+{stage2_notes}solver = "ipopt"
+{move_notes}move_factor = 1.0
 
 [stage3]
 # Eq. 17's weight and the weights fixed at their bounds once decided (as questionmark3d's
@@ -129,6 +119,30 @@ move_factor = 1.0
 k_smooth = 1.0
 freeze_tol = 1e-4
 {layout_toml}"""
+
+# The settings' measurements, on the bundled 20.7k tets (other versions say where they come
+# from instead).
+NOTES = {
+    "solver_notes": """\
+# Gauss-Newton until near equilibrium, then the exact Hessian: the user layout's direct solve
+# reached Gauss-Newton's optimum (E_d 877.53) in 74 + 25 iterations (92 s) instead of 244
+# (227 s); the exact Hessian alone diverged from the start positions.
+""",
+    "homotopy_notes": """\
+# The direct solve reaches the 4-step target homotopy's optimum (E_d 877.5) in about half the
+# time (Gauss-Newton: 227 vs 503 s, one measurement each under load).
+""",
+    "stage2_notes": """\
+# Gauss-Newton rounds took over 50 minutes in all; the exact Hessian: 6 rounds of 15-18
+# iterations, 194 s, E_d 877 -> 274.
+""",
+    "move_notes": """\
+# Each round moved the pins by nearly the whole move radius (h / 2): with a radius of h,
+# 3 rounds instead of 5, stage 2 in 119.9 s instead of 144.0 s (run one after the other),
+# E_d 277.6 -> 273.6, max/mean error 1.519/0.301 -> 1.495/0.298 mm.
+"""}
+OTHER_NOTES = {"solver_notes": "# The bundled grampolo3d's settings (measured there).\n",
+               "homotopy_notes": "", "stage2_notes": "", "move_notes": ""}
 
 # The bundled model's stage 3: on its 20.7k tets an IPOPT iteration costs 2.2-2.7 s, and two
 # 40-minute runs kept the homogeneous layout (studies/stage3_bench.md, session 27). The
@@ -276,7 +290,8 @@ def build(out_dir, coarse: bool = False, tets=None, res=None, layout: bool = Tru
     _write_text(out / "model.toml", MODEL_TOML.format(
         name=name,
         pins=pin_vertices(V), fac=fac, eps=eps, coarsen=str(coarsen).lower(),
-        layout_where=where, layout_toml=LAYOUT_TOML if layout else ""))
+        layout_where=where, layout_toml=LAYOUT_TOML if layout else "",
+        **(NOTES if layout and not coarse else OTHER_NOTES)))
     # The cache, and its record of the surface and the [meshing] settings as model.toml has
     # them (load_model makes the tetrahedra again when either changes).
     write_tet_cache(out / "rest_tets.vtu", tets, out / "rest.obj",
