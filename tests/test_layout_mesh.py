@@ -125,6 +125,12 @@ def test_all_soft_layout_keeps_the_homogeneous_start():
                                fem.mesh, x_init=homog.x, start=homog)
     assert st.chosen == "homogeneous start" and not st.rho.any()
     assert st.layout_mesh["transferred"] is None
+    # A layout mesh that gave no layout (its solve failed) leaves the homogeneous layout.
+    st = transferred_materials(fem, X[:, B], B, [pins, clamp], Stage3Config(), None,
+                               fem.mesh, x_init=homog.x, start=homog, why_none="it failed")
+    assert st.chosen == "homogeneous start" and st.layout_mesh["failed"] == "it failed"
+    assert st.result.success and st.result.distance == pytest.approx(homog.distance)
+    assert st.stop_reason == "step_failed" and st.stopped == "it failed"
 
 
 def test_layout_mesh_settings_are_checked():
@@ -268,3 +274,72 @@ def test_carried_state_moves_clamped_vertices_rigidly():
                                atol=1e-12)
     np.testing.assert_allclose(m[0, 0, :3], [0.0, 0.0, 0.5], atol=0.05)
     np.testing.assert_array_equal(x[0, left[0]], fine.vertices[left[0]])
+
+
+def test_layout_edge_length_fac_tetrahedralizes_the_rest_surface_coarser(tmp_path):
+    """A closed-surface model's layout mesh: its rest surface tetrahedralized again with the
+    coarser edge length, cached with its record; the same targets and a fixed base of the
+    same box; stage 3's checkpoint key covers the cache; a finer edge length is refused."""
+    from characterdesign.io import load_model, validate_model
+    from characterdesign.mesh_io import write_obj
+    from characterdesign.pipeline import layout_model, stage_key
+
+    box = box3d(8, 2, 2, (16.0, 4.0, 4.0))
+    F = box.boundary_facets
+    used = np.unique(F)
+    V = box.vertices[used]
+    F = np.searchsorted(used, F)
+    d = tmp_path / "box"
+    d.mkdir()
+    write_obj(d / "rest.obj", V, F)
+    P = V.copy()
+    P[:, 2] += 0.02 * V[:, 0] ** 2 / 16.0  # a slight bend
+    write_obj(d / "pose1.obj", P, F)
+    tip = int(np.flatnonzero(np.all(np.isclose(V, [16.0, 2.0, 4.0]), axis=1))[0])
+    toml = f"""name = "box"
+unit = "mm"
+rest = "rest.obj"
+poses = ["pose1.obj"]
+stages = ["actuation", "materials"]
+[materials]
+soft = "tangoblack"
+stiff = "veroclear"
+[actuators]
+kind = "pin"
+vertices = [{tip}]
+fixed_boxes = [[-1.0, -1.0, -1.0, 0.5, 5.0, 5.0]]
+[meshing]
+edge_length_fac = 0.06
+[stage3]
+layout_edge_length_fac = 0.2
+"""
+    (d / "model.toml").write_text(toml)
+    rep = validate_model(d)
+    assert rep.ok, rep.problems
+    model = load_model(d)
+    key = stage_key(model, "ipopt", {}, ["actuation", "materials"])
+    cfg = Stage3Config(layout_edge_length_fac=0.2)
+    sub = layout_model(model, cfg)
+    assert sub.mesh.n_cells < model.mesh.n_cells, (sub.mesh, model.mesh)
+    assert (d / "stage3_tets.vtu").is_file() and (d / "stage3_tets.vtu.json").is_file()
+    np.testing.assert_array_equal(sub.targets, model.targets)
+    assert len(sub.fixed_groups) == 1
+    np.testing.assert_array_less(sub.mesh.vertices[sub.fixed_groups[0], 0], 0.5 + 1e-9)
+    assert stage_key(model, "ipopt", {}, ["actuation", "materials"]) != key  # the cache
+    # A design run makes the cache before it keys stage 3: a rerun restores every stage.
+    from characterdesign.pipeline import design_model
+
+    (d / "stage3_tets.vtu").unlink()
+    (d / "stage3_tets.vtu.json").unlink()
+    first = design_model(load_model(d), checkpoint_dir=tmp_path / "out")
+    st3 = first.final.details
+    assert st3.layout_mesh["elements"] < model.mesh.n_cells
+    msgs = []
+    again = design_model(load_model(d), checkpoint_dir=tmp_path / "out", progress=msgs.append)
+    assert all(st.restored for st in again.stages), msgs
+    np.testing.assert_array_equal(again.final.details.rho, st3.rho)
+    (d / "model.toml").write_text(toml.replace("layout_edge_length_fac = 0.2",
+                                               "layout_edge_length_fac = 0.05"))
+    rep = validate_model(d)
+    assert any("layout_edge_length_fac 0.05 must be larger than [meshing] edge_length_fac "
+               "0.06" in p for p in rep.problems), rep.problems
