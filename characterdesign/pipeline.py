@@ -1192,7 +1192,11 @@ def _stage_materials(model, fem, name, opts, base, dist, records, progress) -> S
 
 def layout_mesh_problems(model: Model, config) -> list[str]:
     """Why stage 3 cannot run on a layout mesh for this model (``config``: its
-    Stage3Config with ``layout_edge_length_fac``), or []."""
+    Stage3Config with ``layout_model`` or ``layout_edge_length_fac``), or []: strings; a
+    layout model folder without model.toml, the model's own, or one whose model.toml differs
+    in unit, pose names, actuator kind or boxes; for ``layout_edge_length_fac`` a rest that
+    is not a closed 3D surface, an edge length not above ``[meshing]``'s, or the model's
+    own cache file."""
     from .io import _is_3d_surface
 
     problems = []
