@@ -240,7 +240,7 @@ def _simulate_design(model, result_dir) -> int:
     import numpy as np
 
     from .fem import FemModel
-    from .pipeline import final_checkpoint, pose_errors, resimulate
+    from .pipeline import _stability, final_checkpoint, pose_errors, resimulate
 
     try:
         rec = final_checkpoint(result_dir, model.name)
@@ -262,7 +262,7 @@ def _simulate_design(model, result_dir) -> int:
     print(f"{model.name}: the {rec.name} design of {result_dir}, forward-simulated with "
           f"{physics}")
     print(f"{'pose':<14}{'designed':>24}{'simulated':>24}   max/mean error [{model.unit}]"
-          f"; moved [{model.unit}]")
+          f"; moved [{model.unit}]; the simulated state's stability")
     # Errors of every pose at once (each against its own target); a failed pose's slot holds
     # the design's positions and is not printed.
     errs = pose_errors(model, np.asarray([rec.result.x[i] if x is None else x
@@ -275,8 +275,19 @@ def _simulate_design(model, result_dir) -> int:
                   f"{rs['poses'][i].get('error', '')}")
             status = 1
             continue
+        # The simulated state, actuator points held (the design's own pose is in resim's
+        # record): a fabricated character keeps only a stable equilibrium.
+        st = _stability(fem, rec.terms, rec.result.values, model.n_poses, i, xs[i], rec.rho)
+        if st is None:
+            stab = "stability unknown"
+        elif st.stable:
+            stab = "stable"
+        else:
+            stab = (f"UNSTABLE (lowest stiffness eigenvalue {st.lowest_eigenvalue:.3g} "
+                    f"N/{model.unit})")
+            status = 1
         print(f"{pose:<14}{e0['max']:>12.4g}/{e0['mean']:<11.4g}{e1['max']:>12.4g}/"
-              f"{e1['mean']:<11.4g}   {rs['poses'][i]['distance']:.4g}")
+              f"{e1['mean']:<11.4g}   {rs['poses'][i]['distance']:.4g}   {stab}")
     return status
 
 
@@ -371,7 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a results folder of `design` on this model: its final stage's "
                         "actuation forward-simulated with this model's settings (e.g. --set "
                         "gravity.acceleration=[0.0,-9.81] for a weightless design's sag), "
-                        "its Table-1 errors beside the design's")
+                        "its Table-1 errors beside the design's and whether each simulated "
+                        "state is a stable equilibrium (exit status 1 if one is not, or a "
+                        "pose failed)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help=set_help)
     s.set_defaults(func=_cmd_simulate)
     try:

@@ -235,7 +235,7 @@ def test_gravity_beside_a_bad_material_lists_the_material_problem(tmp_path):
     assert not rep.ok and any("rubberium" in p for p in rep.problems), rep.problems
 
 
-def test_simulate_replays_a_finished_design_under_gravity(tmp_path, capsys):
+def test_simulate_replays_a_finished_design_under_gravity(tmp_path, capsys, monkeypatch):
     """`simulate MODEL --design RESULT_DIR`: the weightless bar2d design re-simulated as it
     is reproduces its Table-1 errors; with gravity the poses move (its pins are held, so
     only a little) and the errors change; another model's results are refused."""
@@ -255,8 +255,12 @@ def test_simulate_replays_a_finished_design_under_gravity(tmp_path, capsys):
         return [(ln[1], ln[2], float(ln[3])) for ln in lines]
 
     assert main(["simulate", str(root / "bar2d"), "--design", str(out)]) == 0
-    same = rows(capsys.readouterr().out)
+    text = capsys.readouterr().out
+    same = rows(text)
     assert len(same) == 3 and all(a == b and moved < 1e-6 for a, b, moved in same), same
+    # each simulated state's stability (the pins held), as stability() finds it
+    assert [ln.split()[-1] for ln in text.splitlines() if ln.startswith("pose")][1:] == [
+        "stable"] * 3, text
     assert main(["simulate", str(root / "bar2d"), "--design", str(out), "--set",
                  "gravity.acceleration=[0.0,-9.81]"]) == 0
     text = capsys.readouterr().out
@@ -264,6 +268,15 @@ def test_simulate_replays_a_finished_design_under_gravity(tmp_path, capsys):
     heavy = rows(text)
     assert all(1e-4 < moved < 0.1 for _, _, moved in heavy), heavy
     assert any(a != b for a, b, _ in heavy)
+    # A simulated state that is not a stable equilibrium is named, and the exit status says so.
+    import characterdesign.pipeline as pl
+    from characterdesign.forward import Stability
+
+    with monkeypatch.context() as mp:
+        mp.setattr(pl, "_stability", lambda *a, **k: Stability(
+            stable=False, lowest_eigenvalue=-0.5, scale=1.0, seconds=0.0))
+        assert main(["simulate", str(root / "bar2d"), "--design", str(out)]) == 1
+    assert "UNSTABLE (lowest stiffness eigenvalue -0.5 N/mm)" in capsys.readouterr().out
     assert main(["simulate", str(root / "questionmark2d"), "--design", str(out)]) == 2
     assert "its design is of model 'bar2d', not 'questionmark2d'" in capsys.readouterr().err
     # The checkpoint of design.json's final stage, not a later stage an earlier run left.
