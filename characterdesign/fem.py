@@ -78,6 +78,12 @@ def interpolation_weight(rho, soft: Material, stiff: Material, interpolation: st
     raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
 
 
+def _element_symbols(d: int):
+    """The SX inputs of an element kernel: nodal positions ``xe`` (d (d + 1)), geometry
+    ``geo`` (vec(Dm^-1) and the volume coefficient) and the material weight ``rho``."""
+    return (ca.SX.sym("xe", d * (d + 1)), ca.SX.sym("geo", d * d + 1), ca.SX.sym("rho"))
+
+
 def _element_energy(d: int, soft: Material, stiff: Material, interpolation: str, xe, geo, rho):
     """One element's energy (eq. 1, interpolated per eq. 15) and det F, as SX expressions of
     its nodal positions ``xe``, geometry ``geo`` (vec(Dm^-1) and volume coefficient) and
@@ -125,11 +131,8 @@ class ElementKernels:
     def build(cls, dim: int, soft: Material, stiff: Material,
               interpolation: str = "linear") -> "ElementKernels":
         d = dim
-        nloc = d * (d + 1)
-        xe = ca.SX.sym("xe", nloc)
-        geo = ca.SX.sym("geo", d * d + 1)
-        rho = ca.SX.sym("rho")
-        lam = ca.SX.sym("lam", nloc)
+        xe, geo, rho = _element_symbols(d)
+        lam = ca.SX.sym("lam", d * (d + 1))
         w, J = _element_energy(d, soft, stiff, interpolation, xe, geo, rho)
         g = ca.gradient(w, xe)
         h = ca.jacobian(g, xe)
@@ -193,11 +196,8 @@ def _mode_kernel_functions(dim: int, soft: Material, stiff: Material,
     twice, stays small: 8.4k instructions in 3D, against 48.5k for the Hessian of
     v_e^T H_e v_e built from H_e."""
     d = dim
-    nloc = d * (d + 1)
-    xe = ca.SX.sym("xe", nloc)
-    geo = ca.SX.sym("geo", d * d + 1)
-    rho = ca.SX.sym("rho")
-    ve = ca.SX.sym("ve", nloc)
+    xe, geo, rho = _element_symbols(d)
+    ve = ca.SX.sym("ve", d * (d + 1))
     w, J = _element_energy(d, soft, stiff, interpolation, xe, geo, rho)
     q = ca.jtimes(ca.jtimes(w, xe, ve), xe, ve)
     z = ca.vertcat(xe, rho)

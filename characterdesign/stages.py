@@ -1180,12 +1180,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         return lab.astype(float), flips
 
     def run(prob, **kw):
-        if config.solver.startswith("ipopt"):
-            kw["shift_always"] = config.shift_always
-            if config.shift_always:
-                kw["options"] = {**(kw.get("options") or {}),
-                                 "perturb_dec_fact": float(config.shift_decrease)}
-        res = solve(prob, config.solver, **kw)
+        res = solve(prob, config.solver, **_with_shift(config, kw))
         counts["iterations"] += res.iterations
         counts["solves"] += 1
         return res
@@ -1203,20 +1198,10 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             warm = None
         if warm is None and bounds:  # the slacks start at the eigenvalues there
             prob = dataclasses.replace(prob, z0=start_eigen_slacks(prob, prob.z0))
-        kw, opts = {}, {}
-        if cap and config.max_seconds is not None:  # what is left of the budget, or 10 %
-            seconds = max(remaining(), SNAP_BUDGET_SHARE * config.max_seconds)
-            if config.solver.startswith("ipopt"):
-                opts["max_wall_time"] = seconds
-            elif config.solver in ("lbfgsb", "alm"):
-                kw["time_limit"] = seconds
-        if cap and config.snap_max_iter:  # None or 0: no cap
-            if config.solver.startswith("ipopt"):
-                opts["max_iter"] = int(config.snap_max_iter)
-            else:
-                kw["max_iter"] = int(config.snap_max_iter)
-        if opts:
-            kw["options"] = opts
+        kw = {}
+        if cap:  # what is left of the budget, or 10 %
+            kw = _snap_caps(config, None if config.max_seconds is None else
+                            max(remaining(), SNAP_BUDGET_SHARE * config.max_seconds))
         return prob, run(prob, warm_start=warm, **kw)
 
     clock = {"start": time.perf_counter()}  # the continuation's budget clock
@@ -1500,6 +1485,38 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                         bounded_poses=tuple(sorted(i + 1 for i in bounds)))
 
 
+def _with_shift(config: Stage3Config, kw: dict) -> dict:
+    """``kw`` (solve()'s keyword arguments) with stage 3's ``shift_always`` for IPOPT (and
+    ``shift_decrease`` as ``perturb_dec_fact``, added to its options)."""
+    if config.solver.startswith("ipopt"):
+        kw["shift_always"] = config.shift_always
+        if config.shift_always:
+            kw["options"] = {**(kw.get("options") or {}),
+                             "perturb_dec_fact": float(config.shift_decrease)}
+    return kw
+
+
+def _snap_caps(config: Stage3Config, seconds: float | None) -> dict:
+    """solve()'s keyword arguments capping a snapped layout's re-solve: ``snap_max_iter``
+    iterations (None or 0: no cap) and ``seconds`` of wall time (None: none; the ALM and
+    L-BFGS-B as ``time_limit``)."""
+    kw, opts = {}, {}
+    ipopt = config.solver.startswith("ipopt")
+    if seconds is not None:
+        if ipopt:
+            opts["max_wall_time"] = seconds
+        elif config.solver in ("lbfgsb", "alm"):
+            kw["time_limit"] = seconds
+    if config.snap_max_iter:
+        if ipopt:
+            opts["max_iter"] = int(config.snap_max_iter)
+        else:
+            kw["max_iter"] = int(config.snap_max_iter)
+    if opts:
+        kw["options"] = opts
+    return kw
+
+
 def _choose(candidates: list, homog, dist, fem, actuators, config, note):
     """The winning layout among re-solved ``candidates`` (:class:`_Candidate`), and the
     ``(label, reason)`` of those turned away: the converged ones (all, if none converged),
@@ -1623,26 +1640,11 @@ def transferred_materials(fem: FemModel, targets: np.ndarray, tracked, actuators
         if warm is not None and (warm.z.size != prob.n_variables or warm.multipliers is None
                                  or warm.multipliers.size != prob.n_constraints):
             warm = None
-        kw, opts = {}, {}
-        ipopt = config.solver.startswith("ipopt")
-        if ipopt:
-            kw["shift_always"] = config.shift_always
-            if config.shift_always:
-                opts["perturb_dec_fact"] = float(config.shift_decrease)
-        if cap and config.snap_max_iter:
-            if ipopt:
-                opts["max_iter"] = int(config.snap_max_iter)
-            else:
-                kw["max_iter"] = int(config.snap_max_iter)
-        if cap and config.max_seconds is not None:
-            seconds = SNAP_BUDGET_SHARE * config.max_seconds
-            if ipopt:
-                opts["max_wall_time"] = seconds
-            elif config.solver in ("lbfgsb", "alm"):
-                kw["time_limit"] = seconds
-        if opts:
-            kw["options"] = opts
-        res = solve(prob, config.solver, warm_start=warm, **kw)
+        kw = {}
+        if cap:
+            kw = _snap_caps(config, None if config.max_seconds is None
+                            else SNAP_BUDGET_SHARE * config.max_seconds)
+        res = solve(prob, config.solver, warm_start=warm, **_with_shift(config, kw))
         counts["iterations"] += res.iterations
         counts["solves"] += 1
         return prob, res
