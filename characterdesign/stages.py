@@ -1077,7 +1077,7 @@ def _holding_loading(fem: FemModel, actuators: list, values: dict, i: int, n_pos
     from .sliding import SlidingStrings
 
     n = fem.mesh.n_vertices
-    pv, between = _held_parts(actuators, n)
+    pv, between = _held_parts(actuators)
     held = reactions = None
     if between is not None:
         W = between.weight_matrix(n)
@@ -1320,11 +1320,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         rho = res.values["rho"]
         bin_err = float(np.max(rho * (1 - rho)))
         usable = usable_result(res)
-        step = {"k_mat": k_mat, "max_rho_1_minus_rho": bin_err,
-                "mean_rho_1_minus_rho": float(np.mean(rho * (1 - rho))),
-                "distance": res.distance, "objective": res.objective,
-                "iterations": res.iterations, "status": res.status,
-                "stiff_fraction": float(np.mean(rho > 0.5))}
+        step = {"k_mat": k_mat, **_step_record(res)}
         if k_mat > 0 and config.freeze_tol:
             step["fixed_elements"] = n_fixed
         steps.append(step)
@@ -1415,11 +1411,7 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                      "iterations": res.iterations})
                 res, rho = again, again.values["rho"]
                 bin_err = float(np.max(rho * (1 - rho)))
-                step.update({"max_rho_1_minus_rho": bin_err,
-                             "mean_rho_1_minus_rho": float(np.mean(rho * (1 - rho))),
-                             "distance": res.distance, "objective": res.objective,
-                             "iterations": res.iterations, "status": res.status,
-                             "stiff_fraction": float(np.mean(rho > 0.5))})
+                step.update(_step_record(res))
                 stab = stab_again
             if bounds:
                 step["bounded_poses"] = sorted(i + 1 for i in bounds)
@@ -1483,6 +1475,17 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
                         relabelled=flips,
                         gated=tuple(gated),
                         bounded_poses=tuple(sorted(i + 1 for i in bounds)))
+
+
+def _step_record(res: SolveResult) -> dict:
+    """A k_mat step's record of its solve ``res``: how binary its weights are, E_d, the
+    objective, iterations, status and the stiff fraction."""
+    rho = res.values["rho"]
+    return {"max_rho_1_minus_rho": float(np.max(rho * (1 - rho))),
+            "mean_rho_1_minus_rho": float(np.mean(rho * (1 - rho))),
+            "distance": res.distance, "objective": res.objective,
+            "iterations": res.iterations, "status": res.status,
+            "stiff_fraction": float(np.mean(rho > 0.5))}
 
 
 def _with_shift(config: Stage3Config, kw: dict) -> dict:
@@ -1754,7 +1757,7 @@ def _fix_binary(prob, rho: np.ndarray, tol: float):
     return dataclasses.replace(prob, lbz=lb, ubz=ub), int(idx.size)
 
 
-def _held_parts(actuators: list, n: int):
+def _held_parts(actuators: list):
     """(vertices held fixed: pins at vertices and clamps, the pin term held between vertices
     or None) of the actuators as a fabricated character has them; other terms (strings) are
     skipped."""
@@ -1777,7 +1780,7 @@ def _held_structure(actuators: list, n: int):
     tensions)."""
     if not all(isinstance(t, (PinActuators, ClampActuators)) for t in actuators):
         return None
-    pv, between = _held_parts(actuators, n)
+    pv, between = _held_parts(actuators)
     return pv, None if between is None else between.weight_matrix(n)
 
 
