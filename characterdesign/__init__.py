@@ -8,7 +8,7 @@ The main entry points are importable from the package (loaded on first use, so t
 :func:`design_model`, :func:`write_results`, :func:`build_problem` and :func:`solve`.
 """
 
-__version__ = "0.3.25"
+__version__ = "0.3.26"
 
 _ENTRY_POINTS = {
     "load_model": "io",

@@ -327,8 +327,17 @@ class TripletAssembler:
         return int(self.rows.size)
 
     def __call__(self, values: ca.MX) -> ca.MX:
-        """The assembled sparse matrix for a (n_triplets,) vector of triplet values."""
-        return ca.MX(self.sparsity, ca.mtimes(self.scatter, values))
+        """The assembled sparse matrix for a (n_triplets,) vector of triplet values.
+
+        A call of one casadi Function per assembler (made at the first call): an MX product
+        with the scatter works out its sparsity anew each time (65 ms for grampolo3d's 3M
+        stiffness triplets, and a build of its design problem assembles six such matrices),
+        a call of the Function does not. The same product is evaluated either way."""
+        fn = self.__dict__.get("_fn")
+        if fn is None:
+            v = ca.MX.sym("v", self.n_triplets)
+            fn = self._fn = ca.Function("assemble", [v], [ca.mtimes(self.scatter, v)])
+        return ca.MX(self.sparsity, fn(values))
 
     def numeric(self, values: np.ndarray) -> sp.csc_matrix:
         """The same assembly in numpy/scipy (for tests and the forward solver)."""
@@ -451,10 +460,16 @@ class FemModel:
         """The same model with another material interpolation (self if unchanged)."""
         if interpolation == self.interpolation:
             return self
-        return FemModel(self.mesh, self.soft, self.stiff, unit=self.unit,
-                        thickness=self.thickness, parallel=self.parallel,
-                        interpolation=interpolation, compiled=self.compiled,
-                        gravity=self.gravity)
+        new = FemModel(self.mesh, self.soft, self.stiff, unit=self.unit,
+                       thickness=self.thickness, parallel=self.parallel,
+                       interpolation=interpolation, compiled=self.compiled,
+                       gravity=self.gravity)
+        # The stiffness pattern does not depend on the interpolation: its assembler (1.3 s on
+        # grampolo3d's 20.7k tets) is shared, if made.
+        for name in ("stiffness_assembler", "_stiffness_csc"):
+            if name in self.__dict__:
+                new.__dict__[name] = self.__dict__[name]
+        return new
 
     # ------------------------------------------------------------------ gravity
     def body_force(self, rho=None) -> np.ndarray:

@@ -570,12 +570,15 @@ def _bind(parametric: dict, values: dict, n_variables: int) -> dict:
     return out
 
 
-_ASSEMBLER_CACHE_SIZE = 4  # per FEM model
-_ASSEMBLERS = weakref.WeakKeyDictionary()  # FemModel -> {digest: TripletAssembler}
+_ASSEMBLER_CACHE_SIZE = 4  # per mesh
+# Mesh -> {digest: TripletAssembler}. Per mesh, not per FEM model: stage 3's model is another
+# FemModel of the same mesh (FemModel.with_interpolation), and the digest holds everything an
+# assembler depends on.
+_ASSEMBLERS = weakref.WeakKeyDictionary()
 
 
 def _cached_assembler(fem: FemModel, rows, cols, shape, upper: bool, weights):
-    """A TripletAssembler for these triplets, reused from the FEM model's cache when the same
+    """A TripletAssembler for these triplets, reused from the mesh's cache when the same
     pattern and weights were assembled before (keyed by a digest of them)."""
     import hashlib
 
@@ -584,7 +587,7 @@ def _cached_assembler(fem: FemModel, rows, cols, shape, upper: bool, weights):
               np.asarray(weights, float)):
         h.update(np.ascontiguousarray(a).view(np.uint8).data)
     key = h.hexdigest()
-    cache = _ASSEMBLERS.setdefault(fem, {})
+    cache = _ASSEMBLERS.setdefault(fem.mesh, {})
     asm = cache.pop(key, None)
     if asm is None:
         asm = TripletAssembler(rows, cols, shape, upper=upper, weights=weights)

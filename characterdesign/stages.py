@@ -649,6 +649,19 @@ class Stage3Config:
         iterations; on wormeye2d a snap of a layout with a few gray elements left ended at
         E_d 1.3e5 and did not converge in 500 iterations (27 s), on palmy2d such snaps took
         minutes each.
+    snap_patience : 0 (the default: off) or a count: with ``track_best``, end the
+        continuation once this many new snapped layouts in a row were no better (in E_d)
+        than the best converged one before them; ``stopped`` says so (stop reason
+        ``"patience"``), and the best layout competes as usual. Steps whose snapped layout
+        was seen before do not count (on the planted bar of the tests, two such steps came
+        before a re-solve of the same layout that was far better), nor do steps before the
+        first snap (mean rho (1 - rho) still >= 0.05). A heuristic, not the paper's scheme
+        (k_mat grows until every weight is binary): a later step could still find a better
+        layout. Measured on the bundled models: on grampolo3d's layout mesh the snaps went
+        43.82, 43.36, 41.91, 43.56, then a layout seen before and the binary step (E_d
+        45.29), and 1 ends the path after the 43.56 (59 of its 309 iterations not run, the
+        same layout); on wormeye2d they went 9.225, 9.829, 9.93, 10.07, and on
+        questionmark3d each snap was better than the last.
     binary_eps : stop increasing k_mat once rho (1 - rho) < binary_eps for every element.
     rho_init : initial material weight of every element (0 = soft).
     island_size : material regions of at most this many elements are reported as islands.
@@ -789,6 +802,7 @@ class Stage3Config:
     continuous_max_iter: int | None = None
     max_seconds: float | None = None
     snap_max_iter: int | None = 100
+    snap_patience: int = 0
     binary_eps: float = 1e-3
     rho_init: float = 0.5
     island_size: int = 4
@@ -834,7 +848,8 @@ class Stage3Config:
         if self.step_tol is not None and not (np.isfinite(self.step_tol) and self.step_tol > 0):
             raise ValueError(f"step_tol must be None or > 0, got {self.step_tol!r}")
         for name, low in (("step_max_iter", 1), ("continuous_max_iter", 1),
-                          ("snap_max_iter", 0), ("diverge_iterations", 0)):
+                          ("snap_max_iter", 0), ("diverge_iterations", 0),
+                          ("snap_patience", 0)):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Integral)
                                   or v < low):
@@ -932,10 +947,11 @@ class Stage3Result:
     islands : list of (material, element indices) regions of at most ``island_size`` elements.
     chosen : where the layout comes from (``"k_mat step N"`` or ``"homogeneous start"``).
     start_distance : E_d of the homogeneous (all-soft) layout, actuation re-optimized.
-    stopped : why the continuation ended early (a failed step, the time budget, or
-        ``max_outer`` steps before every weight was binary), else "".
+    stopped : why the continuation ended early (a failed step, the time budget,
+        ``max_outer`` steps before every weight was binary, or ``snap_patience``), else "".
     stop_reason : the same as a word: ``"budget"`` (``max_seconds`` ended or cut the
-        continuation), ``"step_failed"``, ``"max_outer"``, or "" (not stopped early).
+        continuation), ``"step_failed"``, ``"max_outer"``, ``"patience"``
+        (``snap_patience``), or "" (not stopped early).
     relabelled : (r,) indices of the elements whose snapped label was changed to make the
         material shells manifold (``Stage3Config.manifold``); ``rho`` is the layout after it.
     gated : ((label, reason), ...) converged layouts that ``error_gate`` kept from competing,
@@ -1273,6 +1289,9 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
     binary = False
     stopped, stop_reason = "", ""
     unretried = ""  # a failed step's retry that max_outer left no step for
+    # snap_patience: the lowest E_d of a converged snapped k_mat step, its step, and the
+    # steps since whose new snapped layouts were no better.
+    patience = {"best": np.inf, "step": None, "idle": []}
     k_mat = 0.0
     # The continuous problem and those of the k_mat steps differ only in k_mat: built once
     # (~0.5 s on questionmark3d) and bound to each step's k_mat (~0.04 s). The continuous
@@ -1422,11 +1441,13 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         warm, warm_step, warm_k = res, outer, k_mat
         unretried = ""
         done = k_mat > 0 and bin_err < config.binary_eps
+        snapped_now = None
         if config.track_best and k_mat > 0 and step["mean_rho_1_minus_rho"] < _SNAP_MEAN:
             r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
                          f"k_mat step {outer}",
                          start_distance=res.distance if bin_err < config.binary_eps else None)
             step["snapped_distance"] = (r.distance if r is not None else None)
+            snapped_now = [r]
         note(f"stage 3: k_mat {k_mat:.3g}: max rho(1-rho) {bin_err:.2e}, E_d {res.distance:.4g}"
              + (f", snapped E_d {step['snapped_distance']:.4g}"
                 if step.get("snapped_distance") is not None else "")
@@ -1436,6 +1457,23 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         if done:
             binary = True
             break
+        if snapped_now is not None and config.snap_patience:
+            r = snapped_now[0]
+            if r is not None and r.success and r.distance < patience["best"]:
+                patience.update(best=r.distance, step=outer, idle=[])
+            elif r is not None and patience["step"] is not None:
+                patience["idle"].append(outer)  # a new layout, no better than the best
+            if len(patience["idle"]) >= config.snap_patience:
+                idle = patience["idle"]
+                stopped = ((f"the snapped layout of k_mat step {idle[0]} was" if len(idle) == 1
+                            else "the snapped layouts of k_mat steps "
+                            + ", ".join(map(str, idle)) + " were")
+                           + f" no better than k_mat step {patience['step']}'s (E_d "
+                           f"{patience['best']:.4g}); the continuation ends (snap_patience "
+                           f"{config.snap_patience})")
+                stop_reason = "patience"
+                note(f"stage 3: {stopped}")
+                break
         retries, ratio = 0, config.k_mat_factor
         if k_mat == 0:
             if config.k_mat_init is not None:

@@ -427,24 +427,38 @@ def test_gauss_newton_then_exact_hessian(soft, stiff, monkeypatch, caplog):
 def test_elastic_assemblers_are_shared_by_problems_with_other_blocks(soft, stiff, rng):
     """The elastic Jacobian and Hessian assemblers depend on the positions' pattern only:
     a problem with more design variables after the positions (here more pins) reuses them,
-    and evaluates as when built with an empty cache."""
+    and so does one of the same mesh's FEM model with another interpolation (stage 3's); each
+    evaluates as when built with an empty cache."""
     import characterdesign.problem as problem_mod
 
     fem, X, pins, left, _ = _planted_2d(soft, stiff, n_poses=2)
     B = fem.mesh.boundary_vertices
 
-    def build(pin_vertices):
-        return build_problem(fem, [TargetDistance(X[:, B], B), PinActuators(pin_vertices),
-                                   ClampActuators([left])], n_poses=2, x_init=X)
+    def build(pin_vertices, model=fem):
+        return build_problem(model, [TargetDistance(X[:, B], B), PinActuators(pin_vertices),
+                                     ClampActuators([left])], n_poses=2, x_init=X)
 
-    problem_mod._ASSEMBLERS.pop(fem, None)
+    problem_mod._ASSEMBLERS.pop(fem.mesh, None)
     P1 = build(pins)
-    made = len(problem_mod._ASSEMBLERS[fem])
+    made = len(problem_mod._ASSEMBLERS[fem.mesh])
     more = np.append(pins, B[3])
     P2 = build(more)
     assert P2.n_variables > P1.n_variables
-    assert len(problem_mod._ASSEMBLERS[fem]) == made  # both assemblers reused
-    problem_mod._ASSEMBLERS.pop(fem, None)
+    assert len(problem_mod._ASSEMBLERS[fem.mesh]) == made  # both assemblers reused
+    other = "geometric" if fem.interpolation == "linear" else "linear"
+    K_asm = fem.stiffness_assembler
+    fem_o = fem.with_interpolation(other)
+    assert fem_o is not fem and fem_o.mesh is fem.mesh and fem_o.interpolation == other
+    assert fem_o.stiffness_assembler is K_asm  # the numeric stiffness' pattern, shared
+    P1_o = build(pins, fem_o)  # all soft: either interpolation gives the same problem
+    assert len(problem_mod._ASSEMBLERS[fem.mesh]) == made  # reused again
+    z1 = P1.z0 + 1e-3 * rng.standard_normal(P1.n_variables)
+    for key in ("g", "jac_g"):
+        A, C = P1.functions[key](z1), P1_o.functions[key](z1)
+        A, C = (A[-1], C[-1]) if isinstance(A, tuple) else (A, C)
+        np.testing.assert_allclose(np.asarray(A.nonzeros()), np.asarray(C.nonzeros()),
+                                   rtol=1e-12, atol=1e-14)
+    problem_mod._ASSEMBLERS.pop(fem.mesh, None)
     P2_cold = build(more)
     z = P2.z0 + 1e-3 * rng.standard_normal(P2.n_variables)
     lam = rng.standard_normal(P2.n_constraints)

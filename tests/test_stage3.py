@@ -907,6 +907,52 @@ def test_max_outer_ending_before_binary_is_reported():
     assert not _budget_stopped(_stage3_dict(st))  # a sweep does not count it as a budget stop
 
 
+@pytest.mark.parametrize("patience", [1, 2])
+def test_snap_patience_ends_the_continuation_when_snaps_stop_improving(monkeypatch, patience):
+    """``snap_patience``: the continuation ends once that many new snapped layouts in a row
+    were no better than the best one before them, and the best one is kept. The planted bar's
+    new snaps improve (its k_mat steps 1 and 4; steps 2-3 and 5 snap to a layout seen
+    before, which does not count), so their re-solves are reported 1 mm^2 worse per earlier
+    snap: step 4's is then no better than step 1's. (The binary step 6 re-solves its layout
+    from its own solution, a third snap, and ends the path anyway.)"""
+    import dataclasses
+
+    from characterdesign import stages
+
+    fem, X, B, pins, clamp, homog = _planted()
+    real = stages.solve
+    snaps = []
+
+    def worse_later_snaps(prob, *a, **kw):
+        res = real(prob, *a, **kw)
+        if prob.fixed_rho is not None and np.any(prob.fixed_rho):  # a k_mat step's snap
+            res = dataclasses.replace(res, distance=res.distance + float(len(snaps)))
+            snaps.append(res.distance)
+        return res
+
+    monkeypatch.setattr(stages, "solve", worse_later_snaps)
+    full = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(),
+                                 x_init=homog.x, start=homog)
+    new = [i for i, s in enumerate(full.steps) if s.get("snapped_distance") is not None]
+    assert new == [1, 4, 6], full.steps  # 6: the binary step's own re-solve of its layout
+    assert full.binary and full.stop_reason == "" and len(full.steps) == 7
+    snaps.clear()
+    st = material_optimization(fem, X[:, B], B, [pins, clamp],
+                               Stage3Config(snap_patience=patience), x_init=homog.x,
+                               start=homog)
+    if patience == 1:  # ends after step 4, the first new snap no better than step 1's
+        assert st.stop_reason == "patience" and not st.binary, st.stopped
+        assert st.stopped.startswith("the snapped layout of k_mat step 4 was no better "
+                                     "than k_mat step 1's"), st.stopped
+        assert len(st.steps) == 5 and st.total_iterations < full.total_iterations
+    else:  # the second worse snap is the binary step's, which ends the path anyway
+        assert st.stop_reason == "" and st.binary and len(st.steps) == len(full.steps)
+    assert st.chosen == full.chosen == "k_mat step 1"
+    np.testing.assert_array_equal(st.rho, full.rho)
+    with pytest.raises(ValueError, match="snap_patience"):
+        Stage3Config(snap_patience=-1)
+
+
 def test_budget_stops_are_told_by_stop_reason_or_an_old_records_text():
     from characterdesign.sweep import _budget_stopped
 

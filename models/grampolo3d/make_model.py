@@ -118,6 +118,10 @@ cache = "rest_tets.vtu"
 # model), studies/grampolo_joints.py's settings.
 k_smooth = 1.0
 freeze_tol = 1e-4
+# The continuation ends once a new snapped layout is no better than the best one before
+# it (session 32, version 0.3.26): on medium/ the snaps re-solved to E_d 43.82, 43.36,
+# 41.91, 43.56, and the two steps after them (59 IPOPT iterations) found no other layout.
+snap_patience = 1
 {layout_toml}"""
 
 # The settings' measurements, on the bundled 20.7k tets (other versions say where they come
