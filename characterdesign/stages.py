@@ -865,6 +865,9 @@ class Stage3Config:
             raise ValueError(f"diverge_residual must be > 0, got {self.diverge_residual!r}")
         if self.max_outer < 1:
             raise ValueError(f"max_outer must be >= 1, got {self.max_outer!r}")
+        if self.snap_patience and not self.track_best:
+            raise ValueError("snap_patience needs track_best (it compares the k_mat steps' "
+                             "snapped layouts, which only track_best re-solves)")
         if (isinstance(self.stability_margin, bool)
                 or not isinstance(self.stability_margin, numbers.Real)
                 or not (np.isfinite(self.stability_margin) and self.stability_margin > 0)):
@@ -1441,13 +1444,14 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         warm, warm_step, warm_k = res, outer, k_mat
         unretried = ""
         done = k_mat > 0 and bin_err < config.binary_eps
-        snapped_now = None
+        snap = None  # this step's snapped layout re-solve, if it was snapped (None: seen before)
+        snapped_now = False
         if config.track_best and k_mat > 0 and step["mean_rho_1_minus_rho"] < _SNAP_MEAN:
             r = consider((rho >= 0.5).astype(float), rho, res.x, res.values,
                          f"k_mat step {outer}",
                          start_distance=res.distance if bin_err < config.binary_eps else None)
             step["snapped_distance"] = (r.distance if r is not None else None)
-            snapped_now = [r]
+            snap, snapped_now = r, True
         note(f"stage 3: k_mat {k_mat:.3g}: max rho(1-rho) {bin_err:.2e}, E_d {res.distance:.4g}"
              + (f", snapped E_d {step['snapped_distance']:.4g}"
                 if step.get("snapped_distance") is not None else "")
@@ -1457,11 +1461,10 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
         if done:
             binary = True
             break
-        if snapped_now is not None and config.snap_patience:
-            r = snapped_now[0]
-            if r is not None and r.success and r.distance < patience["best"]:
-                patience.update(best=r.distance, step=outer, idle=[])
-            elif r is not None and patience["step"] is not None:
+        if snapped_now and config.snap_patience:
+            if snap is not None and snap.success and snap.distance < patience["best"]:
+                patience.update(best=snap.distance, step=outer, idle=[])
+            elif snap is not None and patience["step"] is not None:
                 patience["idle"].append(outer)  # a new layout, no better than the best
             if len(patience["idle"]) >= config.snap_patience:
                 idle = patience["idle"]

@@ -951,6 +951,8 @@ def test_snap_patience_ends_the_continuation_when_snaps_stop_improving(monkeypat
     np.testing.assert_array_equal(st.rho, full.rho)
     with pytest.raises(ValueError, match="snap_patience"):
         Stage3Config(snap_patience=-1)
+    with pytest.raises(ValueError, match="snap_patience needs track_best"):
+        Stage3Config(snap_patience=1, track_best=False)
 
 
 def test_budget_stops_are_told_by_stop_reason_or_an_old_records_text():
