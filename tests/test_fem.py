@@ -392,3 +392,34 @@ def test_numeric_functions_are_thread_safe_and_survive_pickling(compiled, soft, 
         fem2d.grad(V[:-1], rho)
     with pytest.raises(ValueError, match="positions of shape"):
         fem2d.energy(V.T, rho)  # the right size, transposed
+
+
+@pytest.mark.parametrize("upper", [False, True])
+def test_triplet_assembler_sums_duplicates_into_one_reused_function(upper, rng):
+    """TripletAssembler sums repeated (row, col) triplets with their weights (upper: only
+    row <= col kept), the same through its symbolic call (one casadi Function per assembler,
+    made at the first call and reused) as through the plain product with its scatter and
+    through scipy."""
+    import casadi as ca
+    import scipy.sparse as sp
+
+    from characterdesign.fem import TripletAssembler
+
+    n, t = 7, 60
+    rows, cols = rng.integers(0, n, t), rng.integers(0, n, t)
+    w = rng.uniform(0.5, 2.0, t)
+    vals = rng.standard_normal(t)
+    asm = TripletAssembler(rows, cols, (n, n), upper=upper, weights=w)
+    keep = rows <= cols if upper else np.ones(t, bool)
+    ref = sp.coo_matrix((w[keep] * vals[keep], (rows[keep], cols[keep])), shape=(n, n)).toarray()
+    v = ca.MX.sym("v", t)
+    first = asm(v)
+    fn = asm._fn
+    second = asm(v)
+    assert asm._fn is fn and first.sparsity() == second.sparsity() == asm.sparsity
+    F = ca.Function("F", [v], [second])
+    plain = ca.Function("P", [v], [ca.MX(asm.sparsity, ca.mtimes(asm.scatter, v))])
+    got = np.asarray(F(vals))
+    np.testing.assert_allclose(got, ref, rtol=1e-14, atol=1e-14)
+    assert np.array_equal(got, np.asarray(plain(vals)))  # the same product, bit for bit
+    np.testing.assert_allclose(asm.numeric(vals).toarray(), ref, rtol=1e-14, atol=1e-14)
