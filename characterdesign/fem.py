@@ -322,6 +322,11 @@ class TripletAssembler:
                                          inv.ravel().tolist()), w[keep].tolist())
         self.rows, self.cols = ur, uc
 
+    def __getstate__(self):  # the product's Function is made again at the first call
+        state = self.__dict__.copy()
+        state.pop("_fn", None)
+        return state
+
     @property
     def nnz(self) -> int:
         return int(self.rows.size)

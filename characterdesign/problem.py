@@ -898,7 +898,7 @@ def build_problem(fem: FemModel, terms: Sequence[Term], *, n_poses: int,
 
     # The elastic parts (most of the triplets) have the same pattern and weights in every
     # problem of a stage's rounds or continuation steps: their assemblers are cached on the
-    # FEM model; the terms' parts are assembled anew and added.
+    # mesh; the terms' parts are assembled anew and added.
     J_el, _ = assemble(jr[:n_fem_j], jc[:n_fem_j], jv[:n_fem_j], jw[:n_fem_j], (ncon, nz),
                        upper=False, cached=True)
     J_t, _ = assemble(jr[n_fem_j:], jc[n_fem_j:], jv[n_fem_j:], jw[n_fem_j:], (ncon, nz),

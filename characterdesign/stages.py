@@ -650,14 +650,18 @@ class Stage3Config:
         E_d 1.3e5 and did not converge in 500 iterations (27 s), on palmy2d such snaps took
         minutes each.
     snap_patience : 0 (the default: off) or a count: with ``track_best``, end the
-        continuation once this many new snapped layouts in a row were no better (in E_d)
-        than the best converged one before them; ``stopped`` says so (stop reason
-        ``"patience"``), and the best layout competes as usual. Steps whose snapped layout
-        was seen before do not count (on the planted bar of the tests, two such steps came
-        before a re-solve of the same layout that was far better), nor do steps before the
-        first snap (mean rho (1 - rho) still >= 0.05). A heuristic, not the paper's scheme
-        (k_mat grows until every weight is binary): a later step could still find a better
-        layout. Measured on the bundled models: on grampolo3d's layout mesh the snaps went
+        continuation once this many new snapped layouts in a row were no better (in E_d),
+        or their re-solves did not converge, than the best converged one before them;
+        ``stopped`` says so (stop reason ``"patience"``), and the best layout competes as
+        usual. Steps whose snapped layout was seen before do not count (on the planted bar
+        of the tests, two such steps came before a re-solve of the same layout that was far
+        better), nor do steps before the first converged snap (mean rho (1 - rho) still >=
+        0.05, or the re-solve failed) and re-solves the time budget cut (the budget then
+        ends the path). A heuristic, not the paper's scheme (k_mat grows until every weight
+        is binary): a later step could still find a better layout, and the E_d it compares
+        is the one ``error_gate`` and ``stable_only`` have not judged yet (the best snap may
+        be turned away in the end, and the path then ends before layouts that would have
+        competed). Measured on the bundled models: on grampolo3d's layout mesh the snaps went
         43.82, 43.36, 41.91, 43.56, then a layout seen before and the binary step (E_d
         45.29), and 1 ends the path after the 43.56 (59 of its 309 iterations not run, the
         same layout); on wormeye2d they went 9.225, 9.829, 9.93, 10.07, and on
@@ -853,7 +857,8 @@ class Stage3Config:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Integral)
                                   or v < low):
-                raise ValueError(f"{name} must be None or an integer >= {low}, got {v!r}")
+                none = "" if name == "snap_patience" else "None or "
+                raise ValueError(f"{name} must be {none}an integer >= {low}, got {v!r}")
         if self.max_seconds is not None and (isinstance(self.max_seconds, bool)
                                              or not isinstance(self.max_seconds, numbers.Real)
                                              or not np.isfinite(self.max_seconds)
@@ -1462,15 +1467,18 @@ def material_optimization(fem: FemModel, targets: np.ndarray, tracked, actuators
             binary = True
             break
         if snapped_now and config.snap_patience:
-            if snap is not None and snap.success and snap.distance < patience["best"]:
+            if snap is None or _cut_by_time(snap.status):
+                pass  # seen before, or the budget cut its re-solve (the budget ends the path)
+            elif snap.success and snap.distance < patience["best"]:
                 patience.update(best=snap.distance, step=outer, idle=[])
-            elif snap is not None and patience["step"] is not None:
-                patience["idle"].append(outer)  # a new layout, no better than the best
+            elif patience["step"] is not None:  # a new layout: no better, or not converged
+                patience["idle"].append(f"{outer}" + ("" if snap.success else
+                                                      " (its re-solve did not converge)"))
             if len(patience["idle"]) >= config.snap_patience:
                 idle = patience["idle"]
                 stopped = ((f"the snapped layout of k_mat step {idle[0]} was" if len(idle) == 1
-                            else "the snapped layouts of k_mat steps "
-                            + ", ".join(map(str, idle)) + " were")
+                            else "the snapped layouts of k_mat steps " + ", ".join(idle)
+                            + " were")
                            + f" no better than k_mat step {patience['step']}'s (E_d "
                            f"{patience['best']:.4g}); the continuation ends (snap_patience "
                            f"{config.snap_patience})")

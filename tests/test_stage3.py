@@ -955,6 +955,40 @@ def test_snap_patience_ends_the_continuation_when_snaps_stop_improving(monkeypat
         Stage3Config(snap_patience=1, track_best=False)
 
 
+@pytest.mark.parametrize("status", ["Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded"])
+def test_snap_patience_counts_failed_snaps_but_not_those_the_budget_cut(monkeypatch, status):
+    """A new snap whose re-solve did not converge counts as no better (and ``stopped`` says
+    it did not converge); one the time budget cut does not count (the budget ends the path
+    then, as ``stop_reason`` "budget"). The planted bar's second new snap (k_mat step 4) is
+    reported with the status."""
+    import dataclasses
+
+    from characterdesign import stages
+
+    fem, X, B, pins, clamp, homog = _planted()
+    real = stages.solve
+    snaps = []
+
+    def second_snap_fails(prob, *a, **kw):
+        res = real(prob, *a, **kw)
+        if prob.fixed_rho is not None and np.any(prob.fixed_rho):  # a k_mat step's snap
+            snaps.append(res.distance)
+            if len(snaps) == 2:
+                res = dataclasses.replace(res, success=False, status=status)
+        return res
+
+    monkeypatch.setattr(stages, "solve", second_snap_fails)
+    st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(snap_patience=1),
+                               x_init=homog.x, start=homog)
+    assert st.steps[4].get("snapped_distance") is not None  # step 4's snap was re-solved
+    if status == "Maximum_Iterations_Exceeded":
+        assert st.stop_reason == "patience" and len(st.steps) == 5, st.stopped
+        assert st.stopped.startswith("the snapped layout of k_mat step 4 (its re-solve did not "
+                                     "converge) was no better than k_mat step 1's"), st.stopped
+    else:  # not counted: the path goes on to the binary step
+        assert st.stop_reason == "" and st.binary and len(st.steps) == 7, st.stopped
+
+
 def test_budget_stops_are_told_by_stop_reason_or_an_old_records_text():
     from characterdesign.sweep import _budget_stopped
 

@@ -118,10 +118,6 @@ cache = "rest_tets.vtu"
 # model), studies/grampolo_joints.py's settings.
 k_smooth = 1.0
 freeze_tol = 1e-4
-# The continuation ends once a new snapped layout is no better than the best one before
-# it (session 32, version 0.3.26): on medium/ the snaps re-solved to E_d 43.82, 43.36,
-# 41.91, 43.56, and the two steps after them (59 IPOPT iterations) found no other layout.
-snap_patience = 1
 {layout_toml}"""
 
 # The settings' measurements, on the bundled 20.7k tets (other versions say where they come
@@ -158,6 +154,10 @@ LAYOUT_TOML = """\
 # The continuation on medium/ (3.9k tets, ~1 minute), the layout transferred to these tets
 # and re-solved (session 30: E_d 273.6 -> 160.4; the waist soft, the limbs stiff).
 layout_model = "medium"
+# The continuation ends once a new snapped layout is no better than the best one before
+# it (session 32, version 0.3.26): on medium/ the snaps re-solved to E_d 43.82, 43.36,
+# 41.91, 43.56, and the two steps after them (59 IPOPT iterations) found no other layout.
+snap_patience = 1
 """
 
 
