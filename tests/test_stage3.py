@@ -1,6 +1,7 @@
 """Stage 3: material optimization (eq. 15-18) on the bundled question mark and a planted
 two-material layout; material regularizers and islands."""
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -907,6 +908,25 @@ def test_max_outer_ending_before_binary_is_reported():
     assert not _budget_stopped(_stage3_dict(st))  # a sweep does not count it as a budget stop
 
 
+def _edited_snaps(monkeypatch, edit):
+    """Stage 3's solves with every k_mat step's snapped re-solve passed through
+    ``edit(result, n)`` (n: how many snaps came before it). Returns the list of the snaps'
+    reported E_d, filled as they run."""
+    from characterdesign import stages
+
+    real, snaps = stages.solve, []
+
+    def solve(prob, *a, **kw):
+        res = real(prob, *a, **kw)
+        if prob.fixed_rho is not None and np.any(prob.fixed_rho):  # a k_mat step's snap
+            res = edit(res, len(snaps))
+            snaps.append(res.distance)
+        return res
+
+    monkeypatch.setattr(stages, "solve", solve)
+    return snaps
+
+
 @pytest.mark.parametrize("patience", [1, 2])
 def test_snap_patience_ends_the_continuation_when_snaps_stop_improving(monkeypatch, patience):
     """``snap_patience``: the continuation ends once that many new snapped layouts in a row
@@ -915,22 +935,9 @@ def test_snap_patience_ends_the_continuation_when_snaps_stop_improving(monkeypat
     before, which does not count), so their re-solves are reported 1 mm^2 worse per earlier
     snap: step 4's is then no better than step 1's. (The binary step 6 re-solves its layout
     from its own solution, a third snap, and ends the path anyway.)"""
-    import dataclasses
-
-    from characterdesign import stages
-
     fem, X, B, pins, clamp, homog = _planted()
-    real = stages.solve
-    snaps = []
-
-    def worse_later_snaps(prob, *a, **kw):
-        res = real(prob, *a, **kw)
-        if prob.fixed_rho is not None and np.any(prob.fixed_rho):  # a k_mat step's snap
-            res = dataclasses.replace(res, distance=res.distance + float(len(snaps)))
-            snaps.append(res.distance)
-        return res
-
-    monkeypatch.setattr(stages, "solve", worse_later_snaps)
+    snaps = _edited_snaps(monkeypatch, lambda res, n: dataclasses.replace(
+        res, distance=res.distance + float(n)))  # 1 mm^2 worse per earlier snap
     full = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(),
                                  x_init=homog.x, start=homog)
     new = [i for i, s in enumerate(full.steps) if s.get("snapped_distance") is not None]
@@ -958,26 +965,12 @@ def test_snap_patience_ends_the_continuation_when_snaps_stop_improving(monkeypat
 @pytest.mark.parametrize("status", ["Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded"])
 def test_snap_patience_counts_failed_snaps_but_not_those_the_budget_cut(monkeypatch, status):
     """A new snap whose re-solve did not converge counts as no better (and ``stopped`` says
-    it did not converge); one the time budget cut does not count (the budget ends the path
-    then, as ``stop_reason`` "budget"). The planted bar's second new snap (k_mat step 4) is
-    reported with the status."""
-    import dataclasses
-
-    from characterdesign import stages
-
+    it did not converge); one the time budget cut does not count (with a budget, the budget
+    ends the path then; here there is none, and the path goes on). The planted bar's second
+    new snap (k_mat step 4) is reported with the status."""
     fem, X, B, pins, clamp, homog = _planted()
-    real = stages.solve
-    snaps = []
-
-    def second_snap_fails(prob, *a, **kw):
-        res = real(prob, *a, **kw)
-        if prob.fixed_rho is not None and np.any(prob.fixed_rho):  # a k_mat step's snap
-            snaps.append(res.distance)
-            if len(snaps) == 2:
-                res = dataclasses.replace(res, success=False, status=status)
-        return res
-
-    monkeypatch.setattr(stages, "solve", second_snap_fails)
+    _edited_snaps(monkeypatch, lambda res, n: dataclasses.replace(
+        res, success=False, status=status) if n == 1 else res)
     st = material_optimization(fem, X[:, B], B, [pins, clamp], Stage3Config(snap_patience=1),
                                x_init=homog.x, start=homog)
     assert st.steps[4].get("snapped_distance") is not None  # step 4's snap was re-solved
